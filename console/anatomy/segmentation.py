@@ -16,7 +16,8 @@ Storage
 Segments live on *label layers* (3-D integer arrays sharing one grid), as Slicer 5 stores them:
 a segment is the set of voxels whose value equals its ``label`` on any layer it lists in
 ``layers``. A single label map is one layer; Slicer's overlapping segments use several layers;
-the FIVRS PNG stacks put the second label of an overlap voxel on layer 1. This keeps a
+the FIVRS PNG stacks put the second label of an overlap voxel on layer 1. Invariant: a voxel
+never holds the same label on two of a segment's layers (so per-layer counts add up). This keeps a
 512³ × 16-label volume at one byte per voxel instead of sixteen boolean masks.
 """
 
@@ -27,7 +28,7 @@ import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
+from numba import njit
 
 # Segment names treated as the drillable target (not a critical structure) by default.
 DRILLABLE_NAMES = frozenset({"bone", "temporal bone", "dental stone", "phantom block"})
@@ -176,18 +177,12 @@ class Segmentation:
             voxels = 0
             lo = np.array([np.iinfo(np.int64).max] * 3)
             hi = np.array([-1] * 3)
-            if len(seg.layers) > 1:
-                # Overlaps between a segment's layers must not be counted twice.
-                voxels = None
-            for L in seg.layers:
+            for L in seg.layers:  # layers never repeat a label in one voxel: counts add up
                 count, box = per_layer[L].get(seg.label, (0, None))
-                if voxels is not None:
-                    voxels += count
+                voxels += count
                 if box is not None:
                     lo = np.minimum(lo, box[0])
                     hi = np.maximum(hi, box[1])
-            if voxels is None:
-                voxels = int(np.count_nonzero(self.mask(seg.name)))
             if voxels == 0:
                 out.append(SegmentStats(seg.name, seg.label, 0, 0.0, None, None))
                 continue
@@ -239,20 +234,49 @@ class Segmentation:
 def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
     """Voxel count and inclusive ijk bounding box of each label value on one layer."""
     top = int(labels.max()) if labels.size else 0
-    if layer.dtype.itemsize > 2 or top > 65535:
+    if top > 65535:
         raise SegmentationError(f"label values up to {top} are not supported (max 65535)")
-    flat = layer.ravel()
-    counts = np.bincount(flat, minlength=top + 1) if flat.size else np.zeros(top + 1, int)
-    boxes = ndimage.find_objects(layer, max_label=top)
+    # Walk the array in memory order: a Fortran-ordered NRRD layer is a C-ordered transpose.
+    fortran = layer.flags.f_contiguous and not layer.flags.c_contiguous
+    view = layer.T if fortran else np.ascontiguousarray(layer)
+    counts, lo, hi = _label_stats_kernel(view, top)
+    if fortran:
+        lo, hi = lo[:, ::-1], hi[:, ::-1]
     out = {}
     for lab in labels:
         lab = int(lab)
-        if lab >= len(counts) or counts[lab] == 0:
-            continue
-        sl = boxes[lab - 1]
-        out[lab] = (int(counts[lab]),
-                    (np.array([s.start for s in sl]), np.array([s.stop - 1 for s in sl])))
+        if counts[lab]:
+            out[lab] = (int(counts[lab]), (lo[lab].copy(), hi[lab].copy()))
     return out
+
+
+@njit(cache=True, nogil=True)
+def _label_stats_kernel(layer, top):
+    """Counts (top+1,) and inclusive index boxes lo/hi (top+1, 3) of labels 0..top, one pass."""
+    counts = np.zeros(top + 1, np.int64)
+    lo = np.full((top + 1, 3), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((top + 1, 3), -1, np.int64)
+    ni, nj, nk = layer.shape
+    for i in range(ni):
+        for j in range(nj):
+            for k in range(nk):
+                v = layer[i, j, k]
+                if v == 0 or v > top:
+                    continue
+                counts[v] += 1
+                if i < lo[v, 0]:
+                    lo[v, 0] = i
+                if i > hi[v, 0]:
+                    hi[v, 0] = i
+                if j < lo[v, 1]:
+                    lo[v, 1] = j
+                if j > hi[v, 1]:
+                    hi[v, 1] = j
+                if k < lo[v, 2]:
+                    lo[v, 2] = k
+                if k > hi[v, 2]:
+                    hi[v, 2] = k
+    return counts, lo, hi
 
 
 def default_color(index: int) -> tuple[float, float, float]:

@@ -1,0 +1,267 @@
+"""Read 3D Slicer ``.seg.nrrd`` segmentations and plain label-map ``.nrrd`` files.
+
+Variants handled (all seen in real files, see ``../shared/data/slicer/README.md``):
+
+* Slicer ≥ 4.11 single layer: 3-D, segments share the layer by ``SegmentN_LabelValue``.
+* Slicer 5 multi-layer (overlapping segments): 4-D, ``kinds: list domain domain domain``,
+  ``SegmentN_Layer`` picks the list index.
+* Slicer 4 before shared label maps: 4-D list, **one segment per list index**, no
+  ``LabelValue``/``Layer`` keys (any non-zero voxel belongs to the segment).
+* The early SlicerRT format (≈2015): 4-D, all kinds ``domain``, ``space dimension: 4``, no
+  ``space`` line (Slicer's world, RAS, is assumed), ``SegmentN_DefaultColor``, and segment
+  extents that are absolute: the file's origin is that of extent index 0, so the first stored
+  voxel sits at ``Segmentation_Extent``'s start (``T_image_ijk`` is shifted accordingly).
+* A plain label map (no ``SegmentN_*`` keys, e.g. nnU-Net output), integer or float labels,
+  named through a label table.
+
+Geometry: ``T_image_ijk`` is built from ``space directions`` and ``space origin`` (never
+assumed diagonal) and expressed in LPS; a RAS file is converted with ``T_LPS_RAS``.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import nrrd
+import numpy as np
+
+from .labels import LabelTable
+from .segmentation import (
+    Segment,
+    Segmentation,
+    SegmentationError,
+    default_color,
+    is_drillable,
+)
+
+T_LPS_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+_SPACES = {
+    "left-posterior-superior": "LPS", "lps": "LPS",
+    "right-anterior-superior": "RAS", "ras": "RAS",
+}
+
+_SEGMENT_KEY = re.compile(r"^Segment(\d+)_(\w+)$")
+
+
+def read_nrrd_segmentation(path: str | Path, labels: LabelTable | None = None) -> Segmentation:
+    """Read a ``.seg.nrrd`` or a label-map ``.nrrd`` into a :class:`Segmentation` (image = LPS).
+
+    ``labels`` names the labels of a plain label map; for a Slicer segmentation the file's own
+    segment metadata wins and a given table is ignored (with a warning).
+    """
+    path = Path(path)
+    data, header = _read(path)
+    segment_keys = _segment_metadata(header)
+    warnings: list[str] = []
+    if segment_keys:
+        if labels is not None:
+            warnings.append(f"{path}: has its own segment names; label table {labels.source} "
+                            "ignored")
+        seg = _slicer_segmentation(path, data, header, segment_keys)
+    else:
+        seg = _label_map(path, data, header, labels)
+    seg.warnings[:0] = warnings
+    return seg.drop_empty()
+
+
+# --------------------------------------------------------------------------- reading
+def _read(path: Path) -> tuple[np.ndarray, dict]:
+    if not path.is_file():
+        raise SegmentationError(f"{path}: no such file")
+    try:
+        data, header = nrrd.read(str(path))
+    except Exception as exc:  # pynrrd raises many types for corrupt input
+        raise SegmentationError(
+            f"{path}: cannot read NRRD ({type(exc).__name__}: {exc}); the file is truncated, "
+            "corrupt or not NRRD"
+        ) from exc
+    return data, header
+
+
+def _segment_metadata(header: dict) -> dict[int, dict[str, str]]:
+    """``{segment index: {key: value}}`` from the ``SegmentN_*`` header fields."""
+    out: dict[int, dict[str, str]] = {}
+    for key, value in header.items():
+        m = _SEGMENT_KEY.match(key)
+        if m:
+            out.setdefault(int(m.group(1)), {})[m.group(2)] = str(value)
+    return dict(sorted(out.items()))
+
+
+def _space(path: Path, header: dict) -> tuple[str, str]:
+    """(frame of the file's coordinates: LPS or RAS, how that was decided)."""
+    space = header.get("space")
+    if space is None:
+        if "space dimension" in header:
+            # Early Slicer segmentations wrote ITK's 4-D image without a space line; Slicer
+            # read the coordinates as its world frame, RAS.
+            return "RAS", "RAS (assumed: no 'space' field, early Slicer format)"
+        return "LPS", "unknown (LPS assumed: no 'space' field)"
+    name = _SPACES.get(str(space).strip().lower())
+    if name is None:
+        raise SegmentationError(
+            f"{path}: unsupported space {space!r}; expected left-posterior-superior (LPS) or "
+            "right-anterior-superior (RAS)"
+        )
+    return name, name
+
+
+def _geometry(path: Path, header: dict, spatial_axes: list[int]) -> np.ndarray:
+    """4×4 ``T_file_ijk`` (file's space, mm) from space directions/origin of the spatial axes."""
+    if "space directions" in header:
+        dirs = np.asarray(header["space directions"], dtype=np.float64)
+        cols = []
+        for ax in spatial_axes:
+            v = dirs[ax]
+            if not np.all(np.isfinite(v)):
+                raise SegmentationError(
+                    f"{path}: 'space directions' of axis {ax} is 'none' but the axis is spatial"
+                )
+            cols.append(v[:3])
+            if v.shape[0] > 3 and np.any(v[3:] != 0):
+                raise SegmentationError(f"{path}: axis {ax} has a non-spatial direction {v}")
+        linear = np.stack(cols, axis=1)
+    elif "spacings" in header:
+        sp = np.asarray(header["spacings"], dtype=np.float64)[spatial_axes]
+        linear = np.diag(sp)
+    else:
+        raise SegmentationError(f"{path}: no 'space directions' or 'spacings': voxel size unknown")
+    origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)[:3]
+    if not (np.all(np.isfinite(linear)) and np.all(np.isfinite(origin))):
+        raise SegmentationError(f"{path}: space directions or origin are not finite")
+    if abs(np.linalg.det(linear)) < 1e-12:
+        raise SegmentationError(f"{path}: space directions are singular {linear.tolist()}")
+    T = np.eye(4)
+    T[:3, :3] = linear
+    T[:3, 3] = origin
+    return T
+
+
+def _split_axes(path: Path, data: np.ndarray, header: dict) -> tuple[np.ndarray, list[int]]:
+    """Data as (layers, I, J, K) and the indices of the spatial axes in the file."""
+    kinds = [str(k).lower() for k in header.get("kinds", ["domain"] * data.ndim)]
+    if data.ndim == 3:
+        return data[np.newaxis], [0, 1, 2]
+    if data.ndim == 4:
+        if kinds[0] in ("list", "vector", "point", "covariant-vector", "normal", "none"):
+            return data, [1, 2, 3]
+        if kinds == ["domain"] * 4:  # early format: segments along the 4th axis
+            return np.moveaxis(data, 3, 0), [0, 1, 2]
+    raise SegmentationError(
+        f"{path}: {data.ndim}-D data with kinds {kinds}; a segmentation must be 3-D, or 4-D "
+        "with one list axis of layers"
+    )
+
+
+def _as_labels(path: Path, layers: np.ndarray) -> np.ndarray:
+    """Integer label layers (uint8/uint16), refusing non-integer or negative values."""
+    if np.issubdtype(layers.dtype, np.floating):
+        if not np.all(np.isfinite(layers)):
+            raise SegmentationError(f"{path}: label map contains NaN or infinite values")
+        if not np.array_equal(layers, np.round(layers)):
+            raise SegmentationError(
+                f"{path}: float label map has non-integer values: it is an image, not labels"
+            )
+    elif not np.issubdtype(layers.dtype, np.integer):
+        raise SegmentationError(f"{path}: data type {layers.dtype} is not a label type")
+    if layers.size and layers.min() < 0:
+        raise SegmentationError(f"{path}: negative label values")
+    top = int(layers.max()) if layers.size else 0
+    if top > 65535:
+        raise SegmentationError(f"{path}: label value {top} is above 65535")
+    return layers.astype(np.uint8 if top < 256 else np.uint16, copy=False)
+
+
+def _to_image(path: Path, header: dict, T_file_ijk: np.ndarray) -> tuple[np.ndarray, str]:
+    space, described = _space(path, header)
+    T = T_LPS_RAS @ T_file_ijk if space == "RAS" else T_file_ijk
+    return T, described
+
+
+# --------------------------------------------------------------------------- Slicer .seg.nrrd
+def _slicer_segmentation(path: Path, data: np.ndarray, header: dict,
+                         meta: dict[int, dict[str, str]]) -> Segmentation:
+    stack, spatial = _split_axes(path, data, header)
+    stack = _as_labels(path, stack)
+    T_file_ijk = _geometry(path, header, spatial)
+    early = "space" not in header and "space dimension" in header
+    if early and "Segmentation_Extent" in header:
+        start = _ints(path, "Segmentation_Extent", header["Segmentation_Extent"], 6)[0::2]
+        T_file_ijk[:3, 3] += T_file_ijk[:3, :3] @ np.asarray(start, dtype=np.float64)
+    T_image_ijk, described = _to_image(path, header, T_file_ijk)
+    shared = any("LabelValue" in m for m in meta.values())
+    n_layers = stack.shape[0]
+    segments = []
+    for index, m in meta.items():
+        field = f"Segment{index}"
+        name = m.get("Name") or m.get("ID") or field
+        if shared:
+            label = _ints(path, f"{field}_LabelValue", m.get("LabelValue", "1"), 1)[0]
+            layer = _ints(path, f"{field}_Layer", m.get("Layer", "0"), 1)[0]
+        else:
+            label, layer = 1, index  # one segment per list index, any non-zero voxel
+        if not 0 <= layer < n_layers:
+            raise SegmentationError(
+                f"{path}: {field} ({name!r}) is on layer {layer} but the file has {n_layers}"
+            )
+        if label <= 0:
+            raise SegmentationError(f"{path}: {field}_LabelValue must be positive, got {label}")
+        color = _color(path, field, m, index)
+        segments.append(Segment(name=name, label=label, layers=(layer,), color=color,
+                                segment_id=m.get("ID", ""), drillable=is_drillable(name)))
+    if not shared:
+        stack = (stack != 0).astype(np.uint8)
+    return Segmentation(layers=list(stack), segments=segments, T_image_ijk=T_image_ijk,
+                        source=str(path), source_space=described)
+
+
+def _color(path: Path, field: str, m: dict[str, str], index: int) -> tuple[float, float, float]:
+    text = m.get("Color") or m.get("DefaultColor")
+    if text is None:
+        return default_color(index)
+    try:
+        rgb = tuple(float(v) for v in text.split())
+    except ValueError as exc:
+        raise SegmentationError(f"{path}: {field}_Color {text!r} is not numeric") from exc
+    if len(rgb) != 3 or not all(np.isfinite(rgb)):
+        raise SegmentationError(f"{path}: {field}_Color {text!r} is not three numbers")
+    return tuple(float(min(1.0, max(0.0, c))) for c in rgb)  # type: ignore[return-value]
+
+
+def _ints(path: Path, field: str, text: str, n: int) -> list[int]:
+    try:
+        values = [int(v) for v in str(text).split()]
+    except ValueError as exc:
+        raise SegmentationError(f"{path}: {field} {text!r} is not integer") from exc
+    if len(values) != n:
+        raise SegmentationError(f"{path}: {field} {text!r} must have {n} integer(s)")
+    return values
+
+
+# --------------------------------------------------------------------------- label maps
+def _label_map(path: Path, data: np.ndarray, header: dict,
+               labels: LabelTable | None) -> Segmentation:
+    if data.ndim != 3:
+        raise SegmentationError(
+            f"{path}: a label map must be 3-D, this one is {data.ndim}-D with no segment metadata"
+        )
+    layer = _as_labels(path, data)
+    T_image_ijk, described = _to_image(path, header, _geometry(path, header, [0, 1, 2]))
+    present = [int(v) for v in np.flatnonzero(np.bincount(layer.ravel(order="K"))) if v != 0]
+    if labels is None:
+        segments = [Segment(f"label_{v}", v, (0,), default_color(i)) for i, v in
+                    enumerate(present)]
+    else:
+        table = labels.by_label()
+        missing = sorted(set(present) - set(table))
+        if missing:
+            raise SegmentationError(
+                f"{path}: label value(s) {missing} are in the image but not in the label table "
+                f"{labels.source}: the table does not match this label map"
+            )
+        segments = [Segment(e.name, e.label, (0,), e.color, drillable=is_drillable(e.name))
+                    for e in labels.entries]
+    return Segmentation(layers=[layer], segments=segments, T_image_ijk=T_image_ijk,
+                        source=str(path), source_space=described)
