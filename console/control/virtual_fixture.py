@@ -245,8 +245,10 @@ def _check_inputs(f_hand, distances, directions, tau0, tauf, lam):
             raise ValueError(f"{name} must be a finite array of shape ({n},), got {x!r}")
         arrays.append(x)
     tau0, tauf, lam = arrays
-    if np.any(tau0 < 0) or np.any(tau0 >= tauf) or np.any(lam <= 0):
-        raise ValueError("need 0 ≤ tau0 < tauf and lam > 0 for every anatomy")
+    if np.any(tau0 < 0) or np.any(tau0 >= tauf) or np.any(tauf > TAU_F_MAX_MM) or np.any(lam <= 0):
+        raise ValueError(
+            f"need 0 ≤ tau0 < tauf ≤ TAU_F_MAX_MM = {TAU_F_MAX_MM} and lam > 0 for every anatomy"
+        )
     active = distances < tauf
     if not np.all(np.isfinite(directions[active])):
         raise ValueError("directions must be finite where d < tauf")

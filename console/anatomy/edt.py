@@ -1,0 +1,200 @@
+"""Exact Euclidean distance transform with anisotropic spacing (numba, separable).
+
+The squared distance from every voxel centre to the nearest *feature* voxel centre, computed
+axis by axis with the lower-envelope-of-parabolas algorithm of Felzenszwalb & Huttenlocher,
+"Distance Transforms of Sampled Functions", Theory of Computing 8 (2012), §2 — exact, O(n)
+per line. The first pass (along the contiguous axis) is the plain 1-D nearest-feature
+distance; the next two passes take the lower envelope of parabolas ``h²(x − q)² + f(q)``.
+Lines are processed in parallel (``prange``) and the GIL is released.
+
+Units: ``spacing`` in mm per index step along (i, j, k); output in mm².
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+_INF = np.inf
+
+
+@njit(cache=True, nogil=True)
+def _envelope_line(f, n, h, v, z, out):
+    """Lower envelope of parabolas h²(x−q)² + f[q] sampled at x = 0..n−1, into ``out``.
+
+    ``f`` entries that are +inf (no feature on that line so far) take no part; if all are,
+    ``out`` is +inf. ``v`` (int) and ``z`` (float, n+1) are scratch buffers.
+    """
+    h2 = h * h
+    k = -1
+    for q in range(n):
+        fq = f[q]
+        if fq == _INF:
+            continue
+        if k < 0:
+            k = 0
+            v[0] = q
+            z[0] = -_INF
+            z[1] = _INF
+            continue
+        # z[0] = -inf, so the loop always stops with k >= 0.
+        p = v[k]
+        s = ((fq + h2 * q * q) - (f[p] + h2 * p * p)) / (2.0 * h2 * (q - p))
+        while s <= z[k]:
+            k -= 1
+            p = v[k]
+            s = ((fq + h2 * q * q) - (f[p] + h2 * p * p)) / (2.0 * h2 * (q - p))
+        k += 1
+        v[k] = q
+        z[k] = s
+        z[k + 1] = _INF
+    if k < 0:
+        for x in range(n):
+            out[x] = _INF
+        return
+    j = 0
+    for x in range(n):
+        while z[j + 1] < x:
+            j += 1
+        d = x - v[j]
+        out[x] = h2 * d * d + f[v[j]]
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _pass_first(feature, hk, out):
+    """Squared distance along k (the contiguous axis) to the nearest feature voxel on the line."""
+    ni, nj, nk = feature.shape
+    for ij in prange(ni * nj):
+        i = ij // nj
+        j = ij % nj
+        last = -1
+        for k in range(nk):
+            if feature[i, j, k]:
+                last = k
+            out[i, j, k] = _INF if last < 0 else ((k - last) * hk) ** 2
+        last = -1
+        for k in range(nk - 1, -1, -1):
+            if feature[i, j, k]:
+                last = k
+            if last >= 0:
+                d = ((last - k) * hk) ** 2
+                if d < out[i, j, k]:
+                    out[i, j, k] = d
+
+
+_BLOCK = 32  # k-lines handled together so that gathers read whole cache lines
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _pass_axis1(g, hj):
+    """Envelope pass along j, in place; for each i, blocks of k-lines gathered together."""
+    ni, nj, nk = g.shape
+    nblocks = (nk + _BLOCK - 1) // _BLOCK
+    for task in prange(ni * nblocks):
+        i = task // nblocks
+        k0 = (task % nblocks) * _BLOCK
+        width = min(_BLOCK, nk - k0)
+        f = np.empty((_BLOCK, nj))
+        out = np.empty(nj)
+        v = np.empty(nj, np.int64)
+        z = np.empty(nj + 1)
+        for j in range(nj):
+            for b in range(width):
+                f[b, j] = g[i, j, k0 + b]
+        for b in range(width):
+            _envelope_line(f[b], nj, hj, v, z, out)
+            f[b, :] = out
+        for j in range(nj):
+            for b in range(width):
+                g[i, j, k0 + b] = f[b, j]
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _pass_axis0(g, hi):
+    """Envelope pass along i, in place; for each j, blocks of k-lines gathered together."""
+    ni, nj, nk = g.shape
+    nblocks = (nk + _BLOCK - 1) // _BLOCK
+    for task in prange(nj * nblocks):
+        j = task // nblocks
+        k0 = (task % nblocks) * _BLOCK
+        width = min(_BLOCK, nk - k0)
+        f = np.empty((_BLOCK, ni))
+        out = np.empty(ni)
+        v = np.empty(ni, np.int64)
+        z = np.empty(ni + 1)
+        for i in range(ni):
+            for b in range(width):
+                f[b, i] = g[i, j, k0 + b]
+        for b in range(width):
+            _envelope_line(f[b], ni, hi, v, z, out)
+            f[b, :] = out
+        for i in range(ni):
+            for b in range(width):
+                g[i, j, k0 + b] = f[b, i]
+
+
+def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
+    """Squared distance (mm²) from each voxel centre to the nearest ``True`` voxel centre.
+
+    Args:
+        feature: boolean array (I, J, K).
+        spacing: voxel size along i, j, k in mm.
+    Returns:
+        float64 array (I, J, K); +inf everywhere if there is no feature voxel.
+    """
+    feature = np.ascontiguousarray(feature, dtype=np.bool_)
+    if feature.ndim != 3:
+        raise ValueError(f"feature must be 3-D, got shape {feature.shape}")
+    hi, hj, hk = (float(s) for s in spacing)
+    out = np.empty(feature.shape, np.float64)
+    _pass_first(feature, hk, out)
+    _pass_axis1(out, hj)
+    _pass_axis0(out, hi)
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _signed_combine(d2_out, d2_in, off, half, out):
+    """out = sqrt(d2_out) − sqrt(d2_in), |·| reduced by ``half`` keeping the sign.
+
+    ``d2_in`` covers the sub-box starting at ``off`` (it holds every inside voxel).
+    """
+    ni, nj, nk = out.shape
+    for i in prange(ni):
+        for j in range(nj):
+            for k in range(nk):
+                a = d2_out[i, j, k]
+                if a > 0.0:
+                    out[i, j, k] = np.sqrt(a) - half
+                else:
+                    out[i, j, k] = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
+
+
+def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None = None
+                    ) -> np.ndarray:
+    """Signed distance (mm) to the boundary of ``mask``: negative inside, positive outside.
+
+    ``raw = EDT(to inside) − EDT(to outside)`` between voxel centres, then half the smallest
+    spacing is taken off ``|raw|`` keeping the sign, which puts the zero level on the voxel
+    faces (DESIGN §5). Accuracy is bounded by the binary mask: about ±h/2.
+
+    Args:
+        mask: boolean (I, J, K), True inside the anatomy; needs inside and outside voxels.
+        spacing: voxel size along i, j, k, mm.
+        inner: optional sub-box (slices with explicit start/stop) holding every inside voxel
+            and at least one outside voxel layer around them; the inside distances are computed
+            there only (the anatomy's bounding box is much smaller than its margin crop).
+    Returns:
+        float32 array (I, J, K), mm.
+    """
+    mask = np.ascontiguousarray(mask, dtype=np.bool_)
+    if not mask.any() or mask.all():
+        raise ValueError("signed_distance needs both inside and outside voxels")
+    if inner is None:
+        inner = tuple(slice(0, n) for n in mask.shape)
+    d2_out = squared_edt(mask, spacing)  # outside voxels: distance to the nearest inside one
+    d2_in = squared_edt(~mask[inner], spacing)
+    off = np.array([sl.start for sl in inner], np.int64)
+    out = np.empty(mask.shape, np.float32)
+    _signed_combine(d2_out, d2_in, off, 0.5 * float(min(spacing)), out)
+    return out
