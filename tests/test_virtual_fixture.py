@@ -30,6 +30,12 @@ def tol(f_hand) -> float:
     return 1e-12 * (1.0 + float(np.linalg.norm(f_hand)))
 
 
+def margin(f_hand) -> float:
+    """|F_H·u| below this (N) is "sideways": the law recomputes u, and rounding may put the
+    hand on either side of a = 0, where mode paper is discontinuous by design."""
+    return 1e-9 * (1.0 + float(np.linalg.norm(f_hand)))
+
+
 # --------------------------------------------------------------------------- strategies
 
 unit_float = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
@@ -198,7 +204,7 @@ def test_every_anatomy_beyond_tauf_gives_zero(mode, scene, f_hand, data):
 def test_inside_tau0_approach_cancelled_tangential_kept(mode, p, n, f_hand, data):
     d = data.draw(st.floats(-5.0, p.tau0_mm, exclude_max=True))
     f_hand = _approaching(f_hand, n)
-    assume(f_hand @ n < 0.0)  # the hand pushes toward the anatomy
+    assume(f_hand @ n < -margin(f_hand))  # the hand pushes toward the anatomy
     _, f_c = vf.virtual_fixture_force(f_hand, [d], [n], [p], mode)
     total = f_hand + f_c
     assert abs(total @ n) <= tol(f_hand)  # approach component exactly 0
@@ -214,7 +220,7 @@ def test_total_never_points_back_while_approaching(mode, scene, f_hand):
     u, s = _u_and_s(f_sdf)
     assume(u is not None)
     f_hand = _approaching(f_hand, u)
-    assume(f_hand @ u < 0.0)
+    assume(f_hand @ u < -margin(f_hand))
     f_sdf2, f_c = vf.virtual_fixture_force(f_hand, d, n, params, mode)
     assert np.allclose(f_sdf2, f_sdf, atol=tol(f_hand))  # reflection kept F_SDF
     assert _approach_overshoot(f_hand, f_c, u) <= tol(f_hand)
@@ -231,7 +237,7 @@ def test_modes_agree_while_approaching(scene, f_hand):
     u, _ = _u_and_s(f_sdf)
     assume(u is not None)
     f_hand = _approaching(f_hand, u)
-    assume(f_hand @ u < 0.0)
+    assume(f_hand @ u < -margin(f_hand))
     _, paper = vf.virtual_fixture_force(f_hand, d, n, params, "paper")
     _, passive = vf.virtual_fixture_force(f_hand, d, n, params, "passive")
     assert np.allclose(paper, passive, rtol=0, atol=tol(f_hand))
@@ -244,7 +250,8 @@ def test_retreat_is_never_cancelled(mode, scene, f_hand):
     f_sdf, _ = vf.virtual_fixture_force(f_hand, d, n, params, mode)
     u, _ = _u_and_s(f_sdf)
     assume(u is not None)
-    f_hand = -_approaching(f_hand, u)  # F_H·u ≥ 0: sideways or moving away
+    f_hand = -_approaching(f_hand, u)  # F_H·u ≥ 0: moving away
+    assume(f_hand @ u > margin(f_hand))
     _, f_c = vf.virtual_fixture_force(f_hand, d, n, params, mode)
     assert _retreat_loss(f_hand, f_c, u) <= tol(f_hand)
     expected = f_sdf if mode == "paper" else np.zeros(3)  # paper steers away, passive not
@@ -321,7 +328,7 @@ def test_compliance_lipschitz_in_hand_force_while_approaching(mode, scene, f1, s
     assume(u is not None)
     f1 = _approaching(f1, u)
     f2 = f1 + step
-    assume(f1 @ u < 0.0 and f2 @ u < 0.0)
+    assume(f1 @ u < -margin(f1) and f2 @ u < -margin(f2))
     c1 = vf.virtual_fixture_force(f1, d, n, params, mode)[1]
     c2 = vf.virtual_fixture_force(f2, d, n, params, mode)[1]
     lipschitz = max(s / np.linalg.norm(f1), 1.0)
@@ -492,7 +499,7 @@ def test_kernel_matches_numpy(mode, scene, f_hand):
     # a = 0, where rounding may pick either side: leave out that measure-zero band there.
     u, _ = _u_and_s(f_sdf)
     if mode == "paper" and u is not None:
-        assume(abs(f_hand @ u) > 1e-9 * (1 + np.linalg.norm(f_hand)))
+        assume(abs(f_hand @ u) > margin(f_hand))
     assert np.allclose(k_sdf, f_sdf, rtol=1e-12, atol=tol(f_hand))
     assert np.allclose(k_c, f_c, rtol=1e-12, atol=tol(f_hand))
 

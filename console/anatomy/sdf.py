@@ -3,7 +3,9 @@
 Convention (DESIGN §5): ``SDF < 0`` inside the anatomy, ``> 0`` outside, ``0`` on its
 boundary (the voxel faces of the mask); exact Euclidean distance between voxel centres with
 the grid's anisotropic spacing, then half the smallest spacing taken off ``|SDF|``. A binary
-mask limits the accuracy to about ±h/2 (h the voxel size); nothing here hides that.
+mask limits the accuracy to about ±h/2 (h the voxel size); on an anisotropic grid the bound is
+``h_max − h_min/2`` (the mask's h/2 along the coarse axis plus the correction's mismatch
+there), 0.2 mm at 0.2/0.25/0.3 mm spacing. Nothing here hides that.
 
 Storage: each anatomy's field is cropped to its bounding box plus a margin ``M`` (default
 10 mm ≥ the largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``) and stored as
@@ -45,6 +47,7 @@ BURR_RADIUS_MAX_MM = 2.0
 STEP_MM = 1e-3  # int16 quantisation step: 1 µm
 FORMAT_VERSION = 1  # bump when the stored layout or the build algorithm changes
 
+_EDGE = 1e-6  # index units
 DELTA = 1.0  # central-difference half-width, voxels (±1 voxel: smoother than ±0.5)
 _GEOM_ROWS = 10  # packed geometry: see _pack_geometry
 
@@ -447,7 +450,9 @@ def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far)
         off = imeta[a, 0]
         n0, n1, n2 = imeta[a, 4], imeta[a, 5], imeta[a, 6]
         x, y, z = u0 - imeta[a, 1], u1 - imeta[a, 2], u2 - imeta[a, 3]
-        inside = (0.0 <= x <= n0 - 1.0) and (0.0 <= y <= n1 - 1.0) and (0.0 <= z <= n2 - 1.0)
+        # A hair of slack so that points computed onto the crop's edge voxels count as inside.
+        inside = ((-_EDGE <= x <= n0 - 1.0 + _EDGE) and (-_EDGE <= y <= n1 - 1.0 + _EDGE)
+                  and (-_EDGE <= z <= n2 - 1.0 + _EDGE))
         if inside:
             step = fmeta[a, 0]
             d = _sample(data, off, n0, n1, n2, x, y, z) * step

@@ -1,0 +1,44 @@
+"""Shared fixtures: the real test data in ../shared/data, found in exactly one place.
+
+``shared_data`` looks for ``$VFCONSOLE_DATA`` or ``../shared/data`` beside the repository.
+It skips the test with the reason when the data is absent, and fails instead when ``CI`` is
+set (CI must never pass by skipping the real-data tests). Numba compiles into the package's
+``__pycache__`` (``cache=True``), so only the first run of a fresh checkout pays for it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _data_root() -> Path | None:
+    env = os.environ.get("VFCONSOLE_DATA")
+    candidates = [Path(env)] if env else []
+    candidates.append(REPO.parent / "shared" / "data")
+    for c in candidates:
+        if (c / "anatomy").is_dir() and (c / "slicer").is_dir():
+            return c
+    return None
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    root = _data_root()
+    if root is None:
+        msg = ("real test data not found: set VFCONSOLE_DATA or put the data at "
+               f"{REPO.parent / 'shared' / 'data'}")
+        if os.environ.get("CI"):
+            pytest.fail(msg + " (CI is set: real-data tests must run)")
+        pytest.skip(msg)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    """Keep SDF cache writes of every test inside pytest's temporary folders."""
+    monkeypatch.setenv("VFCONSOLE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
