@@ -124,7 +124,8 @@ def _decode_slices(files: list[Path], labels: LabelTable,
         miss = keys[pos] != key
         if miss.any():
             _raise_unmatched(path, key[miss], labels)
-        depth = 1 + int((rgba[..., 3][sel] < 255).any()) * (255 - int(rgba[..., 3][sel].min()))
+        alpha = rgba[..., 3][sel]
+        depth = 256 - int(alpha.min()) if alpha.size else 0  # labels per voxel, at most
         while len(layers) < depth:
             layers.append(np.zeros_like(layers[0]))
         for n in range(depth):

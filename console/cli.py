@@ -1,0 +1,312 @@
+"""The ``vfconsole`` command.
+
+Subcommands::
+
+    vfconsole run            the console's main job (until the UI lands: the pipeline summary)
+    vfconsole anatomy info   the segments of a SOURCE: label, voxels, volume, bounding box
+    vfconsole sdf build      build (and cache) the distance fields of a SOURCE
+    vfconsole sdf query      distance/direction to every anatomy at a point (image mm)
+    vfconsole sdf export     one anatomy's field as NRRD in the image frame (opens in Slicer)
+
+``SOURCE`` is ``phantom`` (embedded), a Slicer ``.seg.nrrd`` / label-map ``.nrrd`` file, or a
+FIVRS PNG-stack folder; every command that takes a SOURCE takes ``--labels``, ``--spacing``
+and ``--header``. Errors in the input exit with status 2 and a message naming the file and
+the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+EXIT_INPUT_ERROR = 2
+
+
+# ---------------------------------------------------------------------------- helpers
+def _source_args(p: argparse.ArgumentParser, default: str | None = None) -> None:
+    if default is None:
+        p.add_argument("source", metavar="SOURCE",
+                       help="'phantom', a .seg.nrrd/.nrrd file, or a PNG-stack folder")
+    else:
+        p.add_argument("--anatomy", dest="source", metavar="SOURCE", default=default,
+                       help=f"'phantom', a .seg.nrrd/.nrrd file, or a PNG-stack folder "
+                            f"(default: {default})")
+    p.add_argument("--labels", metavar="CSV",
+                   help="label table (labels.csv, a Slicer colour table, or Segment,Color CSV); "
+                        "needed for PNG stacks, names the labels of a plain label map")
+    p.add_argument("--spacing", metavar="MM", type=float, nargs="+",
+                   help="voxel size in mm (one value, or three for i j k): PNG stacks without "
+                        "a header JSON; the phantom's grid")
+    p.add_argument("--header", metavar="JSON",
+                   help="NRRD header JSON giving a PNG stack's orientation and origin "
+                        "(default: <folder>.nrrd_header.json when present)")
+
+
+def _load(args):
+    from .anatomy.sources import load_source
+
+    spacing = None if args.spacing is None else args.spacing
+    if spacing is not None and len(spacing) not in (1, 3):
+        raise _InputError("--spacing takes one value or three (mm)")
+    seg = load_source(args.source, args.labels, spacing, args.header)
+    for w in seg.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return seg
+
+
+class _InputError(ValueError):
+    pass
+
+
+def _segments_json(seg) -> dict:
+    return {
+        "source": seg.source,
+        "source_space": seg.source_space,
+        "shape": list(seg.shape),
+        "spacing_mm": [float(v) for v in seg.spacing_mm],
+        "T_image_ijk": seg.T_image_ijk.tolist(),
+        "segments": [
+            {"name": s.name, "label": s.label, "voxels": s.voxels,
+             "volume_mm3": s.volume_mm3,
+             "bbox_mm": [list(s.bbox_mm[0]), list(s.bbox_mm[1])] if s.bbox_mm else None}
+            for s in seg.stats()
+        ],
+    }
+
+
+def _print_segments(doc: dict) -> None:
+    print(f"source: {doc['source']}  (space: {doc['source_space']})")
+    print(f"grid: {' x '.join(map(str, doc['shape']))} voxels, spacing "
+          f"{' x '.join(f'{v:.4g}' for v in doc['spacing_mm'])} mm")
+    print(f"{'name':<28}{'label':>6}{'voxels':>11}{'volume mm3':>12}  bbox mm (min .. max, image)")
+    for s in doc["segments"]:
+        lo, hi = s["bbox_mm"] or ([np.nan] * 3, [np.nan] * 3)
+        box = (f"({', '.join(f'{v:.1f}' for v in lo)}) .. ({', '.join(f'{v:.1f}' for v in hi)})")
+        print(f"{s['name']:<28}{s['label']:>6}{s['voxels']:>11}{s['volume_mm3']:>12.2f}  {box}")
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_anatomy_info(args) -> int:
+    doc = _segments_json(_load(args))
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        _print_segments(doc)
+    return 0
+
+
+def _build(args, seg):
+    from .anatomy.sdf import build_sdf, load_or_build
+
+    critical = args.critical or None
+    if getattr(args, "out", None):
+        return build_sdf(seg, critical, args.margin), False
+    return load_or_build(seg, critical, args.margin)
+
+
+def _fields_json(fields, from_cache: bool, out: str | None) -> dict:
+    return {
+        "out": out, "from_cache": from_cache, "margin_mm": fields.margin_mm,
+        "stored_bytes": fields.stored_bytes, "build_s": fields.info.get("build_s"),
+        "anatomies": [
+            {"name": n, "label": int(lab), "crop_shape": [int(v) for v in fields.imeta[a, 4:7]],
+             "step_mm": float(fields.fmeta[a, 0]),
+             "build_s": fields.info.get("per_anatomy_s", {}).get(n)}
+            for a, (n, lab) in enumerate(zip(fields.names, fields.labels, strict=True))
+        ],
+    }
+
+
+def cmd_sdf_build(args) -> int:
+    seg = _load(args)
+    t = time.perf_counter()
+    fields, cached = _build(args, seg)
+    elapsed = time.perf_counter() - t
+    if args.out:
+        fields.save(args.out)
+    doc = _fields_json(fields, cached, args.out)
+    doc["elapsed_s"] = round(elapsed, 4)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    where = f"written to {args.out}" if args.out else ("loaded from cache" if cached else "cached")
+    print(f"{len(fields.names)} distance fields, margin {fields.margin_mm} mm, "
+          f"{fields.stored_bytes / 1e6:.1f} MB stored, {elapsed:.2f} s ({where})")
+    for a in doc["anatomies"]:
+        t_a = f"{a['build_s']:.2f} s" if a["build_s"] is not None else ""
+        print(f"  {a['name']:<28} crop {' x '.join(map(str, a['crop_shape'])):<16} "
+              f"step {a['step_mm'] * 1000:.2g} um  {t_a}")
+    return 0
+
+
+def cmd_sdf_query(args) -> int:
+    from .anatomy.sdf import SDFSet
+
+    fields = SDFSet.load(args.dir)
+    q = fields.query([args.x, args.y, args.z], args.burr_radius)
+    doc = q.as_dict()
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"at ({args.x}, {args.y}, {args.z}) mm image, burr radius {args.burr_radius} mm:")
+    for a in doc["anatomies"]:
+        flag = "  (far: lower bound)" if a["far"] else ""
+        v = ", ".join(f"{c:+.3f}" for c in a["direction"])
+        print(f"  {a['name']:<28}{a['distance_mm']:>9.3f} mm  away ({v}){flag}")
+    print(f"nearest: {doc['nearest']}")
+    return 0
+
+
+def cmd_sdf_export(args) -> int:
+    from .anatomy.sdf import SDFSet
+
+    fields = SDFSet.load(args.dir)
+    names = fields.names if args.anatomy == ["all"] else args.anatomy
+    out = Path(args.out)
+    if len(names) > 1:
+        out.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        target = out / f"{name.replace(' ', '_')}.nrrd" if len(names) > 1 else out
+        fields.export_nrrd(name, target)
+        print(f"{name}: {target}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    """Until the console UI exists: load the anatomy, build its fields, show the pipeline."""
+    from .anatomy.sdf import load_or_build
+    from .control.virtual_fixture import preset, virtual_fixture_force
+
+    t0 = time.perf_counter()
+    seg = _load(args)
+    t_load = time.perf_counter() - t0
+    _print_segments(_segments_json(seg))
+    t1 = time.perf_counter()
+    fields, cached = load_or_build(seg, args.critical or None, args.margin)
+    t_sdf = time.perf_counter() - t1
+    print(f"\ndistance fields: {', '.join(fields.names)}; margin {fields.margin_mm} mm, "
+          f"{fields.stored_bytes / 1e6:.1f} MB, {'from cache' if cached else 'built'} in "
+          f"{t_sdf:.2f} s (anatomy loaded in {t_load:.2f} s)")
+    params = preset(args.preset)
+    fields.check_covers(params.tauf_mm, args.burr_radius)
+    print(f"virtual fixture: preset {args.preset} (tau0 {params.tau0_mm} mm, tauf "
+          f"{params.tauf_mm} mm, lambda {params.lam}), burr radius {args.burr_radius} mm")
+    # A short descent from above the nearest structure, the way a drill would approach it.
+    target = _top_of(seg, fields.names[0])
+    f_hand = np.array([0.0, 0.0, -2.0])  # 2 N pushing down (−z, inferior) toward it
+    print(f"\ndescending onto {fields.names[0]} with a {np.linalg.norm(f_hand):.1f} N push:")
+    print(f"{'z mm':>8}{'nearest':>18}{'d mm':>9}{'|F_SDF| N':>11}{'F_C z N':>9}")
+    per_anatomy = [params] * len(fields.names)
+    for dz in (8.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.5, 0.0):
+        p = target + np.array([0.0, 0.0, dz + args.burr_radius])
+        q = fields.query(p, args.burr_radius)
+        f_sdf, f_c = virtual_fixture_force(f_hand, q.distance_mm, q.direction, per_anatomy,
+                                           args.mode)
+        k = fields.index(q.nearest)
+        print(f"{p[2]:>8.2f}{q.nearest:>18.18}{q.distance_mm[k]:>9.2f}"
+              f"{np.linalg.norm(f_sdf):>11.3f}{f_c[2]:>9.3f}")
+    print("\nThe console UI is not built yet: this is the pipeline the loop will run.")
+    return 0
+
+
+def _top_of(seg, name: str) -> np.ndarray:
+    """Image-frame centre (mm) of the most superior (+z) voxel of segment ``name``."""
+    ijk = np.argwhere(seg.mask(name))
+    pts = ijk @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3]
+    return pts[np.argmax(pts[:, 2])]
+
+
+# ---------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    from .anatomy.sdf import DEFAULT_MARGIN_MM
+
+    parser = argparse.ArgumentParser(
+        prog="vfconsole",
+        description="Operator console for haptic-assisted cooperative robot drilling: "
+                    "segmentation -> signed distance fields -> virtual-fixture force.",
+    )
+    parser.add_argument("--version", action="version", version=f"vfconsole {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="start the console's main job (now: pipeline summary)",
+                         description="Load the anatomy (the embedded phantom by default), build "
+                                     "or load its distance fields and show the virtual "
+                                     "fixture along a descent onto a structure.")
+    _source_args(run, default="phantom")
+    run.add_argument("--preset", default="dental_stone",
+                     help="fixture parameters: dental_stone or temporal_bone")
+    run.add_argument("--mode", default="paper", choices=["paper", "passive"],
+                     help="compliance rule (DESIGN §2)")
+    run.add_argument("--burr-radius", type=float, default=1.0, metavar="MM")
+    run.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM")
+    run.add_argument("--critical", nargs="+", metavar="NAME",
+                     help="anatomies to guard (default: all but the drillable bone)")
+    run.set_defaults(func=cmd_run)
+
+    anatomy = sub.add_parser("anatomy", help="inspect segmentations").add_subparsers(
+        dest="anatomy_command", required=True, metavar="ACTION")
+    info = anatomy.add_parser("info", help="list the segments of SOURCE",
+                              description="Each segment: name, label value, voxel count, "
+                                          "volume (mm3), bounding box in image mm (LPS).")
+    _source_args(info)
+    info.add_argument("--json", action="store_true", help="one JSON document")
+    info.set_defaults(func=cmd_anatomy_info)
+
+    sdf = sub.add_parser("sdf", help="signed distance fields").add_subparsers(
+        dest="sdf_command", required=True, metavar="ACTION")
+    build = sdf.add_parser("build", help="build the distance fields of SOURCE",
+                           description="Exact signed distance per critical anatomy, cropped to "
+                                       "its bounding box + margin, int16 at 1 um. Without "
+                                       "--out the fields go to the cache.")
+    _source_args(build)
+    build.add_argument("--out", metavar="DIR", help="write the fields to DIR")
+    build.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
+                       help=f"crop margin (default {DEFAULT_MARGIN_MM}; >= largest tau_f + "
+                            "burr radius)")
+    build.add_argument("--critical", nargs="+", metavar="NAME",
+                       help="anatomies to build (default: all but the drillable bone)")
+    build.add_argument("--json", action="store_true", help="one JSON document")
+    build.set_defaults(func=cmd_sdf_build)
+
+    query = sdf.add_parser("query", help="query the fields in DIR at X Y Z (image mm)",
+                           description="Distance from the burr surface (SDF - r_burr), unit "
+                                       "direction away from each anatomy, far flag, nearest.")
+    query.add_argument("dir", metavar="DIR")
+    for c in "xyz":
+        query.add_argument(c, type=float, metavar=c.upper())
+    query.add_argument("--burr-radius", type=float, default=0.0, metavar="MM")
+    query.add_argument("--json", action="store_true", help="one JSON document")
+    query.set_defaults(func=cmd_sdf_query)
+
+    export = sdf.add_parser("export", help="write fields as NRRD (image frame) for 3D Slicer")
+    export.add_argument("dir", metavar="DIR")
+    export.add_argument("anatomy", nargs="+", metavar="NAME", help="anatomy names, or 'all'")
+    export.add_argument("--out", required=True, metavar="PATH",
+                        help="NRRD file (one anatomy) or folder (several)")
+    export.set_defaults(func=cmd_sdf_export)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .anatomy.sdf import SDFError
+    from .anatomy.segmentation import SegmentationError
+
+    try:
+        return args.func(args)
+    except (SegmentationError, SDFError, _InputError, KeyError, ValueError) as exc:
+        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+        print(f"vfconsole: error: {msg}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,350 @@
+"""Segmentation import: every real Slicer file, the nnU-Net label map, the FIVRS PNG stacks,
+and clear errors for bad input. Facts checked against ../shared/data/*/README.md."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import nrrd
+import numpy as np
+import pytest
+from PIL import Image
+
+from console.anatomy.labels import LabelEntry, LabelTable, read_label_table
+from console.anatomy.nrrd_io import read_nrrd_segmentation
+from console.anatomy.png_stack import overlap_color, read_png_stack
+from console.anatomy.segmentation import Segment, Segmentation, SegmentationError
+from console.anatomy.sources import load_source
+from console.frames import T_LPS_RAS
+
+SEG = "slicer/seg"
+
+
+def seg_path(data, rel):
+    return data / SEG / rel
+
+
+def centre_of_voxel(seg, ijk):
+    return seg.T_image_ijk @ np.array([*ijk, 1.0])
+
+
+# --------------------------------------------------------------------------- Slicer files
+def test_single_layer_slicerio(shared_data):
+    seg = read_nrrd_segmentation(seg_path(shared_data, "slicerio/Segmentation.seg.nrrd"))
+    assert seg.names == ["ribs", "cervical vertebral column", "thoracic vertebral column",
+                         "lumbar vertebral column", "right lung", "left lung", "tissue"]
+    assert [s.label for s in seg.segments] == list(range(1, 8))
+    assert len(seg.layers) == 1 and seg.shape == (128, 128, 34)
+    assert seg.source_space == "LPS"
+    np.testing.assert_allclose(seg.T_image_ijk[:3, 3], [193.095993, 216.395996, -340.25])
+    np.testing.assert_allclose(np.diag(seg.T_image_ijk)[:3], [-3.046876, -3.046876, 10.0],
+                               rtol=1e-6)
+    assert seg.segment("right lung").color == pytest.approx((0.0862745, 0.772549, 0.278431))
+    # Segments partition the single layer: their voxel counts add up to the non-zero voxels.
+    assert sum(s.voxels for s in seg.stats()) == int(np.count_nonzero(seg.layers[0]))
+
+
+def test_overlapping_multilayer(shared_data):
+    seg = read_nrrd_segmentation(seg_path(shared_data, "slicerio/SegmentationOverlapping.seg.nrrd"))
+    assert len(seg.layers) == 2
+    sphere = seg.segment("overlapping sphere")
+    assert (sphere.label, sphere.layers) == (1, (1,))
+    assert sphere.segment_id.startswith("2.25.")
+    ribs = seg.segment("ribs")
+    assert (ribs.label, ribs.layers) == (1, (0,))
+    # Same label value on two layers are two different segments; they overlap in space.
+    both = seg.mask("overlapping sphere") & seg.mask("tissue")
+    assert both.any()
+    single = read_nrrd_segmentation(seg_path(shared_data, "slicerio/Segmentation.seg.nrrd"))
+    np.testing.assert_array_equal(single.mask("tissue"), seg.mask("tissue"))
+
+
+def test_sanam_multilayer_ids_out_of_order(shared_data):
+    seg = read_nrrd_segmentation(seg_path(shared_data, "sanam-t-3dmodel-dicom/Segmentation.seg.nrrd"))
+    assert seg.names == ["Ulna", "Radius", "Humerus", "Forearm"]
+    assert [s.segment_id for s in seg.segments] == ["Segment_2", "Segment_3", "Segment_4",
+                                                     "Segment_1"]
+    assert seg.segment("Forearm").layers == (1,)
+    np.testing.assert_allclose(seg.spacing_mm, [0.318359, 0.318359, 0.7], rtol=1e-5)
+
+
+def test_old_slicer4_one_segment_per_index_ras_permuted(shared_data):
+    seg = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd"))
+    assert seg.names == ["Segment_1", "Segment_2", "Segment_3"]
+    assert [s.layers for s in seg.segments] == [(0,), (1,), (2,)]
+    assert seg.source_space == "RAS"
+    # RAS directions (0,-1,0) (0,0,-1) (1.3,0,0) become LPS (0,1,0) (0,0,-1) (-1.3,0,0).
+    np.testing.assert_allclose(seg.T_image_ijk[:3, :3],
+                               [[0, 0, -1.3], [1, 0, 0], [0, -1, 0]], atol=1e-5)
+    np.testing.assert_allclose(seg.T_image_ijk[:3, 3], [65.844971, -62.928604, 21.785698])
+
+
+def test_shared_labelmap_ras_matches_old_style(shared_data):
+    new = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd"))
+    old = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd"))
+    assert [(s.name, s.label, s.layers) for s in new.segments] == [
+        ("Segment_1", 1, (0,)), ("Segment_2", 1, (1,)), ("Segment_3", 2, (0,))]
+    np.testing.assert_allclose(new.T_image_ijk, old.T_image_ijk)
+    for name in ("Segment_1", "Segment_3"):  # the same scene: identical where unchanged
+        np.testing.assert_array_equal(new.mask(name), old.mask(name))
+
+
+def test_ras_and_lps_versions_of_mrhead_agree(shared_data):
+    """The pradhanbabut file is MRHead saved by Slicer 5 in LPS; Slicer-core's are RAS."""
+    lps = read_nrrd_segmentation(seg_path(shared_data, "pradhanbabut-brain-NO-LICENSE/"
+                                                        "Segmentation.seg.nrrd"))
+    ras = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd"))
+    assert lps.source_space == "LPS" and ras.source_space == "RAS"
+    # Both describe the same MRHead voxel axes once in LPS.
+    np.testing.assert_allclose(lps.T_image_ijk[:3, :3], ras.T_image_ijk[:3, :3], atol=1e-5)
+
+
+def test_early_slicerrt_format(shared_data):
+    path = seg_path(shared_data, "slicerrt/EclipseProstate_Expanded_5_5_5_Rectum.seg.nrrd")
+    seg = read_nrrd_segmentation(path)
+    assert seg.names == ["Expanded_5_5_5_Rectum"]
+    assert seg.segment("Expanded_5_5_5_Rectum").color == (0.5, 0.5, 0.5)  # DefaultColor
+    assert seg.shape == (46, 52, 48)
+    assert "RAS" in seg.source_space
+    # The file origin is that of extent index 0; the first stored voxel is at (231, 266, -2).
+    ras_first = np.array([250 - 0.976562 * 231, 250 - 0.976562 * 266, -122.5 + 2.5 * -2])
+    np.testing.assert_allclose(centre_of_voxel(seg, (0, 0, 0))[:3],
+                               (T_LPS_RAS[:3, :3] @ ras_first), atol=1e-4)
+
+
+@pytest.mark.parametrize("rel", [
+    "slicerio/Segmentation.seg.nrrd", "slicerio/SegmentationOverlapping.seg.nrrd",
+    "slicer-core/OldSlicerSegmentation.seg.nrrd", "slicer-core/SlicerSegmentation.seg.nrrd",
+    "slicerrt/EclipseProstate_Expanded_5_5_5_Rectum.seg.nrrd",
+    "sanam-t-3dmodel-dicom/Segmentation.seg.nrrd",
+    "pradhanbabut-brain-NO-LICENSE/Segmentation.seg.nrrd",
+])
+def test_every_slicer_file_bbox_within_segment_extent(shared_data, rel):
+    """Each segment's voxels lie inside its SegmentN_Extent (relative to the file)."""
+    path = seg_path(shared_data, rel)
+    seg = read_nrrd_segmentation(path)
+    _, header = nrrd.read(str(path), index_order="F")
+    early = "space" not in header
+    start = np.array([int(v) for v in header.get("Segmentation_Extent", "0 0 0 0 0 0")
+                      .split()][0::2]) if early else np.zeros(3, int)
+    for n, (s, st) in enumerate(zip(seg.segments, seg.stats(), strict=True)):
+        ext = np.array([int(v) for v in header[f"Segment{n}_Extent"].split()])
+        lo, hi = ext[0::2] - start, ext[1::2] - start
+        assert np.all(np.array(st.bbox_ijk[0]) >= lo), s.name
+        assert np.all(np.array(st.bbox_ijk[1]) <= hi), s.name
+        assert st.volume_mm3 == pytest.approx(st.voxels * seg.voxel_volume_mm3)
+
+
+# --------------------------------------------------------------------------- label maps
+@pytest.fixture(scope="module")
+def jhu(shared_data):
+    return read_nrrd_segmentation(shared_data / "anatomy/labelmaps/jhu_011.seg.nrrd",
+                                  read_label_table(shared_data / "anatomy/labels.csv"))
+
+
+def test_label_map_float_oblique(jhu):
+    assert len(jhu.segments) == 16
+    assert jhu.layers[0].dtype == np.uint8
+    iac = {s.name: s for s in jhu.stats()}["IAC"]
+    assert iac.label == 6 and 280 < iac.volume_mm3 < 340  # "label 6 is about 312 mm³"
+    lab = {s.name: s for s in jhu.stats()}["Bony Labyrinth"]
+    assert lab.label == 5
+    # Oblique directions are kept, not squared off.
+    off_diag = jhu.T_image_ijk[:3, :3] - np.diag(np.diag(jhu.T_image_ijk[:3, :3]))
+    assert np.abs(off_diag).max() > 1e-4
+    np.testing.assert_allclose(jhu.spacing_mm, 0.0961, atol=1e-4)
+    assert not jhu.segment("Facial Nerve").drillable and jhu.segment("Bone").drillable
+    assert "Bone" not in jhu.critical_names()
+
+
+def test_label_map_with_slicer_colour_table_formats(shared_data, tmp_path):
+    seg_csv = read_label_table(shared_data / "anatomy/colortables/tbone_colortable.csv")
+    assert seg_csv.entries[0] == LabelEntry(1, "Bone", (1.0, 0.980392, 0.862745))
+    ctbl = tmp_path / "t.ctbl"
+    ctbl.write_text("# Color table\n0 Background 0 0 0 0\n1 Bone 255 250 220 255\n"
+                    "2 Nerve 244 214 49 255\n")
+    table = read_label_table(ctbl)
+    assert [(e.label, e.name) for e in table.entries] == [(1, "Bone"), (2, "Nerve")]
+    lab = np.zeros((6, 6, 6), np.float32)
+    lab[1:3, 1:3, 1:3] = 1
+    lab[4, 4, 4] = 2
+    nrrd.write(str(tmp_path / "m.nrrd"), lab, {"space": "left-posterior-superior",
+                                               "space directions": np.eye(3) * 0.5,
+                                               "space origin": [1.0, 2.0, 3.0]})
+    seg = load_source(tmp_path / "m.nrrd", ctbl)
+    assert [(s.name, s.voxels) for s in seg.stats()] == [("Bone", 8), ("Nerve", 1)]
+    assert seg.stats()[1].bbox_mm == ((2.75, 3.75, 4.75), (3.25, 4.25, 5.25))
+
+
+# --------------------------------------------------------------------------- PNG stacks
+@pytest.fixture(scope="module")
+def labels(shared_data):
+    return read_label_table(shared_data / "anatomy/labels.csv")
+
+
+def test_png_stack_rt143(shared_data, labels):
+    seg = read_png_stack(shared_data / "anatomy/stacks/RT143_256", labels, 0.192198)
+    assert seg.shape == (256, 256, 253)
+    st = {s.name: s for s in seg.stats()}
+    assert st["Chorda Tympani"].volume_mm3 == pytest.approx(2.3, abs=0.2)  # README: 2.3 mm³
+    assert 6000 < st["Sinus + Dura"].volume_mm3 < 20000
+    assert "unknown" in seg.source_space
+    # Overlap voxels (alpha 254) are in both segments: bone and the facial nerve share some.
+    assert (seg.mask("Bone") & seg.mask("Facial Nerve")).any()
+
+
+def test_png_pixel_mapping_and_overlap_decoding(tmp_path, labels):
+    """Pixel [row, col] of file k is voxel (row, col, k); alpha 254 decodes into both."""
+    bone, nerve = labels.by_label()[1], labels.by_label()[10]
+    folder = tmp_path / "stack"
+    folder.mkdir()
+    for k in range(12):  # 12 files: plane0010.png must sort after plane009.png
+        rgba = np.zeros((4, 5, 4), np.uint8)
+        if k == 10:
+            rgba[1, 3] = [*bone.png_rgb, 255]
+            rgba[2, 4] = [*overlap_color(bone.color, nerve.color), 254]
+        Image.fromarray(rgba, "RGBA").save(folder / f"plane00{k}.png")
+    seg = read_png_stack(folder, labels, [0.1, 0.2, 0.3])
+    assert seg.names == ["Bone", "Facial Nerve"]
+    assert np.argwhere(seg.mask("Bone")).tolist() == [[1, 3, 10], [2, 4, 10]]
+    assert np.argwhere(seg.mask("Facial Nerve")).tolist() == [[2, 4, 10]]
+    assert [w for w in seg.warnings if "empty" in w]  # the table's other labels are empty
+    np.testing.assert_allclose(np.diag(seg.T_image_ijk)[:3], [0.1, 0.2, 0.3])
+
+
+def test_png_three_way_overlap_rt147(shared_data, labels):
+    seg = read_png_stack(shared_data / "anatomy/stacks/RT147_256", labels, 0.192138)
+    assert len(seg.layers) == 3
+    triple = seg.mask("Bone") & seg.mask("IAC") & seg.mask("Superior Vestibular Nerve")
+    assert triple.sum() == 7  # the seven alpha-253 voxels of the file
+    assert {"Mandible", "EAC"}.isdisjoint(seg.names)  # README: RT147 has no EAC/TMJ
+
+
+def test_png_stack_with_header_json_ear3_512(shared_data, labels):
+    seg = read_png_stack(shared_data / "anatomy/stacks/ear3_512", labels)
+    hdr = json.loads((shared_data / "anatomy/stacks/ear3_512.nrrd_header.json").read_text())
+    np.testing.assert_allclose(seg.T_image_ijk[:3, :3], np.asarray(hdr["space directions"]).T)
+    np.testing.assert_allclose(seg.T_image_ijk[:3, 3], hdr["space origin"])
+    assert seg.source_space.startswith("LPS")
+    with pytest.raises(SegmentationError, match="disagrees"):
+        read_png_stack(shared_data / "anatomy/stacks/ear3_512", labels, 0.2)
+
+
+def test_png_stack_needs_spacing_and_matching_table(shared_data, labels, tmp_path):
+    with pytest.raises(SegmentationError, match="--spacing"):
+        read_png_stack(shared_data / "anatomy/stacks/LT151_256", labels)
+    wrong = LabelTable((LabelEntry(1, "Bone", (1.0, 0.980392, 0.862745), (255, 249, 219)),),
+                       "wrong.csv")
+    with pytest.raises(SegmentationError, match=r"plane00\d+\.png.*does not match"):
+        read_png_stack(shared_data / "anatomy/stacks/LT151_256", wrong, 0.19)
+    with pytest.raises(SegmentationError, match="needs --labels"):
+        load_source(shared_data / "anatomy/stacks/LT151_256", None, 0.19)
+
+
+# --------------------------------------------------------------------------- bad input
+@pytest.fixture
+def slicer_copy(shared_data, tmp_path):
+    src = seg_path(shared_data, "slicerio/Segmentation.seg.nrrd")
+    dst = tmp_path / "s.seg.nrrd"
+    shutil.copy(src, dst)
+    return dst
+
+
+def test_truncated_file_is_refused(slicer_copy):
+    raw = slicer_copy.read_bytes()
+    slicer_copy.write_bytes(raw[: len(raw) - 4000])
+    with pytest.raises(SegmentationError, match=r"s\.seg\.nrrd.*truncated"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def test_corrupt_gzip_is_refused(slicer_copy):
+    raw = bytearray(slicer_copy.read_bytes())
+    head = raw.index(b"\n\n") + 2
+    raw[head + 100: head + 140] = b"\x00" * 40
+    slicer_copy.write_bytes(bytes(raw))
+    with pytest.raises(SegmentationError, match=r"s\.seg\.nrrd"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def _rewrite_header(path, old: bytes, new: bytes):
+    raw = path.read_bytes()
+    assert old in raw
+    path.write_bytes(raw.replace(old, new, 1))
+
+
+def test_unknown_space_is_refused(slicer_copy):
+    _rewrite_header(slicer_copy, b"space: left-posterior-superior",
+                    b"space: left-anterior-superior")
+    with pytest.raises(SegmentationError, match="unsupported space 'left-anterior-superior'"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def test_duplicate_names_are_refused(slicer_copy):
+    _rewrite_header(slicer_copy, b"Segment1_Name:=cervical vertebral column",
+                    b"Segment1_Name:=ribs")
+    with pytest.raises(SegmentationError, match="duplicate segment name 'ribs'"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def test_layer_out_of_range_is_refused(slicer_copy):
+    _rewrite_header(slicer_copy, b"Segment0_Layer:=0", b"Segment0_Layer:=3")
+    with pytest.raises(SegmentationError, match="layer 3"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def test_wrong_dimension_is_refused(tmp_path):
+    nrrd.write(str(tmp_path / "flat.nrrd"), np.zeros((4, 4), np.uint8))
+    with pytest.raises(SegmentationError, match="flat.nrrd.*2-D"):
+        read_nrrd_segmentation(tmp_path / "flat.nrrd")
+
+
+def test_float_image_is_not_a_label_map(tmp_path):
+    nrrd.write(str(tmp_path / "ct.nrrd"), np.full((4, 4, 4), 0.5, np.float32))
+    with pytest.raises(SegmentationError, match="non-integer"):
+        read_nrrd_segmentation(tmp_path / "ct.nrrd")
+
+
+def test_label_table_mismatch_and_empty_segment(tmp_path):
+    lab = np.zeros((4, 4, 4), np.uint8)
+    lab[0, 0, 0], lab[1, 1, 1] = 1, 7
+    nrrd.write(str(tmp_path / "m.nrrd"), lab, {"space": "RAS", "space directions": np.eye(3)})
+    table = tmp_path / "t.csv"
+    table.write_text("label,name,slicer_color_float\n1,Bone,1 1 1\n2,Nerve,1 1 0\n")
+    with pytest.raises(SegmentationError, match=r"\[7\].*not in the label table"):
+        read_nrrd_segmentation(tmp_path / "m.nrrd", read_label_table(table))
+    table.write_text("label,name,slicer_color_float\n1,Bone,1 1 1\n2,Nerve,1 1 0\n7,X,0 0 1\n")
+    seg = read_nrrd_segmentation(tmp_path / "m.nrrd", read_label_table(table))
+    assert seg.names == ["Bone", "X"]
+    assert any("'Nerve'" in w and "empty" in w for w in seg.warnings)
+
+
+def test_bad_label_tables(tmp_path):
+    t = tmp_path / "t.csv"
+    t.write_text("label,name,slicer_color_float\n1,Bone,1 1 1\n2,Bone,1 1 0\n")
+    with pytest.raises(SegmentationError, match="duplicate name"):
+        read_label_table(t)
+    t.write_text("label,name,slicer_color_float\nx,Bone,1 1 1\n")
+    with pytest.raises(SegmentationError, match="row 2: label 'x'"):
+        read_label_table(t)
+    with pytest.raises(SegmentationError, match="cannot read"):
+        read_label_table(tmp_path / "missing.csv")
+
+
+def test_segmentation_invariants():
+    with pytest.raises(SegmentationError, match="singular"):
+        Segmentation([np.zeros((2, 2, 2), np.uint8)], [], np.zeros((4, 4)))
+    with pytest.raises(SegmentationError, match="shape"):
+        Segmentation([np.zeros((2, 2, 2), np.uint8), np.zeros((2, 2, 3), np.uint8)], [],
+                     np.eye(4))
+    with pytest.raises(SegmentationError, match="layer 1"):
+        Segmentation([np.zeros((2, 2, 2), np.uint8)], [Segment("a", 1, (1,), (1, 1, 1))],
+                     np.eye(4))
+
+
+def test_unsupported_source(tmp_path):
+    (tmp_path / "x.txt").write_text("x")
+    with pytest.raises(SegmentationError, match="unsupported file type"):
+        load_source(tmp_path / "x.txt")
+    with pytest.raises(SegmentationError, match="no such file"):
+        load_source(tmp_path / "nope.nrrd")
