@@ -225,7 +225,7 @@ def test_edt_matches_scipy(mask, spacing):
         return
     ours = squared_edt(mask, spacing)
     ref = ndimage.distance_transform_edt(~mask, sampling=spacing) ** 2
-    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-9)  # float32 buffer
     if not mask.all():
         s = signed_distance(mask, spacing)
         ref_s = (ndimage.distance_transform_edt(~mask, sampling=spacing)

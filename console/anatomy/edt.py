@@ -3,8 +3,9 @@
 The squared distance from every voxel centre to the nearest *feature* voxel centre, computed
 axis by axis with the lower-envelope-of-parabolas algorithm of Felzenszwalb & Huttenlocher,
 "Distance Transforms of Sampled Functions", Theory of Computing 8 (2012), §2 — exact, O(n)
-per line. The first pass (along the contiguous axis) is the plain 1-D nearest-feature
-distance; the next two passes take the lower envelope of parabolas ``h²(x − q)² + f(q)``.
+per line. The first pass (along i, the slowest axis, swept plane by plane) is the plain 1-D
+nearest-feature distance; the passes along j and k take the lower envelope of parabolas
+``h²(x − q)² + f(q)``, on lines that stay inside one contiguous i-plane.
 Lines are processed in parallel (``prange``) and the GIL is released.
 
 Units: ``spacing`` in mm per index step along (i, j, k); output in mm².
@@ -61,25 +62,27 @@ def _envelope_line(f, n, h, v, z, out):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _pass_first(feature, hk, out):
-    """Squared distance along k (the contiguous axis) to the nearest feature voxel on the line."""
+def _pass_first(feature, hi, out):
+    """Squared distance along i to the nearest feature voxel on each i-line.
+
+    Swept plane by plane (rows along k stay contiguous), forward then backward.
+    """
     ni, nj, nk = feature.shape
-    for ij in prange(ni * nj):
-        i = ij // nj
-        j = ij % nj
-        last = -1
+    for j in prange(nj):
         for k in range(nk):
-            if feature[i, j, k]:
-                last = k
-            out[i, j, k] = _INF if last < 0 else ((k - last) * hk) ** 2
-        last = -1
-        for k in range(nk - 1, -1, -1):
-            if feature[i, j, k]:
-                last = k
-            if last >= 0:
-                d = ((last - k) * hk) ** 2
-                if d < out[i, j, k]:
-                    out[i, j, k] = d
+            out[0, j, k] = 0.0 if feature[0, j, k] else _INF
+        for i in range(1, ni):
+            for k in range(nk):
+                out[i, j, k] = 0.0 if feature[i, j, k] else out[i - 1, j, k] + 1.0
+        for i in range(ni - 2, -1, -1):
+            for k in range(nk):
+                b = out[i + 1, j, k] + 1.0
+                if b < out[i, j, k]:
+                    out[i, j, k] = b
+        for i in range(ni):
+            for k in range(nk):
+                c = out[i, j, k] * hi
+                out[i, j, k] = c * c
 
 
 _BLOCK = 32  # k-lines handled together so that gathers read whole cache lines
@@ -89,48 +92,39 @@ _BLOCK = 32  # k-lines handled together so that gathers read whole cache lines
 def _pass_axis1(g, hj):
     """Envelope pass along j, in place; for each i, blocks of k-lines gathered together."""
     ni, nj, nk = g.shape
-    nblocks = (nk + _BLOCK - 1) // _BLOCK
-    for task in prange(ni * nblocks):
-        i = task // nblocks
-        k0 = (task % nblocks) * _BLOCK
-        width = min(_BLOCK, nk - k0)
-        f = np.empty((_BLOCK, nj))
+    for i in prange(ni):
+        f = np.empty((_BLOCK, nj))  # scratch allocated once per plane
         out = np.empty(nj)
         v = np.empty(nj, np.int64)
         z = np.empty(nj + 1)
-        for j in range(nj):
+        for k0 in range(0, nk, _BLOCK):
+            width = min(_BLOCK, nk - k0)
+            for j in range(nj):
+                for b in range(width):
+                    f[b, j] = g[i, j, k0 + b]
             for b in range(width):
-                f[b, j] = g[i, j, k0 + b]
-        for b in range(width):
-            _envelope_line(f[b], nj, hj, v, z, out)
-            f[b, :] = out
-        for j in range(nj):
-            for b in range(width):
-                g[i, j, k0 + b] = f[b, j]
+                _envelope_line(f[b], nj, hj, v, z, out)
+                f[b, :nj] = out
+            for j in range(nj):
+                for b in range(width):
+                    g[i, j, k0 + b] = f[b, j]
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _pass_axis0(g, hi):
-    """Envelope pass along i, in place; for each j, blocks of k-lines gathered together."""
+def _pass_axis2(g, hk):
+    """Envelope pass along k (contiguous lines), in place."""
     ni, nj, nk = g.shape
-    nblocks = (nk + _BLOCK - 1) // _BLOCK
-    for task in prange(nj * nblocks):
-        j = task // nblocks
-        k0 = (task % nblocks) * _BLOCK
-        width = min(_BLOCK, nk - k0)
-        f = np.empty((_BLOCK, ni))
-        out = np.empty(ni)
-        v = np.empty(ni, np.int64)
-        z = np.empty(ni + 1)
-        for i in range(ni):
-            for b in range(width):
-                f[b, i] = g[i, j, k0 + b]
-        for b in range(width):
-            _envelope_line(f[b], ni, hi, v, z, out)
-            f[b, :] = out
-        for i in range(ni):
-            for b in range(width):
-                g[i, j, k0 + b] = f[b, i]
+    for i in prange(ni):
+        f = np.empty(nk)  # scratch allocated once per plane, not per line
+        out = np.empty(nk)
+        v = np.empty(nk, np.int64)
+        z = np.empty(nk + 1)
+        for j in range(nj):
+            for k in range(nk):
+                f[k] = g[i, j, k]
+            _envelope_line(f, nk, hk, v, z, out)
+            for k in range(nk):
+                g[i, j, k] = out[k]
 
 
 def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
@@ -140,16 +134,20 @@ def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
         feature: boolean array (I, J, K).
         spacing: voxel size along i, j, k in mm.
     Returns:
-        float64 array (I, J, K); +inf everywhere if there is no feature voxel.
+        float32 array (I, J, K); +inf everywhere if there is no feature voxel. (float32 halves
+        the memory traffic; squared distances up to 10⁴ mm² keep ≈10⁻⁶ mm in the distance, and
+        each line's envelope is computed in float64.)
     """
     feature = np.ascontiguousarray(feature, dtype=np.bool_)
     if feature.ndim != 3:
         raise ValueError(f"feature must be 3-D, got shape {feature.shape}")
     hi, hj, hk = (float(s) for s in spacing)
-    out = np.empty(feature.shape, np.float64)
-    _pass_first(feature, hk, out)
+    out = np.empty(feature.shape, np.float32)
+    # Along i first (plain 1-D distances, plane-wise sweeps), then the envelope passes along
+    # j and k, whose lines lie within contiguous i-planes: no strided gathers across planes.
+    _pass_first(feature, hi, out)
     _pass_axis1(out, hj)
-    _pass_axis0(out, hi)
+    _pass_axis2(out, hk)
     return out
 
 

@@ -8,7 +8,9 @@ mask limits the accuracy to about ±h/2 (h the voxel size); on an anisotropic gr
 there), 0.2 mm at 0.2/0.25/0.3 mm spacing. Nothing here hides that.
 
 Storage: each anatomy's field is cropped to its bounding box plus a margin ``M`` (default
-10 mm ≥ the largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``) and stored as
+10 mm ≥ the largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``), clipped to
+one voxel beyond the scanned grid (outside the CT the field is not stored: a point there gets
+the far lower bound, which only errs towards more fixture force), and stored as
 int16 in steps of 1 µm (±32.767 mm), or a coarser step only for an anatomy whose cropped field
 spans more than that (reported in ``steps_mm``). All fields sit in one flat array so one
 compiled function queries every anatomy.
@@ -292,14 +294,17 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
             raise SDFError(f"{seg.source}: segment {name!r} is empty; it has no distance field")
         t = time.perf_counter()
         lo, hi = np.array(st.bbox_ijk[0]), np.array(st.bbox_ijk[1])
-        start, stop = lo - pad, hi + pad + 1
+        # Crop to bbox + margin, but not beyond one voxel outside the scanned grid: nothing
+        # is known out there, and a structure cut by the grid edge ends at that voxel.
+        start = np.maximum(lo - pad, -1)
+        stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
         mask = _crop_mask(seg, name, start, stop)
         inner = tuple(slice(int(a), int(b)) for a, b in zip(lo - start - 1, hi - start + 2,
                                                             strict=True))
         sdf = signed_distance(mask, spacing, inner)
-        span = float(np.abs(sdf).max())
-        step = max(STEP_MM, span / 32000.0)
-        q = np.rint(sdf / step).astype(np.int16)
+        step = max(STEP_MM, _abs_max(sdf) / 32000.0)
+        q = np.empty(sdf.shape, np.int16)
+        _quantise(sdf, 1.0 / step, q)
         chunks.append(q.ravel())
         imeta.append([offset, *start.tolist(), *mask.shape])
         fmeta.append([step, *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
@@ -321,6 +326,24 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         fmeta=np.asarray(fmeta, np.float64).reshape(-1, 7), margin_mm=float(margin_mm),
         info=info,
     )
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _abs_max(values):
+    """max |values| of a 3-D array."""
+    m = 0.0
+    for i in prange(values.shape[0]):
+        m = max(m, np.abs(values[i]).max())
+    return m
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _quantise(values, inv_step, out):
+    """out = rint(values / step) as int16 (|values / step| ≤ 32000 by the choice of step)."""
+    for i in prange(values.shape[0]):
+        for j in range(values.shape[1]):
+            for k in range(values.shape[2]):
+                out[i, j, k] = np.int16(np.rint(values[i, j, k] * inv_step))
 
 
 def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray) -> np.ndarray:

@@ -1,0 +1,135 @@
+"""Benchmark: distance-field build, ours against scipy's exact EDT, side by side in one run.
+
+1. All critical anatomies of ``stacks/ear3_512`` (512×512×505, 0.096 mm): wall time of the
+   build (loading the PNG stack is timed apart), peak memory, stored bytes.
+   Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored.
+2. One label of a 256³ volume (``stacks/RT143_256``, Facial Nerve by default): the signed
+   distance by ``scipy.ndimage.distance_transform_edt`` (outside − inside, the same half-voxel
+   convention) on the whole volume, against ours on the same label, both on the whole volume
+   (the kernel) and as the console builds it (cropped to bbox + margin). Target ≥ 100×.
+
+Each measurement runs in a fresh child process so that its peak RSS is its own; times are the
+median of ``--repeat`` runs (numba's compile cache is warmed first and not timed).
+
+    python bench/sdf_build.py [--data DIR] [--label "Facial Nerve"] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _child(task: str, data: str, label: str, margin: float, out):
+    import numpy as np
+
+    from console.anatomy.edt import signed_distance
+    from console.anatomy.labels import read_label_table
+    from console.anatomy.png_stack import read_png_stack
+    from console.anatomy.sdf import build_sdf
+
+    labels = read_label_table(Path(data) / "anatomy/labels.csv")
+    if task == "ear3_512":
+        t = time.perf_counter()
+        seg = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
+        load_s = time.perf_counter() - t
+        rss0 = _rss_mb()
+        t = time.perf_counter()
+        fields = build_sdf(seg, margin_mm=margin, progress=False)
+        wall = time.perf_counter() - t
+        out.put({"wall_s": wall, "load_s": load_s, "peak_extra_mb": _rss_mb() - rss0,
+                 "stored_bytes": fields.stored_bytes, "anatomies": len(fields.names),
+                 "per_anatomy_s": fields.info["per_anatomy_s"]})
+        return
+    seg = read_png_stack(Path(data) / "anatomy/stacks/RT143_256", labels, 0.192198)
+    mask = seg.mask(label)
+    spacing = seg.spacing_mm
+    rss0 = _rss_mb()
+    t = time.perf_counter()
+    if task == "scipy":
+        from scipy import ndimage
+
+        raw = (ndimage.distance_transform_edt(~mask, sampling=spacing)
+               - ndimage.distance_transform_edt(mask, sampling=spacing))
+        np.sign(raw) * (np.abs(raw) - spacing.min() / 2)
+    elif task == "ours_full":
+        signed_distance(mask, spacing)
+    elif task == "ours_cropped":
+        build_sdf(seg, [label], margin_mm=margin, progress=False)
+    out.put({"wall_s": time.perf_counter() - t, "peak_extra_mb": _rss_mb() - rss0,
+             "shape": list(mask.shape)})
+
+
+def measure(task, data, label, margin, repeat):
+    ctx = mp.get_context("spawn")
+    runs = []
+    for _ in range(repeat):
+        q = ctx.Queue()
+        p = ctx.Process(target=_child, args=(task, data, label, margin, q))
+        p.start()
+        res = q.get()
+        p.join()
+        runs.append(res)
+    best = dict(runs[0])
+    best["wall_s"] = statistics.median(r["wall_s"] for r in runs)
+    best["runs_s"] = [round(r["wall_s"], 4) for r in runs]
+    return best
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    default_data = os.environ.get("VFCONSOLE_DATA") or str(HERE.parent.parent / "shared/data")
+    ap.add_argument("--data", default=default_data)
+    ap.add_argument("--label", default="Facial Nerve")
+    ap.add_argument("--margin", type=float, default=10.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--scipy-repeat", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    # Warm numba's on-disk cache so that no child pays for compilation.
+    measure("ours_cropped", args.data, args.label, args.margin, 1)
+
+    ear = measure("ear3_512", args.data, args.label, args.margin, args.repeat)
+    scipy_res = measure("scipy", args.data, args.label, args.margin, args.scipy_repeat)
+    full = measure("ours_full", args.data, args.label, args.margin, args.repeat)
+    crop = measure("ours_cropped", args.data, args.label, args.margin, args.repeat)
+    doc = {"ear3_512": ear, "scipy_256": scipy_res, "ours_full_256": full,
+           "ours_cropped_256": crop, "cpus": os.cpu_count(),
+           "ratio_full": scipy_res["wall_s"] / full["wall_s"],
+           "ratio_cropped": scipy_res["wall_s"] / crop["wall_s"]}
+    if args.json:
+        print(json.dumps(doc, indent=1))
+        return 0
+    print(f"cores: {os.cpu_count()}")
+    print(f"ear3_512, {ear['anatomies']} critical anatomies, margin {args.margin} mm: "
+          f"build {ear['wall_s']:.2f} s (median of {ear['runs_s']}; target <= 3 s), "
+          f"peak +{ear['peak_extra_mb']:.0f} MB, stored {ear['stored_bytes'] / 1e9:.3f} GB "
+          f"(target <= 0.5 GB); PNG load {ear['load_s']:.2f} s (not in the build time)")
+    print(f"RT143_256 '{args.label}' signed distance, whole {scipy_res['shape']} volume:")
+    print(f"  scipy distance_transform_edt (baseline) {scipy_res['wall_s']:.3f} s, "
+          f"peak +{scipy_res['peak_extra_mb']:.0f} MB")
+    print(f"  ours, whole volume                      {full['wall_s']:.3f} s, "
+          f"peak +{full['peak_extra_mb']:.0f} MB   ratio {doc['ratio_full']:.0f}x")
+    print(f"  ours, as built (cropped, int16)         {crop['wall_s']:.3f} s, "
+          f"peak +{crop['peak_extra_mb']:.0f} MB   ratio {doc['ratio_cropped']:.0f}x "
+          "(target >= 100x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
