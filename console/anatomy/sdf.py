@@ -132,16 +132,22 @@ class SDFSet:
         except ValueError:
             raise KeyError(f"no distance field {name!r}; fields: {', '.join(self.names)}") from None
 
-    def query(self, p_image, burr_radius_mm: float = 0.0) -> SDFQuery:
-        """Distances and directions at one point ``p_image`` (3,), image frame mm."""
+    def query(self, p_image, burr_radius_mm: float = 0.0,
+              smooth_below_mm: float = np.inf) -> SDFQuery:
+        """Distances and directions at one point ``p_image`` (3,), image frame mm.
+
+        ``smooth_below_mm``: see :func:`query_point` (default: continuous directions everywhere).
+        """
         p = _point(p_image)
         r = _burr(burr_radius_mm)
         A = len(self.names)
         dist, dirs, far = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
-        k = query_point(p, r, self._geom, self.data, self.imeta, self.fmeta, dist, dirs, far)
+        k = query_point(p, r, self._geom, self.data, self.imeta, self.fmeta, dist, dirs, far,
+                        float(smooth_below_mm))
         return SDFQuery(self.names, dist, dirs, far, self.names[k] if k >= 0 else None)
 
-    def query_batch(self, points_image, burr_radius_mm: float = 0.0):
+    def query_batch(self, points_image, burr_radius_mm: float = 0.0,
+                    smooth_below_mm: float = np.inf):
         """Vectorised query of (N, 3) image-frame points.
 
         Returns:
@@ -155,7 +161,7 @@ class SDFSet:
         dist, dirs = np.empty((N, A)), np.empty((N, A, 3))
         far, nearest = np.empty((N, A), np.bool_), np.empty(N, np.int64)
         _query_many(pts, r, self._geom, self.data, self.imeta, self.fmeta, dist, dirs, far,
-                    nearest)
+                    nearest, float(smooth_below_mm))
         return dist, dirs, far, nearest
 
     def check_covers(self, tau_f_mm: float, burr_radius_mm: float) -> None:
@@ -418,8 +424,12 @@ def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sample(data, off, n0, n1, n2, x, y, z):
-    """Trilinear value of a crop (index coords, clamped to the crop) in stored units."""
+def _sample_grad(data, off, n0, n1, n2, x, y, z):
+    """Trilinear value of a crop and its cell gradient (index coords, clamped to the crop).
+
+    Returns (value, d/dx, d/dy, d/dz) in stored units per index step. The cell gradient is
+    discontinuous across cell faces; it is only used where its direction does not matter.
+    """
     x = min(max(x, 0.0), n0 - 1.0)
     y = min(max(y, 0.0), n1 - 1.0)
     z = min(max(z, 0.0), n2 - 1.0)
@@ -431,31 +441,44 @@ def _sample(data, off, n0, n1, n2, x, y, z):
     j1 = j + 1 if n1 > 1 else j
     k1 = k + 1 if n2 > 1 else k
     s1, s0 = n2, n1 * n2
-    b = off
-    c000 = data[b + i * s0 + j * s1 + k]
-    c001 = data[b + i * s0 + j * s1 + k1]
-    c010 = data[b + i * s0 + j1 * s1 + k]
-    c011 = data[b + i * s0 + j1 * s1 + k1]
-    c100 = data[b + i1 * s0 + j * s1 + k]
-    c101 = data[b + i1 * s0 + j * s1 + k1]
-    c110 = data[b + i1 * s0 + j1 * s1 + k]
-    c111 = data[b + i1 * s0 + j1 * s1 + k1]
+    c000 = data[off + i * s0 + j * s1 + k]
+    c001 = data[off + i * s0 + j * s1 + k1]
+    c010 = data[off + i * s0 + j1 * s1 + k]
+    c011 = data[off + i * s0 + j1 * s1 + k1]
+    c100 = data[off + i1 * s0 + j * s1 + k]
+    c101 = data[off + i1 * s0 + j * s1 + k1]
+    c110 = data[off + i1 * s0 + j1 * s1 + k]
+    c111 = data[off + i1 * s0 + j1 * s1 + k1]
     c00 = c000 + (c001 - c000) * fz
     c01 = c010 + (c011 - c010) * fz
     c10 = c100 + (c101 - c100) * fz
     c11 = c110 + (c111 - c110) * fz
     c0 = c00 + (c01 - c00) * fy
     c1 = c10 + (c11 - c10) * fy
-    return c0 + (c1 - c0) * fx
+    gz0 = (c001 - c000) + ((c011 - c010) - (c001 - c000)) * fy
+    gz1 = (c101 - c100) + ((c111 - c110) - (c101 - c100)) * fy
+    gy = (c01 - c00) + ((c11 - c10) - (c01 - c00)) * fx
+    return c0 + (c1 - c0) * fx, c1 - c0, gy, gz0 + (gz1 - gz0) * fx
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sample(data, off, n0, n1, n2, x, y, z):
+    """Trilinear value of a crop (index coords, clamped to the crop) in stored units."""
+    return _sample_grad(data, off, n0, n1, n2, x, y, z)[0]
 
 
 @njit(cache=True, nogil=True)
-def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far):
+def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far,
+                smooth_below_mm=np.inf):
     """Query every anatomy at image point ``p`` (3,) mm; fills the outputs, allocates nothing.
 
     Args:
         p: (3,) float64 point, image frame (LPS) mm.
         burr_r: burr radius, mm (subtracted from the SDF).
+        smooth_below_mm: where the burr-surface distance is below this, the direction is the
+            continuous central-difference gradient; beyond it, the cheaper trilinear cell
+            gradient (discontinuous between cells). The loop passes the largest τf: the
+            fixture ignores directions at d ≥ τf, and the query is then ≈4× cheaper.
         geom, data, imeta, fmeta: the packed fields of an :class:`SDFSet`.
         out_dist: (A,) distance from the burr surface, mm (a lower bound where far).
         out_dir: (A, 3) unit direction away from each anatomy, image frame.
@@ -478,14 +501,16 @@ def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far)
                   and (-_EDGE <= z <= n2 - 1.0 + _EDGE))
         if inside:
             step = fmeta[a, 0]
-            d = _sample(data, off, n0, n1, n2, x, y, z) * step
-            # Central differences of the trilinear field, ±DELTA voxels: continuous in p.
-            g0 = (_sample(data, off, n0, n1, n2, x + DELTA, y, z)
-                  - _sample(data, off, n0, n1, n2, x - DELTA, y, z))
-            g1 = (_sample(data, off, n0, n1, n2, x, y + DELTA, z)
-                  - _sample(data, off, n0, n1, n2, x, y - DELTA, z))
-            g2 = (_sample(data, off, n0, n1, n2, x, y, z + DELTA)
-                  - _sample(data, off, n0, n1, n2, x, y, z - DELTA))
+            v, g0, g1, g2 = _sample_grad(data, off, n0, n1, n2, x, y, z)
+            d = v * step
+            if d - burr_r < smooth_below_mm:
+                # Central differences of the trilinear field, ±DELTA voxels: continuous in p.
+                g0 = (_sample(data, off, n0, n1, n2, x + DELTA, y, z)
+                      - _sample(data, off, n0, n1, n2, x - DELTA, y, z))
+                g1 = (_sample(data, off, n0, n1, n2, x, y + DELTA, z)
+                      - _sample(data, off, n0, n1, n2, x, y - DELTA, z))
+                g2 = (_sample(data, off, n0, n1, n2, x, y, z + DELTA)
+                      - _sample(data, off, n0, n1, n2, x, y, z - DELTA))
             out_far[a] = False
         else:
             # Lower bound: distance to the anatomy's bounding box (voxel faces), in mm.
@@ -534,10 +559,11 @@ def _excess(u, lo, hi):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _query_many(pts, burr_r, geom, data, imeta, fmeta, dist, dirs, far, nearest):
+def _query_many(pts, burr_r, geom, data, imeta, fmeta, dist, dirs, far, nearest,
+                smooth_below_mm):
     for n in prange(pts.shape[0]):
         nearest[n] = query_point(pts[n], burr_r, geom, data, imeta, fmeta, dist[n], dirs[n],
-                                 far[n])
+                                 far[n], smooth_below_mm)
 
 
 def _point(p) -> np.ndarray:

@@ -1,0 +1,145 @@
+"""Benchmark: per-tick distance query of all anatomies from Python, against scipy.
+
+Ours: one call of the compiled ``query_point`` (every anatomy: trilinear distance, central-
+difference direction where d < τf max, far flag, nearest) with preallocated outputs, as the
+1 kHz loop calls it; also with central differences at every distance. Baseline, on the same fields: ``scipy.ndimage.map_coordinates`` (order 1) of each
+anatomy's crop at the point and at the six central-difference points (the same work).
+Both are timed per call at points scattered near the anatomies (cold caches: each call lands
+somewhere else), median and p99 in µs and the ratio; ours also along a drill path (1 kHz
+ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs.
+
+    python bench/sdf_query.py [--source phantom | --data DIR (RT143_256)] [--n 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from console.anatomy.sdf import DELTA, build_sdf, query_point  # noqa: E402
+from console.control.virtual_fixture import TAU_F_MAX_MM  # noqa: E402
+
+
+def load_fields(args):
+    from console.anatomy.sources import load_source
+
+    if args.source == "phantom":
+        seg = load_source("phantom")
+    else:
+        data = Path(args.data)
+        seg = load_source(data / "anatomy/stacks/RT143_256", data / "anatomy/labels.csv",
+                          [0.192198])
+    return seg, build_sdf(seg, progress=False)
+
+
+def scipy_query(fields, crops, p, burr_r):
+    """The same per-anatomy distance + direction with map_coordinates (order 1)."""
+    from scipy.ndimage import map_coordinates
+
+    u = fields._geom[0:3, :3] @ p + fields._geom[0:3, 3]
+    offsets = np.vstack([np.zeros(3), DELTA * np.eye(3), -DELTA * np.eye(3)])
+    dist = np.empty(len(crops))
+    for a, (vals, start) in enumerate(crops):
+        coords = (u - start + offsets).T
+        s = map_coordinates(vals, coords, order=1, mode="nearest")
+        g = fields._geom[3:6, :3] @ (s[1:4] - s[4:7])
+        g /= np.linalg.norm(g) or 1.0
+        dist[a] = s[0] - burr_r
+    return int(np.argmin(dist))
+
+
+def timed(fn, points, repeat_warm=200):
+    for p in points[:repeat_warm]:
+        fn(p)
+    ts = np.empty(len(points))
+    clock = time.perf_counter_ns
+    for n, p in enumerate(points):
+        t = clock()
+        fn(p)
+        ts[n] = clock() - t
+    return ts / 1000.0  # µs
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--source", default="phantom", choices=["phantom", "rt143"])
+    default_data = os.environ.get("VFCONSOLE_DATA") or str(HERE.parent.parent / "shared/data")
+    ap.add_argument("--data", default=default_data)
+    ap.add_argument("--n", type=int, default=20000)
+    ap.add_argument("--burr-radius", type=float, default=1.0)
+    args = ap.parse_args()
+
+    seg, fields = load_fields(args)
+    A = len(fields.names)
+    rng = np.random.default_rng(0)
+    # Points within a few mm of the anatomies: centres of random structure voxels + jitter.
+    centres = []
+    for name in fields.names:
+        ijk = np.argwhere(seg.mask(name))
+        pick = ijk[rng.integers(0, len(ijk), args.n // A + 1)]
+        centres.append(pick @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3])
+    points = np.concatenate(centres)[: args.n] + rng.normal(0, 3.0, (args.n, 3))
+    points = np.ascontiguousarray(rng.permutation(points))
+    # A drill path as the loop sees it: 1 kHz ticks at 10 mm/s, smooth random heading,
+    # restarted every 2000 ticks at another of the scattered points.
+    path = []
+    for start in points[: max(1, args.n // 2000)]:
+        heading = rng.normal(size=3)
+        p = start.copy()
+        for _ in range(2000):
+            heading += rng.normal(0, 0.05, 3)
+            p = p + 0.01 * heading / np.linalg.norm(heading)
+            path.append(p)
+    path = np.ascontiguousarray(path)
+
+    dist, dirs, far = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
+    geom, data, imeta, fmeta = fields._geom, fields.data, fields.imeta, fields.fmeta
+    r = args.burr_radius
+
+    cutoff = TAU_F_MAX_MM  # continuous directions wherever the fixture can use them
+
+    def ours(p):
+        return query_point(p, r, geom, data, imeta, fmeta, dist, dirs, far, cutoff)
+
+    def ours_all_smooth(p):
+        return query_point(p, r, geom, data, imeta, fmeta, dist, dirs, far, np.inf)
+
+    crops = []
+    for a, name in enumerate(fields.names):
+        vals, _ = fields.field(name)
+        crops.append((vals.astype(np.float64), fields.imeta[a, 1:4].astype(np.float64)))
+
+    def baseline(p):
+        return scipy_query(fields, crops, p, r)
+
+    # Same nearest anatomy from both (inside the crops) before timing.
+    agree = np.mean([ours(p) == baseline(p) for p in points[:500]])
+    t_ours = timed(ours, points)
+    t_smooth = timed(ours_all_smooth, points)
+    t_path = timed(ours, path)
+    t_scipy = timed(baseline, points[: max(2000, args.n // 10)])
+    med_o, p99_o = np.median(t_ours), np.percentile(t_ours, 99)
+    med_s, p99_s = np.median(t_scipy), np.percentile(t_scipy, 99)
+    print(f"{args.source}: {A} anatomies ({', '.join(fields.names)}), {len(points)} points")
+    print(f"  ours  query_point (smooth below tau_f max {cutoff} mm) median {med_o:7.2f} us"
+          f"   p99 {p99_o:7.2f} us   (target p99 <= 5 us)")
+    print(f"  ours along a drill path (1 kHz, 10 mm/s): median {np.median(t_path):7.2f} us"
+          f"   p99 {np.percentile(t_path, 99):7.2f} us   (the per-tick figure)")
+    print(f"  ours, smooth directions at every distance median {np.median(t_smooth):7.2f} us"
+          f"   p99 {np.percentile(t_smooth, 99):7.2f} us")
+    print(f"  scipy map_coordinates (base) median {med_s:7.2f} us   p99 {p99_s:7.2f} us")
+    print(f"  ratio scipy/ours: median {med_s / med_o:.0f}x, p99 {p99_s / p99_o:.0f}x; "
+          f"nearest anatomy agrees on {agree * 100:.1f} % of points")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
