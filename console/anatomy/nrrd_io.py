@@ -62,6 +62,8 @@ def read_nrrd_segmentation(path: str | Path, labels: LabelTable | None = None) -
         seg = _slicer_segmentation(path, data, header, segment_keys)
     else:
         seg = _label_map(path, data, header, labels)
+    if "assumed" in seg.source_space:
+        warnings.append(f"{path}: {seg.source_space}")
     seg.warnings[:0] = warnings
     return seg.drop_empty()
 
