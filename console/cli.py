@@ -244,8 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="fixture parameters: dental_stone or temporal_bone")
     run.add_argument("--mode", default="paper", choices=["paper", "passive"],
                      help="compliance rule (DESIGN §2)")
-    run.add_argument("--burr-radius", type=float, default=1.0, metavar="MM")
-    run.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM")
+    run.add_argument("--burr-radius", type=float, default=1.0, metavar="MM",
+                     help="burr radius (default 1.0)")
+    run.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
+                     help=f"distance-field crop margin (default {DEFAULT_MARGIN_MM})")
     run.add_argument("--critical", nargs="+", metavar="NAME",
                      help="anatomies to guard (default: all but the drillable bone)")
     run.set_defaults(func=cmd_run)
@@ -278,15 +280,17 @@ def build_parser() -> argparse.ArgumentParser:
     query = sdf.add_parser("query", help="query the fields in DIR at X Y Z (image mm)",
                            description="Distance from the burr surface (SDF - r_burr), unit "
                                        "direction away from each anatomy, far flag, nearest.")
-    query.add_argument("dir", metavar="DIR")
+    query.add_argument("dir", metavar="DIR", help="a folder written by 'sdf build --out'")
     for c in "xyz":
-        query.add_argument(c, type=float, metavar=c.upper())
-    query.add_argument("--burr-radius", type=float, default=0.0, metavar="MM")
+        query.add_argument(c, type=float, metavar=c.upper(),
+                           help=f"{c} of the burr centre in image mm (LPS)")
+    query.add_argument("--burr-radius", type=float, default=0.0, metavar="MM",
+                       help="burr radius subtracted from the SDF (default 0)")
     query.add_argument("--json", action="store_true", help="one JSON document")
     query.set_defaults(func=cmd_sdf_query)
 
     export = sdf.add_parser("export", help="write fields as NRRD (image frame) for 3D Slicer")
-    export.add_argument("dir", metavar="DIR")
+    export.add_argument("dir", metavar="DIR", help="a folder written by 'sdf build --out'")
     export.add_argument("anatomy", nargs="+", metavar="NAME", help="anatomy names, or 'all'")
     export.add_argument("--out", required=True, metavar="PATH",
                         help="NRRD file (one anatomy) or folder (several)")
