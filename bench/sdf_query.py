@@ -2,13 +2,14 @@
 
 Ours: one call of the compiled ``query_point`` (every anatomy: trilinear distance, central-
 difference direction where d < τf max, far flag, nearest) with preallocated outputs, as the
-1 kHz loop calls it; also with central differences at every distance. Baseline, on the same fields: ``scipy.ndimage.map_coordinates`` (order 1) of each
-anatomy's crop at the point and at the six central-difference points (the same work).
+1 kHz loop calls it; also with central differences at every distance. Baseline, on the same
+fields: ``scipy.ndimage.map_coordinates`` (order 1) of each anatomy's crop at the point and at
+the six central-difference points (the same work).
 Both are timed per call at points scattered near the anatomies (cold caches: each call lands
 somewhere else), median and p99 in µs and the ratio; ours also along a drill path (1 kHz
 ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs.
 
-    python bench/sdf_query.py [--source phantom | --data DIR (RT143_256)] [--n 20000]
+    python bench/sdf_query.py [--source phantom|rt143] [--data DIR] [--n 20000]
 """
 
 from __future__ import annotations

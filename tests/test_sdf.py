@@ -39,10 +39,10 @@ BOUND_MM = {"anisotropic": SPACING.max() - SPACING.min() / 2 + 0.01,
             "oblique": float(np.linalg.norm(SPACING)) / 2 + 0.01}
 
 
-def grid(shape, spacing=SPACING, R=np.eye(3), centre_mm=(0.0, 0.0, 0.0)):
+def grid(shape, spacing=SPACING, R=None, centre_mm=(0.0, 0.0, 0.0)):
     """T_image_ijk whose grid of ``shape`` is centred at ``centre_mm``, axes R·diag(spacing)."""
     T = np.eye(4)
-    T[:3, :3] = R @ np.diag(spacing)
+    T[:3, :3] = (np.eye(3) if R is None else R) @ np.diag(spacing)
     T[:3, 3] = np.asarray(centre_mm) - T[:3, :3] @ ((np.asarray(shape) - 1) / 2.0)
     return T
 

@@ -25,13 +25,17 @@ def seg_path(data, rel):
     return data / SEG / rel
 
 
+def read_seg(data, rel):
+    return read_nrrd_segmentation(seg_path(data, rel))
+
+
 def centre_of_voxel(seg, ijk):
     return seg.T_image_ijk @ np.array([*ijk, 1.0])
 
 
 # --------------------------------------------------------------------------- Slicer files
 def test_single_layer_slicerio(shared_data):
-    seg = read_nrrd_segmentation(seg_path(shared_data, "slicerio/Segmentation.seg.nrrd"))
+    seg = read_seg(shared_data, "slicerio/Segmentation.seg.nrrd")
     assert seg.names == ["ribs", "cervical vertebral column", "thoracic vertebral column",
                          "lumbar vertebral column", "right lung", "left lung", "tissue"]
     assert [s.label for s in seg.segments] == list(range(1, 8))
@@ -46,7 +50,7 @@ def test_single_layer_slicerio(shared_data):
 
 
 def test_overlapping_multilayer(shared_data):
-    seg = read_nrrd_segmentation(seg_path(shared_data, "slicerio/SegmentationOverlapping.seg.nrrd"))
+    seg = read_seg(shared_data, "slicerio/SegmentationOverlapping.seg.nrrd")
     assert len(seg.layers) == 2
     sphere = seg.segment("overlapping sphere")
     assert (sphere.label, sphere.layers) == (1, (1,))
@@ -56,12 +60,12 @@ def test_overlapping_multilayer(shared_data):
     # Same label value on two layers are two different segments; they overlap in space.
     both = seg.mask("overlapping sphere") & seg.mask("tissue")
     assert both.any()
-    single = read_nrrd_segmentation(seg_path(shared_data, "slicerio/Segmentation.seg.nrrd"))
+    single = read_seg(shared_data, "slicerio/Segmentation.seg.nrrd")
     np.testing.assert_array_equal(single.mask("tissue"), seg.mask("tissue"))
 
 
 def test_sanam_multilayer_ids_out_of_order(shared_data):
-    seg = read_nrrd_segmentation(seg_path(shared_data, "sanam-t-3dmodel-dicom/Segmentation.seg.nrrd"))
+    seg = read_seg(shared_data, "sanam-t-3dmodel-dicom/Segmentation.seg.nrrd")
     assert seg.names == ["Ulna", "Radius", "Humerus", "Forearm"]
     assert [s.segment_id for s in seg.segments] == ["Segment_2", "Segment_3", "Segment_4",
                                                      "Segment_1"]
@@ -70,7 +74,7 @@ def test_sanam_multilayer_ids_out_of_order(shared_data):
 
 
 def test_old_slicer4_one_segment_per_index_ras_permuted(shared_data):
-    seg = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd"))
+    seg = read_seg(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd")
     assert seg.names == ["Segment_1", "Segment_2", "Segment_3"]
     assert [s.layers for s in seg.segments] == [(0,), (1,), (2,)]
     assert seg.source_space == "RAS"
@@ -81,8 +85,8 @@ def test_old_slicer4_one_segment_per_index_ras_permuted(shared_data):
 
 
 def test_shared_labelmap_ras_matches_old_style(shared_data):
-    new = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd"))
-    old = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd"))
+    new = read_seg(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd")
+    old = read_seg(shared_data, "slicer-core/OldSlicerSegmentation.seg.nrrd")
     assert [(s.name, s.label, s.layers) for s in new.segments] == [
         ("Segment_1", 1, (0,)), ("Segment_2", 1, (1,)), ("Segment_3", 2, (0,))]
     np.testing.assert_allclose(new.T_image_ijk, old.T_image_ijk)
@@ -94,7 +98,7 @@ def test_ras_and_lps_versions_of_mrhead_agree(shared_data):
     """The pradhanbabut file is MRHead saved by Slicer 5 in LPS; Slicer-core's are RAS."""
     lps = read_nrrd_segmentation(seg_path(shared_data, "pradhanbabut-brain-NO-LICENSE/"
                                                         "Segmentation.seg.nrrd"))
-    ras = read_nrrd_segmentation(seg_path(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd"))
+    ras = read_seg(shared_data, "slicer-core/SlicerSegmentation.seg.nrrd")
     assert lps.source_space == "LPS" and ras.source_space == "RAS"
     # Both describe the same MRHead voxel axes once in LPS.
     np.testing.assert_allclose(lps.T_image_ijk[:3, :3], ras.T_image_ijk[:3, :3], atol=1e-5)
