@@ -42,3 +42,23 @@ def shared_data() -> Path:
 def _private_cache(tmp_path_factory, monkeypatch):
     """Keep SDF cache writes of every test inside pytest's temporary folders."""
     monkeypatch.setenv("VFCONSOLE_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
+@pytest.fixture(scope="session")
+def jhu(shared_data):
+    """The nnU-Net label map jhu_011 (float labels, oblique LPS grid) with labels.csv."""
+    from console.anatomy.labels import read_label_table
+    from console.anatomy.nrrd_io import read_nrrd_segmentation
+
+    return read_nrrd_segmentation(shared_data / "anatomy/labelmaps/jhu_011.seg.nrrd",
+                                  read_label_table(shared_data / "anatomy/labels.csv"))
+
+
+@pytest.fixture(scope="session")
+def rt143(shared_data):
+    """FIVRS stack RT143_256 at its published spacing, with labels.csv."""
+    from console.anatomy.labels import read_label_table
+    from console.anatomy.png_stack import read_png_stack
+
+    return read_png_stack(shared_data / "anatomy/stacks/RT143_256",
+                          read_label_table(shared_data / "anatomy/labels.csv"), 0.192198)

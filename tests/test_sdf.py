@@ -24,6 +24,7 @@ from scipy import ndimage
 from console.anatomy.edt import signed_distance, squared_edt
 from console.anatomy.sdf import (
     SDFError,
+    _crop_mask,
     SDFSet,
     build_sdf,
     load_or_build,
@@ -332,3 +333,75 @@ def test_phantom_fields_separate_the_structures():
     # Trilinear interpolation cuts the cusp of the field on the medial axis: allow one voxel.
     assert q.distance_mm[fields.index("Facial Nerve")] == pytest.approx(-nerve.radius, abs=0.2)
     assert q.distance_mm[fields.index("Facial Nerve")] < -0.3
+
+
+REAL_SLICER_FILES = [
+    "slicerio/Segmentation.seg.nrrd", "slicerio/SegmentationOverlapping.seg.nrrd",
+    "slicer-core/OldSlicerSegmentation.seg.nrrd", "slicer-core/SlicerSegmentation.seg.nrrd",
+    "slicerrt/EclipseProstate_Expanded_5_5_5_Rectum.seg.nrrd",
+    "pradhanbabut-brain-NO-LICENSE/Segmentation.seg.nrrd",
+]
+
+
+@pytest.mark.parametrize("rel", REAL_SLICER_FILES)
+def test_real_slicer_fields_agree_with_masks_in_image_mm(shared_data, rel):
+    """Queried in image mm at voxel centres (RAS/permuted/early geometries), the sign of
+    every field matches its segment's mask: the whole T_image_ijk chain is consistent."""
+    from console.anatomy.nrrd_io import read_nrrd_segmentation
+
+    seg = read_nrrd_segmentation(shared_data / "slicer/seg" / rel)
+    fields = build_sdf(seg, margin_mm=3.0, progress=False)
+    rng = np.random.default_rng(7)
+    for a, name in enumerate(fields.names):
+        mask = seg.mask(name)
+        inside = np.argwhere(mask)
+        outside = np.argwhere(~mask)
+        ijk = np.concatenate([inside[rng.integers(0, len(inside), 300)],
+                              outside[rng.integers(0, len(outside), 300)]])
+        p = ijk @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3]
+        d, _, far, _ = fields.query_batch(p)
+        expect_inside = mask[tuple(ijk.T)]
+        assert np.all(d[expect_inside, a] < 0), name
+        near = ~far[:, a]
+        assert np.all(d[~expect_inside & near, a] > 0), name
+
+
+def test_real_label_matches_scipy_exact_edt(rt143):
+    """RT143 facial nerve: our stored field equals scipy's exact EDT (same convention)."""
+    fields = build_sdf(rt143, ["Facial Nerve", "Chorda Tympani"], margin_mm=4.0, progress=False)
+    for name in fields.names:
+        values, _ = fields.field(name)
+        a = fields.index(name)
+        start, shape = fields.imeta[a, 1:4], fields.imeta[a, 4:7]
+        mask = _crop_mask(rt143, name, start, start + shape)
+        h = rt143.spacing_mm
+        raw = (ndimage.distance_transform_edt(~mask, sampling=h)
+               - ndimage.distance_transform_edt(mask, sampling=h))
+        ref = np.sign(raw) * (np.abs(raw) - h.min() / 2)
+        np.testing.assert_allclose(values, ref, atol=1e-3 / 2 + 1e-5)  # int16 at 1 µm
+
+
+def test_chorda_branches_from_facial_nerve(rt143):
+    """Anatomy regression: the chorda tympani leaves the facial nerve, so somewhere on the
+    chorda the facial-nerve field is within a voxel of zero; the IAC is millimetres away."""
+    fields = build_sdf(rt143, ["Facial Nerve"], margin_mm=4.0, progress=False)
+    ijk = np.argwhere(rt143.mask("Chorda Tympani"))
+    p = ijk @ rt143.T_image_ijk[:3, :3].T + rt143.T_image_ijk[:3, 3]
+    d, _, _, _ = fields.query_batch(p)
+    assert d[:, 0].min() < 0.2
+
+
+def test_oblique_real_label_map_fields(jhu):
+    """jhu_011's oblique grid: signs at voxel centres queried in image mm match the mask."""
+    fields = build_sdf(jhu, ["Facial Nerve", "Chorda Tympani"], margin_mm=3.0, progress=False)
+    rng = np.random.default_rng(8)
+    for a, name in enumerate(fields.names):
+        mask = jhu.mask(name)
+        inside = np.argwhere(mask)
+        ijk = inside[rng.integers(0, len(inside), 400)]
+        ijk = np.concatenate([ijk, ijk + rng.integers(-6, 7, ijk.shape)])  # + nearby voxels
+        p = ijk @ jhu.T_image_ijk[:3, :3].T + jhu.T_image_ijk[:3, 3]
+        d, _, far, _ = fields.query_batch(p)
+        truth = mask[tuple(ijk.T)]
+        assert not far[:, a].any() and 0 < (~truth).sum()
+        np.testing.assert_array_equal(d[:, a] < 0, truth)

@@ -141,12 +141,6 @@ def test_every_slicer_file_bbox_within_segment_extent(shared_data, rel):
 
 
 # --------------------------------------------------------------------------- label maps
-@pytest.fixture(scope="module")
-def jhu(shared_data):
-    return read_nrrd_segmentation(shared_data / "anatomy/labelmaps/jhu_011.seg.nrrd",
-                                  read_label_table(shared_data / "anatomy/labels.csv"))
-
-
 def test_label_map_float_oblique(jhu):
     assert len(jhu.segments) == 16
     assert jhu.layers[0].dtype == np.uint8

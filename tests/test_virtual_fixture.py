@@ -74,6 +74,7 @@ def scenes(draw, min_anatomies=0, max_anatomies=5, garbage_inactive=False):
         draw(
             st.one_of(
                 st.floats(-5.0, 10.0),
+                st.floats(p.tau0_mm, p.tauf_mm),  # the decaying band, most of the law
                 st.sampled_from([p.tau0_mm, p.tauf_mm, math.inf]),
             )
         )
@@ -180,12 +181,14 @@ def test_no_anatomies_gives_zero(mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
+@settings(deadline=None)  # may be the first to load (or compile) the kernel
 @given(scene=scenes())
 def test_zero_hand_force_gives_zero(mode, scene):
     d, n, params = scene
     f_sdf, f_c = vf.virtual_fixture_force(np.zeros(3), d, n, params, mode)
     assert np.array_equal(f_sdf, np.zeros(3))
     assert np.array_equal(f_c, np.zeros(3))
+    assert all(np.array_equal(x, np.zeros(3)) for x in _kernel(np.zeros(3), d, n, params, mode))
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -490,9 +493,13 @@ def _kernel(f_hand, d, n, params, mode):
 
 @pytest.mark.parametrize("mode", MODES)
 @settings(deadline=None)  # the first example loads (or compiles) the kernel
-@given(scene=scenes(garbage_inactive=True), f_hand=st.one_of(hand_forces(), st.just(np.zeros(3))))
-def test_kernel_matches_numpy(mode, scene, f_hand):
+@given(scene=scenes(garbage_inactive=True), f_hand=hand_forces(), side=st.integers(-1, 1))
+def test_kernel_matches_numpy(mode, scene, f_hand, side):
     d, n, params = scene
+    f_sdf, _ = vf.virtual_fixture_force(f_hand, d, n, params, mode)
+    u, _ = _u_and_s(f_sdf)
+    if u is not None and side:  # cover approach (strong and weak) and retreat evenly
+        f_hand = side * _approaching(f_hand, u)
     f_sdf, f_c = vf.virtual_fixture_force(f_hand, d, n, params, mode)
     k_sdf, k_c = _kernel(f_hand, d, n, params, mode)
     # Sums may be ordered differently: equal to rounding. Paper mode is discontinuous at

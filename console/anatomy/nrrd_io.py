@@ -26,6 +26,7 @@ from pathlib import Path
 import nrrd
 import numpy as np
 
+from ..frames import T_LPS_RAS
 from .labels import LabelTable
 from .segmentation import (
     Segment,
@@ -34,8 +35,6 @@ from .segmentation import (
     default_color,
     is_drillable,
 )
-
-T_LPS_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 _SPACES = {
     "left-posterior-superior": "LPS", "lps": "LPS",

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..frames import T_LPS_RAS
 from .labels import LabelTable
 from .segmentation import Segment, Segmentation, SegmentationError, is_drillable
 
@@ -226,7 +227,7 @@ def _stack_geometry(folder: Path, shape, spacing_mm, header_json) -> tuple[np.nd
                                 f"shape {list(shape)}")
     T[:3, :3] = T[:3, :3] * step[np.newaxis, :]
     if space.startswith("r"):
-        T = np.diag([-1.0, -1.0, 1.0, 1.0]) @ T
+        T = T_LPS_RAS @ T
     described = f"LPS (from {header_json.name})"
     if spacing is not None:
         have = np.linalg.norm(T[:3, :3], axis=0)
