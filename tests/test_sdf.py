@@ -24,8 +24,8 @@ from scipy import ndimage
 from console.anatomy.edt import signed_distance, squared_edt
 from console.anatomy.sdf import (
     SDFError,
-    _crop_mask,
     SDFSet,
+    _crop_mask,
     build_sdf,
     load_or_build,
     plane_spacing,
