@@ -359,8 +359,21 @@ def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray
     a, b = np.maximum(start, 0), np.minimum(stop, shape)
     src = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=True))
     dst = tuple(slice(int(x), int(y)) for x, y in zip(a - start, b - start, strict=True))
-    mask[dst] = seg.mask(name, src)
+    seg_def = seg.segment(name)
+    for L in seg_def.layers:
+        _or_equal(seg.layers[L][src], seg_def.label, mask[dst])
     return mask
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _or_equal(layer, label, out):
+    """out |= (layer == label), elementwise over two 3-D arrays of one shape (any layout)."""
+    ni, nj, nk = layer.shape
+    for i in prange(ni):
+        for j in range(nj):
+            for k in range(nk):
+                if layer[i, j, k] == label:
+                    out[i, j, k] = True
 
 
 def _progress(names, enabled):
