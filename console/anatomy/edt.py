@@ -168,6 +168,16 @@ def _signed_combine(d2_out, d2_in, off, half, out):
                     out[i, j, k] = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
 
 
+def _grown_bbox(mask: np.ndarray) -> tuple[slice, ...]:
+    """Bounding box of the True voxels grown by one voxel, clipped to the array."""
+    box = []
+    for axis in range(3):
+        other = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(mask.any(axis=other))
+        box.append(slice(max(int(hit[0]) - 1, 0), min(int(hit[-1]) + 2, mask.shape[axis])))
+    return tuple(box)
+
+
 def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None = None
                     ) -> np.ndarray:
     """Signed distance (mm) to the boundary of ``mask``: negative inside, positive outside.
@@ -182,6 +192,7 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
         inner: optional sub-box (slices with explicit start/stop) holding every inside voxel
             and at least one outside voxel layer around them; the inside distances are computed
             there only (the anatomy's bounding box is much smaller than its margin crop).
+            Default: the mask's bounding box grown by one voxel.
     Returns:
         float32 array (I, J, K), mm.
     """
@@ -189,7 +200,7 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
     if not mask.any() or mask.all():
         raise ValueError("signed_distance needs both inside and outside voxels")
     if inner is None:
-        inner = tuple(slice(0, n) for n in mask.shape)
+        inner = _grown_bbox(mask)
     d2_out = squared_edt(mask, spacing)  # outside voxels: distance to the nearest inside one
     d2_in = squared_edt(~mask[inner], spacing)
     off = np.array([sl.start for sl in inner], np.int64)
