@@ -9,7 +9,8 @@
    (the kernel) and as the console builds it (cropped to bbox + margin). Target ≥ 100×.
 
 Each measurement runs in a fresh child process so that its peak RSS is its own; times are the
-median of ``--repeat`` runs (numba's compile cache is warmed first and not timed).
+median of ``--repeat`` runs. Compilation is not timed: numba's disk cache is filled first, and
+each child loads the kernels on a tiny input before the clock starts.
 
     python bench/sdf_build.py [--data DIR] [--label "Facial Nerve"] [--repeat 3]
 """
@@ -34,6 +35,21 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _warm_up() -> None:
+    """Load every compiled kernel into this process (numba loads from its cache lazily)."""
+    import numpy as np
+
+    from console.anatomy.edt import signed_distance
+    from console.anatomy.sdf import build_sdf
+    from console.anatomy.segmentation import Segment, Segmentation
+
+    lab = np.zeros((12, 12, 12), np.uint8)
+    lab[5:7, 5:7, 5:7] = 1
+    seg = Segmentation([lab, lab.copy()], [Segment("x", 1, (0, 1), (1, 1, 1))], np.eye(4))
+    build_sdf(seg, margin_mm=2.0, progress=False)
+    signed_distance(lab == 1, (1.0, 1.0, 1.0))
+
+
 def _child(task: str, data: str, label: str, margin: float, out):
     import numpy as np
 
@@ -41,6 +57,9 @@ def _child(task: str, data: str, label: str, margin: float, out):
     from console.anatomy.labels import read_label_table
     from console.anatomy.png_stack import read_png_stack
     from console.anatomy.sdf import build_sdf
+
+    if task != "scipy":
+        _warm_up()
 
     labels = read_label_table(Path(data) / "anatomy/labels.csv")
     if task == "ear3_512":
