@@ -214,7 +214,9 @@ def _slicer_segmentation(path: Path, data: np.ndarray, header: dict,
                                 segment_id=m.get("ID", ""), drillable=is_drillable(name)))
     if not shared:
         stack = (stack != 0).astype(np.uint8)
-    return Segmentation(layers=list(stack), segments=segments, T_image_ijk=T_image_ijk,
+    # One contiguous array per layer (a 4-D file interleaves its layers voxel by voxel).
+    layers = [np.asfortranarray(layer) for layer in stack]
+    return Segmentation(layers=layers, segments=segments, T_image_ijk=T_image_ijk,
                         source=str(path), source_space=described)
 
 

@@ -353,15 +353,24 @@ def _quantise(values, inv_step, out):
 
 
 def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
-    """Mask of ``name`` on index box [start, stop), zero-padded where it leaves the grid."""
+    """Mask of ``name`` on index box [start, stop), zero-padded where it leaves the grid.
+
+    Built in the memory order of the label layers (NRRD layers are Fortran-ordered), so the
+    kernel walks both arrays contiguously; the EDT makes its own C-ordered copy.
+    """
     shape = np.asarray(seg.shape)
-    mask = np.zeros(tuple((stop - start).tolist()), np.bool_)
+    seg_def = seg.segment(name)
+    fortran = all(seg.layers[L].flags.f_contiguous and not seg.layers[L].flags.c_contiguous
+                  for L in seg_def.layers)
+    mask = np.zeros(tuple((stop - start).tolist()), np.bool_, order="F" if fortran else "C")
     a, b = np.maximum(start, 0), np.minimum(stop, shape)
     src = tuple(slice(int(x), int(y)) for x, y in zip(a, b, strict=True))
     dst = tuple(slice(int(x), int(y)) for x, y in zip(a - start, b - start, strict=True))
-    seg_def = seg.segment(name)
     for L in seg_def.layers:
-        _or_equal(seg.layers[L][src], seg_def.label, mask[dst])
+        layer_box, mask_box = seg.layers[L][src], mask[dst]
+        if fortran:  # transposed views are C-ordered: the kernel's k loop runs along memory
+            layer_box, mask_box = layer_box.T, mask_box.T
+        _or_equal(layer_box, seg_def.label, mask_box)
     return mask
 
 

@@ -98,8 +98,9 @@ __all__ = [
     "virtual_fixture_force",
 ]
 
-#: Largest allowed τf (mm). SDF crops keep a margin M ≥ τf + burr radius (DESIGN §5: ≈10 mm)
-#: and report "far" beyond it, so a τf above this could trust distances the SDF never computed.
+#: Largest allowed τf (mm). Each anatomy's SDF is computed only inside a crop margin M ≥ τf +
+#: burr radius (DESIGN §5: M ≈ 10 mm) and reports "far" beyond it; 8 mm leaves 2 mm for the
+#: burr, so no τf can rely on distances the SDF never computed.
 TAU_F_MAX_MM = 8.0
 
 #: ``|F_SDF|`` at or below this (N) is treated as zero: ``u`` is undefined. Since always
