@@ -54,8 +54,6 @@ def _split(p: Path) -> tuple[str, int]:
     # The converter wrote "plane00" + str(k): peel the "00" off the number.
     if digits.startswith("00"):
         prefix, digits = prefix + "00", digits[2:] or "0"
-    if digits == "":
-        digits = "0"
     return prefix, int(digits)
 
 

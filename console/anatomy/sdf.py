@@ -42,7 +42,7 @@ from numba import njit, prange
 
 from .. import __version__
 from .edt import signed_distance
-from .segmentation import Segmentation, SegmentationError
+from .segmentation import Segmentation
 
 DEFAULT_MARGIN_MM = 10.0  # >= TAU_F_MAX_MM (8) + BURR_RADIUS_MAX_MM (2)
 BURR_RADIUS_MAX_MM = 2.0
@@ -603,4 +603,4 @@ def _burr(r) -> float:
 
 
 __all__ = ["SDFSet", "SDFQuery", "SDFError", "build_sdf", "load_or_build", "query_point",
-           "DEFAULT_MARGIN_MM", "SegmentationError"]
+           "DEFAULT_MARGIN_MM"]

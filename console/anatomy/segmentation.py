@@ -290,15 +290,7 @@ def is_drillable(name: str) -> bool:
     return name.strip().lower().replace("_", " ") in DRILLABLE_NAMES
 
 
-def finite_or_raise(values, what: str) -> np.ndarray:
-    """``values`` as float64, or SegmentationError naming ``what`` if any is not finite."""
-    arr = np.asarray(values, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise SegmentationError(f"{what}: contains non-finite values {arr.tolist()}")
-    return arr
-
-
 __all__ = [
     "Segment", "SegmentStats", "Segmentation", "SegmentationError",
-    "default_color", "is_drillable", "finite_or_raise",
+    "default_color", "is_drillable",
 ]
