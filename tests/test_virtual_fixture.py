@@ -136,6 +136,13 @@ def test_magnitude_factor_known_answers():
     assert np.allclose(arr, [1.0, math.exp(-1.0), 0.0])
 
 
+@given(p=fixture_params(), d=st.floats(-10.0, 20.0))
+def test_magnitude_factor_formula(p, d):
+    expected = 1.0 if d < p.tau0_mm else math.exp(p.lam * (p.tau0_mm - d)) if d < p.tauf_mm else 0.0
+    got = vf.fixture_magnitude_factor(d, p.tau0_mm, p.tauf_mm, p.lam)
+    assert math.isclose(got, expected, rel_tol=1e-15, abs_tol=0.0)
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_dental_stone_two_mm_gives_exp_minus_one(mode):
     f_hand = np.array([3.0, 0.0, -4.0])  # |F_H| = 5 N
