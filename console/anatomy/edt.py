@@ -13,13 +13,15 @@ Units: ``spacing`` in mm per index step along (i, j, k); output in mm².
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
 _INF = np.inf
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _envelope_line(f, n, h, v, z, out):
     """Lower envelope of parabolas h²(x−q)² + f[q] sampled at x = 0..n−1, into ``out``.
 
@@ -88,7 +90,7 @@ def _pass_first(feature, hi, out):
 _BLOCK = 32  # k-lines handled together so that gathers read whole cache lines
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
 def _pass_axis1(g, hj):
     """Envelope pass along j, in place; for each i, blocks of k-lines gathered together."""
     ni, nj, nk = g.shape
@@ -110,7 +112,7 @@ def _pass_axis1(g, hj):
                     g[i, j, k0 + b] = f[b, j]
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
 def _pass_axis2(g, hk):
     """Envelope pass along k (contiguous lines), in place."""
     ni, nj, nk = g.shape
@@ -127,12 +129,14 @@ def _pass_axis2(g, hk):
                 g[i, j, k] = out[k]
 
 
-def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
+def squared_edt(feature: np.ndarray, spacing, out: np.ndarray | None = None) -> np.ndarray:
     """Squared distance (mm²) from each voxel centre to the nearest ``True`` voxel centre.
 
     Args:
         feature: boolean array (I, J, K).
         spacing: voxel size along i, j, k in mm.
+        out: optional C-contiguous float32 (I, J, K) buffer to write into (reused by callers
+            that build many fields, to spare fresh pages).
     Returns:
         float32 array (I, J, K); +inf everywhere if there is no feature voxel. (float32 halves
         the memory traffic; squared distances up to 10⁴ mm² keep ≈10⁻⁶ mm in the distance, and
@@ -142,7 +146,10 @@ def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
     if feature.ndim != 3:
         raise ValueError(f"feature must be 3-D, got shape {feature.shape}")
     hi, hj, hk = (float(s) for s in spacing)
-    out = np.empty(feature.shape, np.float32)
+    if out is None:
+        out = np.empty(feature.shape, np.float32)
+    elif out.shape != feature.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError("out must be a C-contiguous float32 array of the feature's shape")
     # Along i first (plain 1-D distances, plane-wise sweeps), then the envelope passes along
     # j and k, whose lines lie within contiguous i-planes: no strided gathers across planes.
     _pass_first(feature, hi, out)
@@ -166,6 +173,51 @@ def _signed_combine(d2_out, d2_in, off, half, out):
                     out[i, j, k] = np.sqrt(a) - half
                 else:
                     out[i, j, k] = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _max_value(values):
+    """Largest entry of a 3-D array."""
+    m = -np.inf
+    for i in prange(values.shape[0]):
+        m = max(m, values[i].max())
+    return m
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _signed_quantise(d2_out, d2_in, off, half, inv_step, out):
+    """The signed distance of :func:`_signed_combine`, written as int16 in steps of 1/inv_step."""
+    ni, nj, nk = out.shape
+    for i in prange(ni):
+        for j in range(nj):
+            for k in range(nk):
+                a = d2_out[i, j, k]
+                if a > 0.0:
+                    v = np.sqrt(a) - half
+                else:
+                    v = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
+                out[i, j, k] = np.int16(np.rint(v * inv_step))
+
+
+def signed_distance_int16(mask: np.ndarray, spacing, inner: tuple[slice, ...], min_step: float,
+                          out: np.ndarray, work: np.ndarray | None = None) -> float:
+    """:func:`signed_distance` quantised straight into ``out`` (int16, C-contiguous, mask's shape).
+
+    The step is ``min_step`` (mm) unless the field spans more than 32000 steps, then coarser
+    so that nothing saturates. ``work`` is an optional float32 buffer of the mask's shape.
+    Returns the step used, mm.
+    """
+    mask = np.ascontiguousarray(mask, dtype=np.bool_)
+    if not mask.any() or mask.all():
+        raise ValueError("signed_distance needs both inside and outside voxels")
+    d2_out = squared_edt(mask, spacing, work)
+    d2_in = squared_edt(~mask[inner], spacing)
+    half = 0.5 * float(min(spacing))
+    span = max(math.sqrt(_max_value(d2_out)), math.sqrt(_max_value(d2_in))) - half
+    step = max(float(min_step), span / 32000.0)
+    off = np.array([sl.start for sl in inner], np.int64)
+    _signed_quantise(d2_out, d2_in, off, half, 1.0 / step, out)
+    return step
 
 
 def _grown_bbox(mask: np.ndarray) -> tuple[slice, ...]:

@@ -41,7 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from .. import __version__
-from .edt import signed_distance
+from .edt import signed_distance_int16
 from .segmentation import Segmentation
 
 DEFAULT_MARGIN_MM = 10.0  # >= TAU_F_MAX_MM (8) + BURR_RADIUS_MAX_MM (2)
@@ -291,32 +291,38 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     gaps = plane_spacing(seg.T_image_ijk)
     pad = np.ceil(margin_mm / gaps).astype(np.int64) + 1
     t0 = time.perf_counter()
-    chunks, imeta, fmeta, timings = [], [], [], {}
-    offset = 0
-    bar = _progress(names, progress)
-    for name in bar:
+    boxes = {}
+    for name in names:
         st = stats[name]
         if st.voxels == 0:
             raise SDFError(f"{seg.source}: segment {name!r} is empty; it has no distance field")
-        t = time.perf_counter()
         lo, hi = np.array(st.bbox_ijk[0]), np.array(st.bbox_ijk[1])
         # Crop to bbox + margin, but not beyond one voxel outside the scanned grid: nothing
         # is known out there, and a structure cut by the grid edge ends at that voxel.
         start = np.maximum(lo - pad, -1)
         stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
+        boxes[name] = (lo, hi, start, stop)
+    sizes = [int(np.prod(b[3] - b[2])) for b in boxes.values()]
+    # One output array and one work buffer for all anatomies: no concatenation copy, and
+    # fresh pages (whose first touch costs as much as a pass) are faulted in once.
+    data = np.empty(sum(sizes), np.int16)
+    work = np.empty(max(sizes), np.float32)
+    imeta, fmeta, timings = [], [], {}
+    offset = 0
+    for name, n in zip(_progress(names, progress), sizes, strict=True):
+        t = time.perf_counter()
+        lo, hi, start, stop = boxes[name]
+        shape = tuple(int(v) for v in stop - start)
         mask = _crop_mask(seg, name, start, stop)
         inner = tuple(slice(int(a), int(b)) for a, b in zip(lo - start - 1, hi - start + 2,
                                                             strict=True))
-        sdf = signed_distance(mask, spacing, inner)
-        step = max(STEP_MM, _abs_max(sdf) / 32000.0)
-        q = np.empty(sdf.shape, np.int16)
-        _quantise(sdf, 1.0 / step, q)
-        chunks.append(q.ravel())
-        imeta.append([offset, *start.tolist(), *mask.shape])
+        step = signed_distance_int16(mask, spacing, inner, STEP_MM,
+                                     data[offset:offset + n].reshape(shape),
+                                     work[:n].reshape(shape))
+        imeta.append([offset, *start.tolist(), *shape])
         fmeta.append([step, *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
-        offset += q.size
+        offset += n
         timings[name] = round(time.perf_counter() - t, 4)
-    data = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
     by_name = {s.name: s for s in seg.segments}
     info = {
         "vfconsole_version": __version__, "source": seg.source,
@@ -332,24 +338,6 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         fmeta=np.asarray(fmeta, np.float64).reshape(-1, 7), margin_mm=float(margin_mm),
         info=info,
     )
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _abs_max(values):
-    """max |values| of a 3-D array."""
-    m = 0.0
-    for i in prange(values.shape[0]):
-        m = max(m, np.abs(values[i]).max())
-    return m
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _quantise(values, inv_step, out):
-    """out = rint(values / step) as int16 (|values / step| ≤ 32000 by the choice of step)."""
-    for i in prange(values.shape[0]):
-        for j in range(values.shape[1]):
-            for k in range(values.shape[2]):
-                out[i, j, k] = np.int16(np.rint(values[i, j, k] * inv_step))
 
 
 def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
