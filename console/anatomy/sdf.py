@@ -269,7 +269,8 @@ def build_params_hash(seg_hash: str, names: list[str], margin_mm: float) -> str:
 
 
 def build_sdf(seg: Segmentation, critical: list[str] | None = None,
-              margin_mm: float = DEFAULT_MARGIN_MM, progress: bool | None = None) -> SDFSet:
+              margin_mm: float = DEFAULT_MARGIN_MM, progress: bool | None = None,
+              seg_hash: str | None = None) -> SDFSet:
     """Build the signed distance field of each critical anatomy of ``seg``.
 
     Args:
@@ -278,6 +279,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         margin_mm: crop margin M around each anatomy's bounding box (mm, ≥ largest τf + burr
             radius; points farther out get the far lower bound).
         progress: show a progress bar (default: when stderr is a terminal).
+        seg_hash: ``seg.content_hash()`` when the caller has it already (recorded in ``info``).
     """
     if not (math.isfinite(margin_mm) and margin_mm > 0):
         raise SDFError(f"margin {margin_mm!r} mm: must be a positive number")
@@ -323,12 +325,14 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         fmeta.append([step, *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
         offset += n
         timings[name] = round(time.perf_counter() - t, 4)
+    build_s = round(time.perf_counter() - t0, 4)
     by_name = {s.name: s for s in seg.segments}
     info = {
         "vfconsole_version": __version__, "source": seg.source,
-        "source_space": seg.source_space, "segmentation_hash": seg.content_hash(),
+        "source_space": seg.source_space,
+        "segmentation_hash": seg_hash or seg.content_hash(),
         "margin_mm": margin_mm, "spacing_mm": spacing.tolist(),
-        "build_s": round(time.perf_counter() - t0, 4), "per_anatomy_s": timings,
+        "build_s": build_s, "per_anatomy_s": timings,
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     return SDFSet(
@@ -398,14 +402,15 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
     build parameters, so a changed input never reuses a stale field.
     """
     names = seg.critical_names() if critical is None else list(critical)
-    key = build_params_hash(seg.content_hash(), names, margin_mm)
+    seg_hash = seg.content_hash()
+    key = build_params_hash(seg_hash, names, margin_mm)
     folder = (cache or cache_dir()) / key
     if (folder / "sdf.json").is_file():
         try:
             return SDFSet.load(folder), True
         except SDFError:
             pass  # a damaged cache entry is rebuilt below
-    fields = build_sdf(seg, names, margin_mm, progress)
+    fields = build_sdf(seg, names, margin_mm, progress, seg_hash)
     fields.info["cache_key"] = key
     tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
     fields.save(tmp)
