@@ -1,0 +1,243 @@
+"""The control loop: one tick reads the robot, computes the fixture, commands, publishes.
+
+Per tick (DESIGN §1, §6, §9):
+
+1. apply queued parameter changes (atomically, recorded as events);
+2. advance a simulated backend by one period (a real robot runs by itself);
+3. read ``measured_cp``/``measured_cf``/``operating_state``; compensate the drill load
+   (the gravity hook, identity until calibration lands);
+4. burr centre in the image frame through the calibration transforms
+   (``p_image_tip = T_image_robot @ T_robot_ee @ p_ee_tip``);
+5. query every anatomy's distance field; the force law (``vf_force_into``) in the robot frame;
+6. the safety layer decides HOLD or GO; command ``servo_cf`` (compliance, the REMS path) or
+   ``servo_cv`` (console-side admittance) — zero on HOLD;
+7. drilling and trial metrics; publish one :class:`Snapshot` (single writer; readers take
+   the reference, never a half-written state).
+
+The tick's arithmetic is in compiled kernels (SDF query, force law, drilling); the Python
+around it touches preallocated arrays. The thread wrapper (:class:`LoopThread`) runs ticks
+on the absolute-deadline timer; :meth:`ControlLoop.tick` is also called directly by
+``--fast`` trials, which then run as fast as they compute with identical results.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..anatomy.sdf import SDFSet, query_point
+from ..robots.base import Backend, OperatingState, Steppable
+from .params import ParamEvent, ParamStore
+from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
+
+GravityHook = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (T_robot_ee, w_ee) -> w_ee
+
+
+def no_compensation(T_robot_ee: np.ndarray, w_ee: np.ndarray) -> np.ndarray:
+    """The default gravity hook: the raw sensor wrench (until calibration lands)."""
+    return w_ee
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What the loop publishes each tick (arrays are copies: safe to keep and read).
+
+    Frames/units: ``p_image_tip`` mm (image), forces N in the robot frame, distances mm from
+    the burr surface, directions unit vectors in the image frame.
+    """
+
+    t_s: float
+    tick: int
+    lateness_ms: float
+    state: str
+    hold: bool
+    T_robot_ee: np.ndarray
+    p_image_tip: np.ndarray
+    f_hand: np.ndarray
+    f_sdf: np.ndarray
+    f_c: np.ndarray
+    distances_mm: np.ndarray
+    directions_image: np.ndarray
+    far: np.ndarray
+    nearest: str | None
+    faults: tuple[str, ...]
+
+
+@dataclass
+class LoopConfig:
+    """Loop wiring: calibration transforms, load compensation, command path, rate."""
+
+    T_image_robot: np.ndarray = field(default_factory=lambda: np.eye(4))
+    p_ee_tip: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gravity: GravityHook = no_compensation
+    command: str = "compliance"  # or "velocity" (servo_cv with the console's admittance)
+    rate_hz: float = 1000.0
+    force_stale_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.T_image_robot = np.asarray(self.T_image_robot, dtype=np.float64)
+        self.p_ee_tip = np.asarray(self.p_ee_tip, dtype=np.float64).reshape(3)
+        if self.command not in ("compliance", "velocity"):
+            raise ValueError(f"LoopConfig.command {self.command!r}: compliance or velocity")
+        if not (np.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 10000.0):
+            raise ValueError(f"LoopConfig.rate_hz {self.rate_hz}: must be within 1..10000")
+
+
+class ControlLoop:
+    """The tick of the console's control loop (no thread here; see :class:`LoopThread`)."""
+
+    def __init__(self, backend: Backend, fields: SDFSet, params: ParamStore,
+                 config: LoopConfig | None = None, drill=None, metrics=None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.backend = backend
+        self.fields = fields
+        self.params = params
+        self.config = cfg = config or LoopConfig()
+        self.drill = drill
+        self.metrics = metrics
+        self.clock = clock
+        self.dt = 1.0 / cfg.rate_hz
+        A = len(fields.names)
+        if tuple(params.current.names) != tuple(fields.names):
+            raise ValueError("parameter names must be the distance fields' names, in order")
+        for p in params.current.fixture:
+            fields.check_covers(p.tauf_mm, params.current.burr_radius_mm)
+        # Preallocated per-tick buffers.
+        self._dist = np.empty(A)
+        self._dirs_image = np.empty((A, 3))
+        self._dirs_robot = np.empty((A, 3))
+        self._far = np.empty(A, np.bool_)
+        self._f_hand = np.zeros(3)
+        self._f_sdf = np.zeros(3)
+        self._f_c = np.zeros(3)
+        self._cmd = np.zeros(6)
+        self._p_image = np.zeros(3)
+        self._R_robot_image = cfg.T_image_robot[:3, :3].T.copy()
+        self._arrays = params.current.arrays()
+        self._param_obj = params.current
+        self.events: list[ParamEvent] = []
+        self.faults: list[str] = []
+        self.hold = False
+        self.tick_index = 0
+        self.snapshot: Snapshot | None = None
+        # Called with the tick index before each tick (a scripted hand in trials).
+        self.pre_tick: Callable[[int], None] | None = None
+
+    # ------------------------------------------------------------------ one tick
+    def tick(self, lateness_s: float = 0.0) -> Snapshot:
+        """Run one control tick and return (and publish) its snapshot."""
+        if self.pre_tick is not None:
+            self.pre_tick(self.tick_index)
+        self._apply_params()
+        P = self._param_obj
+        if isinstance(self.backend, Steppable):
+            self.backend.advance(self.dt)
+        cp = self.backend.measured_cp()
+        cf = self.backend.measured_cf()
+        st = self.backend.operating_state()
+        faults = self._check_inputs(cp, cf, st)
+        self.faults.extend(faults)
+        T = cp.T
+        if not faults:
+            w_ee = self.config.gravity(T, cf.wrench)
+            R = T[:3, :3]
+            self._f_hand[:] = R @ w_ee[:3]
+            p_robot_tip = T[:3, :3] @ self.config.p_ee_tip + T[:3, 3]
+            Ti = self.config.T_image_robot
+            self._p_image[:] = Ti[:3, :3] @ p_robot_tip + Ti[:3, 3]
+            nearest = query_point(self._p_image, P.burr_radius_mm, self.fields._geom,
+                                  self.fields.data, self.fields.imeta, self.fields.fmeta,
+                                  self._dist, self._dirs_image, self._far, TAU_F_MAX_MM)
+            np.matmul(self._dirs_image, self._R_robot_image.T, out=self._dirs_robot)
+            tau0, tauf, lam = self._arrays
+            vf_force_into(self._f_hand, self._dist, self._dirs_robot, tau0, tauf, lam,
+                          MODES[P.mode], self._f_sdf, self._f_c)
+            if not P.vf_on:
+                self._f_c[:] = 0.0
+        else:
+            nearest = -1
+        self.hold = bool(faults) or st.state is not OperatingState.ENABLED
+        self._command(self.hold)
+        if self.drill is not None and P.drill_on and not faults:
+            counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
+            if self.metrics is not None:
+                self.metrics.update(self.dt, self._dist, counts)
+        elif self.metrics is not None and not faults:
+            self.metrics.update(self.dt, self._dist, None)
+        self.tick_index += 1
+        snap = Snapshot(
+            t_s=self.clock(), tick=self.tick_index, lateness_ms=lateness_s * 1e3,
+            state=st.state.value, hold=self.hold, T_robot_ee=np.array(T),
+            p_image_tip=self._p_image.copy(), f_hand=self._f_hand.copy(),
+            f_sdf=self._f_sdf.copy(), f_c=self._f_c.copy(), distances_mm=self._dist.copy(),
+            directions_image=self._dirs_image.copy(), far=self._far.copy(),
+            nearest=self.fields.names[nearest] if nearest >= 0 else None,
+            faults=tuple(faults))
+        self.snapshot = snap
+        return snap
+
+    def _apply_params(self) -> None:
+        events = self.params.apply()
+        if events:
+            self.events.extend(events)
+            self._param_obj = self.params.current
+            self._arrays = self._param_obj.arrays()
+
+    def _check_inputs(self, cp, cf, st) -> list[str]:
+        """Faults of this tick's inputs (invalid pose, invalid/stale force): never zeros."""
+        faults = []
+        if not cp.ok:
+            faults.append("pose invalid")
+        if not cf.ok:
+            faults.append("force sensor saturated" if cf.saturated else "force sensor invalid")
+        elif st.t_s - cf.t_s > self.config.force_stale_s:
+            faults.append(f"force sensor stale ({(st.t_s - cf.t_s) * 1e3:.0f} ms)")
+        return faults
+
+    def _command(self, hold: bool) -> None:
+        """Send this tick's command; on hold, a zero command (never the last one)."""
+        if hold:
+            self._cmd[:] = 0.0
+        else:
+            self._cmd[:3] = self._f_c
+            self._cmd[3:] = 0.0
+        if self.config.command == "compliance":
+            self.backend.servo_cf(self._cmd)
+        else:
+            raise NotImplementedError("console-side admittance (servo_cv) is not wired yet")
+
+
+class LoopThread:
+    """Runs :meth:`ControlLoop.tick` at the loop rate on absolute deadlines, in a thread."""
+
+    def __init__(self, loop: ControlLoop, timer=None) -> None:
+        from .timing import LoopTimer
+
+        self.loop = loop
+        self.timer = timer or LoopTimer(loop.dt)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="vfconsole-loop", daemon=True)
+        self.error: BaseException | None = None
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                tick = self.timer.wait()
+                self.loop.tick(tick.lateness_s)
+        except BaseException as exc:  # surfaced to the owner; the robot is left held
+            self.error = exc
+            try:
+                self.loop.backend.servo_cf(np.zeros(6))
+            finally:
+                raise

@@ -1,0 +1,151 @@
+"""Live fixture parameters: validated, swapped atomically between ticks, every change an event.
+
+The loop owns one immutable :class:`LiveParams`; the UI, the API or a script request changes
+through :class:`ParamStore.request`, which validates at once (a bad value is refused with a
+message, never half-applied) and queues the change; the loop calls :meth:`ParamStore.apply`
+at the start of a tick, which swaps in the new object and returns the events
+``(time, name, old, new, source)`` for the session record.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..anatomy.sdf import BURR_RADIUS_MAX_MM
+from .virtual_fixture import MODES, FixtureParams, params_arrays, preset
+
+
+@dataclass(frozen=True)
+class LiveParams:
+    """Everything a trial can tune while it runs.
+
+    Attributes:
+        names: anatomy names, in the distance fields' order.
+        fixture: per-anatomy τ0/τf/λ.
+        enabled: per-anatomy fixture on/off.
+        vf_on: the whole fixture on/off (off: F_C = 0).
+        mode: compliance rule, ``paper`` or ``passive``.
+        burr_radius_mm: burr radius (distance is measured from the burr surface).
+        drill_on: whether the burr removes material.
+    """
+
+    names: tuple[str, ...]
+    fixture: tuple[FixtureParams, ...]
+    enabled: tuple[bool, ...]
+    vf_on: bool = True
+    mode: str = "paper"
+    burr_radius_mm: float = 1.0
+    drill_on: bool = False
+
+    def __post_init__(self) -> None:
+        A = len(self.names)
+        if len(self.fixture) != A or len(self.enabled) != A:
+            raise ValueError(f"LiveParams: {A} anatomies but {len(self.fixture)} fixture "
+                             f"parameter sets and {len(self.enabled)} enabled flags")
+        if self.mode not in MODES:
+            raise ValueError(f"LiveParams.mode {self.mode!r}: valid {', '.join(MODES)}")
+        r = self.burr_radius_mm
+        if not (np.isfinite(r) and 0.0 < r <= BURR_RADIUS_MAX_MM):
+            raise ValueError(f"LiveParams.burr_radius_mm {r}: must be in (0, "
+                             f"{BURR_RADIUS_MAX_MM}] mm")
+
+    @classmethod
+    def from_preset(cls, names, preset_name: str = "dental_stone", **kw) -> LiveParams:
+        p = preset(preset_name)
+        return cls(tuple(names), (p,) * len(names), (True,) * len(names), **kw)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(τ0, τf, λ) arrays for the kernel; disabled anatomies get τf = 0 → never active."""
+        tau0, tauf, lam = params_arrays(list(self.fixture), len(self.names))
+        off = ~np.asarray(self.enabled, dtype=bool)
+        tau0[off], tauf[off] = -2.0, -1.0  # d ≥ τf for every real distance: no force
+        return tau0, tauf, lam
+
+
+@dataclass(frozen=True)
+class ParamEvent:
+    """One applied change: what, from what to what, who asked, when (console clock, s)."""
+
+    t_s: float
+    name: str
+    old: object
+    new: object
+    source: str
+
+
+@dataclass
+class ParamStore:
+    """Thread-safe request queue in front of the loop's current :class:`LiveParams`."""
+
+    current: LiveParams
+    clock: object = time.monotonic
+    _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
+
+    def request(self, source: str, **changes) -> LiveParams:
+        """Validate ``changes`` against the current parameters and queue them.
+
+        Keys: ``vf_on``, ``mode``, ``burr_radius_mm``, ``drill_on``, ``fixture`` (a
+        ``{name: FixtureParams}`` dict) and ``enabled`` (a ``{name: bool}`` dict). Raises
+        ValueError naming the bad field; returns the parameters as they will be.
+        """
+        candidate = self._merge(self.current, changes)
+        self._queue.put((source, changes))
+        return candidate
+
+    def apply(self) -> list[ParamEvent]:
+        """Apply every queued change (call at the start of a tick); the events, in order."""
+        events: list[ParamEvent] = []
+        while True:
+            try:
+                source, changes = self._queue.get_nowait()
+            except queue.Empty:
+                return events
+            try:
+                new = self._merge(self.current, changes)
+            except ValueError:
+                continue  # became invalid after an earlier change: refused, not half-applied
+            t = self.clock()
+            for key in changes:
+                events.append(ParamEvent(t, key, _describe(self.current, key),
+                                         _describe(new, key), source))
+            self.current = new
+
+    def _merge(self, base: LiveParams, changes: dict) -> LiveParams:
+        unknown = set(changes) - {"vf_on", "mode", "burr_radius_mm", "drill_on", "fixture",
+                                  "enabled"}
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {sorted(unknown)}")
+        kw = {k: v for k, v in changes.items() if k not in ("fixture", "enabled")}
+        if "fixture" in changes:
+            fixture = list(base.fixture)
+            for name, p in changes["fixture"].items():
+                if not isinstance(p, FixtureParams):
+                    raise ValueError(f"fixture[{name!r}] must be FixtureParams")
+                fixture[_index(base, name)] = p
+            kw["fixture"] = tuple(fixture)
+        if "enabled" in changes:
+            enabled = list(base.enabled)
+            for name, on in changes["enabled"].items():
+                enabled[_index(base, name)] = bool(on)
+            kw["enabled"] = tuple(enabled)
+        return replace(base, **kw)
+
+
+def _index(p: LiveParams, name: str) -> int:
+    try:
+        return p.names.index(name)
+    except ValueError:
+        raise ValueError(f"no anatomy {name!r}; anatomies: {', '.join(p.names)}") from None
+
+
+def _describe(p: LiveParams, key: str):
+    value = getattr(p, key)
+    if key == "fixture":
+        return {n: (f.tau0_mm, f.tauf_mm, f.lam) for n, f in zip(p.names, value, strict=True)}
+    if key == "enabled":
+        return dict(zip(p.names, value, strict=True))
+    return value

@@ -1,0 +1,117 @@
+"""Headless trials: the loop against the simulated REMS, driven by a scripted surgeon.
+
+This is app-level wiring (it owns the loop's thread in real-time mode): the anatomy and its
+fields, the simulator placed so that the anatomy sits under the drill, the virtual hand
+following a scenario, drilling and metrics. ``fast=True`` steps the same ticks as fast as they
+compute (no thread, no clock): the same seed gives the same result.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .anatomy.sdf import SDFSet
+from .anatomy.segmentation import Segmentation
+from .control.loop import ControlLoop, LoopConfig, LoopThread
+from .control.params import LiveParams, ParamStore
+from .control.virtual_fixture import FixtureParams, preset
+from .drilling.metrics import TrialMetrics
+from .drilling.volume import DrillVolume
+from .frames import invert, make_transform
+from .robots import scenarios
+from .robots.sim import SimConfig, SimulatedREMS
+from .robots.sim_physics import ForceSensor
+
+SCENARIOS = ("novice", "expert")
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """What to run. ``scenario`` is ``novice``, ``expert`` or a CSV path (replay)."""
+
+    scenario: str = "novice"
+    target: str = "Bony Labyrinth"
+    vf_on: bool = True
+    preset: str = "dental_stone"
+    fixture: FixtureParams | None = None  # overrides the preset's τ0/τf/λ
+    seconds: float | None = None  # default: the scenario's length
+    seed: int = 0
+    fast: bool = True
+    burr_radius_mm: float = 1.0
+    rate_hz: float = 1000.0
+
+
+def make_scenario(seg: Segmentation, spec: TrialSpec) -> scenarios.Scenario:
+    if spec.scenario == "novice":
+        return scenarios.novice(seg, spec.target)
+    if spec.scenario == "expert":
+        return scenarios.expert(seg, spec.target)
+    return scenarios.replay(spec.scenario)
+
+
+def place_anatomy(sim: SimulatedREMS, start_image: np.ndarray) -> np.ndarray:
+    """``T_robot_image`` putting the scenario's start point at the burr's home position.
+
+    The image axes are kept parallel to the robot's (image +z superior = robot up), so the
+    surgeon drills "down" in both; the ground truth a registration would estimate.
+    """
+    return make_transform(np.eye(3), sim.tip_robot() - np.asarray(start_image))
+
+
+def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
+    """Run one trial and return its metrics (the ``vfconsole trial --json`` document)."""
+    if spec.target not in fields.names:
+        raise ValueError(f"target {spec.target!r} has no distance field; fields: "
+                         f"{', '.join(fields.names)}")
+    scen = make_scenario(seg, spec)
+    sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=spec.seed), rate_hz=spec.rate_hz))
+    T_robot_image = place_anatomy(sim, scen.start_image)
+    fixture = spec.fixture or preset(spec.preset)
+    params = LiveParams(tuple(fields.names), (fixture,) * len(fields.names),
+                        (True,) * len(fields.names), vf_on=spec.vf_on,
+                        burr_radius_mm=spec.burr_radius_mm, drill_on=True)
+
+    def compensate(T_robot_ee, w_ee):
+        # Until calibration lands: the simulator's exact load model and bias.
+        return w_ee - sim.ground_truth_load(T_robot_ee) - sim.sensor_bias()
+
+    config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
+                        gravity=compensate, rate_hz=spec.rate_hz)
+    drill = DrillVolume.from_segmentation(seg, critical=list(fields.names))
+    metrics = TrialMetrics(fields.names, fixture.tau0_mm, fixture.tauf_mm,
+                           voxel_volume_mm3=seg.voxel_volume_mm3)
+    loop = ControlLoop(sim, fields, ParamStore(params), config, drill, metrics)
+    seconds = spec.seconds if spec.seconds is not None else scen.duration_s
+    n_ticks = int(round(seconds * spec.rate_hz))
+    sim.reset_hand()
+    sim.state_command("enable")
+
+    def hand(tick: int) -> None:
+        p_image = scen.target(tick * loop.dt)
+        sim.set_hand_target(T_robot_image[:3, :3] @ p_image + T_robot_image[:3, 3])
+
+    loop_stats = {}
+    if spec.fast:
+        for k in range(n_ticks):
+            hand(k)
+            loop.tick()
+    else:
+        loop.pre_tick = hand
+        thread = LoopThread(loop)
+        thread.start()
+        time.sleep(seconds)
+        thread.stop()
+        if thread.error is not None:
+            raise thread.error
+        loop_stats = thread.timer.stats()
+    sim.state_command("disable")
+    out = metrics.summary()
+    out["scenario"] = scen.name
+    out["vf_on"] = spec.vf_on
+    out["ticks"] = loop.tick_index
+    out["loop"] = loop_stats or {"rate_hz": None, "note": "fast mode: stepped, not timed"}
+    out["faults"] = sorted(set(loop.faults))
+    return out
