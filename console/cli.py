@@ -7,6 +7,7 @@ Subcommands::
     vfconsole sdf build      build (and cache) the distance fields of a SOURCE
     vfconsole sdf query      distance/direction to every anatomy at a point (image mm)
     vfconsole sdf export     one anatomy's field as NRRD in the image frame (opens in Slicer)
+    vfconsole trial          a headless trial: loop + simulated REMS + scripted surgeon
 
 ``SOURCE`` is ``phantom`` (embedded), a Slicer ``.seg.nrrd`` / label-map ``.nrrd`` file, or a
 FIVRS PNG-stack folder; every command that takes a SOURCE takes ``--labels``, ``--spacing``
@@ -216,6 +217,44 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_trial(args) -> int:
+    """A headless trial: the loop against the simulator, driven by a scripted surgeon."""
+    from .anatomy.sdf import load_or_build
+    from .control.virtual_fixture import FixtureParams, preset
+    from .trial import TrialSpec, run_trial
+
+    seg = _load(args)
+    fields, _ = load_or_build(seg, None, args.margin)
+    fixture = None
+    if any(v is not None for v in (args.tau0, args.tauf, args.lam)):
+        base = preset(args.preset)
+        fixture = FixtureParams(
+            args.tau0 if args.tau0 is not None else base.tau0_mm,
+            args.tauf if args.tauf is not None else base.tauf_mm,
+            args.lam if args.lam is not None else base.lam)
+    spec = TrialSpec(scenario=args.scenario, target=args.target, vf_on=args.vf == "on",
+                     preset=args.preset, fixture=fixture, seconds=args.seconds,
+                     seed=args.seed, fast=args.fast, burr_radius_mm=args.burr_radius)
+    doc = run_trial(seg, fields, spec)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"trial: {doc['scenario']} towards {args.target}, fixture {args.vf}, "
+          f"{doc['duration_s']:.1f} s ({doc['ticks']} ticks)")
+    print(f"drilled {doc['drilled_mm3']:.2f} mm3")
+    print(f"{'anatomy':<28}{'damage mm3':>11}{'min d mm':>10}{'t<tau0 s':>10}{'t<tauf s':>10}")
+    for name in doc["damage_mm3"]:
+        print(f"{name:<28}{doc['damage_mm3'][name]:>11.3f}{doc['min_distance_mm'][name]:>10.2f}"
+              f"{doc['time_within_tau0_s'][name]:>10.2f}{doc['time_within_tauf_s'][name]:>10.2f}")
+    loop = doc["loop"]
+    if loop.get("rate_hz"):
+        print(f"loop: {loop['rate_hz']:.0f} Hz, late p50 {loop['late_p50_ms']:.3f} ms, "
+              f"p99 {loop['late_p99_ms']:.3f} ms, missed {loop['missed']}")
+    if doc["faults"]:
+        print("faults: " + "; ".join(doc["faults"]))
+    return 0
+
+
 def _top_of(seg, name: str) -> np.ndarray:
     """Image-frame centre (mm) of the most superior (+z) voxel of segment ``name``."""
     ijk = np.argwhere(seg.mask(name))
@@ -251,6 +290,33 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--critical", nargs="+", metavar="NAME",
                      help="anatomies to guard (default: all but the drillable bone)")
     run.set_defaults(func=cmd_run)
+
+    trial = sub.add_parser(
+        "trial", help="run a headless trial against the simulator",
+        description="The control loop against the simulated REMS, driven by a scripted "
+                    "surgeon (novice: pushes into the target; expert: sweeps at a standoff; "
+                    "or a CSV hand path t_s,x_mm,y_mm,z_mm), with drilling; prints the "
+                    "trial metrics.")
+    _source_args(trial, default="phantom")
+    trial.add_argument("--scenario", default="novice", metavar="novice|expert|FILE")
+    trial.add_argument("--target", default="Bony Labyrinth", metavar="NAME",
+                       help="the anatomy the scenario heads for (default Bony Labyrinth)")
+    trial.add_argument("--vf", choices=["on", "off"], default="on", help="virtual fixture")
+    trial.add_argument("--preset", default="dental_stone",
+                       help="dental_stone or temporal_bone")
+    trial.add_argument("--tau0", type=float, metavar="MM", help="override the preset's tau0")
+    trial.add_argument("--tauf", type=float, metavar="MM", help="override the preset's tauf")
+    trial.add_argument("--lam", type=float, metavar="X", help="override the preset's lambda")
+    trial.add_argument("--seconds", type=float, metavar="S",
+                       help="trial length (default: the scenario's)")
+    trial.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    trial.add_argument("--fast", action="store_true",
+                       help="step as fast as it computes (same results for the same seed)")
+    trial.add_argument("--burr-radius", type=float, default=1.0, metavar="MM")
+    trial.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
+                       help="distance-field crop margin")
+    trial.add_argument("--json", action="store_true", help="one JSON document")
+    trial.set_defaults(func=cmd_trial)
 
     anatomy = sub.add_parser("anatomy", help="inspect segmentations").add_subparsers(
         dest="anatomy_command", required=True, metavar="ACTION")

@@ -44,11 +44,12 @@ class TrialSpec:
     rate_hz: float = 1000.0
 
 
-def make_scenario(seg: Segmentation, spec: TrialSpec) -> scenarios.Scenario:
-    if spec.scenario == "novice":
-        return scenarios.novice(seg, spec.target)
-    if spec.scenario == "expert":
-        return scenarios.expert(seg, spec.target)
+def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenarios.Scenario:
+    """The scripted surgeon of ``spec``, approaching along the clearest direction."""
+    if spec.scenario in SCENARIOS:
+        approach = scenarios.clear_approach(seg, fields, spec.target)
+        make = scenarios.novice if spec.scenario == "novice" else scenarios.expert
+        return make(seg, spec.target, approach=approach)
     return scenarios.replay(spec.scenario)
 
 
@@ -66,7 +67,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
     if spec.target not in fields.names:
         raise ValueError(f"target {spec.target!r} has no distance field; fields: "
                          f"{', '.join(fields.names)}")
-    scen = make_scenario(seg, spec)
+    scen = make_scenario(seg, fields, spec)
     sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=spec.seed), rate_hz=spec.rate_hz))
     T_robot_image = place_anatomy(sim, scen.start_image)
     fixture = spec.fixture or preset(spec.preset)

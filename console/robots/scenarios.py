@@ -4,9 +4,12 @@ A scenario is a function of time returning where the surgeon's hand *wants* the 
 (the virtual hand's spring pulls the drill towards it). Paths are planned in the ``image``
 frame (mm, LPS) from the anatomy, then mapped to the robot frame by the scene placement.
 
-* ``novice``: starts above the target structure and pushes steadily towards it (through its
-  top surface and on, to ``overshoot_mm`` inside): without a fixture it breaches.
-* ``expert``: sweeps back and forth over the structure at a safe standoff above its top.
+* ``novice``: starts in front of the target structure and pushes steadily towards it
+  (through its surface and on, to ``overshoot_mm`` inside): without a fixture it breaches.
+* ``expert``: sweeps back and forth over the structure at a safe standoff from its surface.
+
+The approach direction is a parameter (default: from the superior side, downwards);
+:func:`clear_approach` picks the one along which the path stays clear of other anatomies.
 * ``replay``: a recorded hand-target path (CSV ``t_s,x_mm,y_mm,z_mm`` in image mm),
   interpolated linearly and held at its last point.
 """
@@ -21,7 +24,13 @@ import numpy as np
 
 from ..anatomy.segmentation import Segmentation
 
-APPROACH_IMAGE = np.array([0.0, 0.0, -1.0])  # drilling from the superior (+z) side, downwards
+APPROACH_IMAGE = np.array([0.0, 0.0, -1.0])  # default: from the superior (+z) side, downwards
+
+#: Candidate approach directions (image frame) a trial chooses from: the six axis directions
+#: and the eight diagonals, i.e. every way into a block-shaped specimen.
+CANDIDATE_APPROACHES = np.array(
+    [[0, 0, -1], [0, 0, 1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]]
+    + [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -43,44 +52,60 @@ class Scenario:
         return float(self.waypoints_t[-1])
 
 
-def structure_top(seg: Segmentation, name: str) -> np.ndarray:
-    """Image point (3,) on the superior (+z) surface of segment ``name``, above its centre.
+def structure_entry(seg: Segmentation, name: str, approach=APPROACH_IMAGE) -> np.ndarray:
+    """Image point (3,) where a drill moving along ``approach`` first meets segment ``name``.
 
-    The voxel of the structure with the highest z among those nearest (in x, y) to the
-    structure's centroid column: the point a surgeon drilling from above reaches first.
+    Among the structure's voxels near the line through its centroid along ``approach``, the
+    one farthest *against* the approach (the first reached), moved half a voxel outwards.
     """
+    u = _unit(approach)
     ijk = np.argwhere(seg.mask(name))
     if len(ijk) == 0:
         raise ValueError(f"segment {name!r} is empty")
     pts = ijk @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3]
-    centre = pts.mean(axis=0)
+    rel = pts - pts.mean(axis=0)
+    off_line = np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)
     h = float(seg.spacing_mm.max())
-    column = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= max(
-        2.0 * h, np.linalg.norm(pts[:, :2] - centre[:2], axis=1).min() + h)
-    top = pts[column][np.argmax(pts[column, 2])]
-    return top + np.array([0.0, 0.0, 0.5 * float(seg.spacing_mm[2])])
+    near = off_line <= max(2.0 * h, off_line.min() + h)
+    first = pts[near][np.argmin(pts[near] @ u)]
+    return first - 0.5 * float(seg.spacing_mm.min()) * u
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not (np.isfinite(n) and n > 0):
+        raise ValueError(f"approach direction {v.tolist()} must be a non-zero finite vector")
+    return v / n
 
 
 def novice(seg: Segmentation, target: str, start_height_mm: float = 8.0,
-           speed_mm_s: float = 1.0, overshoot_mm: float = 3.0, hold_s: float = 3.0) -> Scenario:
-    """Push steadily from ``start_height_mm`` above the structure's top to ``overshoot_mm``
-    inside it at ``speed_mm_s``, then keep pushing there for ``hold_s``."""
-    top = structure_top(seg, target)
-    start = top - start_height_mm * APPROACH_IMAGE
-    end = top + overshoot_mm * APPROACH_IMAGE
+           speed_mm_s: float = 1.0, overshoot_mm: float = 3.0, hold_s: float = 3.0,
+           approach=APPROACH_IMAGE) -> Scenario:
+    """Push steadily from ``start_height_mm`` before the structure's surface to
+    ``overshoot_mm`` inside it along ``approach`` at ``speed_mm_s``, then keep pushing there
+    for ``hold_s``."""
+    u = _unit(approach)
+    entry = structure_entry(seg, target, u)
+    start = entry - start_height_mm * u
+    end = entry + overshoot_mm * u
     t_move = (start_height_mm + overshoot_mm) / speed_mm_s
     return Scenario("novice", start, np.array([0.0, t_move, t_move + hold_s]),
                     np.array([start, end, end]))
 
 
 def expert(seg: Segmentation, target: str, standoff_mm: float = 5.0, width_mm: float = 6.0,
-           passes: int = 4, speed_mm_s: float = 2.0, start_height_mm: float = 8.0) -> Scenario:
-    """Descend to ``standoff_mm`` above the structure's top, then sweep ±``width_mm``/2 across
-    it (along image x) ``passes`` times at ``speed_mm_s``."""
-    top = structure_top(seg, target)
-    start = top - start_height_mm * APPROACH_IMAGE
-    above = top - standoff_mm * APPROACH_IMAGE
-    half = np.array([width_mm / 2.0, 0.0, 0.0])
+           passes: int = 4, speed_mm_s: float = 2.0, start_height_mm: float = 8.0,
+           approach=APPROACH_IMAGE) -> Scenario:
+    """Advance to ``standoff_mm`` before the structure's surface along ``approach``, then
+    sweep ±``width_mm``/2 across it (perpendicular to the approach) ``passes`` times at
+    ``speed_mm_s``."""
+    u = _unit(approach)
+    entry = structure_entry(seg, target, u)
+    start = entry - start_height_mm * u
+    above = entry - standoff_mm * u
+    side = np.cross(u, [0.0, 1.0, 0.0] if abs(u[1]) < 0.9 else [1.0, 0.0, 0.0])
+    half = 0.5 * width_mm * side / np.linalg.norm(side)
     points = [start, above] + [above + (half if n % 2 == 0 else -half) for n in range(passes)]
     points.append(above)
     dists = np.linalg.norm(np.diff(points, axis=0), axis=1)
@@ -102,3 +127,25 @@ def replay(path: str | Path) -> Scenario:
     if len(t) < 1 or not np.all(np.isfinite(p)) or np.any(np.diff(t) <= 0):
         raise ValueError(f"{path}: needs at least one row, finite values and increasing t_s")
     return Scenario(f"replay:{path.name}", p[0], t - t[0], p)
+
+
+def clear_approach(seg: Segmentation, fields, target: str, start_height_mm: float = 8.0,
+                   candidates=CANDIDATE_APPROACHES) -> np.ndarray:
+    """The approach (unit, image frame) whose path to ``target`` keeps farthest from the others.
+
+    For each candidate, the straight path from ``start_height_mm`` before the entry point to
+    the entry point is sampled every 0.25 mm; its clearance is the smallest distance from
+    any *other* anatomy's field along it. Ties keep the earlier candidate (superior first).
+    """
+    others = [a for a, n in enumerate(fields.names) if n != target]
+    best, best_clear = None, -np.inf
+    for c in candidates:
+        u = _unit(c)
+        entry = structure_entry(seg, target, u)
+        s = np.arange(0.0, start_height_mm + 1e-9, 0.25)
+        path = entry - np.outer(s, u)
+        d, _, _, _ = fields.query_batch(path)
+        clear = float(d[:, others].min()) if others else np.inf
+        if clear > best_clear + 1e-9:
+            best, best_clear = u, clear
+    return best

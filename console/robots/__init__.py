@@ -1,0 +1,1 @@
+"""Robot backends (CRTK vocabulary) and the REMS kinematic model (:mod:`.kinematics`)."""
