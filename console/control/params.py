@@ -56,7 +56,8 @@ class LiveParams:
     @classmethod
     def from_preset(cls, names, preset_name: str = "dental_stone", **kw) -> LiveParams:
         p = preset(preset_name)
-        return cls(tuple(names), (p,) * len(names), (True,) * len(names), **kw)
+        enabled = tuple(kw.pop("enabled", (True,) * len(names)))
+        return cls(tuple(names), (p,) * len(names), enabled, **kw)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(τ0, τf, λ) arrays for the kernel; disabled anatomies get τf = 0 → never active."""

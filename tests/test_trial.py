@@ -1,0 +1,210 @@
+"""Headless trials reproduce the paper's experiment in simulation, and the pieces behind them.
+
+The paper (Ishida et al.): on the dental-stone phantom a novice breaches the labyrinth
+without the fixture and not with it; the same on a temporal bone. Asserted here on the
+embedded phantom (dental-stone preset) and on the real RT143 temporal bone (facial nerve as
+target, temporal-bone preset).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from console.anatomy.phantom import make_phantom
+from console.anatomy.sdf import load_or_build
+from console.cli import main
+from console.control.loop import ControlLoop, LoopConfig
+from console.control.params import LiveParams, ParamStore
+from console.control.virtual_fixture import FixtureParams
+from console.robots import scenarios
+from console.robots.base import Backend, OperatingState
+from console.robots.sim import SimulatedREMS
+from console.robots.sim_physics import load_wrench_robot, wrench_robot_to_ee
+from console.trial import TrialSpec, run_trial
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    seg = make_phantom()
+    fields, _ = load_or_build(seg, progress=False)
+    return seg, fields
+
+
+@pytest.fixture(scope="module")
+def rt143_fields(rt143):
+    fields, _ = load_or_build(rt143, progress=False)
+    return rt143, fields
+
+
+# --------------------------------------------------------------------------- the paper's result
+@pytest.mark.parametrize("vf", [False, True])
+def test_novice_on_phantom_breaches_only_without_fixture(phantom, vf):
+    seg, fields = phantom
+    r = run_trial(seg, fields, TrialSpec(scenario="novice", target="Bony Labyrinth", vf_on=vf,
+                                         preset="dental_stone"))
+    damage = r["damage_mm3"]["Bony Labyrinth"]
+    d_min = r["min_distance_mm"]["Bony Labyrinth"]
+    assert r["drilled_mm3"] > 5.0  # the drill really drilled its way in
+    if vf:
+        assert damage == 0.0 and sum(r["damage_mm3"].values()) == 0.0
+        assert d_min == pytest.approx(1.0, abs=0.2)  # held at about tau0 = 1 mm
+    else:
+        assert damage > 0.5 and d_min < 0.0
+    assert r["faults"] == []
+
+
+@pytest.mark.parametrize("vf", [False, True])
+def test_novice_on_rt143_facial_nerve(rt143_fields, vf):
+    seg, fields = rt143_fields
+    r = run_trial(seg, fields, TrialSpec(scenario="novice", target="Facial Nerve", vf_on=vf,
+                                         preset="temporal_bone"))
+    nerve = r["damage_mm3"]["Facial Nerve"]
+    if vf:
+        assert sum(r["damage_mm3"].values()) == 0.0
+        assert r["min_distance_mm"]["Facial Nerve"] == pytest.approx(0.5, abs=0.2)  # tau0
+    else:
+        assert nerve > 0.5 and r["min_distance_mm"]["Facial Nerve"] < 0.0
+
+
+def test_expert_stays_clear_either_way(phantom):
+    seg, fields = phantom
+    for vf in (False, True):
+        r = run_trial(seg, fields, TrialSpec(scenario="expert", vf_on=vf))
+        assert sum(r["damage_mm3"].values()) == 0.0
+        assert r["min_distance_mm"]["Bony Labyrinth"] > 3.0
+
+
+def test_same_seed_same_result_and_seed_matters(phantom):
+    seg, fields = phantom
+    spec = TrialSpec(seconds=6.0, seed=3)
+    a, b = run_trial(seg, fields, spec), run_trial(seg, fields, spec)
+    assert a == b
+    c = run_trial(seg, fields, TrialSpec(seconds=6.0, seed=4))
+    assert c["min_distance_mm"] != a["min_distance_mm"]  # sensor noise is seeded
+
+
+def test_replay_scenario_from_csv(phantom, tmp_path):
+    seg, fields = phantom
+    novice = scenarios.novice(seg, "Bony Labyrinth")
+    path = tmp_path / "hand.csv"
+    rows = ["t_s,x_mm,y_mm,z_mm"] + [f"{t},{x},{y},{z}" for t, (x, y, z) in
+                                      zip(novice.waypoints_t, novice.waypoints_image,
+                                          strict=True)]
+    path.write_text("\n".join(rows) + "\n")
+    r = run_trial(seg, fields, TrialSpec(scenario=str(path), vf_on=False))
+    assert r["damage_mm3"]["Bony Labyrinth"] > 0.5
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,x\n1,2\n")
+    with pytest.raises(ValueError, match="t_s,x_mm,y_mm,z_mm"):
+        scenarios.replay(bad)
+
+
+def test_trial_cli_json(capsys):
+    assert main(["trial", "--fast", "--vf", "off", "--seconds", "4", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc) >= {"drilled_mm3", "damage_mm3", "min_distance_mm", "loop", "faults"}
+    assert doc["ticks"] == 4000
+    assert main(["trial", "--fast", "--tau0", "5", "--tauf", "4"]) == 2  # tau0 >= tauf
+
+
+# --------------------------------------------------------------------------- the simulator
+def test_sim_is_a_backend_and_measures_hand_plus_load():
+    sim = SimulatedREMS()
+    assert isinstance(sim, Backend)
+    sim.state_command("enable")
+    sim.reset_hand()
+    sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -5.0])
+    for _ in range(500):
+        sim.advance(1e-3)
+    T = sim.measured_cp().T
+    cf = sim.measured_cf()
+    assert cf.ok and cf.t_s > 0
+    f_hand = sim.ground_truth_hand_force()
+    assert f_hand[2] < -1.0  # pulling down, ≈ k·5 mm minus what the drill followed
+    # The reading is hand + load + bias (+ noise ≤ 0.1 N): subtracting the truth leaves F_H.
+    w = cf.wrench - sim.ground_truth_load(T) - sim.sensor_bias()
+    f_robot = T[:3, :3] @ w[:3]
+    np.testing.assert_allclose(f_robot, f_hand, atol=0.1)
+    # The load model is the physics module's (weight ≈ 3.4 N straight down at any pose).
+    np.testing.assert_allclose(
+        sim.ground_truth_load(T), wrench_robot_to_ee(T, load_wrench_robot(T, sim.config.load)))
+
+
+def test_sim_moves_by_admittance_only_when_enabled():
+    sim = SimulatedREMS()
+    p0 = sim.tip_robot()
+    sim.set_hand_target(p0 + [3.0, 0.0, 0.0])
+    for _ in range(300):
+        sim.advance(1e-3)
+    np.testing.assert_allclose(sim.tip_robot(), p0, atol=1e-9)  # DISABLED: no motion
+    sim.state_command("enable")
+    for _ in range(300):
+        sim.advance(1e-3)
+    moved = sim.tip_robot() - p0
+    assert moved[0] > 0.1 and abs(moved[1]) < 1e-6
+    # A compliance wrench against the hand slows the approach (the fixture's channel).
+    sim2 = SimulatedREMS()
+    sim2.state_command("enable")
+    sim2.set_hand_target(p0 + [3.0, 0.0, 0.0])
+    for _ in range(300):
+        sim2.servo_cf(np.array([-0.5, 0, 0, 0, 0, 0]))
+        sim2.advance(1e-3)
+    assert 0 < (sim2.tip_robot() - p0)[0] < moved[0]
+
+
+@pytest.mark.parametrize("fault", ["freeze", "nan", "dropout", "saturate"])
+def test_fault_injection_makes_the_loop_hold(phantom, fault):
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    params = ParamStore(LiveParams.from_preset(fields.names))
+    loop = ControlLoop(sim, fields, params, LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    sim.state_command("enable")
+    for _ in range(5):
+        assert not loop.tick().hold
+    sim.inject(fault)
+    snaps = [loop.tick() for _ in range(150)]  # freeze needs > 100 ms to count as stale
+    assert snaps[-1].hold and snaps[-1].faults
+    first = next(n for n, s in enumerate(snaps) if s.hold)
+    assert first <= (101 if fault == "freeze" else 0)
+
+
+def test_disabled_robot_gets_zero_command(phantom):
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    snap = loop.tick()
+    assert snap.hold and snap.state == OperatingState.DISABLED.value
+
+
+# --------------------------------------------------------------------------- live parameters
+def test_params_validate_swap_and_record(phantom):
+    _, fields = phantom
+    store = ParamStore(LiveParams.from_preset(fields.names), clock=lambda: 12.5)
+    with pytest.raises(ValueError, match="no anatomy 'Nope'"):
+        store.request("ui", enabled={"Nope": False})
+    with pytest.raises(ValueError, match="burr_radius_mm"):
+        store.request("ui", burr_radius_mm=9.0)
+    with pytest.raises(ValueError, match="tauf_mm"):
+        store.request("ui", fixture={"Facial Nerve": FixtureParams(2.0, 1.0, 1.0)})
+    store.request("ui", fixture={"Facial Nerve": FixtureParams(0.5, 3.0, 2.0)}, vf_on=False)
+    before = store.current
+    assert before.vf_on  # nothing applied until the loop applies it
+    events = store.apply()
+    assert store.current.vf_on is False
+    assert store.current.fixture[fields.index("Facial Nerve")] == FixtureParams(0.5, 3.0, 2.0)
+    by_name = {e.name: e for e in events}
+    assert by_name["vf_on"].old is True and by_name["vf_on"].new is False
+    assert by_name["fixture"].new["Facial Nerve"] == (0.5, 3.0, 2.0)
+    assert all(e.t_s == 12.5 and e.source == "ui" for e in events)
+
+
+def test_disabled_anatomy_gets_no_force(phantom):
+    names = phantom[1].names
+    p = LiveParams.from_preset(names, enabled=tuple(n != "Bony Labyrinth" for n in names))
+    tau0, tauf, _ = p.arrays()
+    a = names.index("Bony Labyrinth")
+    assert tauf[a] < 0 and tau0[a] < tauf[a]  # every real distance is >= tauf: inactive
