@@ -8,6 +8,7 @@ compute (no thread, no clock): the same seed gives the same result.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -17,6 +18,7 @@ from .anatomy.sdf import SDFSet
 from .anatomy.segmentation import Segmentation
 from .control.loop import ControlLoop, LoopConfig, LoopThread
 from .control.params import LiveParams, ParamStore
+from .control.timing import configure_realtime, restore_realtime
 from .control.virtual_fixture import FixtureParams, preset
 from .drilling.metrics import TrialMetrics
 from .drilling.volume import DrillVolume
@@ -102,12 +104,17 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
     else:
         loop.pre_tick = hand
         thread = LoopThread(loop)
-        thread.start()
-        time.sleep(seconds)
-        thread.stop()
+        previous = configure_realtime()
+        try:
+            thread.start()
+            while thread.is_alive() and loop.tick_index < n_ticks:
+                time.sleep(0.05)
+        finally:
+            thread.stop()
+            restore_realtime(previous)
         if thread.error is not None:
             raise thread.error
-        loop_stats = thread.timer.stats()
+        loop_stats = dataclasses.asdict(thread.timer.stats())
     sim.state_command("disable")
     out = metrics.summary()
     out["scenario"] = scen.name

@@ -117,6 +117,7 @@ class ControlLoop:
         self._cmd = np.zeros(6)
         self._p_image = np.zeros(3)
         self._R_robot_image = cfg.T_image_robot[:3, :3].T.copy()
+        self._steppable = isinstance(backend, Steppable)  # (a protocol check is slow per tick)
         self._arrays = params.current.arrays()
         self._param_obj = params.current
         self.events: list[ParamEvent] = []
@@ -134,7 +135,7 @@ class ControlLoop:
             self.pre_tick(self.tick_index)
         self._apply_params()
         P = self._param_obj
-        if isinstance(self.backend, Steppable):
+        if self._steppable:
             self.backend.advance(self.dt)
         cp = self.backend.measured_cp()
         cf = self.backend.measured_cf()
@@ -226,15 +227,19 @@ class LoopThread:
     def start(self) -> None:
         self._thread.start()
 
+    def is_alive(self) -> bool:
+        return self._thread.is_alive()
+
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
         self._thread.join(timeout_s)
 
     def _run(self) -> None:
         try:
+            self.timer.start()
             while not self._stop.is_set():
-                tick = self.timer.wait()
-                self.loop.tick(tick.lateness_s)
+                _, late_s = self.timer.wait()
+                self.loop.tick(late_s)
         except BaseException as exc:  # surfaced to the owner; the robot is left held
             self.error = exc
             try:

@@ -39,13 +39,7 @@ from .base import (
     Wrench,
     check_state_command,
 )
-from .sim_physics import (
-    DrillLoad,
-    ForceSensor,
-    HandSpring,
-    load_wrench_robot,
-    wrench_robot_to_ee,
-)
+from .sim_physics import DrillLoad, ForceSensor, HandSpring
 
 FAULT_KINDS = ("freeze", "nan", "dropout", "saturate")
 
@@ -95,6 +89,7 @@ class SimulatedREMS:
         self._G = cfg.gains.diagonal()
         self._kp = kin.kernel_params(g)
         self._no_target = np.zeros(3)
+        self._zero3 = np.zeros(3)
         h = cfg.hand
         self._hand_k = np.array([h.k_n_per_mm, h.c_n_s_per_mm, h.max_force_n])
         ld = cfg.load
@@ -171,9 +166,13 @@ class SimulatedREMS:
             return self._f_hand.copy()
 
     def ground_truth_load(self, T_robot_ee: np.ndarray) -> np.ndarray:
-        """The drill load wrench (6,) the sensor reads at pose ``T_robot_ee``, ee frame."""
-        return wrench_robot_to_ee(T_robot_ee, load_wrench_robot(T_robot_ee,
-                                                                self.config.load))
+        """The drill load wrench (6,) the sensor reads at pose ``T_robot_ee``, ee frame.
+
+        (Compiled: the trial's load compensation calls it every tick.)"""
+        out = np.empty(6)
+        _load_wrench_ee(np.ascontiguousarray(T_robot_ee, dtype=np.float64), self._load,
+                        self._zero3, out)
+        return out
 
     @property
     def T_ee_tip(self) -> np.ndarray:
@@ -321,20 +320,32 @@ def _sim_step(q, qdot, kp, G, mu, qdot_max, q_min, q_max, dt, target, has_target
 @njit(cache=True, nogil=True)
 def _true_sensor_wrench(T_tip, kp, f_hand, load, out):
     """Hand force at the tip + drill weight + cable pull, about the ee origin, in ee axes."""
-    R = T_tip[:3, :3]
     tip_ee = kp[kp.shape[0] - 3:]  # p_ee_tip, mm (the last three kernel parameters)
-    p_ee = np.empty(3)
+    T_ee = T_tip.copy()
     for a in range(3):
-        p_ee[a] = T_tip[a, 3] - (R[a, 0] * tip_ee[0] + R[a, 1] * tip_ee[1] + R[a, 2] * tip_ee[2])
+        T_ee[a, 3] = T_tip[a, 3] - (T_tip[a, 0] * tip_ee[0] + T_tip[a, 1] * tip_ee[1]
+                                    + T_tip[a, 2] * tip_ee[2])
+    _wrench_ee(T_ee, load, f_hand, tip_ee, out)
+
+
+@njit(cache=True, nogil=True)
+def _load_wrench_ee(T_ee, load, zero3, out):
+    """The drill load alone (weight + cable), about the ee origin, in ee axes."""
+    _wrench_ee(T_ee, load, zero3, zero3, out)
+
+
+@njit(cache=True, nogil=True)
+def _wrench_ee(T_ee, load, f_hand, hand_at_ee, out):
+    """``f_hand`` applied at ``hand_at_ee`` (ee frame) + weight + cable, in ee axes."""
+    R = T_ee[:3, :3]
     f = np.zeros(3)
     m = np.zeros(3)
-    _add_force(f, m, R, tip_ee, f_hand)  # the hand pushes at the burr's lever
-    mass = load[0]
-    grav = np.array([0.0, 0.0, -mass * 9.80665])
+    _add_force(f, m, R, hand_at_ee, f_hand)
+    grav = np.array([0.0, 0.0, -load[0] * 9.80665])
     _add_force(f, m, R, load[1:4], grav)
     attach = np.empty(3)
     for a in range(3):
-        attach[a] = p_ee[a] + R[a, 0] * load[7] + R[a, 1] * load[8] + R[a, 2] * load[9]
+        attach[a] = T_ee[a, 3] + R[a, 0] * load[7] + R[a, 1] * load[8] + R[a, 2] * load[9]
     d = np.empty(3)
     for a in range(3):
         d[a] = load[4 + a] - attach[a]
