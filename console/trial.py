@@ -93,13 +93,16 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
     sim.state_command("enable")
 
     def hand(tick: int) -> None:
+        # The scripted surgeon presses enable after the first tick and holds it throughout
+        # (the safety layer needs a fresh press, not a button held at start-up).
+        loop.operator_enable = tick >= 1
         p_image = scen.target(tick * loop.dt)
         sim.set_hand_target(T_robot_image[:3, :3] @ p_image + T_robot_image[:3, 3])
 
     loop_stats = {}
     if spec.fast:
-        for k in range(n_ticks):
-            hand(k)
+        loop.pre_tick = hand
+        for _ in range(n_ticks):
             loop.tick()
     else:
         loop.pre_tick = hand

@@ -162,13 +162,56 @@ def test_fault_injection_makes_the_loop_hold(phantom, fault):
     params = ParamStore(LiveParams.from_preset(fields.names))
     loop = ControlLoop(sim, fields, params, LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
     sim.state_command("enable")
+    loop.tick()  # enable not pressed yet: held
+    loop.operator_enable = True  # the press
+    loop.tick()
     for _ in range(5):
         assert not loop.tick().hold
     sim.inject(fault)
     snaps = [loop.tick() for _ in range(150)]  # freeze needs > 100 ms to count as stale
-    assert snaps[-1].hold and snaps[-1].faults
+    assert snaps[-1].hold and snaps[-1].faults and snaps[-1].safety == "fault"
     first = next(n for n, s in enumerate(snaps) if s.hold)
     assert first <= (101 if fault == "freeze" else 0)
+    assert sim.operating_state().state is OperatingState.PAUSED  # the robot itself stopped
+    p = sim.tip_robot()
+    sim.set_hand_target(p + [0.0, 0.0, -5.0])
+    for _ in range(50):
+        loop.tick()
+    np.testing.assert_allclose(sim.tip_robot(), p, atol=1e-9)  # the hand cannot move it
+    # Latched: clearing the fault is not enough, nor acknowledging; enable must be re-pressed.
+    sim.inject(None)
+    loop.acknowledge()
+    for _ in range(150):
+        assert loop.tick().hold
+    loop.operator_enable = False
+    loop.tick()
+    loop.operator_enable = True
+    loop.tick()
+    loop.tick()
+    assert not loop.tick().hold
+    assert sim.operating_state().state is OperatingState.ENABLED
+
+
+def test_estop_and_enable_release_hold_at_once(phantom):
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    sim.state_command("enable")
+    loop.tick()
+    loop.operator_enable = True
+    for _ in range(3):
+        loop.tick()
+    assert not loop.tick().hold
+    loop.operator_enable = False  # deadman released: hold the same tick, no fault
+    snap = loop.tick()
+    assert snap.hold and snap.safety == "idle" and not snap.faults
+    loop.operator_enable = True
+    loop.tick()
+    loop.tick()
+    loop.operator_estop = True
+    snap = loop.tick()
+    assert snap.hold and snap.safety == "fault"
 
 
 def test_disabled_robot_gets_zero_command(phantom):
@@ -176,8 +219,10 @@ def test_disabled_robot_gets_zero_command(phantom):
     sim = SimulatedREMS()
     loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
                        LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    loop.operator_enable = True
     snap = loop.tick()
     assert snap.hold and snap.state == OperatingState.DISABLED.value
+    assert np.all(loop._cmd == 0.0)
 
 
 # --------------------------------------------------------------------------- live parameters

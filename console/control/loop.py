@@ -9,8 +9,9 @@ Per tick (DESIGN §1, §6, §9):
 4. burr centre in the image frame through the calibration transforms
    (``p_image_tip = T_image_robot @ T_robot_ee @ p_ee_tip``);
 5. query every anatomy's distance field; the force law (``vf_force_into``) in the robot frame;
-6. the safety layer decides HOLD or GO; command ``servo_cf`` (compliance, the REMS path) or
-   ``servo_cv`` (console-side admittance) — zero on HOLD;
+6. the safety layer (``safety.py``: enable, e-stop, invalid/stale/saturated sensor, pose,
+   overruns, command limits; faults latched until acknowledged and re-enabled) decides HOLD
+   or GO; command ``servo_cf`` (compliance, the REMS path) — zero on HOLD;
 7. drilling and trial metrics; publish one :class:`Snapshot` (single writer; readers take
    the reference, never a half-written state).
 
@@ -31,7 +32,8 @@ import numpy as np
 
 from ..anatomy.sdf import SDFSet, query_point
 from ..robots.base import Backend, OperatingState, Steppable
-from .params import ParamEvent, ParamStore
+from .params import ParamStore
+from .safety import SafetyConfig, SafetyInputs, SafetyMonitor
 from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
 
 GravityHook = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (T_robot_ee, w_ee) -> w_ee
@@ -65,6 +67,8 @@ class Snapshot:
     far: np.ndarray
     nearest: str | None
     faults: tuple[str, ...]
+    safety: str = ""
+    conditions: tuple[str, ...] = ()
 
 
 @dataclass
@@ -92,7 +96,8 @@ class ControlLoop:
 
     def __init__(self, backend: Backend, fields: SDFSet, params: ParamStore,
                  config: LoopConfig | None = None, drill=None, metrics=None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 safety: SafetyMonitor | None = None) -> None:
         self.backend = backend
         self.fields = fields
         self.params = params
@@ -120,17 +125,29 @@ class ControlLoop:
         self._steppable = isinstance(backend, Steppable)  # (a protocol check is slow per tick)
         self._arrays = params.current.arrays()
         self._param_obj = params.current
-        self.events: list[ParamEvent] = []
-        self.faults: list[str] = []
-        self.hold = False
+        self.safety = safety or SafetyMonitor(SafetyConfig(stale_s=cfg.force_stale_s))
+        self.events: list = []  # ParamEvent and SafetyEvent records, in order
+        self.faults: list[str] = []  # every fault message latched during the run
+        self.hold = True
+        self.decision = None
+        # Operator inputs (the UI's enable/deadman, e-stop and acknowledge buttons); a
+        # scripted operator in trials. Written by other threads, read once per tick.
+        self.operator_enable = False
+        self.operator_estop = False
+        self._ack_requested = False
+        self._paused_by_loop = False
         self.tick_index = 0
         self.snapshot: Snapshot | None = None
         # Called with the tick index before each tick (a scripted hand in trials).
         self.pre_tick: Callable[[int], None] | None = None
 
     # ------------------------------------------------------------------ one tick
-    def tick(self, lateness_s: float = 0.0) -> Snapshot:
-        """Run one control tick and return (and publish) its snapshot."""
+    def tick(self, lateness_s: float = 0.0, missed: int = 0) -> Snapshot:
+        """Run one control tick and return (and publish) its snapshot.
+
+        ``lateness_s``/``missed``: this tick's wake-up lateness and the slots skipped before
+        it (from the loop timer), for the safety layer's overrun checks.
+        """
         if self.pre_tick is not None:
             self.pre_tick(self.tick_index)
         self._apply_params()
@@ -140,10 +157,10 @@ class ControlLoop:
         cp = self.backend.measured_cp()
         cf = self.backend.measured_cf()
         st = self.backend.operating_state()
-        faults = self._check_inputs(cp, cf, st)
-        self.faults.extend(faults)
         T = cp.T
-        if not faults:
+        usable = cp.ok and cf.ok
+        nearest = -1
+        if usable:
             w_ee = self.config.gravity(T, cf.wrench)
             R = T[:3, :3]
             self._f_hand[:] = R @ w_ee[:3]
@@ -160,16 +177,19 @@ class ControlLoop:
             if not P.vf_on:
                 self._f_c[:] = 0.0
         else:
-            nearest = -1
-        self.hold = bool(faults) or st.state is not OperatingState.ENABLED
-        self._command(self.hold)
-        if self.drill is not None and P.drill_on and not faults:
+            self._f_c[:] = 0.0
+        decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
+        self._gate_robot(decision.hold, st.state)
+        self.hold = decision.hold or st.state is not OperatingState.ENABLED
+        self._command(self.hold, decision.force_scale)
+        if self.drill is not None and P.drill_on and usable:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
             if self.metrics is not None:
                 self.metrics.update(self.dt, self._dist, counts)
-        elif self.metrics is not None and not faults:
+        elif self.metrics is not None and usable:
             self.metrics.update(self.dt, self._dist, None)
         self.tick_index += 1
+        faults = (decision.fault.message,) if decision.fault is not None else ()
         snap = Snapshot(
             t_s=self.clock(), tick=self.tick_index, lateness_ms=lateness_s * 1e3,
             state=st.state.value, hold=self.hold, T_robot_ee=np.array(T),
@@ -177,9 +197,45 @@ class ControlLoop:
             f_sdf=self._f_sdf.copy(), f_c=self._f_c.copy(), distances_mm=self._dist.copy(),
             directions_image=self._dirs_image.copy(), far=self._far.copy(),
             nearest=self.fields.names[nearest] if nearest >= 0 else None,
-            faults=tuple(faults))
+            faults=faults, safety=decision.state, conditions=decision.conditions)
         self.snapshot = snap
         return snap
+
+    def _gate_robot(self, hold: bool, state: OperatingState) -> None:
+        """Stop the robot itself on hold: on the compliance path a zero wrench is not zero
+        motion (the robot's own admittance still follows the hand), so pause it; resume
+        only what this loop paused, and only once the safety layer is active again (which
+        takes an acknowledged, cleared fault and a fresh enable)."""
+        if hold and state is OperatingState.ENABLED:
+            self.backend.state_command("pause")
+            self._paused_by_loop = True
+        elif not hold and state is OperatingState.PAUSED and self._paused_by_loop:
+            self.backend.state_command("resume")
+            self._paused_by_loop = False
+
+    # ------------------------------------------------------------------ operator
+    def acknowledge(self) -> None:
+        """The operator acknowledges the latched fault (applied at the next tick)."""
+        self._ack_requested = True
+
+    def _evaluate_safety(self, cp, cf, st, lateness_s: float, missed: int):
+        """One safety evaluation with this tick's inputs; records events and faults."""
+        ack, self._ack_requested = self._ack_requested, False
+        inputs = SafetyInputs(
+            enable=self.operator_enable, estop=self.operator_estop,
+            force=cf.wrench if cf.t_s > 0 else None, force_age_s=st.t_s - cf.t_s,
+            force_valid=cf.valid and not cf.saturated, pose_valid=cp.ok,
+            pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
+            cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack)
+        decision = self.safety.evaluate(self.clock(), inputs)
+        if decision.fault is not None and (self.decision is None
+                                           or self.decision.fault is not decision.fault):
+            self.faults.append(decision.fault.message)
+        self.decision = decision
+        events = self.safety.drain_events()
+        if events:
+            self.events.extend(events)
+        return decision
 
     def _apply_params(self) -> None:
         events = self.params.apply()
@@ -188,23 +244,12 @@ class ControlLoop:
             self._param_obj = self.params.current
             self._arrays = self._param_obj.arrays()
 
-    def _check_inputs(self, cp, cf, st) -> list[str]:
-        """Faults of this tick's inputs (invalid pose, invalid/stale force): never zeros."""
-        faults = []
-        if not cp.ok:
-            faults.append("pose invalid")
-        if not cf.ok:
-            faults.append("force sensor saturated" if cf.saturated else "force sensor invalid")
-        elif st.t_s - cf.t_s > self.config.force_stale_s:
-            faults.append(f"force sensor stale ({(st.t_s - cf.t_s) * 1e3:.0f} ms)")
-        return faults
-
-    def _command(self, hold: bool) -> None:
+    def _command(self, hold: bool, force_scale: float) -> None:
         """Send this tick's command; on hold, a zero command (never the last one)."""
         if hold:
             self._cmd[:] = 0.0
         else:
-            self._cmd[:3] = self._f_c
+            self._cmd[:3] = self._f_c * force_scale
             self._cmd[3:] = 0.0
         if self.config.command == "compliance":
             self.backend.servo_cf(self._cmd)
@@ -237,9 +282,11 @@ class LoopThread:
     def _run(self) -> None:
         try:
             self.timer.start()
+            last = 0
             while not self._stop.is_set():
-                _, late_s = self.timer.wait()
-                self.loop.tick(late_s)
+                k, late_s = self.timer.wait()
+                self.loop.tick(late_s, max(0, k - last - 1))
+                last = k
         except BaseException as exc:  # surfaced to the owner; the robot is left held
             self.error = exc
             try:

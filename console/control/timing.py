@@ -1,0 +1,283 @@
+"""The loop timer of the admittance thread (DESIGN §6), and the interpreter settings it needs.
+
+What held ≈990 Hz with p99 lateness ≈0.12 ms on 2 cores with a CPU-bound neighbour thread:
+
+* **Absolute deadlines** ``t0 + k · period``: each deadline is computed from the start, never
+  from the previous wake-up, so sleep jitter and work time never accumulate into drift.
+* **Sleep, then spin**: ``time.sleep`` wakes up late by up to a scheduler quantum, so the
+  timer sleeps until ``spin_s`` (≈0.3 ms) before the deadline and then polls the clock.
+* **Skip missed slots, never catch up**: a tick that arrives after the *next* deadline has
+  also passed is served at once, late; the slots that passed meanwhile are counted as
+  missed, and the next deadline is the first slot in the future. Catching up would run
+  ticks back to back on stale data and hide the overrun.
+* **No allocation per tick**: lateness and tick times go to preallocated ring buffers.
+* ``sys.setswitchinterval(2e-4 … 5e-4)`` (the default 5 ms let a CPU-bound thread hold the
+  GIL for 5 ms: 166 Hz measured) and ``gc.freeze()`` after start-up
+  (:func:`configure_realtime`).
+
+The clock and the sleep are injectable, so the timer is tested deterministically with a fake
+clock; nothing here starts a thread.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import numbers
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_HISTORY",
+    "DEFAULT_SPIN_S",
+    "LoopStats",
+    "LoopTimer",
+    "RealtimeSettings",
+    "configure_realtime",
+    "restore_realtime",
+]
+
+#: Spin this long (s) before each deadline: covers the usual wake-up latency of
+#: ``time.sleep`` on Linux (≈0.05–0.2 ms) and costs ≤ 30 % of one core at 1 kHz.
+DEFAULT_SPIN_S = 0.3e-3
+#: Ticks kept for the statistics: 10 s at 1 kHz (two float64 ring buffers, 160 kB).
+DEFAULT_HISTORY = 10_000
+
+
+def _positive(value, name: str, allow_zero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if value < 0.0 or (value == 0.0 and not allow_zero):
+        raise ValueError(f"{name} must be {'≥' if allow_zero else '>'} 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """Statistics of the last ``min(ticks, history)`` ticks of a :class:`LoopTimer`.
+
+    ``rate_hz``: ticks per second over that window (NaN with fewer than 2 ticks).
+    ``late_p50_ms``, ``late_p99_ms``, ``late_max_ms``: lateness of the wake-up after each
+    deadline (ms; NaN with no ticks). ``missed``: slots skipped since start (all time).
+    ``ticks``: ticks served since start (all time).
+    """
+
+    rate_hz: float
+    late_p50_ms: float
+    late_p99_ms: float
+    late_max_ms: float
+    missed: int
+    ticks: int
+
+
+class LoopTimer:
+    """Paces a loop on absolute deadlines ``t0 + k · period_s``; see the module docstring.
+
+    ``period_s`` (s, > 0). ``clock()`` → seconds (monotonic; default ``time.perf_counter``).
+    ``sleep(s)`` (default ``time.sleep``). ``spin_s`` (s, ≥ 0): how long before a deadline
+    sleeping stops and spinning on the clock starts. ``history`` (≥ 1): ticks kept for
+    :meth:`stats`.
+
+    Use::
+
+        timer = LoopTimer(1e-3)
+        timer.start()
+        while running:
+            k, late_s = timer.wait()     # returns at (or after) deadline k
+            ...tick...
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], object] = time.sleep,
+        spin_s: float = DEFAULT_SPIN_S,
+        history: int = DEFAULT_HISTORY,
+    ) -> None:
+        self._period = _positive(period_s, "period_s")
+        self._spin = _positive(spin_s, "spin_s", allow_zero=True)
+        if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
+            raise ValueError(f"history must be an integer ≥ 1, got {history!r}")
+        if not callable(clock) or not callable(sleep):
+            raise ValueError("clock and sleep must be callables")
+        self._clock = clock
+        self._sleep = sleep
+        self._history = int(history)
+        self._late = np.zeros(self._history)  # lateness of each tick, s (ring buffer)
+        self._time = np.zeros(self._history)  # wake-up time of each tick, s (ring buffer)
+        self._t0: float | None = None
+        self._k = 1  # index of the next deadline
+        self._ticks = 0
+        self._missed = 0
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def period_s(self) -> float:
+        """The period (s)."""
+        return self._period
+
+    @property
+    def t0(self) -> float | None:
+        """Start time on the clock (s); ``None`` before :meth:`start`."""
+        return self._t0
+
+    @property
+    def next_index(self) -> int:
+        """Index ``k`` of the next deadline ``t0 + k · period``."""
+        return self._k
+
+    @property
+    def ticks(self) -> int:
+        """Ticks served since start."""
+        return self._ticks
+
+    @property
+    def missed(self) -> int:
+        """Slots skipped since start."""
+        return self._missed
+
+    def deadline(self, k: int) -> float:
+        """Deadline of slot ``k``: ``t0 + k · period`` (s). Requires :meth:`start`."""
+        if self._t0 is None:
+            raise RuntimeError("LoopTimer.deadline: call start() first")
+        return self._t0 + k * self._period
+
+    def start(self, t0: float | None = None) -> None:
+        """(Re)start: slot 0 at ``t0`` (default: now), first deadline ``t0 + period``.
+
+        Resets the counters and the statistics.
+        """
+        if t0 is None:
+            t0 = self._clock()
+        if isinstance(t0, bool) or not isinstance(t0, numbers.Real) or not math.isfinite(t0):
+            raise ValueError(f"t0 must be a finite time on the clock (s), got {t0!r}")
+        self._t0 = float(t0)
+        self._k = 1
+        self._ticks = 0
+        self._missed = 0
+
+    # ------------------------------------------------------------------ the tick
+
+    def wait(self) -> tuple[int, float]:
+        """Block until the next deadline; return ``(k, late_s)``.
+
+        ``k``: index of the slot served (deadline ``t0 + k · period``); it jumps by more than
+        one after missed slots. ``late_s`` (≥ 0): how late the wake-up was after that
+        deadline (it exceeds the period when slots were missed). Starts the timer if
+        :meth:`start` was not called.
+        """
+        if self._t0 is None:
+            self.start()
+        t0, period, clock = self._t0, self._period, self._clock
+        k = self._k
+        deadline = t0 + k * period  # absolute: never accumulates jitter
+        now = clock()
+        if now < deadline:
+            rest = deadline - now - self._spin
+            if rest > 0.0:
+                self._sleep(rest)
+                now = clock()
+            while now < deadline:  # spin: sleep wakes up too late to trust it closer in
+                now = clock()
+        late = now - deadline
+
+        # Next deadline: k + 1, unless it has passed too; then the first slot in the future.
+        nxt = k + 1
+        if now >= t0 + nxt * period:
+            nxt = max(k + 1, int((now - t0) // period) + 1)
+            while t0 + nxt * period <= now:  # guard the division against rounding
+                nxt += 1
+            while nxt - 1 > k and t0 + (nxt - 1) * period > now:
+                nxt -= 1
+            self._missed += nxt - k - 1
+        self._k = nxt
+
+        i = self._ticks % self._history
+        self._late[i] = late
+        self._time[i] = now
+        self._ticks += 1
+        return k, late
+
+    # ------------------------------------------------------------------ statistics
+
+    def stats(self) -> LoopStats:
+        """:class:`LoopStats` of the last ``min(ticks, history)`` ticks (allocates: call it
+        from the UI at ≈30 Hz, not per tick)."""
+        m = min(self._ticks, self._history)
+        if m == 0:
+            nan = math.nan
+            return LoopStats(nan, nan, nan, nan, self._missed, 0)
+        late = self._late[:m] if m < self._history else self._late
+        p50, p99 = np.percentile(late, [50.0, 99.0])
+        rate = math.nan
+        if m >= 2:
+            first = self._time[(self._ticks - m) % self._history]
+            last = self._time[(self._ticks - 1) % self._history]
+            if last > first:
+                rate = (m - 1) / (last - first)
+        return LoopStats(
+            rate_hz=float(rate),
+            late_p50_ms=float(p50) * 1e3,
+            late_p99_ms=float(p99) * 1e3,
+            late_max_ms=float(np.max(late)) * 1e3,
+            missed=self._missed,
+            ticks=self._ticks,
+        )
+
+
+# --------------------------------------------------------------------------- interpreter
+
+
+@dataclass(frozen=True)
+class RealtimeSettings:
+    """Interpreter settings before :func:`configure_realtime`, for :func:`restore_realtime`.
+
+    ``switch_interval_s``: the previous ``sys.getswitchinterval()`` (s). ``gc_froze``: whether
+    the call froze the garbage collector. ``gc_freeze_count``: ``gc.get_freeze_count()``
+    before the call (objects already frozen by someone else).
+    """
+
+    switch_interval_s: float
+    gc_froze: bool
+    gc_freeze_count: int
+
+
+def configure_realtime(
+    switch_interval_s: float = 2e-4, freeze_gc: bool = True
+) -> RealtimeSettings:
+    """Apply the interpreter settings of DESIGN §6; return the previous ones.
+
+    ``sys.setswitchinterval(switch_interval_s)`` (s, > 0; 2e-4 … 5e-4 measured good): a
+    thread holding the GIL is asked to release it after this long instead of 5 ms.
+    ``freeze_gc``: ``gc.collect()`` then ``gc.freeze()``: what start-up left alive moves
+    to the permanent generation, so later collections (which stop every thread) only scan
+    what the running console allocates. Call once, after start-up, before the loop starts.
+    """
+    interval = _positive(switch_interval_s, "switch_interval_s")
+    previous = RealtimeSettings(
+        switch_interval_s=sys.getswitchinterval(),
+        gc_froze=bool(freeze_gc),
+        gc_freeze_count=gc.get_freeze_count(),
+    )
+    sys.setswitchinterval(interval)
+    if freeze_gc:
+        gc.collect()  # free start-up garbage first instead of freezing it forever
+        gc.freeze()
+    return previous
+
+
+def restore_realtime(previous: RealtimeSettings) -> None:
+    """Undo :func:`configure_realtime` (tests, shutdown): restore the switch interval and
+    unfreeze the collector if that call froze it and nothing was frozen before."""
+    if not isinstance(previous, RealtimeSettings):
+        raise ValueError(f"previous must be RealtimeSettings, got {previous!r}")
+    sys.setswitchinterval(previous.switch_interval_s)
+    # gc.unfreeze() releases everything; if another part froze objects before, keep them.
+    if previous.gc_froze and previous.gc_freeze_count == 0:
+        gc.unfreeze()
