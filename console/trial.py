@@ -44,6 +44,7 @@ class TrialSpec:
     fast: bool = True
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
+    command: str = "compliance"  # or "velocity": the console runs the admittance law
 
 
 def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenarios.Scenario:
@@ -82,7 +83,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
         return w_ee - sim.ground_truth_load(T_robot_ee) - sim.sensor_bias()
 
     config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
-                        gravity=compensate, rate_hz=spec.rate_hz)
+                        gravity=compensate, rate_hz=spec.rate_hz, command=spec.command)
     drill = DrillVolume.from_segmentation(seg, critical=list(fields.names))
     metrics = TrialMetrics(fields.names, fixture.tau0_mm, fixture.tauf_mm,
                            voxel_volume_mm3=seg.voxel_volume_mm3)

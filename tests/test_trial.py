@@ -9,6 +9,7 @@ target, temporal-bone preset).
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -67,6 +68,65 @@ def test_novice_on_rt143_facial_nerve(rt143_fields, vf):
         assert r["min_distance_mm"]["Facial Nerve"] == pytest.approx(0.5, abs=0.2)  # tau0
     else:
         assert nerve > 0.5 and r["min_distance_mm"]["Facial Nerve"] < 0.0
+
+
+def test_console_side_admittance_path_gives_the_same_result(phantom):
+    """servo_cv with the console's own admittance law (robots without compliance input)."""
+    seg, fields = phantom
+    off = run_trial(seg, fields, TrialSpec(vf_on=False, command="velocity"))
+    on = run_trial(seg, fields, TrialSpec(vf_on=True, command="velocity"))
+    assert off["damage_mm3"]["Bony Labyrinth"] > 0.5
+    assert sum(on["damage_mm3"].values()) == 0.0
+    assert on["min_distance_mm"]["Bony Labyrinth"] == pytest.approx(1.0, abs=0.2)
+
+
+def test_sustained_overrun_latches_isolated_does_not(phantom):
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    sim.state_command("enable")
+    loop.tick()
+    loop.operator_enable = True
+    loop.tick()
+    loop.tick()
+    assert not loop.tick(lateness_s=0.002).hold  # one late tick: counted, not a fault
+    for _ in range(5):
+        assert not loop.tick().hold
+    snaps = [loop.tick(lateness_s=0.002) for _ in range(25)]
+    assert snaps[-1].hold and snaps[-1].safety == "fault"
+    assert loop.decision.fault.code == "overrun_sustained"
+    first = next(n for n, s in enumerate(snaps) if s.hold)
+    assert first == loop.safety.config.overrun_consecutive - 1  # the 20th late tick in a row
+
+
+def test_injected_overrun_in_real_time_latches(phantom):
+    """The simulator's overrun hook stalls each step 2 ms: the real-time loop thread falls
+    behind every tick and the safety layer latches a sustained overrun (no rate asserted)."""
+    from console.control.loop import LoopThread
+
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    sim.state_command("enable")
+    loop.pre_tick = lambda k: setattr(loop, "operator_enable", k >= 1)
+    thread = LoopThread(loop)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while loop.tick_index < 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sim.inject("overrun")
+        while (loop.decision is None or loop.decision.fault is None) and \
+                time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        thread.stop()
+    assert thread.error is None
+    assert loop.decision.fault is not None
+    assert loop.decision.fault.code in ("overrun_sustained", "overrun_stall")
+    assert sim.operating_state().state is OperatingState.PAUSED
 
 
 def test_expert_stays_clear_either_way(phantom):
@@ -153,6 +213,31 @@ def test_sim_moves_by_admittance_only_when_enabled():
         sim2.servo_cf(np.array([-0.5, 0, 0, 0, 0, 0]))
         sim2.advance(1e-3)
     assert 0 < (sim2.tip_robot() - p0)[0] < moved[0]
+
+
+def test_sim_moves_for_calibration_sweeps():
+    from console.robots import kinematics as kin
+
+    sim = SimulatedREMS()
+    g = sim.config.geometry
+    q_goal = np.array([10.0, 5.0, 0.0, 0.2, -0.1])
+    sim.move_jp(q_goal, speed=0.5)
+    sim.advance(1e-3)
+    assert sim.measured_js().position.tolist() == [0.0] * 5  # DISABLED: no motion
+    sim.state_command("enable")
+    steps = 0
+    while sim.operating_state().is_busy and steps < 10000:
+        sim.advance(1e-3)
+        steps += 1
+    np.testing.assert_allclose(sim.measured_js().position, q_goal, atol=1e-9)
+    assert steps == pytest.approx(0.2 / (0.5 * 1.0) * 1000, abs=2)  # roll is the slowest
+    T_goal = kin.forward(np.array([0.0, 0.0, 10.0, -0.3, 0.2]), g)
+    sim.move_cp(T_goal, speed_mm_s=20.0)
+    while sim.operating_state().is_busy:
+        sim.advance(1e-3)
+    np.testing.assert_allclose(sim.measured_cp().T, T_goal, atol=1e-6)
+    with pytest.raises(ValueError, match="outside the joint limits"):
+        sim.move_jp(np.array([0, 0, 0, 3.0, 0]))
 
 
 @pytest.mark.parametrize("fault", ["freeze", "nan", "dropout", "saturate"])

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..anatomy.sdf import SDFSet, query_point
 from ..robots.base import Backend, OperatingState, Steppable
+from .admittance import AdmittanceGains, cartesian_velocity
 from .params import ParamStore
 from .safety import SafetyConfig, SafetyInputs, SafetyMonitor
 from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
@@ -79,6 +80,7 @@ class LoopConfig:
     p_ee_tip: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gravity: GravityHook = no_compensation
     command: str = "compliance"  # or "velocity" (servo_cv with the console's admittance)
+    gains: AdmittanceGains = field(default_factory=AdmittanceGains)  # velocity path only
     rate_hz: float = 1000.0
     force_stale_s: float = 0.1
 
@@ -120,6 +122,7 @@ class ControlLoop:
         self._f_sdf = np.zeros(3)
         self._f_c = np.zeros(3)
         self._cmd = np.zeros(6)
+        self._w = np.zeros(6)
         self._p_image = np.zeros(3)
         self._R_robot_image = cfg.T_image_robot[:3, :3].T.copy()
         self._steppable = isinstance(backend, Steppable)  # (a protocol check is slow per tick)
@@ -181,7 +184,7 @@ class ControlLoop:
         decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
         self._gate_robot(decision.hold, st.state)
         self.hold = decision.hold or st.state is not OperatingState.ENABLED
-        self._command(self.hold, decision.force_scale)
+        self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and usable:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
             if self.metrics is not None:
@@ -228,6 +231,8 @@ class ControlLoop:
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
             cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack)
         decision = self.safety.evaluate(self.clock(), inputs)
+        # (The velocity path's commanded speed is checked by the clamp of
+        # cartesian_velocity and scaled by decision.velocity_scale in _command.)
         if decision.fault is not None and (self.decision is None
                                            or self.decision.fault is not decision.fault):
             self.faults.append(decision.fault.message)
@@ -244,17 +249,27 @@ class ControlLoop:
             self._param_obj = self.params.current
             self._arrays = self._param_obj.arrays()
 
-    def _command(self, hold: bool, force_scale: float) -> None:
-        """Send this tick's command; on hold, a zero command (never the last one)."""
+    def _command(self, hold: bool, decision) -> None:
+        """Send this tick's command; on hold, a zero command (never the last one).
+
+        Compliance path (the REMS): ``servo_cf(F_C)``, the robot adds it to the hand.
+        Velocity path (robots without their own admittance): the console runs the law,
+        ``servo_cv(G (F_H + F_C))`` clamped (``admittance.cartesian_velocity``).
+        """
         if hold:
             self._cmd[:] = 0.0
-        else:
-            self._cmd[:3] = self._f_c * force_scale
+        elif self.config.command == "compliance":
+            self._cmd[:3] = self._f_c * decision.force_scale
             self._cmd[3:] = 0.0
+        else:
+            self._w[:3] = self._f_hand + self._f_c
+            self._w[3:] = 0.0
+            self._cmd[:] = cartesian_velocity(self._w, self.config.gains)
+            self._cmd *= decision.velocity_scale
         if self.config.command == "compliance":
             self.backend.servo_cf(self._cmd)
         else:
-            raise NotImplementedError("console-side admittance (servo_cv) is not wired yet")
+            self.backend.servo_cv(self._cmd)
 
 
 class LoopThread:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,7 +42,8 @@ from .base import (
 )
 from .sim_physics import DrillLoad, ForceSensor, HandSpring
 
-FAULT_KINDS = ("freeze", "nan", "dropout", "saturate")
+FAULT_KINDS = ("freeze", "nan", "dropout", "saturate", "overrun")
+OVERRUN_STALL_S = 0.002  # the "overrun" fault stalls every step this long (2 control periods)
 
 
 @dataclass
@@ -81,6 +83,7 @@ class SimulatedREMS:
         self._twist_cmd: np.ndarray | None = None  # servo_cv command, when used
         self._hand_target: np.ndarray | None = None  # robot frame, mm
         self._fault: str | None = None
+        self._move: tuple | None = None  # (q_start, q_goal, duration_s, elapsed_s)
         self._last_cf = INVALID_WRENCH
         self._lock = threading.Lock()
         self._data = threading.Condition(self._lock)
@@ -111,9 +114,14 @@ class SimulatedREMS:
     # ------------------------------------------------------------------ simulation
     def advance(self, dt_s: float) -> None:
         """Advance the physics by ``dt_s`` seconds (one robot control period)."""
+        if self._fault == "overrun":
+            time.sleep(OVERRUN_STALL_S)  # makes a real-time loop late, like a stalled tick
         cfg = self.config
         with self._lock:
             enabled = self._state is OperatingState.ENABLED
+            if self._move is not None:
+                self._step_move(dt_s, enabled)
+                return
             if self._twist_cmd is not None:
                 # servo_cv: the console ran the admittance law; follow its twist (G w = twist).
                 w = self._twist_cmd / np.where(self._G > 0, self._G, 1.0)
@@ -133,6 +141,27 @@ class SimulatedREMS:
             self._update_readings()
             self._seq += 1
             self._data.notify_all()
+
+    def _step_move(self, dt_s: float, enabled: bool) -> None:
+        """One step of a move (lock held): interpolate the joints; the hand is not in the law."""
+        q0, q1, duration, t = self._move
+        if enabled:
+            t = min(t + dt_s, duration)
+            self._qdot[:] = (q1 - q0) / duration
+            self._q[:] = q0 + (q1 - q0) * (t / duration)
+            self._move = None if t >= duration else (q0, q1, duration, t)
+        else:
+            self._qdot[:] = 0.0
+        _sim_step(self._q, self._qdot, self._kp, self._G, self.config.gains.damping,
+                  self._qdot_max, self._q_min, self._q_max, 0.0, self._hand_target
+                  if self._hand_target is not None else self._no_target,
+                  self._hand_target is not None, self._hand_k, False, True, self._f_c,
+                  self._load, self._T_tip, self._J, self._f_hand, self._true_ee, self._q_new,
+                  self._qdot_new, self._w)
+        self._t += dt_s
+        self._update_readings()
+        self._seq += 1
+        self._data.notify_all()
 
     def _update_readings(self) -> None:
         """Sensor sample at the current state (called with the lock held)."""
@@ -188,7 +217,8 @@ class SimulatedREMS:
         return self.config.sensor.bias.copy()
 
     def inject(self, fault: str | None) -> None:
-        """Fault injection: 'freeze', 'nan', 'dropout', 'saturate', or None to clear."""
+        """Fault injection: 'freeze', 'nan', 'dropout', 'saturate' (sensor), 'overrun' (each
+        step stalls ``OVERRUN_STALL_S``), or None to clear."""
         if fault is not None and fault not in FAULT_KINDS:
             raise ValueError(f"unknown fault {fault!r}; valid: {', '.join(FAULT_KINDS)}")
         with self._lock:
@@ -213,7 +243,7 @@ class SimulatedREMS:
 
     def operating_state(self) -> StateReport:
         with self._lock:
-            return StateReport(self._state, self._homed, False, self._t)
+            return StateReport(self._state, self._homed, self._move is not None, self._t)
 
     def state_command(self, command: str) -> None:
         check_state_command(command)
@@ -228,6 +258,8 @@ class SimulatedREMS:
                 self._state = OperatingState.ENABLED
             self._f_c[:] = 0.0  # a state change never keeps an old command
             self._twist_cmd = None
+            if command in ("disable", "pause"):
+                self._move = None
 
     def servo_cf(self, wrench_robot: np.ndarray) -> None:
         """Compliance wrench (robot frame, N and N·mm, about the tip) added to the hand's."""
@@ -247,13 +279,43 @@ class SimulatedREMS:
                                            and np.all(np.isfinite(v))) else None
 
     def move_cp(self, T_robot_ee: np.ndarray, speed_mm_s: float = 5.0) -> None:
-        raise NotImplementedError("move_cp arrives with the calibration sweeps")
+        """Move the flange to ``T_robot_ee`` (reachable by roll/tilt; ValueError otherwise)
+        along a joint-space straight line whose tip travels at about ``speed_mm_s``."""
+        q = kin.inverse(np.asarray(T_robot_ee, dtype=np.float64), self.config.geometry)
+        with self._lock:
+            p_now = self._T_tip[:3, 3].copy()
+        p_goal = kin.forward_tip(q, self.config.geometry)[:3, 3]
+        duration = float(np.linalg.norm(p_goal - p_now)) / max(float(speed_mm_s), 1e-6)
+        self._start_move(q, duration)
 
     def move_jp(self, q: np.ndarray, speed: float = 0.1) -> None:
-        """Teleport to joint position ``q`` (simulation convenience; used to set up trials)."""
+        """Move to joint position ``q`` (mm, rad) in a joint-space straight line, the
+        slowest joint at ``speed`` × its velocity limit. Moves only while ENABLED."""
         q = np.asarray(q, dtype=np.float64).reshape(5)
         if not kin.within_limits(q, self.config.geometry):
             raise ValueError(f"move_jp: {q.tolist()} is outside the joint limits")
+        if not 0.0 < float(speed) <= 1.0:
+            raise ValueError(f"move_jp: speed {speed} must be a fraction in (0, 1]")
+        with self._lock:
+            duration = float(np.max(np.abs(q - self._q) / (self._qdot_max * speed)))
+        self._start_move(q, duration)
+
+    def _start_move(self, q_goal: np.ndarray, duration_s: float) -> None:
+        with self._lock:
+            self._move = (self._q.copy(), q_goal.copy(), max(duration_s, 1e-9), 0.0)
+            self._f_c[:] = 0.0
+            self._twist_cmd = None
+
+    @property
+    def is_busy(self) -> bool:
+        """A move_cp/move_jp is in progress."""
+        return self._move is not None
+
+    def teleport(self, q: np.ndarray) -> None:
+        """Put the robot at ``q`` at once (simulation convenience: setting up a trial)."""
+        q = np.asarray(q, dtype=np.float64).reshape(5)
+        if not kin.within_limits(q, self.config.geometry):
+            raise ValueError(f"teleport: {q.tolist()} is outside the joint limits")
         with self._lock:
             self._q[:] = q
             self._qdot[:] = 0.0
