@@ -123,6 +123,7 @@ class ControlLoop:
         self._f_c = np.zeros(3)
         self._cmd = np.zeros(6)
         self._w = np.zeros(6)
+        self._cmd_speed = (0.0, 0.0)  # commanded |v| (mm/s), |ω| (rad/s), velocity path
         self._p_image = np.zeros(3)
         self._R_robot_image = cfg.T_image_robot[:3, :3].T.copy()
         self._steppable = isinstance(backend, Steppable)  # (a protocol check is slow per tick)
@@ -181,6 +182,7 @@ class ControlLoop:
                 self._f_c[:] = 0.0
         else:
             self._f_c[:] = 0.0
+        self._plan_command(usable)
         decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
         self._gate_robot(decision.hold, st.state)
         self.hold = decision.hold or st.state is not OperatingState.ENABLED
@@ -226,13 +228,14 @@ class ControlLoop:
         ack, self._ack_requested = self._ack_requested, False
         inputs = SafetyInputs(
             enable=self.operator_enable, estop=self.operator_estop,
+            # A driver-flagged saturation (the sensor's own range flag) makes the sample
+            # invalid; values at the configured range are caught as force_saturated.
             force=cf.wrench if cf.t_s > 0 else None, force_age_s=st.t_s - cf.t_s,
             force_valid=cf.valid and not cf.saturated, pose_valid=cp.ok,
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
+            cmd_linear_speed=self._cmd_speed[0], cmd_angular_speed=self._cmd_speed[1],
             cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack)
         decision = self.safety.evaluate(self.clock(), inputs)
-        # (The velocity path's commanded speed is checked by the clamp of
-        # cartesian_velocity and scaled by decision.velocity_scale in _command.)
         if decision.fault is not None and (self.decision is None
                                            or self.decision.fault is not decision.fault):
             self.faults.append(decision.fault.message)
@@ -249,22 +252,34 @@ class ControlLoop:
             self._param_obj = self.params.current
             self._arrays = self._param_obj.arrays()
 
-    def _command(self, hold: bool, decision) -> None:
-        """Send this tick's command; on hold, a zero command (never the last one).
+    def _plan_command(self, usable: bool) -> None:
+        """This tick's command before the safety check (which sees its magnitudes).
 
-        Compliance path (the REMS): ``servo_cf(F_C)``, the robot adds it to the hand.
+        Compliance path (the REMS): ``F_C``, which the robot adds to the hand's force.
         Velocity path (robots without their own admittance): the console runs the law,
-        ``servo_cv(G (F_H + F_C))`` clamped (``admittance.cartesian_velocity``).
+        ``G (F_H + F_C)`` clamped (``admittance.cartesian_velocity``).
         """
-        if hold:
+        if not usable:
             self._cmd[:] = 0.0
         elif self.config.command == "compliance":
-            self._cmd[:3] = self._f_c * decision.force_scale
+            self._cmd[:3] = self._f_c
             self._cmd[3:] = 0.0
         else:
             self._w[:3] = self._f_hand + self._f_c
             self._w[3:] = 0.0
             self._cmd[:] = cartesian_velocity(self._w, self.config.gains)
+        if self.config.command == "velocity":
+            self._cmd_speed = (float(np.linalg.norm(self._cmd[:3])),
+                               float(np.linalg.norm(self._cmd[3:])))
+
+    def _command(self, hold: bool, decision) -> None:
+        """Send this tick's command, scaled by the safety layer's soft clamps; on hold a
+        zero command (never the last one)."""
+        if hold:
+            self._cmd[:] = 0.0
+        elif self.config.command == "compliance":
+            self._cmd *= decision.force_scale
+        else:
             self._cmd *= decision.velocity_scale
         if self.config.command == "compliance":
             self.backend.servo_cf(self._cmd)
