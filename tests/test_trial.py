@@ -34,6 +34,24 @@ def phantom():
     return seg, fields
 
 
+def sim_loop(fields):
+    """A simulator (robot enabled) and a loop on it whose operator has not pressed enable."""
+    sim = SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
+    sim.state_command("enable")
+    return sim, loop
+
+
+def press_enable(loop, ticks: int = 2) -> None:
+    """The operator presses enable (a fresh edge) and the loop runs ``ticks`` ticks."""
+    loop.operator_enable = False
+    loop.tick()
+    loop.operator_enable = True
+    for _ in range(ticks):
+        loop.tick()
+
+
 @pytest.fixture(scope="module")
 def rt143_fields(rt143):
     fields, _ = load_or_build(rt143, progress=False)
@@ -82,14 +100,8 @@ def test_console_side_admittance_path_gives_the_same_result(phantom):
 
 def test_sustained_overrun_latches_isolated_does_not(phantom):
     seg, fields = phantom
-    sim = SimulatedREMS()
-    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
-                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
-    sim.state_command("enable")
-    loop.tick()
-    loop.operator_enable = True
-    loop.tick()
-    loop.tick()
+    sim, loop = sim_loop(fields)
+    press_enable(loop)
     assert not loop.tick(lateness_s=0.002).hold  # one late tick: counted, not a fault
     for _ in range(5):
         assert not loop.tick().hold
@@ -106,10 +118,7 @@ def test_injected_overrun_in_real_time_latches(phantom):
     from console.control.loop import LoopThread
 
     seg, fields = phantom
-    sim = SimulatedREMS()
-    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
-                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
-    sim.state_command("enable")
+    sim, loop = sim_loop(fields)
     loop.pre_tick = lambda k: setattr(loop, "operator_enable", k >= 1)
     thread = LoopThread(loop)
     thread.start()
@@ -243,13 +252,8 @@ def test_sim_moves_for_calibration_sweeps():
 @pytest.mark.parametrize("fault", ["freeze", "nan", "dropout", "saturate"])
 def test_fault_injection_makes_the_loop_hold(phantom, fault):
     seg, fields = phantom
-    sim = SimulatedREMS()
-    params = ParamStore(LiveParams.from_preset(fields.names))
-    loop = ControlLoop(sim, fields, params, LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
-    sim.state_command("enable")
-    loop.tick()  # enable not pressed yet: held
-    loop.operator_enable = True  # the press
-    loop.tick()
+    sim, loop = sim_loop(fields)
+    press_enable(loop, ticks=1)
     for _ in range(5):
         assert not loop.tick().hold
     sim.inject(fault)
@@ -268,25 +272,15 @@ def test_fault_injection_makes_the_loop_hold(phantom, fault):
     loop.acknowledge()
     for _ in range(150):
         assert loop.tick().hold
-    loop.operator_enable = False
-    loop.tick()
-    loop.operator_enable = True
-    loop.tick()
-    loop.tick()
+    press_enable(loop)
     assert not loop.tick().hold
     assert sim.operating_state().state is OperatingState.ENABLED
 
 
 def test_estop_and_enable_release_hold_at_once(phantom):
     seg, fields = phantom
-    sim = SimulatedREMS()
-    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
-                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]))
-    sim.state_command("enable")
-    loop.tick()
-    loop.operator_enable = True
-    for _ in range(3):
-        loop.tick()
+    sim, loop = sim_loop(fields)
+    press_enable(loop, ticks=3)
     assert not loop.tick().hold
     loop.operator_enable = False  # deadman released: hold the same tick, no fault
     snap = loop.tick()

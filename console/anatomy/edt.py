@@ -168,11 +168,16 @@ def _signed_combine(d2_out, d2_in, off, half, out):
     for i in prange(ni):
         for j in range(nj):
             for k in range(nk):
-                a = d2_out[i, j, k]
-                if a > 0.0:
-                    out[i, j, k] = np.sqrt(a) - half
-                else:
-                    out[i, j, k] = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
+                out[i, j, k] = _signed_value(d2_out, d2_in, off, half, i, j, k)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _signed_value(d2_out, d2_in, off, half, i, j, k):
+    """Signed distance (mm) of voxel (i, j, k) from its two squared EDTs (see above)."""
+    a = d2_out[i, j, k]
+    if a > 0.0:
+        return np.sqrt(a) - half
+    return half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -191,11 +196,7 @@ def _signed_quantise(d2_out, d2_in, off, half, inv_step, out):
     for i in prange(ni):
         for j in range(nj):
             for k in range(nk):
-                a = d2_out[i, j, k]
-                if a > 0.0:
-                    v = np.sqrt(a) - half
-                else:
-                    v = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
+                v = _signed_value(d2_out, d2_in, off, half, i, j, k)
                 out[i, j, k] = np.int16(np.rint(v * inv_step))
 
 
