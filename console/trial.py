@@ -108,7 +108,9 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
     else:
         loop.pre_tick = hand
         thread = LoopThread(loop)
-        previous = configure_realtime()
+        # 0.1 ms: a busy thread gives the GIL back within 0.1 ms (bench/loop.py: p99
+        # lateness 0.53 ms at 0.2 ms, 0.42 ms at 0.1 ms with a CPU-busy thread beside it).
+        previous = configure_realtime(switch_interval_s=1e-4)
         try:
             thread.start()
             while thread.is_alive() and loop.tick_index < n_ticks:

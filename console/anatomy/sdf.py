@@ -482,7 +482,7 @@ def _sample(data, off, n0, n1, n2, x, y, z):
     return _sample_grad(data, off, n0, n1, n2, x, y, z)[0]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)  # holds the GIL: see DESIGN §6 note in console/control/loop.py
 def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far,
                 smooth_below_mm=np.inf):
     """Query every anatomy at image point ``p`` (3,) mm; fills the outputs, allocates nothing.

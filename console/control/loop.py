@@ -16,7 +16,12 @@ Per tick (DESIGN §1, §6, §9):
    the reference, never a half-written state).
 
 The tick's arithmetic is in compiled kernels (SDF query, force law, drilling); the Python
-around it touches preallocated arrays. The thread wrapper (:class:`LoopThread`) runs ticks
+around it touches preallocated arrays. The kernels the tick calls from Python are compiled
+*without* ``nogil``: each takes microseconds, and releasing the GIL around it only hands the
+GIL to any busy thread (the web server), which then keeps it for up to a switch interval
+before the loop can re-acquire it — several such waits per tick. Measured with a busy
+thread beside the loop (``bench/loop.py``, 30 s): p99 lateness 0.58 → 0.53 ms and missed
+ticks 0.67 → 0.31 %. The thread wrapper (:class:`LoopThread`) runs ticks
 on the absolute-deadline timer; :meth:`ControlLoop.tick` is also called directly by
 ``--fast`` trials, which then run as fast as they compute with identical results.
 """
