@@ -259,6 +259,9 @@ def test_fault_injection_makes_the_loop_hold(phantom, fault):
     sim.inject(fault)
     snaps = [loop.tick() for _ in range(150)]  # freeze needs > 100 ms to count as stale
     assert snaps[-1].hold and snaps[-1].faults and snaps[-1].safety == "fault"
+    expected = {"freeze": "force_invalid", "nan": "force_invalid", "dropout": "force_invalid",
+                "saturate": "force_saturated"}[fault]
+    assert loop.decision.fault.code == expected
     first = next(n for n, s in enumerate(snaps) if s.hold)
     assert first <= (101 if fault == "freeze" else 0)
     assert sim.operating_state().state is OperatingState.PAUSED  # the robot itself stopped

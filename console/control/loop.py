@@ -190,7 +190,9 @@ class ControlLoop:
         self._plan_command(usable)
         decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
         self._gate_robot(decision.hold, st.state)
-        self.hold = decision.hold or st.state is not OperatingState.ENABLED
+        # Also hold whenever this tick could not compute the fixture (belt and braces: the
+        # safety layer has latched a fault for every such input already).
+        self.hold = decision.hold or not usable or st.state is not OperatingState.ENABLED
         self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and usable:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
@@ -228,15 +230,23 @@ class ControlLoop:
         """The operator acknowledges the latched fault (applied at the next tick)."""
         self._ack_requested = True
 
+    def _at_range(self, wrench: np.ndarray) -> bool:
+        """Whether a force or moment channel is at the safety layer's saturation level."""
+        c = self.safety.config
+        return bool(np.any(np.abs(wrench[:3]) >= c.force_saturation_n)
+                    or np.any(np.abs(wrench[3:]) >= c.torque_saturation_nmm))
+
     def _evaluate_safety(self, cp, cf, st, lateness_s: float, missed: int):
         """One safety evaluation with this tick's inputs; records events and faults."""
         ack, self._ack_requested = self._ack_requested, False
         inputs = SafetyInputs(
             enable=self.operator_enable, estop=self.operator_estop,
-            # A driver-flagged saturation (the sensor's own range flag) makes the sample
-            # invalid; values at the configured range are caught as force_saturated.
+            # Saturation is judged from the values (a channel at the sensor's range: the
+            # safety layer's force_saturated); a driver's saturation flag without such values
+            # makes the sample invalid (force_invalid) — never a usable reading.
             force=cf.wrench if cf.t_s > 0 else None, force_age_s=st.t_s - cf.t_s,
-            force_valid=cf.valid and not cf.saturated, pose_valid=cp.ok,
+            force_valid=cf.valid and (not cf.saturated or self._at_range(cf.wrench)),
+            pose_valid=cp.ok,
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
             cmd_linear_speed=self._cmd_speed[0], cmd_angular_speed=self._cmd_speed[1],
             cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack)

@@ -175,8 +175,11 @@ class SimulatedREMS:
         elif self._fault == "nan":
             self._last_cf = Wrench(self._t, np.full(6, np.nan), valid=True)
         else:
-            self._last_cf = Wrench(self._t, reading,
-                                   saturated=saturated or self._fault == "saturate")
+            if self._fault == "saturate":  # a channel pinned at its range, as a real one reads
+                reading = reading.copy()
+                reading[2] = -self.config.sensor.range[2]
+                saturated = True
+            self._last_cf = Wrench(self._t, reading, saturated=saturated)
 
     # ------------------------------------------------------------------ the hand
     def set_hand_target(self, p_robot: np.ndarray | None) -> None:

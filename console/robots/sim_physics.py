@@ -93,7 +93,7 @@ class ForceSensor:
                                                                0.5]))
     noise_n: float = 0.02
     noise_nmm: float = 0.5
-    range_n: float = 36.0  # ATI Nano17-like: ±35 N class in x/y
+    range_n: float = 50.0  # ATI Nano (SI-50 calibration): ±50 N in x/y
     range_nmm: float = 500.0
     seed: int = 0
 
@@ -102,6 +102,11 @@ class ForceSensor:
         self._rng = np.random.default_rng(self.seed)
         self._sigma = np.array([self.noise_n] * 3 + [self.noise_nmm] * 3)
         self._range = np.array([self.range_n] * 3 + [self.range_nmm] * 3)
+
+    @property
+    def range(self) -> np.ndarray:
+        """Per-channel range (6,): N for forces, N·mm for moments."""
+        return self._range.copy()
 
     def read(self, true_ee: np.ndarray) -> tuple[np.ndarray, bool]:
         """(reading (6,) in the ee frame, saturated)."""
