@@ -329,6 +329,30 @@ def test_params_validate_swap_and_record(phantom):
     assert all(e.t_s == 12.5 and e.source == "ui" for e in events)
 
 
+def test_loop_refuses_parameters_beyond_the_field_margin():
+    seg = make_phantom()
+    from console.anatomy.sdf import build_sdf
+
+    fields = build_sdf(seg, margin_mm=5.0, progress=False)
+    sim, loop = sim_loop(fields)
+    with pytest.raises(ValueError, match="margin"):
+        loop.params.request("ui", fixture={"Facial Nerve": FixtureParams(1.0, 4.5, 1.0)})
+    loop.params.request("ui", fixture={"Facial Nerve": FixtureParams(1.0, 3.5, 1.0)})
+    loop.tick()
+    assert [e.name for e in loop.events if hasattr(e, "source")] == ["fixture"]
+
+
+def test_unusable_tick_marks_values_invalid(phantom):
+    _, fields = phantom
+    sim, loop = sim_loop(fields)
+    press_enable(loop)
+    assert np.isfinite(loop.tick().distances_mm).all()
+    sim.inject("nan")
+    snap = loop.tick()
+    assert np.isnan(snap.distances_mm).all() and np.isnan(snap.f_hand).all()
+    assert snap.hold and np.all(loop._cmd == 0.0)
+
+
 def test_disabled_anatomy_gets_no_force(phantom):
     names = phantom[1].names
     p = LiveParams.from_preset(names, enabled=tuple(n != "Bony Labyrinth" for n in names))

@@ -116,8 +116,8 @@ class ControlLoop:
         A = len(fields.names)
         if tuple(params.current.names) != tuple(fields.names):
             raise ValueError("parameter names must be the distance fields' names, in order")
-        for p in params.current.fixture:
-            fields.check_covers(p.tauf_mm, params.current.burr_radius_mm)
+        params.validator = self._check_margin
+        self._check_margin(params.current)
         # Preallocated per-tick buffers.
         self._dist = np.empty(A)
         self._dirs_image = np.empty((A, 3))
@@ -149,6 +149,11 @@ class ControlLoop:
         self.snapshot: Snapshot | None = None
         # Called with the tick index before each tick (a scripted hand in trials).
         self.pre_tick: Callable[[int], None] | None = None
+
+    def _check_margin(self, p) -> None:
+        """Refuse parameters whose τf + burr radius the distance fields do not cover."""
+        for f in p.fixture:
+            self.fields.check_covers(f.tauf_mm, p.burr_radius_mm)
 
     # ------------------------------------------------------------------ one tick
     def tick(self, lateness_s: float = 0.0, missed: int = 0) -> Snapshot:
@@ -186,7 +191,10 @@ class ControlLoop:
             if not P.vf_on:
                 self._f_c[:] = 0.0
         else:
+            # Nothing this tick can be trusted: mark it (NaN), never show stale values.
             self._f_c[:] = 0.0
+            for buf in (self._f_hand, self._f_sdf, self._dist, self._dirs_image):
+                buf[...] = np.nan
         self._plan_command(usable)
         decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
         self._gate_robot(decision.hold, st.state)

@@ -84,6 +84,8 @@ class ParamStore:
 
     current: LiveParams
     clock: object = time.monotonic
+    #: Extra check of a candidate (raises ValueError), e.g. the loop's SDF margin check.
+    validator: object = None
     _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
 
     def request(self, source: str, **changes) -> LiveParams:
@@ -133,7 +135,10 @@ class ParamStore:
             for name, on in changes["enabled"].items():
                 enabled[_index(base, name)] = bool(on)
             kw["enabled"] = tuple(enabled)
-        return replace(base, **kw)
+        candidate = replace(base, **kw)
+        if self.validator is not None:
+            self.validator(candidate)
+        return candidate
 
 
 def _index(p: LiveParams, name: str) -> int:
