@@ -12,8 +12,14 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 REPO = Path(__file__).resolve().parents[1]
+
+# No per-example deadlines: speed is measured by bench/, and a shared CI machine (or the
+# first example loading a compiled kernel) must not turn a slow example into a failure.
+settings.register_profile("vfconsole", deadline=None)
+settings.load_profile("vfconsole")
 
 
 def _data_root() -> Path | None:
