@@ -104,11 +104,7 @@ class SimulatedREMS:
         self._f_hand = np.zeros(3)
         self._true_ee = np.zeros(6)
         self._w = np.zeros(6)
-        # Evaluate the pose and the sensor's true load at the initial q (no motion).
-        _sim_step(self._q, self._qdot, self._kp, self._G, cfg.gains.damping, self._qdot_max,
-                  self._q_min, self._q_max, 0.0, self._no_target, False, self._hand_k, False,
-                  True, self._f_c, self._load, self._T_tip, self._J, self._f_hand,
-                  self._true_ee, self._q_new, self._qdot_new, self._w)
+        self._physics(0.0, moving=False)  # pose and the sensor's true load at the initial q
         self._update_readings()
 
     # ------------------------------------------------------------------ simulation
@@ -116,7 +112,6 @@ class SimulatedREMS:
         """Advance the physics by ``dt_s`` seconds (one robot control period)."""
         if self._fault == "overrun":
             time.sleep(OVERRUN_STALL_S)  # makes a real-time loop late, like a stalled tick
-        cfg = self.config
         with self._lock:
             enabled = self._state is OperatingState.ENABLED
             if self._move is not None:
@@ -125,22 +120,31 @@ class SimulatedREMS:
             if self._twist_cmd is not None:
                 # servo_cv: the console ran the admittance law; follow its twist (G w = twist).
                 w = self._twist_cmd / np.where(self._G > 0, self._G, 1.0)
-                has_hand_in_law = False
+                status = self._physics(dt_s, enabled, hand_in_law=False, w=w)
             else:
-                w = self._f_c
-                has_hand_in_law = True
-            target = self._hand_target if self._hand_target is not None else self._no_target
-            status = _sim_step(
-                self._q, self._qdot, self._kp, self._G, cfg.gains.damping, self._qdot_max,
-                self._q_min, self._q_max, dt_s, target, self._hand_target is not None,
-                self._hand_k, enabled, has_hand_in_law, w, self._load, self._T_tip,
-                self._J, self._f_hand, self._true_ee, self._q_new, self._qdot_new, self._w)
+                status = self._physics(dt_s, enabled)
             if status != 0:
                 self._state = OperatingState.FAULT  # kinematics failed: stop, say so
-            self._t += dt_s
-            self._update_readings()
-            self._seq += 1
-            self._data.notify_all()
+            self._finish_step(dt_s)
+
+    def _physics(self, dt_s: float, moving: bool, hand_in_law: bool = True, w=None) -> int:
+        """One compiled physics step (lock held): admittance motion when ``moving``, then
+        pose, Jacobian, hand force and the sensor's true wrench. ``w``: the command wrench
+        (default the compliance wrench). Returns the kinematics status (0 = ok)."""
+        target = self._hand_target if self._hand_target is not None else self._no_target
+        return _sim_step(
+            self._q, self._qdot, self._kp, self._G, self.config.gains.damping, self._qdot_max,
+            self._q_min, self._q_max, dt_s, target, self._hand_target is not None,
+            self._hand_k, moving, hand_in_law, self._f_c if w is None else w, self._load,
+            self._T_tip, self._J, self._f_hand, self._true_ee, self._q_new, self._qdot_new,
+            self._w)
+
+    def _finish_step(self, dt_s: float) -> None:
+        """Advance the clock, take the sensor sample, wake ``wait_for_data`` (lock held)."""
+        self._t += dt_s
+        self._update_readings()
+        self._seq += 1
+        self._data.notify_all()
 
     def _step_move(self, dt_s: float, enabled: bool) -> None:
         """One step of a move (lock held): interpolate the joints; the hand is not in the law."""
@@ -152,16 +156,8 @@ class SimulatedREMS:
             self._move = None if t >= duration else (q0, q1, duration, t)
         else:
             self._qdot[:] = 0.0
-        _sim_step(self._q, self._qdot, self._kp, self._G, self.config.gains.damping,
-                  self._qdot_max, self._q_min, self._q_max, 0.0, self._hand_target
-                  if self._hand_target is not None else self._no_target,
-                  self._hand_target is not None, self._hand_k, False, True, self._f_c,
-                  self._load, self._T_tip, self._J, self._f_hand, self._true_ee, self._q_new,
-                  self._qdot_new, self._w)
-        self._t += dt_s
-        self._update_readings()
-        self._seq += 1
-        self._data.notify_all()
+        self._physics(0.0, moving=False)  # pose and readings at the interpolated q
+        self._finish_step(dt_s)
 
     def _update_readings(self) -> None:
         """Sensor sample at the current state (called with the lock held)."""
@@ -322,10 +318,7 @@ class SimulatedREMS:
         with self._lock:
             self._q[:] = q
             self._qdot[:] = 0.0
-            _sim_step(self._q, self._qdot, self._kp, self._G, self.config.gains.damping,
-                      self._qdot_max, self._q_min, self._q_max, 0.0, self._no_target, False,
-                      self._hand_k, False, True, self._f_c, self._load, self._T_tip,
-                      self._J, self._f_hand, self._true_ee, self._q_new, self._qdot_new, self._w)
+            self._physics(0.0, moving=False)
             self._update_readings()
 
     def wait_for_data(self, timeout_s: float) -> bool:
