@@ -359,3 +359,31 @@ def test_disabled_anatomy_gets_no_force(phantom):
     tau0, tauf, _ = p.arrays()
     a = names.index("Bony Labyrinth")
     assert tauf[a] < 0 and tau0[a] < tauf[a]  # every real distance is >= tauf: inactive
+
+
+def test_structure_entry_and_clear_approach_known_answer():
+    """A ball of radius 3 mm at the origin with a second ball 6 mm above it: entering the
+    first from above lands on its top; the clearest approach is not from above."""
+    from console.anatomy.sdf import build_sdf
+    from console.anatomy.segmentation import Segment, Segmentation
+
+    h, n = 0.2, 101
+    T = np.diag([h, h, h, 1.0])
+    T[:3, 3] = -h * (n - 1) / 2
+    ijk = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1)
+    p = ijk * h + T[:3, 3]
+    lab = np.zeros((n, n, n), np.uint8)
+    lab[np.linalg.norm(p, axis=-1) <= 3.0] = 1
+    lab[np.linalg.norm(p - [0, 0, 7.5], axis=-1) <= 1.5] = 2
+    seg = Segmentation([lab], [Segment("target", 1, (0,), (1, 0, 0)),
+                               Segment("above", 2, (0,), (0, 1, 0))], T)
+    top = scenarios.structure_entry(seg, "target", [0, 0, -1])
+    np.testing.assert_allclose(top, [0, 0, 3.0], atol=0.15)
+    side = scenarios.structure_entry(seg, "target", [1, 0, 0])
+    np.testing.assert_allclose(side, [-3.0, 0, 0], atol=0.15)
+    fields = build_sdf(seg, margin_mm=3.0, progress=False)
+    u = scenarios.clear_approach(seg, fields, "target")
+    assert u[2] > -0.5  # not straight down past the other ball
+    plan = scenarios.novice(seg, "target", approach=u)
+    d, _, _, _ = fields.query_batch(np.linspace(plan.start_image, plan.target(1e9), 50))
+    assert d[:, fields.index("above")].min() > 1.0
