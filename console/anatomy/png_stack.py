@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import re
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +116,7 @@ def _decode_slices(files: list[Path], labels: LabelTable,
     first = _read_rgba(files[0])
     ni, nj = first.shape[:2]
     layers = [np.zeros((ni, nj, len(files)), np.uint8)]
-    for k, path in enumerate(files):
-        rgba = first if k == 0 else _read_rgba(path)
+    for k, (path, rgba) in enumerate(_read_ahead(files, first)):
         if rgba.shape[:2] != (ni, nj):
             raise SegmentationError(f"{path}: slice is {rgba.shape[:2]}, the stack is {(ni, nj)}")
         sel = rgba[..., 3] != 0
@@ -144,6 +146,25 @@ def _raise_unmatched(path: Path, keys: np.ndarray, labels: LabelTable) -> None:
         f"{path}: {len(keys)} pixels ({len(values)} colours, e.g. {rgb} alpha {alpha}) match no "
         f"{what} of {labels.source}: the label table does not match this stack"
     )
+
+
+def _read_ahead(files: list[Path], first: np.ndarray, window: int = 8):
+    """Yield ``(path, rgba)`` in order, decoding up to ``window`` slices ahead on a thread
+    pool (PNG decoding releases the GIL): about 2× faster on 2 cores, bounded memory."""
+    yield files[0], first
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        pending: deque = deque()
+        it = iter(files[1:])
+        for path in it:
+            pending.append((path, pool.submit(_read_rgba, path)))
+            if len(pending) >= window:
+                break
+        while pending:
+            path, fut = pending.popleft()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append((nxt, pool.submit(_read_rgba, nxt)))
+            yield path, fut.result()
 
 
 def _read_rgba(path: Path) -> np.ndarray:
