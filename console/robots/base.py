@@ -34,6 +34,11 @@ class OperatingState(enum.Enum):
 STATE_COMMANDS = ("enable", "disable", "pause", "resume", "home")
 
 
+def _finite(a: np.ndarray) -> bool:
+    """All entries finite (read every tick: the method form is about twice as fast)."""
+    return bool(np.isfinite(a).all())
+
+
 def _frozen(a, shape, dtype=np.float64) -> np.ndarray:
     arr = np.array(a, dtype=dtype).reshape(shape)
     arr.setflags(write=False)
@@ -67,7 +72,7 @@ class JointState:
 
     @property
     def ok(self) -> bool:
-        return self.valid and self.t_s > 0 and bool(np.all(np.isfinite(self.position)))
+        return self.valid and self.t_s > 0 and _finite(self.position)
 
 
 @dataclass(frozen=True)
@@ -83,7 +88,7 @@ class Pose:
 
     @property
     def ok(self) -> bool:
-        return self.valid and self.t_s > 0 and bool(np.all(np.isfinite(self.T)))
+        return self.valid and self.t_s > 0 and _finite(self.T)
 
 
 @dataclass(frozen=True)
@@ -104,8 +109,7 @@ class Wrench:
 
     @property
     def ok(self) -> bool:
-        return (self.valid and not self.saturated and self.t_s > 0
-                and bool(np.all(np.isfinite(self.wrench))))
+        return self.valid and not self.saturated and self.t_s > 0 and _finite(self.wrench)
 
 
 INVALID_POSE = Pose(0.0, np.full((4, 4), np.nan), valid=False)
