@@ -16,6 +16,7 @@ The approach direction is a parameter (default: from the superior side, downward
 
 from __future__ import annotations
 
+import bisect
 import csv
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,8 +45,14 @@ class Scenario:
 
     def target(self, t_s: float) -> np.ndarray:
         """Hand-target point (3,) in image mm at time ``t_s`` (held before/after the path)."""
-        t = self.waypoints_t
-        return np.array([np.interp(t_s, t, self.waypoints_image[:, a]) for a in range(3)])
+        t, p = self.waypoints_t, self.waypoints_image
+        if t_s <= t[0]:
+            return p[0].copy()
+        if t_s >= t[-1]:
+            return p[-1].copy()
+        k = bisect.bisect_right(t, t_s) - 1  # t[k] <= t_s < t[k + 1]; called every tick
+        f = (t_s - t[k]) / (t[k + 1] - t[k])
+        return p[k] + f * (p[k + 1] - p[k])
 
     @property
     def duration_s(self) -> float:
