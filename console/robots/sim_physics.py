@@ -81,6 +81,9 @@ def shift_wrench(w: np.ndarray, r_from_new_to_old: np.ndarray) -> np.ndarray:
     return np.concatenate([w[:3], w[3:] + np.cross(r_from_new_to_old, w[:3])])
 
 
+_NOISE_BLOCK = 1024
+
+
 @dataclass
 class ForceSensor:
     """Six-axis sensor model: ``reading = true + bias + noise``, saturated beyond ``range``.
@@ -102,6 +105,9 @@ class ForceSensor:
         self._rng = np.random.default_rng(self.seed)
         self._sigma = np.array([self.noise_n] * 3 + [self.noise_nmm] * 3)
         self._range = np.array([self.range_n] * 3 + [self.range_nmm] * 3)
+        # Noise drawn a block at a time (one draw per second at 1 kHz, not one per sample).
+        self._noise = np.empty((0, 6))
+        self._next = 0
 
     @property
     def range(self) -> np.ndarray:
@@ -110,8 +116,12 @@ class ForceSensor:
 
     def read(self, true_ee: np.ndarray) -> tuple[np.ndarray, bool]:
         """(reading (6,) in the ee frame, saturated)."""
-        raw = true_ee + self.bias + self._rng.normal(0.0, 1.0, 6) * self._sigma
-        saturated = bool(np.any(np.abs(raw) >= self._range))
+        if self._next >= len(self._noise):
+            self._noise = self._rng.normal(0.0, 1.0, (_NOISE_BLOCK, 6)) * self._sigma
+            self._next = 0
+        raw = true_ee + self.bias + self._noise[self._next]
+        self._next += 1
+        saturated = bool((np.abs(raw) >= self._range).any())
         return np.clip(raw, -self._range, self._range), saturated
 
 
