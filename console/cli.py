@@ -53,10 +53,9 @@ def _source_args(p: argparse.ArgumentParser, default: str | None = None) -> None
 def _load(args):
     from .anatomy.sources import load_source
 
-    spacing = None if args.spacing is None else args.spacing
-    if spacing is not None and len(spacing) not in (1, 3):
+    if args.spacing is not None and len(args.spacing) not in (1, 3):
         raise _InputError("--spacing takes one value or three (mm)")
-    seg = load_source(args.source, args.labels, spacing, args.header)
+    seg = load_source(args.source, args.labels, args.spacing, args.header)
     for w in seg.warnings:
         print(f"warning: {w}", file=sys.stderr)
     return seg

@@ -78,9 +78,11 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
                         (True,) * len(fields.names), vf_on=spec.vf_on,
                         burr_radius_mm=spec.burr_radius_mm, drill_on=True)
 
+    bias = sim.sensor_bias()  # constant: read once, not every tick
+
     def compensate(T_robot_ee, w_ee):
         # Until calibration lands: the simulator's exact load model and bias.
-        return w_ee - sim.ground_truth_load(T_robot_ee) - sim.sensor_bias()
+        return w_ee - sim.ground_truth_load(T_robot_ee) - bias
 
     config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
                         gravity=compensate, rate_hz=spec.rate_hz, command=spec.command)

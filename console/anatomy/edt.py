@@ -208,17 +208,24 @@ def signed_distance_int16(mask: np.ndarray, spacing, inner: tuple[slice, ...], m
     so that nothing saturates. ``work`` is an optional float32 buffer of the mask's shape.
     Returns the step used, mm.
     """
+    d2_out, d2_in, off, half = _both_edts(mask, spacing, inner, work)
+    span = max(math.sqrt(_max_value(d2_out)), math.sqrt(_max_value(d2_in))) - half
+    step = max(float(min_step), span / 32000.0)
+    _signed_quantise(d2_out, d2_in, off, half, 1.0 / step, out)
+    return step
+
+
+def _both_edts(mask, spacing, inner, work=None):
+    """(d2 to inside over the mask, d2 to outside over ``inner``, inner's offset, h_min/2)."""
     mask = np.ascontiguousarray(mask, dtype=np.bool_)
     if not mask.any() or mask.all():
         raise ValueError("signed_distance needs both inside and outside voxels")
-    d2_out = squared_edt(mask, spacing, work)
+    if inner is None:
+        inner = _grown_bbox(mask)
+    d2_out = squared_edt(mask, spacing, work)  # outside voxels: distance to the nearest inside
     d2_in = squared_edt(~mask[inner], spacing)
-    half = 0.5 * float(min(spacing))
-    span = max(math.sqrt(_max_value(d2_out)), math.sqrt(_max_value(d2_in))) - half
-    step = max(float(min_step), span / 32000.0)
     off = np.array([sl.start for sl in inner], np.int64)
-    _signed_quantise(d2_out, d2_in, off, half, 1.0 / step, out)
-    return step
+    return d2_out, d2_in, off, 0.5 * float(min(spacing))
 
 
 def _grown_bbox(mask: np.ndarray) -> tuple[slice, ...]:
@@ -249,14 +256,7 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
     Returns:
         float32 array (I, J, K), mm.
     """
-    mask = np.ascontiguousarray(mask, dtype=np.bool_)
-    if not mask.any() or mask.all():
-        raise ValueError("signed_distance needs both inside and outside voxels")
-    if inner is None:
-        inner = _grown_bbox(mask)
-    d2_out = squared_edt(mask, spacing)  # outside voxels: distance to the nearest inside one
-    d2_in = squared_edt(~mask[inner], spacing)
-    off = np.array([sl.start for sl in inner], np.int64)
-    out = np.empty(mask.shape, np.float32)
-    _signed_combine(d2_out, d2_in, off, 0.5 * float(min(spacing)), out)
+    d2_out, d2_in, off, half = _both_edts(mask, spacing, inner)
+    out = np.empty(d2_out.shape, np.float32)
+    _signed_combine(d2_out, d2_in, off, half, out)
     return out

@@ -11,6 +11,9 @@ sensor flange), ``tip`` (burr centre). Units: mm, N, N·mm, s, kg.
   noise and a saturation range.
 * **Virtual hand**: a spring-damper from a hand *target* point (moved by a person or a script)
   to the drill tip, giving a realistic hand force ``F_H``.
+
+The per-step physics is compiled in ``sim.py`` (``_sim_step``); ``load_wrench_robot`` here is
+the plain-numpy statement of the load model that the compiled one is tested against.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-GRAVITY_MM_S2 = 9806.65  # mm/s²
 G_ROBOT = np.array([0.0, 0.0, -1.0])  # gravity direction in the robot frame (z up)
 
 
@@ -68,17 +70,6 @@ def wrench_robot_to_ee(T_robot_ee: np.ndarray, w_robot: np.ndarray) -> np.ndarra
     """Re-express a wrench about the ee origin from robot axes to ee axes (6,)."""
     R = T_robot_ee[:3, :3]
     return np.concatenate([R.T @ w_robot[:3], R.T @ w_robot[3:]])
-
-
-def wrench_ee_to_robot(T_robot_ee: np.ndarray, w_ee: np.ndarray) -> np.ndarray:
-    """Re-express a wrench about the ee origin from ee axes to robot axes (6,)."""
-    R = T_robot_ee[:3, :3]
-    return np.concatenate([R @ w_ee[:3], R @ w_ee[3:]])
-
-
-def shift_wrench(w: np.ndarray, r_from_new_to_old: np.ndarray) -> np.ndarray:
-    """The same wrench about a new point: ``m_new = m_old + r × f`` with ``r = old − new``."""
-    return np.concatenate([w[:3], w[3:] + np.cross(r_from_new_to_old, w[:3])])
 
 
 _NOISE_BLOCK = 1024
@@ -136,8 +127,3 @@ class HandSpring:
     k_n_per_mm: float = 0.3
     c_n_s_per_mm: float = 0.01
     max_force_n: float = 15.0
-
-    def force(self, p_target: np.ndarray, p_tip: np.ndarray, v_tip: np.ndarray) -> np.ndarray:
-        f = self.k_n_per_mm * (p_target - p_tip) - self.c_n_s_per_mm * v_tip
-        n = float(np.linalg.norm(f))
-        return f * (self.max_force_n / n) if n > self.max_force_n else f
