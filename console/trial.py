@@ -65,19 +65,32 @@ def place_anatomy(sim: SimulatedREMS, start_image: np.ndarray) -> np.ndarray:
     return make_transform(np.eye(3), sim.tip_robot() - np.asarray(start_image))
 
 
-def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
-    """Run one trial and return its metrics (the ``vfconsole trial --json`` document)."""
-    if spec.target not in fields.names:
-        raise ValueError(f"target {spec.target!r} has no distance field; fields: "
-                         f"{', '.join(fields.names)}")
-    scen = make_scenario(seg, fields, spec)
-    sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=spec.seed), rate_hz=spec.rate_hz))
-    T_robot_image = place_anatomy(sim, scen.start_image)
-    fixture = spec.fixture or preset(spec.preset)
-    params = LiveParams(tuple(fields.names), (fixture,) * len(fields.names),
-                        (True,) * len(fields.names), vf_on=spec.vf_on,
-                        burr_radius_mm=spec.burr_radius_mm, drill_on=True)
+@dataclass
+class SimRig:
+    """The loop wired to a simulated REMS over one anatomy (what trials and the console run).
 
+    ``T_robot_image``: where the anatomy sits in the robot frame (ground truth; a
+    registration would estimate it).
+    """
+
+    sim: SimulatedREMS
+    loop: ControlLoop
+    params: ParamStore
+    drill: DrillVolume
+    metrics: TrialMetrics
+    T_robot_image: np.ndarray
+
+
+def sim_rig(seg: Segmentation, fields: SDFSet, params: LiveParams, start_image: np.ndarray,
+            *, seed: int = 0, rate_hz: float = 1000.0, command: str = "compliance",
+            clock=time.monotonic) -> SimRig:
+    """Simulator, placement, load compensation, drilling and metrics around one loop.
+
+    ``start_image`` (3,) mm: the image point put at the burr's home position.
+    ``params``: the loop's starting :class:`LiveParams` (names = the fields' names).
+    """
+    sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=seed), rate_hz=rate_hz))
+    T_robot_image = place_anatomy(sim, start_image)
     bias = sim.sensor_bias()  # constant: read once, not every tick
 
     def compensate(T_robot_ee, w_ee):
@@ -85,11 +98,29 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
         return w_ee - sim.ground_truth_load(T_robot_ee) - bias
 
     config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
-                        gravity=compensate, rate_hz=spec.rate_hz, command=spec.command)
+                        gravity=compensate, rate_hz=rate_hz, command=command)
     drill = DrillVolume.from_segmentation(seg, critical=list(fields.names))
-    metrics = TrialMetrics(fields.names, fixture.tau0_mm, fixture.tauf_mm,
+    ref = params.fixture[0]
+    metrics = TrialMetrics(fields.names, ref.tau0_mm, ref.tauf_mm,
                            voxel_volume_mm3=seg.voxel_volume_mm3)
-    loop = ControlLoop(sim, fields, ParamStore(params), config, drill, metrics)
+    store = ParamStore(params, clock=clock)
+    loop = ControlLoop(sim, fields, store, config, drill, metrics, clock=clock)
+    return SimRig(sim, loop, store, drill, metrics, T_robot_image)
+
+
+def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
+    """Run one trial and return its metrics (the ``vfconsole trial --json`` document)."""
+    if spec.target not in fields.names:
+        raise ValueError(f"target {spec.target!r} has no distance field; fields: "
+                         f"{', '.join(fields.names)}")
+    scen = make_scenario(seg, fields, spec)
+    fixture = spec.fixture or preset(spec.preset)
+    params = LiveParams(tuple(fields.names), (fixture,) * len(fields.names),
+                        (True,) * len(fields.names), vf_on=spec.vf_on,
+                        burr_radius_mm=spec.burr_radius_mm, drill_on=True)
+    rig = sim_rig(seg, fields, params, scen.start_image, seed=spec.seed,
+                  rate_hz=spec.rate_hz, command=spec.command)
+    sim, loop, metrics, T_robot_image = rig.sim, rig.loop, rig.metrics, rig.T_robot_image
     seconds = spec.seconds if spec.seconds is not None else scen.duration_s
     n_ticks = int(round(seconds * spec.rate_hz))
     sim.reset_hand()

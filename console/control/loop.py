@@ -55,7 +55,9 @@ class Snapshot:
     """What the loop publishes each tick (arrays are copies: safe to keep and read).
 
     Frames/units: ``p_image_tip`` mm (image), forces N in the robot frame, distances mm from
-    the burr surface, directions unit vectors in the image frame.
+    the burr surface, directions unit vectors in the image frame. ``pose_age_ms`` and
+    ``force_age_ms``: age of the pose and force samples at the robot's state time (ms; NaN
+    when the sample is invalid).
     """
 
     t_s: float
@@ -75,6 +77,8 @@ class Snapshot:
     faults: tuple[str, ...]
     safety: str = ""
     conditions: tuple[str, ...] = ()
+    pose_age_ms: float = float("nan")
+    force_age_ms: float = float("nan")
 
 
 @dataclass
@@ -134,6 +138,7 @@ class ControlLoop:
         self._steppable = isinstance(backend, Steppable)  # (a protocol check is slow per tick)
         self._arrays = params.current.arrays()
         self._param_obj = params.current
+        self._set_gains(params.current.gains)
         self.safety = safety or SafetyMonitor(SafetyConfig(stale_s=cfg.force_stale_s))
         self.events: list = []  # ParamEvent and SafetyEvent records, in order
         self.faults: list[str] = []  # every fault message latched during the run
@@ -217,7 +222,9 @@ class ControlLoop:
             f_sdf=self._f_sdf.copy(), f_c=self._f_c.copy(), distances_mm=self._dist.copy(),
             directions_image=self._dirs_image.copy(), far=self._far.copy(),
             nearest=self.fields.names[nearest] if nearest >= 0 else None,
-            faults=faults, safety=decision.state, conditions=decision.conditions)
+            faults=faults, safety=decision.state, conditions=decision.conditions,
+            pose_age_ms=(st.t_s - cp.t_s) * 1e3 if cp.ok else float("nan"),
+            force_age_ms=(st.t_s - cf.t_s) * 1e3 if cf.ok else float("nan"))
         self.snapshot = snap
         return snap
 
@@ -272,8 +279,18 @@ class ControlLoop:
         events = self.params.apply()
         if events:
             self.events.extend(events)
-            self._param_obj = self.params.current
+            old, self._param_obj = self._param_obj, self.params.current
             self._arrays = self._param_obj.arrays()
+            if self._param_obj.gains != old.gains:
+                self._set_gains(self._param_obj.gains)
+
+    def _set_gains(self, gains: AdmittanceGains) -> None:
+        """Admittance gains: the console's own law (velocity path) and, where the backend
+        runs its own admittance and lets us set it (the simulator), the robot's."""
+        self.config.gains = gains
+        setter = getattr(self.backend, "set_admittance_gains", None)
+        if setter is not None:
+            setter(gains)
 
     def _plan_command(self, usable: bool) -> None:
         """This tick's command before the safety check (which sees its magnitudes).

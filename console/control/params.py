@@ -9,6 +9,7 @@ at the start of a tick, which swaps in the new object and returns the events
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import time
 from dataclasses import dataclass, field, replace
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..anatomy.sdf import BURR_RADIUS_MAX_MM
+from .admittance import AdmittanceGains
 from .virtual_fixture import MODES, FixtureParams, params_arrays, preset
 
 
@@ -31,6 +33,8 @@ class LiveParams:
         mode: compliance rule, ``paper`` or ``passive``.
         burr_radius_mm: burr radius (distance is measured from the burr surface).
         drill_on: whether the burr removes material.
+        gains: admittance gains (the robot's own law on the compliance path, the console's
+            on the velocity path).
     """
 
     names: tuple[str, ...]
@@ -40,6 +44,7 @@ class LiveParams:
     mode: str = "paper"
     burr_radius_mm: float = 1.0
     drill_on: bool = False
+    gains: AdmittanceGains = field(default_factory=AdmittanceGains)
 
     def __post_init__(self) -> None:
         A = len(self.names)
@@ -52,6 +57,8 @@ class LiveParams:
         if not (np.isfinite(r) and 0.0 < r <= BURR_RADIUS_MAX_MM):
             raise ValueError(f"LiveParams.burr_radius_mm {r}: must be in (0, "
                              f"{BURR_RADIUS_MAX_MM}] mm")
+        if not isinstance(self.gains, AdmittanceGains):
+            raise ValueError("LiveParams.gains must be AdmittanceGains")
 
     @classmethod
     def from_preset(cls, names, preset_name: str = "dental_stone", **kw) -> LiveParams:
@@ -65,6 +72,10 @@ class LiveParams:
         off = ~np.asarray(self.enabled, dtype=bool)
         tau0[off], tauf[off] = -2.0, -1.0  # d ≥ τf for every real distance: no force
         return tau0, tauf, lam
+
+
+#: The keys :meth:`ParamStore.request` accepts.
+PARAM_KEYS = ("vf_on", "mode", "burr_radius_mm", "drill_on", "gains", "fixture", "enabled")
 
 
 @dataclass(frozen=True)
@@ -91,7 +102,8 @@ class ParamStore:
     def request(self, source: str, **changes) -> LiveParams:
         """Validate ``changes`` against the current parameters and queue them.
 
-        Keys: ``vf_on``, ``mode``, ``burr_radius_mm``, ``drill_on``, ``fixture`` (a
+        Keys: ``vf_on``, ``mode``, ``burr_radius_mm``, ``drill_on``, ``gains``
+        (:class:`AdmittanceGains`), ``fixture`` (a
         ``{name: FixtureParams}`` dict) and ``enabled`` (a ``{name: bool}`` dict). Raises
         ValueError naming the bad field; returns the parameters as they will be.
         """
@@ -118,8 +130,7 @@ class ParamStore:
             self.current = new
 
     def _merge(self, base: LiveParams, changes: dict) -> LiveParams:
-        unknown = set(changes) - {"vf_on", "mode", "burr_radius_mm", "drill_on", "fixture",
-                                  "enabled"}
+        unknown = set(changes) - set(PARAM_KEYS)
         if unknown:
             raise ValueError(f"unknown parameter(s) {sorted(unknown)}")
         kw = {k: v for k, v in changes.items() if k not in ("fixture", "enabled")}
@@ -154,4 +165,6 @@ def _describe(p: LiveParams, key: str):
         return {n: (f.tau0_mm, f.tauf_mm, f.lam) for n, f in zip(p.names, value, strict=True)}
     if key == "enabled":
         return dict(zip(p.names, value, strict=True))
+    if key == "gains":
+        return dataclasses.asdict(value)
     return value

@@ -212,6 +212,12 @@ class SimulatedREMS:
         with self._lock:
             return self._T_tip[:3, 3].copy()
 
+    def set_admittance_gains(self, gains: AdmittanceGains) -> None:
+        """Change the robot's own admittance gains (takes effect at the next step)."""
+        with self._lock:
+            self.config.gains = gains
+            self._G = gains.diagonal()
+
     def sensor_bias(self) -> np.ndarray:
         return self.config.sensor.bias.copy()
 
