@@ -1,0 +1,398 @@
+"""The console process: anatomy, distance fields, backend, loop thread, web UI and REST API.
+
+This is the one module that wires threads (DESIGN §3, §6). :class:`Console` owns the loop
+and its thread and is the single, thread-safe command surface that both the viser panels
+(``console/ui``) and the REST API (``console/api.py``) call, so a change through one shows
+up in the other: parameters go through :class:`~console.control.params.ParamStore` (validated
+at once, applied between ticks, recorded as events); operator buttons set flags the loop
+reads once per tick; reads come from the loop's published :class:`Snapshot` (immutable).
+
+Frames: the viewer's world frame is the **image** frame (anatomy meshes in image mm); the
+robot frame sits in it at ``T_image_robot`` (from registration; the simulator's ground truth
+until calibration lands).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .anatomy.sdf import BURR_RADIUS_MAX_MM, SDFSet
+from .anatomy.segmentation import Segmentation
+from .control.admittance import AdmittanceGains
+from .control.loop import LoopThread, Snapshot
+from .control.params import LiveParams
+from .control.timing import configure_realtime, restore_realtime
+from .control.virtual_fixture import MODES, PRESETS, TAU_F_MAX_MM, FixtureParams, preset
+from .frames import apply, invert
+from .trial import sim_rig
+
+BACKENDS = ("sim",)
+
+#: Slider bounds the panels and the API share (the validators enforce the hard ones).
+PARAM_BOUNDS = {
+    "tau0_mm": (0.0, TAU_F_MAX_MM - 0.1),
+    "tauf_mm": (0.1, TAU_F_MAX_MM),
+    "lam": (0.05, 10.0),
+    "burr_radius_mm": (0.1, BURR_RADIUS_MAX_MM),
+    "translation_gain": (0.0, 5.0),
+    "rotation_gain": (0.0, 5e-3),
+    "max_linear_speed": (0.5, 20.0),
+}
+
+_GAIN_KEYS = tuple(f.name for f in dataclasses.fields(AdmittanceGains))
+
+
+class CommandError(ValueError):
+    """A command or parameter document the console refuses; the message names the field."""
+
+
+def start_point(seg: Segmentation, height_mm: float = 5.0, stats=None) -> np.ndarray:
+    """Image point (mm) above the middle of the drillable material, ``height_mm`` over its top.
+
+    Where the burr starts: above the bone, so the operator drills down into it (image +z is
+    superior in LPS). ``stats``: ``seg.stats()`` when the caller has it already.
+    """
+    stats = {s.name: s for s in (stats if stats is not None else seg.stats())}
+    names = [s.name for s in seg.segments if s.drillable] or [s.name for s in seg.segments]
+    boxes = [stats[n].bbox_mm for n in names if n in stats and stats[n].bbox_mm is not None]
+    if not boxes:
+        raise ValueError("the segmentation has no voxels to place the drill above")
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    centre = (lo + hi) / 2.0
+    return np.array([centre[0], centre[1], hi[2] + height_mm])
+
+
+@dataclass
+class ConsoleOptions:
+    """How the console runs (``vfconsole run``'s options that reach the loop)."""
+
+    backend: str = "sim"
+    preset: str = "dental_stone"
+    burr_radius_mm: float = 1.0
+    rate_hz: float = 1000.0
+    seed: int = 0
+    switch_interval_s: float = 1e-4  # DESIGN §6: the loop needs the GIL back quickly
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend {self.backend!r}: valid {', '.join(BACKENDS)}")
+        preset(self.preset)  # ValueError listing the presets
+
+
+class Console:
+    """The running console: loop + backend over one anatomy; thread-safe operator surface.
+
+    Call :meth:`start` once, :meth:`stop` at the end (robot held, thread joined).
+    """
+
+    def __init__(self, seg: Segmentation, fields: SDFSet, options: ConsoleOptions | None = None,
+                 source: str = "") -> None:
+        self.options = opt = options or ConsoleOptions()
+        self.seg = seg
+        self.fields = fields
+        self.source = source
+        self.preset_name = opt.preset
+        self.stats = {st.name: st for st in seg.stats()}
+        params = LiveParams.from_preset(fields.names, opt.preset,
+                                        burr_radius_mm=opt.burr_radius_mm)
+        start = start_point(seg, stats=list(self.stats.values()))
+        self.rig = sim_rig(seg, fields, params, start, seed=opt.seed, rate_hz=opt.rate_hz)
+        self.backend = self.rig.sim
+        self.loop = self.rig.loop
+        self.params = self.rig.params
+        self.T_image_robot = invert(self.rig.T_robot_image)
+        self.thread: LoopThread | None = None
+        self._realtime = None
+        self._lock = threading.Lock()  # serialises operator commands from UI and API
+        self._t_start = time.monotonic()
+        self._hand_image: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Enable the simulated robot and start the loop thread (real time)."""
+        self.backend.reset_hand()
+        self.backend.state_command("enable")
+        self._realtime = configure_realtime(switch_interval_s=self.options.switch_interval_s)
+        self.thread = LoopThread(self.loop)
+        self.thread.start()
+
+    def stop(self) -> None:
+        """Hold the robot, stop the loop, disable the robot (idempotent)."""
+        self.loop.operator_enable = False
+        if self.thread is not None and self.thread.is_alive():
+            time.sleep(5 * self.loop.dt)  # a few ticks: the loop commands its hold itself
+            self.thread.stop()
+        self.backend.servo_cf(np.zeros(6))
+        self.backend.state_command("disable")
+        if self._realtime is not None:
+            restore_realtime(self._realtime)
+            self._realtime = None
+
+    @property
+    def running(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
+
+    # ------------------------------------------------------------------ reads
+    @property
+    def snapshot(self) -> Snapshot | None:
+        """The loop's latest snapshot (immutable; None before the first tick)."""
+        return self.loop.snapshot
+
+    def loop_stats(self) -> dict:
+        """Rate and lateness of the last ticks (``LoopStats`` as a dict; NaN → None)."""
+        if self.thread is None:
+            return {"rate_hz": None, "late_p50_ms": None, "late_p99_ms": None,
+                    "late_max_ms": None, "missed": 0, "ticks": 0}
+        return _finite_or_none(dataclasses.asdict(self.thread.timer.stats()))
+
+    def status(self) -> dict:
+        """Everything the Live panel and ``GET /api/status`` show (JSON-ready)."""
+        snap = self.snapshot
+        decision = self.loop.decision
+        fault = decision.fault if decision is not None else None
+        doc = {
+            "backend": self.options.backend,
+            "source": self.source,
+            "running": self.running,
+            "uptime_s": time.monotonic() - self._t_start,
+            "robot_state": snap.state if snap else None,
+            "safety": snap.safety if snap else None,
+            "hold": snap.hold if snap else True,
+            "operator_enable": bool(self.loop.operator_enable),
+            "estop": bool(self.loop.operator_estop),
+            "fault": None if fault is None else {"code": fault.code, "message": fault.message,
+                                                 "t_s": fault.t_s},
+            "conditions": list(snap.conditions) if snap else [],
+            "fault_history": list(dict.fromkeys(self.loop.faults)),
+            "loop": self.loop_stats(),
+            "streams": {"pose_age_ms": snap.pose_age_ms if snap else None,
+                        "force_age_ms": snap.force_age_ms if snap else None,
+                        "snapshot_age_ms": (time.monotonic() - snap.t_s) * 1e3
+                        if snap else None},
+            "nearest": None,
+            "tick": snap.tick if snap else 0,
+        }
+        if snap is not None and snap.nearest is not None:
+            k = self.fields.names.index(snap.nearest)
+            # beyond_field: farther than the field reaches; the distance is a lower bound.
+            doc["nearest"] = {"name": snap.nearest,
+                              "distance_mm": float(snap.distances_mm[k]),
+                              "beyond_field": bool(snap.far[k])}
+        return _finite_or_none(doc)
+
+    def anatomies(self) -> list[dict]:
+        """Every segment: name, label, colour (hex), drillable, and whether it has a field."""
+        crit = set(self.fields.names)
+        out = []
+        for s in self.seg.segments:
+            out.append({"name": s.name, "label": int(s.label), "color": _hex(s.color),
+                        "drillable": bool(s.drillable), "critical": s.name in crit,
+                        "volume_mm3": self.stats[s.name].volume_mm3
+                        if s.name in self.stats else None})
+        return out
+
+    def params_doc(self, p: LiveParams | None = None) -> dict:
+        """The live parameters as a JSON document (the ``/api/params`` schema)."""
+        p = p or self.params.current
+        return {
+            "preset": self.preset_name,
+            "vf_on": p.vf_on,
+            "mode": p.mode,
+            "burr_radius_mm": p.burr_radius_mm,
+            "drill_on": p.drill_on,
+            "gains": dataclasses.asdict(p.gains),
+            "anatomies": {n: {"enabled": on, "tau0_mm": f.tau0_mm, "tauf_mm": f.tauf_mm,
+                              "lam": f.lam}
+                          for n, f, on in zip(p.names, p.fixture, p.enabled, strict=True)},
+        }
+
+    def trial(self) -> dict:
+        """Trial metrics so far (drilled volume, damage and minimum distance per anatomy)."""
+        doc = self.rig.metrics.summary()
+        doc["removed_mm3"] = float(self.rig.drill.removed_volume_mm3)
+        return _finite_or_none(doc)
+
+    # ------------------------------------------------------------------ parameters
+    def update_params(self, doc: dict, source: str) -> dict:
+        """Validate a (partial) parameter document and queue it; the parameters as they will be.
+
+        Same schema as :meth:`params_doc` (``preset`` applies a preset's τ0/τf/λ to every
+        anatomy first). Raises :class:`CommandError` naming the field that is wrong.
+        """
+        if not isinstance(doc, dict):
+            raise CommandError("parameters must be a JSON object")
+        with self._lock:
+            changes = self._changes(doc)
+            try:
+                candidate = self.params.request(source, **changes) if changes else \
+                    self.params.current
+            except ValueError as exc:
+                raise CommandError(str(exc)) from None
+            if "preset" in doc:
+                self.preset_name = doc["preset"]
+            return self.params_doc(candidate)
+
+    def apply_preset(self, name: str, source: str) -> dict:
+        """Every anatomy's τ0/τf/λ from preset ``name`` (``dental_stone``, ``temporal_bone``)."""
+        return self.update_params({"preset": name}, source)
+
+    def _changes(self, doc: dict) -> dict:
+        """The ParamStore request of a parameter document (CommandError naming bad fields)."""
+        known = {"preset", "vf_on", "mode", "burr_radius_mm", "drill_on", "gains", "anatomies"}
+        unknown = sorted(set(doc) - known)
+        if unknown:
+            raise CommandError(f"unknown parameter(s) {unknown}; known: {sorted(known)}")
+        cur = self.params.current
+        changes: dict = {}
+        for key in ("vf_on", "drill_on"):
+            if key in doc:
+                changes[key] = _bool(doc[key], key)
+        if "mode" in doc:
+            if doc["mode"] not in MODES:
+                raise CommandError(f"mode {doc['mode']!r}: valid {', '.join(MODES)}")
+            changes["mode"] = doc["mode"]
+        if "burr_radius_mm" in doc:
+            changes["burr_radius_mm"] = _number(doc["burr_radius_mm"], "burr_radius_mm")
+        if "gains" in doc:
+            g = doc["gains"]
+            if not isinstance(g, dict) or set(g) - set(_GAIN_KEYS):
+                raise CommandError(f"gains must be an object with keys among {list(_GAIN_KEYS)}")
+            values = dataclasses.asdict(cur.gains)
+            values.update({k: _number(v, f"gains.{k}") for k, v in g.items()})
+            try:
+                changes["gains"] = AdmittanceGains(**values)
+            except ValueError as exc:
+                raise CommandError(str(exc)) from None
+        fixture = dict(zip(cur.names, cur.fixture, strict=True))
+        touched: set[str] = set()
+        if "preset" in doc:
+            try:
+                p = preset(doc["preset"])
+            except ValueError as exc:
+                raise CommandError(str(exc)) from None
+            fixture = dict.fromkeys(cur.names, p)
+            touched = set(cur.names)
+        if "anatomies" in doc:
+            per = doc["anatomies"]
+            if not isinstance(per, dict):
+                raise CommandError("anatomies must be an object {name: {...}}")
+            enabled = {}
+            for name, fields in per.items():
+                if name not in cur.names:
+                    raise CommandError(f"anatomies: no anatomy {name!r}; anatomies: "
+                                       f"{', '.join(cur.names)}")
+                if not isinstance(fields, dict) or set(fields) - {"enabled", "tau0_mm",
+                                                                  "tauf_mm", "lam"}:
+                    raise CommandError(f"anatomies[{name!r}] must be an object with keys among "
+                                       "enabled, tau0_mm, tauf_mm, lam")
+                if "enabled" in fields:
+                    enabled[name] = _bool(fields["enabled"], f"anatomies[{name!r}].enabled")
+                f = fixture[name]
+                vals = {k: _number(fields.get(k, getattr(f, k)), f"anatomies[{name!r}].{k}")
+                        for k in ("tau0_mm", "tauf_mm", "lam")}
+                if any(k in fields for k in vals):
+                    try:
+                        fixture[name] = FixtureParams(**vals)
+                    except ValueError as exc:
+                        raise CommandError(f"anatomies[{name!r}]: {exc}") from None
+                    touched.add(name)
+            if enabled:
+                changes["enabled"] = enabled
+        if touched:
+            changes["fixture"] = {n: fixture[n] for n in cur.names if n in touched}
+        return changes
+
+    # ------------------------------------------------------------------ operator
+    def enable(self, source: str = "ui") -> None:
+        """The operator's enable (a press: the safety layer needs a fresh edge while idle)."""
+        if self.loop.operator_enable:
+            # Already pressed (e.g. after a fault): release for one tick so the next press
+            # is a real edge, as a deadman pedal would be lifted and pressed again.
+            self.loop.operator_enable = False
+            time.sleep(3 * self.loop.dt)
+        self.loop.operator_enable = True
+
+    def disable(self, source: str = "ui") -> None:
+        """Release enable: the loop holds at once (no fault)."""
+        self.loop.operator_enable = False
+
+    def estop(self, source: str = "ui") -> None:
+        """Engage the e-stop: hold at once, latch a fault."""
+        self.loop.operator_estop = True
+        self.loop.operator_enable = False
+
+    def release_estop(self, source: str = "ui") -> None:
+        """Release the e-stop button (the fault stays latched until acknowledged)."""
+        self.loop.operator_estop = False
+
+    def acknowledge(self, source: str = "ui") -> None:
+        """Acknowledge the latched fault (then clear the condition and enable again)."""
+        self.loop.acknowledge()
+
+    # ------------------------------------------------------------------ virtual hand
+    def hand_target_image(self) -> np.ndarray | None:
+        """Where the virtual hand pulls the burr (image mm), None when it lets go."""
+        return None if self._hand_image is None else self._hand_image.copy()
+
+    def set_hand_image(self, p_image) -> None:
+        """Pull the burr toward ``p_image`` (3,) image mm through the simulator's hand spring."""
+        p = np.asarray(p_image, dtype=float).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise CommandError(f"hand target {p.tolist()} is not finite")
+        self._hand_image = p
+        self.backend.set_hand_target(apply(self.rig.T_robot_image, p))
+
+    def reset_hand(self) -> None:
+        """Put the hand on the burr: no pull."""
+        self.backend.reset_hand()
+        self._hand_image = None
+
+    def tip_image(self) -> np.ndarray:
+        """The burr centre now (image mm), from the latest snapshot or the robot."""
+        snap = self.snapshot
+        if snap is not None and np.all(np.isfinite(snap.p_image_tip)):
+            return snap.p_image_tip.copy()
+        return apply(self.T_image_robot, self.backend.tip_robot())
+
+
+def _hex(rgb) -> str:
+    r, g, b = (min(255, max(0, round(float(c) * 255))) for c in rgb)
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+def _bool(v, name: str) -> bool:
+    if not isinstance(v, bool):
+        raise CommandError(f"{name} must be true or false, got {v!r}")
+    return v
+
+
+def _number(v, name: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise CommandError(f"{name} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _finite_or_none(x):
+    """JSON-ready copy: NaN/inf → None (JSON has no NaN; None says "no value", never 0)."""
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+__all__ = ["Console", "ConsoleOptions", "CommandError", "PARAM_BOUNDS", "PRESETS",
+           "start_point"]
