@@ -75,6 +75,7 @@ class ConsoleOptions:
 
     backend: str = "sim"
     preset: str = "dental_stone"
+    mode: str = "paper"
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
     seed: int = 0
@@ -100,7 +101,7 @@ class Console:
         self.source = source
         self.preset_name = opt.preset
         self.stats = {st.name: st for st in seg.stats()}
-        params = LiveParams.from_preset(fields.names, opt.preset,
+        params = LiveParams.from_preset(fields.names, opt.preset, mode=opt.mode,
                                         burr_radius_mm=opt.burr_radius_mm)
         start = start_point(seg, stats=list(self.stats.values()))
         self.rig = sim_rig(seg, fields, params, start, seed=opt.seed, rate_hz=opt.rate_hz)
@@ -396,3 +397,176 @@ def _finite_or_none(x):
 
 __all__ = ["Console", "ConsoleOptions", "CommandError", "PARAM_BOUNDS", "PRESETS",
            "start_point"]
+
+
+# ====================================================================== serving
+LOOPBACK_NAMES = ("localhost",)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` binds only the loopback interface (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: assume it reaches the network
+
+
+class PortBusyError(OSError):
+    """A port the console needs is taken (the message names it and the option to change)."""
+
+
+def bind_socket(host: str, port: int, option: str):
+    """A listening TCP socket on ``host:port``; :class:`PortBusyError` naming ``option``."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise PortBusyError(f"cannot listen on {host}:{port} ({exc.strerror}); another "
+                            f"program (another vfconsole?) uses it: pass {option} "
+                            "with a free port") from None
+    sock.listen(128)
+    return sock
+
+
+def port_free(host: str, port: int) -> bool:
+    """Whether ``host:port`` can be bound now (checked before the slow start-up steps)."""
+    try:
+        bind_socket(host, port, "").close()
+    except PortBusyError:
+        return False
+    return True
+
+
+@dataclass
+class ServeOptions:
+    """Where and how ``vfconsole run`` serves the console."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080  # viser: the 3D scene and panels (page + WebSocket)
+    api_port: int = 8081  # FastAPI: REST API and its docs
+    token: str | None = None  # required by the API on a non-loopback bind
+    scene_hz: float = 30.0  # scene updates (poses, arrows, lines)
+    panel_hz: float = 5.0  # panels (status, metrics, plots)
+    mesh_hz: float = 2.0  # re-meshing of drilled bone
+
+
+class ConsoleServer:
+    """The console's servers around a :class:`Console`: viser (scene + panels), the REST API
+    (uvicorn), and the UI thread that pushes snapshots to the browser.
+
+    ``start()`` binds both ports (PortBusyError naming the option), builds the scene, starts
+    the servers, the UI thread and the loop; ``stop()`` holds the robot first, then stops
+    everything (idempotent).
+    """
+
+    def __init__(self, console: Console, options: ServeOptions | None = None,
+                 log=print) -> None:
+        self.console = console
+        self.options = opt = options or ServeOptions()
+        self.log = log
+        if not is_loopback(opt.host) and not opt.token:
+            raise ValueError(f"--host {opt.host} is not loopback: the API then needs a token "
+                             "(--token)")
+        if opt.port == opt.api_port:
+            raise ValueError(f"--port and --api-port are both {opt.port}: they must differ")
+        self.viser = None
+        self.ui = None
+        self._uvicorn = None
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self.ui_error: BaseException | None = None
+
+    @property
+    def viewer_url(self) -> str:
+        return f"http://{_url_host(self.options.host)}:{self.options.port}"
+
+    @property
+    def api_url(self) -> str:
+        return f"http://{_url_host(self.options.host)}:{self.options.api_port}"
+
+    def start(self) -> None:
+        import uvicorn
+
+        from . import ui
+        from .api import make_api
+
+        opt = self.options
+        api_sock = bind_socket(opt.host, opt.api_port, "--api-port")
+        try:
+            if not port_free(opt.host, opt.port):
+                raise PortBusyError(f"cannot listen on {opt.host}:{opt.port} (in use): pass "
+                                    "--port with a free port")
+            t0 = time.perf_counter()
+            self.viser = ui.open_server(opt.host, opt.port)
+            self.ui = ui.ConsoleUI(self.viser, self.console)
+            self.log(f"scene ready in {time.perf_counter() - t0:.1f} s")
+        except BaseException:
+            api_sock.close()
+            if self.viser is not None:
+                self.viser.stop()
+            raise
+        app = make_api(self.console, token=opt.token, viewer_url=self.viewer_url)
+        config = uvicorn.Config(app, log_level="warning", lifespan="off")
+        self._uvicorn = uvicorn.Server(config)
+        self._spawn("vfconsole-api", lambda: self._uvicorn.run(sockets=[api_sock]))
+        self.console.start()
+        self._spawn("vfconsole-ui", self._ui_loop)
+
+    def _spawn(self, name: str, target) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _ui_loop(self) -> None:
+        """Scene at ``scene_hz``, panels and meshes at their slower rates, on deadlines."""
+        opt = self.options
+        period = 1.0 / opt.scene_hz
+        every_panel = max(1, round(opt.scene_hz / opt.panel_hz))
+        every_mesh = max(1, round(opt.scene_hz / opt.mesh_hz))
+        k = 0
+        next_t = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                self.ui.update()
+                if k % every_panel == 0:
+                    self.ui.refresh_panels()
+                if k % every_mesh == 0:
+                    self.ui.update_meshes()
+                k += 1
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay < -period:
+                    next_t = time.monotonic()  # fell behind: skip, do not catch up
+                self._stop.wait(max(0.0, delay))
+        except BaseException as exc:  # surfaced by the owner; the loop keeps supervising
+            self.ui_error = exc
+            raise
+
+    def stop(self) -> None:
+        """Hold the robot and stop the loop first, then the UI and the servers."""
+        self.console.stop()
+        self._stop.set()
+        if self._uvicorn is not None:
+            self._uvicorn.should_exit = True
+        for t in self._threads:
+            t.join(timeout=3.0)
+        if self.ui is not None:
+            self.ui.close()
+        if self.viser is not None:
+            self.viser.stop()
+            self.viser = None
+
+
+def _url_host(host: str) -> str:
+    if host in ("0.0.0.0", "::"):
+        return "localhost"
+    return f"[{host}]" if ":" in host else host

@@ -2,7 +2,7 @@
 
 Subcommands::
 
-    vfconsole run            the console's main job (until the UI lands: the pipeline summary)
+    vfconsole run            the console: loop + viser scene + REST API on localhost
     vfconsole anatomy info   the segments of a SOURCE: label, voxels, volume, bounding box
     vfconsole sdf build      build (and cache) the distance fields of a SOURCE
     vfconsole sdf query      distance/direction to every anatomy at a point (image mm)
@@ -180,7 +180,97 @@ def cmd_sdf_export(args) -> int:
 
 
 def cmd_run(args) -> int:
-    """Until the console UI exists: load the anatomy, build its fields, show the pipeline."""
+    """The console: loop thread against the simulator, viser scene and REST API on localhost."""
+    if args.summary:
+        return _pipeline_summary(args)
+    from .anatomy.sdf import load_or_build
+    from .app import Console, ConsoleOptions, ConsoleServer, ServeOptions, is_loopback
+
+    t_start = time.perf_counter()
+    token = args.token
+    if not is_loopback(args.host):
+        import secrets
+
+        token = token or secrets.token_urlsafe(24)
+        print(f"WARNING: binding {args.host}: the console is reachable from the network. The "
+              "3D page (viser) has NO authentication: anyone who reaches "
+              f"port {args.port} can press enable. The REST API needs the token "
+              f"{token} (Authorization: Bearer ...).", file=sys.stderr)
+    serve = ServeOptions(host=args.host, port=args.port, api_port=args.api_port, token=token)
+    options = ConsoleOptions(backend=args.backend, preset=args.preset, mode=args.mode,
+                             burr_radius_mm=args.burr_radius)
+    _check_ports(serve)  # fail at once, before the slow steps
+    print(f"[1/4] loading anatomy {args.source} ...", flush=True)
+    seg = _load(args)
+    print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+    fields, cached = load_or_build(seg, args.critical or None, args.margin)
+    print(f"      {', '.join(fields.names)}: {'from cache' if cached else 'built'}",
+          flush=True)
+    print(f"[3/4] loop against the {args.backend} backend "
+          f"({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+    console = Console(seg, fields, options, source=args.source)
+    server = ConsoleServer(console, serve)
+    print(f"[4/4] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+    server.start()
+    print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
+          f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+          "Ctrl-C stops (the robot is held first).", flush=True)
+    if args.open_browser or (args.open_browser is None and _has_display()):
+        import webbrowser
+
+        webbrowser.open(server.viewer_url)
+    return _serve_until_interrupted(server)
+
+
+def _has_display() -> bool:
+    import os
+
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY")
+                                                       or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _check_ports(serve) -> None:
+    from .app import PortBusyError, port_free
+
+    for port, option in ((serve.port, "--port"), (serve.api_port, "--api-port")):
+        if not port_free(serve.host, port):
+            raise PortBusyError(f"port {port} on {serve.host} is in use (another vfconsole?): "
+                                f"pass {option} with a free port")
+
+
+def _serve_until_interrupted(server) -> int:
+    """Block until Ctrl-C or SIGTERM, then stop cleanly (robot held, servers closed)."""
+    import signal
+
+    def terminate(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    code = 0
+    try:
+        while True:
+            time.sleep(0.2)
+            loop_thread = server.console.thread
+            if loop_thread is not None and not loop_thread.is_alive():
+                print(f"vfconsole: the control loop stopped: {loop_thread.error!r}",
+                      file=sys.stderr)
+                code = 1
+                break
+            if server.ui_error is not None:
+                print(f"vfconsole: the UI thread failed: {server.ui_error!r}", file=sys.stderr)
+                code = 1
+                break
+    except KeyboardInterrupt:
+        print("\nstopping: robot held ...", flush=True)
+    finally:
+        server.stop()
+        signal.signal(signal.SIGTERM, previous)
+    print("vfconsole stopped.", flush=True)
+    return code
+
+
+def _pipeline_summary(args) -> int:
+    """``run --summary``: load the anatomy, build its fields, show the fixture on a descent."""
     from .anatomy.sdf import load_or_build
     from .control.virtual_fixture import preset, virtual_fixture_force
 
@@ -212,7 +302,6 @@ def cmd_run(args) -> int:
         k = fields.index(q.nearest)
         print(f"{p[2]:>8.2f}{q.nearest:>18.18}{q.distance_mm[k]:>9.2f}"
               f"{np.linalg.norm(f_sdf):>11.3f}{f_c[2]:>9.3f}")
-    print("\nThe console UI is not built yet: this is the pipeline the loop will run.")
     return 0
 
 
@@ -273,11 +362,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"vfconsole {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    run = sub.add_parser("run", help="start the console's main job (now: pipeline summary)",
-                         description="Load the anatomy (the embedded phantom by default), build "
-                                     "or load its distance fields and show the virtual "
-                                     "fixture along a descent onto a structure.")
+    run = sub.add_parser(
+        "run", help="start the console (loop + 3D scene + REST API on localhost)",
+        description="Load the anatomy (the embedded phantom by default) and its distance "
+                    "fields, run the admittance loop in a thread against the backend, and "
+                    "serve the console (viser 3D scene and panels) and the REST API on "
+                    "localhost. Ctrl-C holds the robot and stops.")
     _source_args(run, default="phantom")
+    run.add_argument("--backend", default="sim", choices=["sim"],
+                     help="robot backend (default: the simulated REMS)")
+    run.add_argument("--host", default="127.0.0.1",
+                     help="address to bind (default 127.0.0.1; anything else exposes an "
+                          "unauthenticated 3D page and needs an API token)")
+    run.add_argument("--port", type=int, default=8080, help="console (viser) port")
+    run.add_argument("--api-port", type=int, default=8081, help="REST API port")
+    run.add_argument("--token", help="API token for a non-loopback bind (default: generated)")
+    run.add_argument("--open-browser", action=argparse.BooleanOptionalAction, default=None,
+                     help="open the console in the default browser (default: when there is "
+                          "a display)")
+    run.add_argument("--summary", action="store_true",
+                     help="print the pipeline summary (fields, a descent onto a structure) "
+                          "and exit without serving")
     run.add_argument("--preset", default="dental_stone",
                      help="fixture parameters: dental_stone or temporal_bone")
     run.add_argument("--mode", default="paper", choices=["paper", "passive"],
@@ -368,10 +473,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from .anatomy.sdf import SDFError
     from .anatomy.segmentation import SegmentationError
+    from .app import PortBusyError
 
     try:
         return args.func(args)
-    except (SegmentationError, SDFError, _InputError, KeyError, ValueError) as exc:
+    except (SegmentationError, SDFError, _InputError, KeyError, ValueError,
+            PortBusyError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         print(f"vfconsole: error: {msg}", file=sys.stderr)
         return EXIT_INPUT_ERROR

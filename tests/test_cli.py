@@ -105,7 +105,7 @@ def test_sdf_build_uses_cache_second_time(capsys):
 
 
 def test_run_prints_pipeline(capsys):
-    code, out, _ = run_cli(capsys, "run", "--margin", "6")
+    code, out, _ = run_cli(capsys, "run", "--summary", "--margin", "6")
     assert code == 0
     assert "Bony Labyrinth" in out and "dental_stone" in out
     rows = [ln.split() for ln in out.splitlines() if ln.strip()[:1].isdigit() and
@@ -133,3 +133,17 @@ def test_flat_nrrd_error_names_file(capsys, tmp_path):
     nrrd.write(str(path), np.zeros((3, 3), np.uint8))
     code, _, err = run_cli(capsys, "anatomy", "info", str(path))
     assert code == 2 and "flat.nrrd" in err
+
+
+def test_every_subpackage_is_installed():
+    """pyproject lists packages explicitly (web_assets is mapped into console.web_assets):
+    a new subpackage missing from the list would be absent after a non-editable install."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {".".join(p.parent.relative_to(root).parts)
+             for p in (root / "console").rglob("__init__.py")}
+    assert found | {"console.web_assets"} == listed
