@@ -114,6 +114,9 @@ class Console:
         self._lock = threading.Lock()  # serialises operator commands from UI and API
         self._t_start = time.monotonic()
         self._hand_image: np.ndarray | None = None
+        #: Extra sections of :meth:`status` (name → callable returning a JSON-ready dict),
+        #: e.g. the UI's update counters, registered by the server that owns them.
+        self.status_sections: dict = {}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -179,7 +182,12 @@ class Console:
                         if snap else None},
             "nearest": None,
             "tick": snap.tick if snap else 0,
+            "hand": {"target_image_mm": None if self._hand_image is None
+                     else self._hand_image.tolist(),
+                     "force_n": float(np.linalg.norm(snap.f_hand)) if snap else None},
         }
+        for name, section in list(self.status_sections.items()):
+            doc[name] = section()
         if snap is not None and snap.nearest is not None:
             k = self.fields.names.index(snap.nearest)
             # beyond_field: farther than the field reaches; the distance is a lower bound.

@@ -1,0 +1,135 @@
+"""Start ``vfconsole run`` in a child process and wait until it serves (tests, benches, scripts).
+
+The child is the real command a user runs (``python -m console.cli run ...``), on free
+loopback ports, with its output captured; :meth:`ConsoleProcess.stop` sends SIGINT (Ctrl-C)
+and returns the exit code, so callers also check the clean shutdown.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class ConsoleProcess:
+    """One ``vfconsole run`` child process on free ports.
+
+    ``args``: extra ``vfconsole run`` arguments. ``env``: extra environment variables.
+    """
+
+    def __init__(self, args: list[str] | None = None, env: dict | None = None,
+                 ready_timeout_s: float = 180.0) -> None:
+        self.port = free_port()
+        self.api_port = free_port()
+        while self.api_port == self.port:
+            self.api_port = free_port()
+        self.args = ["run", "--port", str(self.port), "--api-port", str(self.api_port),
+                     "--no-open-browser", *(args or [])]
+        self.env = {**os.environ, **(env or {})}
+        self.ready_timeout_s = ready_timeout_s
+        self.proc: subprocess.Popen | None = None
+        self.lines: list[str] = []
+        self._ready = threading.Event()
+        self.ready_s: float | None = None
+
+    @property
+    def viewer_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def api_url(self) -> str:
+        return f"http://127.0.0.1:{self.api_port}"
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def start(self) -> ConsoleProcess:
+        """Start the child and block until it prints that it is ready (RuntimeError with its
+        output if it exits or times out first)."""
+        t0 = time.perf_counter()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-u", "-m", "console.cli", *self.args], env=self.env,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            cwd=str(Path(__file__).resolve().parents[1]))
+        threading.Thread(target=self._read, daemon=True).start()
+        deadline = time.monotonic() + self.ready_timeout_s
+        while not self._ready.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise RuntimeError(f"vfconsole run did not become ready (exit "
+                                   f"{self.proc.returncode}):\n{self.output}")
+        self.ready_s = time.perf_counter() - t0
+        return self
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            if line.startswith("vfconsole ready"):
+                self._ready.set()
+
+    def get(self, route: str, timeout_s: float = 5.0):
+        """GET ``route`` of the REST API, parsed JSON."""
+        with urllib.request.urlopen(self.api_url + route, timeout=timeout_s) as r:
+            return json.loads(r.read())
+
+    def send(self, method: str, route: str, doc=None, timeout_s: float = 5.0):
+        """``method`` (PUT/POST) ``route`` with a JSON body; (status, parsed JSON)."""
+        data = None if doc is None else json.dumps(doc).encode()
+        req = urllib.request.Request(self.api_url + route, data=data, method=method,
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout_s) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read() or b"null")
+
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def stop(self, timeout_s: float = 20.0) -> int:
+        """Ctrl-C the child; its exit code (it is killed after ``timeout_s``: then -9)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return self.proc.returncode if self.proc else 0
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            return -9
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    def __enter__(self) -> ConsoleProcess:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks
