@@ -182,6 +182,7 @@ class Console:
                         if snap else None},
             "nearest": None,
             "tick": snap.tick if snap else 0,
+            "tip_image_mm": snap.p_image_tip.tolist() if snap else None,
             "hand": {"target_image_mm": None if self._hand_image is None
                      else self._hand_image.tolist(),
                      "force_n": float(np.linalg.norm(snap.f_hand)) if snap else None},

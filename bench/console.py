@@ -1,0 +1,199 @@
+"""Benchmark: the 1 kHz loop while the console serves 0, 1 and 2 headless browser clients.
+
+Starts the real ``vfconsole run`` (phantom, simulator) in a child process, enables the robot
+and moves the virtual hand on a slow circle through the REST API (so the drill moves and
+every scene update carries a new pose), then, side by side in one run, measures phases with
+0, 1 and 2 headless chromium pages open on the console (Playwright, Debian's chromium):
+
+- the loop's wake-up lateness p50/p99 (last 10 s of ticks) and missed ticks in the phase,
+- the scene update rate reaching each browser: decoded viser WebSocket frames, counting the
+  position updates of the drill's frame ``/robot/ee`` per second, and frames per second,
+- the console process's CPU (user + system, % of one core).
+
+Ratios are against the 0-client phase (the baseline, same process, same run).
+Targets (issue 4): p99 lateness ≤ 0.5 ms, ≤ 0.1 % missed ticks, ≥ 25 updates/s per browser.
+
+    python bench/console.py [--seconds 20] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from console.launch import ConsoleProcess, cpu_seconds  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-quic",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync"]
+EE_NODE = "/robot/ee"
+
+
+def decode_viser_frame(payload: bytes) -> list[dict]:
+    """The messages of one viser WebSocket frame (viser 1.1 wire format: two little-endian
+    uint64 sizes, zstd-compressed msgpack ``{"messages": [...]}``, then binary buffers)."""
+    import msgspec
+    import zstandard
+
+    n_inner = int.from_bytes(payload[0:8], "little")
+    n_comp = int.from_bytes(payload[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(payload[16:16 + n_comp],
+                                                    max_output_size=n_inner)
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+class FrameCounter:
+    """Counts frames and ``/robot/ee`` position updates a page receives."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.ee_updates = 0
+        self.lock = threading.Lock()
+
+    def attach(self, page) -> None:
+        page.on("websocket", lambda ws: ws.on("framereceived", self._frame))
+
+    def _frame(self, payload) -> None:
+        if isinstance(payload, str):
+            return
+        try:
+            msgs = decode_viser_frame(payload)
+        except Exception:  # a frame we cannot read is counted, not fatal
+            msgs = []
+        n = sum(1 for m in msgs if m.get("type") == "SetPositionMessage"
+                and m.get("name") == EE_NODE)
+        with self.lock:
+            self.frames += 1
+            self.ee_updates += n
+
+    def read(self) -> tuple[int, int]:
+        with self.lock:
+            return self.frames, self.ee_updates
+
+
+def move_hand(proc: ConsoleProcess, stop: threading.Event, centre, radius_mm: float = 3.0,
+              period_s: float = 4.0) -> None:
+    """Pull the burr around a horizontal circle (20 Hz hand targets through the API)."""
+    t0 = time.monotonic()
+    while not stop.is_set():
+        a = 2 * math.pi * (time.monotonic() - t0) / period_s
+        p = [centre[0] + radius_mm * math.cos(a), centre[1] + radius_mm * math.sin(a),
+             centre[2]]
+        proc.send("POST", "/api/hand", {"p_image_mm": p})
+        stop.wait(0.05)
+
+
+def phase(proc: ConsoleProcess, counters: list[FrameCounter], seconds: float) -> dict:
+    """Measure one phase of ``seconds`` with the pages already open."""
+    s0 = proc.get("/api/status")
+    c0 = cpu_seconds(proc.pid())
+    f0 = [c.read() for c in counters]
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    dt = time.monotonic() - t0
+    s1 = proc.get("/api/status")
+    c1 = cpu_seconds(proc.pid())
+    f1 = [c.read() for c in counters]
+    ticks = s1["loop"]["ticks"] - s0["loop"]["ticks"]
+    missed = s1["loop"]["missed"] - s0["loop"]["missed"]
+    return {
+        "clients": len(counters),
+        "late_p50_ms": s1["loop"]["late_p50_ms"],
+        "late_p99_ms": s1["loop"]["late_p99_ms"],
+        "late_max_ms": s1["loop"]["late_max_ms"],
+        "missed_pct": 100.0 * missed / max(1, ticks + missed),
+        "rate_hz": s1["loop"]["rate_hz"],
+        "cpu_pct": 100.0 * (c1 - c0) / dt,
+        "updates_per_s": [(b[1] - a[1]) / dt for a, b in zip(f0, f1, strict=True)],
+        "frames_per_s": [(b[0] - a[0]) / dt for a, b in zip(f0, f1, strict=True)],
+        "safety": s1["safety"],
+    }
+
+
+def open_page(browser, url: str) -> tuple:
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    counter = FrameCounter()
+    counter.attach(page)
+    page.goto(url)
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting')",
+                           timeout=60_000)
+    return page, counter
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
+    ap.add_argument("--json", action="store_true", help="print one JSON document")
+    args = ap.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    results = []
+    with ConsoleProcess() as proc:
+        print(f"console ready in {proc.ready_s:.1f} s (pid {proc.pid()})", file=sys.stderr)
+        time.sleep(1.0)
+        proc.send("POST", "/api/enable")
+        time.sleep(0.5)
+        status = proc.get("/api/status")
+        if status["safety"] != "active":
+            raise SystemExit(f"could not enable the robot: {status['safety']} "
+                             f"{status['conditions']}")
+        centre = status["tip_image_mm"]  # circle around where the burr starts
+        stop = threading.Event()
+        hand = threading.Thread(target=move_hand, args=(proc, stop, centre), daemon=True)
+        hand.start()
+        try:
+            with sync_playwright() as pw:
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                pages: list = []
+                for n in (0, 1, 2):
+                    while len(pages) < n:
+                        pages.append(open_page(browser, proc.viewer_url))
+                    time.sleep(2.0)  # settle after the page load
+                    results.append(phase(proc, [c for _, c in pages], args.seconds))
+                    print(f"phase {n} clients done", file=sys.stderr)
+                browser.close()
+        finally:
+            stop.set()
+            hand.join(2)
+            proc.send("POST", "/api/disable")
+    report(results, args.json)
+    return 0
+
+
+def report(results: list[dict], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(results, indent=1))
+        return
+    base = results[0]
+    print(f"{'clients':>8}{'p50 ms':>9}{'p99 ms':>9}{'x base':>8}{'missed %':>10}"
+          f"{'x base':>8}{'CPU %':>8}{'updates/s per browser':>24}")
+    for r in results:
+        ups = ", ".join(f"{u:.1f}" for u in r["updates_per_s"]) or "-"
+        print(f"{r['clients']:>8}{r['late_p50_ms']:>9.3f}{r['late_p99_ms']:>9.3f}"
+              f"{r['late_p99_ms'] / base['late_p99_ms']:>8.2f}{r['missed_pct']:>10.3f}"
+              f"{_ratio(r['missed_pct'], base['missed_pct']):>8}{r['cpu_pct']:>8.0f}"
+              f"{ups:>24}")
+    worst = results[-1]
+    ok_late = all(r["late_p99_ms"] <= 0.5 for r in results)
+    ok_missed = all(r["missed_pct"] <= 0.1 for r in results)
+    ok_rate = all(u >= 25 for r in results for u in r["updates_per_s"])
+    print(f"targets: p99 <= 0.5 ms {'met' if ok_late else 'MISSED'}; missed <= 0.1 % "
+          f"{'met' if ok_missed else 'MISSED'}; >= 25 updates/s {'met' if ok_rate else 'MISSED'}"
+          f" (2 clients: p99 {worst['late_p99_ms']:.3f} ms, missed {worst['missed_pct']:.3f} %)")
+
+
+def _ratio(a: float, b: float) -> str:
+    return f"{a / b:.2f}" if b > 0 else ("1.00" if a == 0 else "inf")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,412 @@
+"""The console's GUI panels: E-STOP, then tabs Live, Virtual fixture, Plots, Calibration, Session.
+
+Every parameter input goes through ``Console.update_params(doc, source="ui")``, the path the
+REST API uses (``source="api"``), so both are validated, queued, applied between ticks and
+recorded alike. Two-way sync: :meth:`Panels.refresh` (a few Hz) reads the live parameters
+and moves the inputs whose value changed in the console since the last refresh (a change
+through the API shows up in the sliders).
+
+Server-side assignments (``handle.value = x``) run viser's ``on_update`` callbacks at once,
+with ``event.client`` None (``_gui_handles._GuiInputHandle.value``); a browser's change
+arrives with its client. The callbacks here act only on a client's change, so syncing a
+slider from the console never re-submits it as a new "ui" request.
+
+Labels (unique where a browser test looks them up; the per-anatomy ones inside a folder
+named by the anatomy) are listed in :data:`LABELS`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import viser
+
+from ..app import PARAM_BOUNDS, PRESETS, CommandError
+from ..control.virtual_fixture import MODES
+from . import scene as scene_mod
+
+#: The tabs, in order; :attr:`Panels.tabs` maps each to its handle.
+TAB_NAMES = ("Live", "Virtual fixture", "Plots", "Calibration", "Session")
+
+#: Labels of the inputs (for browser tests): top level, then per tab.
+LABELS = {
+    "estop": "E-STOP",
+    "enable": "Enable",
+    "disable": "Disable",
+    "release_estop": "Release emergency stop",
+    "acknowledge": "Acknowledge",
+    "drill_on": "Drill on",
+    "reset_hand": "Reset hand",
+    "vf_on": "Fixture on",
+    "mode": "Mode",
+    "preset": "Preset",
+    "apply_preset": "Apply preset",
+    "burr_radius_mm": "Burr radius (mm)",
+    "gains_folder": "Admittance gains",
+    "translation_gain": "Translation gain (mm/s per N)",
+    "rotation_gain": "Rotation gain (rad/s per N·mm)",
+    "max_linear_speed": "Max linear speed (mm/s)",
+    "enabled": "Enabled",
+    "tau0_mm": "τ0 (mm)",
+    "tauf_mm": "τf (mm)",
+    "lam": "λ (1/mm)",
+}
+
+#: Slider steps.
+STEPS = {"tau0_mm": 0.05, "tauf_mm": 0.05, "lam": 0.05, "burr_radius_mm": 0.05,
+         "translation_gain": 0.05, "rotation_gain": 1e-5, "max_linear_speed": 0.5}
+#: Seconds shown in the plots, and the ring buffer's size (samples at ≈30 Hz).
+PLOT_WINDOW_S = 10.0
+PLOT_BUFFER = 1024
+#: Distances above this are plotted at it (the fixture acts well within it).
+PLOT_DISTANCE_CAP_MM = 10.0
+#: A browser's edit the console has not taken up within this time is shown as the console's.
+STALE_EDIT_S = 2.0
+
+Key = tuple  # path into the parameter document, e.g. ("anatomies", name, "tau0_mm")
+
+
+def _lookup(doc: dict, key: Key):
+    for k in key:
+        doc = doc[k]
+    return doc
+
+
+def _nest(key: Key, value) -> dict:
+    out = value
+    for k in reversed(key):
+        out = {k: out}
+    return out
+
+
+def _fmt(v, fmt: str = "{:.2f}", none: str = "—") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return none
+    return fmt.format(v)
+
+
+class Panels:
+    """The GUI of one console on a viser server (see the module docstring).
+
+    Attributes:
+        tabs: tab name → ``GuiTabHandle`` (later issues add to Calibration and Session).
+        inputs: parameter key → input handle (``("vf_on",)``, ``("gains", name)``,
+            ``("anatomies", name, field)``…).
+        buttons: name (``LABELS`` key) → button handle.
+    """
+
+    def __init__(self, server: viser.ViserServer, console, scene=None) -> None:
+        self.server = server
+        self.console = console
+        self.scene = scene
+        self.inputs: dict[Key, object] = {}
+        self.buttons: dict[str, viser.GuiButtonHandle] = {}
+        self._seen: dict[Key, object] = {}  # console value at the last refresh
+        self._accepted: dict[Key, object] = {}  # last value the console accepted or showed
+        self.refused: list[str] = []  # messages of refused changes (newest last)
+        self.refreshes = 0
+        names = list(console.fields.names)
+        self._names = names
+        A = len(names)
+        self._t = np.zeros(PLOT_BUFFER)
+        self._d = np.zeros((A, PLOT_BUFFER))
+        self._fh = np.zeros(PLOT_BUFFER)
+        self._fc = np.zeros(PLOT_BUFFER)
+        self._n = 0  # samples written
+        self._plotted_n = -1
+
+        gui = server.gui
+        doc = console.params_doc()
+        self.buttons["estop"] = gui.add_button(
+            LABELS["estop"], color="red", icon="alert-octagon",
+            hint="Hold the robot at once and latch a fault (one click)")
+        self.buttons["estop"].on_click(lambda _: console.estop("ui"))
+        self.banner = gui.add_html(self._banner_html(console.status()))
+        self.tab_group = gui.add_tab_group()
+        self.tabs = {name: self.tab_group.add_tab(name) for name in TAB_NAMES}
+        with self.tabs["Live"]:
+            self._build_live(doc)
+        with self.tabs["Virtual fixture"]:
+            self._build_fixture(doc)
+        with self.tabs["Plots"]:
+            self._build_plots()
+        with self.tabs["Calibration"]:
+            self.calibration_note = gui.add_markdown(
+                "Calibration (pivot, hand-eye, registration, gravity) arrives with the "
+                "calibration issue.")
+        with self.tabs["Session"]:
+            self.session_note = gui.add_markdown(
+                "Session recording and reports arrive with the session issue.")
+        for key in self.inputs:
+            v = _lookup(doc, key)
+            self._seen[key] = self._accepted[key] = v
+        self._seen["preset"] = console.preset_name
+
+    # ------------------------------------------------------------------ building
+    def _button(self, name: str, action, **kw) -> viser.GuiButtonHandle:
+        b = self.server.gui.add_button(LABELS[name], **kw)
+        b.on_click(lambda _: action())
+        self.buttons[name] = b
+        return b
+
+    def _build_live(self, doc: dict) -> None:
+        gui, c = self.server.gui, self.console
+        self.status_md = gui.add_markdown("")
+        self._button("enable", lambda: c.enable("ui"), color="green", icon="player-play")
+        self._button("disable", lambda: c.disable("ui"), icon="player-pause")
+        self._button("release_estop", lambda: c.release_estop("ui"))
+        self.faults_md = gui.add_markdown("")
+        self._button("acknowledge", lambda: c.acknowledge("ui"), icon="check")
+        self._bind(("drill_on",), gui.add_checkbox(LABELS["drill_on"], doc["drill_on"]))
+        self._button("reset_hand", self._reset_hand, icon="hand-stop",
+                     hint="Let go of the burr and put the hand back on it")
+        self.loop_md = gui.add_markdown("")
+        self.trial_md = gui.add_markdown("")
+        self.legend = gui.add_html(scene_mod.force_legend_html())
+
+    def _reset_hand(self) -> None:
+        if self.scene is not None:
+            self.scene.reset_hand()
+        else:
+            self.console.reset_hand()
+
+    def _slider(self, key: Key, field: str, label: str, value: float):
+        lo, hi = PARAM_BOUNDS[field]
+        h = self.server.gui.add_slider(label, min=float(lo), max=float(hi),
+                                       step=STEPS[field], initial_value=float(value))
+        return self._bind(key, h)
+
+    def _build_fixture(self, doc: dict) -> None:
+        gui = self.server.gui
+        self._bind(("vf_on",), gui.add_checkbox(LABELS["vf_on"], doc["vf_on"]))
+        self._bind(("mode",), gui.add_dropdown(LABELS["mode"], tuple(MODES),
+                                               initial_value=doc["mode"]))
+        presets = tuple(PRESETS)
+        self.preset = gui.add_dropdown(
+            LABELS["preset"], presets,
+            initial_value=self.console.preset_name if self.console.preset_name in presets
+            else presets[0])
+        self._button("apply_preset", self._apply_preset)
+        self._slider(("burr_radius_mm",), "burr_radius_mm", LABELS["burr_radius_mm"],
+                     doc["burr_radius_mm"])
+        self.fixture_error = gui.add_markdown("")
+        with gui.add_folder(LABELS["gains_folder"], expand_by_default=False):
+            for g in ("translation_gain", "rotation_gain", "max_linear_speed"):
+                self._slider(("gains", g), g, LABELS[g], doc["gains"][g])
+        self.anatomy_folders = {}
+        for name in self._names:
+            a = doc["anatomies"][name]
+            with gui.add_folder(name, expand_by_default=True) as folder:
+                self.anatomy_folders[name] = folder
+                self._bind(("anatomies", name, "enabled"),
+                           gui.add_checkbox(LABELS["enabled"], a["enabled"]))
+                for f in ("tau0_mm", "tauf_mm", "lam"):
+                    self._slider(("anatomies", name, f), f, LABELS[f], a[f])
+
+    def _build_plots(self) -> None:
+        gui = self.server.gui
+        colors = {s.name: scene_mod._css(scene_mod._rgb255(s.color))
+                  for s in self.console.seg.segments}
+        empty = np.zeros(0)
+        x_series = {"label": "t (s)"}
+        self.distance_plot = gui.add_uplot(
+            data=(empty,) + tuple(empty for _ in self._names),
+            series=(x_series,) + tuple({"label": n, "stroke": colors.get(n, "#333"),
+                                        "width": 2} for n in self._names),
+            title=f"Distance to anatomy (mm, shown ≤ {PLOT_DISTANCE_CAP_MM:g})",
+            scales=self._plot_scales(), aspect=1.6)
+        self.force_plot = gui.add_uplot(
+            data=(empty, empty, empty),
+            series=(x_series,
+                    {"label": "|F_H| (N)", "stroke": scene_mod._css(scene_mod.FORCES[0][3]),
+                     "width": 2},
+                    {"label": "|F_C| (N)", "stroke": scene_mod._css(scene_mod.FORCES[2][3]),
+                     "width": 2}),
+            title="Force (N)", scales=self._plot_scales(),
+            aspect=1.6)
+
+    @staticmethod
+    def _plot_scales() -> dict:
+        """x: seconds before the newest sample, fixed window (uPlot keeps an auto x range
+        from the first data it saw); y: auto."""
+        return {"x": {"time": False, "auto": False, "range": (-PLOT_WINDOW_S, 0.0)},
+                "y": {"auto": True}}
+
+    # ------------------------------------------------------------------ inputs
+    def _bind(self, key: Key, handle):
+        """Send ``handle``'s browser changes to the console as ``key``."""
+        self.inputs[key] = handle
+        handle.on_update(lambda event: self._on_input(key, event))
+        return handle
+
+    def _on_input(self, key: Key, event) -> None:
+        """A browser changed an input: one "ui" parameter request, or refused and snapped back."""
+        if event.client is None:
+            return  # our own assignment (sync from the console): not a request
+        handle = self.inputs[key]
+        value = handle.value
+        try:
+            self.console.update_params(_nest(key, value), source="ui")
+        except CommandError as exc:
+            self._refuse(key, str(exc), event.client)
+            return
+        self._accepted[key] = value
+        self.fixture_error.content = ""
+
+    def _refuse(self, key: Key, message: str, client=None) -> None:
+        """Show why a change was refused and put the input back to the accepted value."""
+        self.refused.append(message)
+        self.inputs[key].value = self._accepted[key]  # client None: not re-submitted
+        self.fixture_error.content = f"**Refused:** {message}"
+        if client is not None:
+            try:
+                client.add_notification("Change refused", message, color="red",
+                                        auto_close_seconds=6.0)
+            except Exception:  # a client gone meanwhile: the markdown line remains
+                pass
+
+    def _apply_preset(self) -> None:
+        try:
+            self.console.apply_preset(self.preset.value, "ui")
+        except CommandError as exc:
+            self.refused.append(str(exc))
+            self.fixture_error.content = f"**Refused:** {exc}"
+            return
+        self.fixture_error.content = ""
+
+    # ------------------------------------------------------------------ 30 Hz
+    def record(self, snap) -> None:
+        """Add one snapshot to the plots' ring buffer (invalid ticks are skipped)."""
+        fh, fc, d = snap.f_hand, snap.f_c, snap.distances_mm
+        if not (np.all(np.isfinite(fh)) and np.all(np.isfinite(d))):
+            return
+        i = self._n % PLOT_BUFFER
+        self._t[i] = snap.t_s
+        np.minimum(d, PLOT_DISTANCE_CAP_MM, out=self._d[:, i])
+        self._fh[i] = math.sqrt(float(fh @ fh))
+        self._fc[i] = math.sqrt(float(fc @ fc)) if np.all(np.isfinite(fc)) else 0.0
+        self._n += 1
+
+    # ------------------------------------------------------------------ a few Hz
+    def refresh(self) -> None:
+        """Status, faults, loop timing, metrics, plots; inputs changed in the console."""
+        status = self.console.status()
+        self.banner.content = self._banner_html(status)
+        self.status_md.content = self._status_md(status)
+        self.faults_md.content = self._faults_md(status)
+        self.loop_md.content = self._loop_md(status)
+        self.trial_md.content = self._trial_md(self.console.trial())
+        self.sync_inputs()
+        self._update_plots()
+        self.refreshes += 1
+
+    def sync_inputs(self) -> None:
+        """Inputs follow the console's parameters where those changed (e.g. through the API)."""
+        doc = self.console.params_doc()
+        now = time.time()
+        running = self.console.running
+        for key, handle in self.inputs.items():
+            cur = _lookup(doc, key)
+            changed = cur != self._seen.get(key)
+            # A browser edit the running loop never took up (refused on apply): show truth.
+            stale = (running and handle.value != cur
+                     and now - handle.update_timestamp > STALE_EDIT_S)
+            if changed or stale:
+                self._seen[key] = cur
+                self._accepted[key] = cur
+                if handle.value != cur:
+                    handle.value = cur  # server-side: our callback ignores it
+        name = self.console.preset_name
+        if name != self._seen.get("preset"):
+            self._seen["preset"] = name
+            if name in PRESETS:
+                self.preset.value = name
+
+    def _update_plots(self) -> None:
+        if self._n == self._plotted_n:
+            return
+        self._plotted_n = n = self._n
+        m = min(n, PLOT_BUFFER)
+        idx = (np.arange(n - m, n) % PLOT_BUFFER) if m else np.zeros(0, int)
+        t = self._t[idx]
+        if m:
+            keep = t >= t[-1] - PLOT_WINDOW_S
+            idx, t = idx[keep], t[keep] - t[-1]
+        self.distance_plot.data = (t,) + tuple(self._d[a, idx] for a in range(len(self._names)))
+        self.force_plot.data = (t, self._fh[idx], self._fc[idx])
+
+    # ------------------------------------------------------------------ text
+    @staticmethod
+    def _banner_html(status: dict) -> str:
+        """One coloured line: e-stop / fault / hold / active."""
+        if status.get("estop"):
+            bg, text = "#c00000", "E-STOP ENGAGED — robot held"
+        elif status.get("fault"):
+            bg, text = "#c00000", f"FAULT — {status['fault']['message']}"
+        elif status.get("hold", True):
+            bg, text = "#8a6d00", f"HOLD — safety {status.get('safety') or '—'}"
+        else:
+            bg, text = "#1e7b34", f"ACTIVE — safety {status.get('safety')}"
+        return (f"<div style='background:{bg};color:#fff;padding:4px 8px;border-radius:4px;"
+                f"font-weight:600'>{_escape(text)}</div>")
+
+    @staticmethod
+    def _status_md(s: dict) -> str:
+        nearest = s.get("nearest")
+        near = "—"
+        if nearest:
+            d = nearest["distance_mm"]
+            near = (f"{nearest['name']} {'> ' if nearest['beyond_field'] else ''}"
+                    f"{_fmt(d)} mm")
+        return ("| | |\n|---|---|\n"
+                f"| Backend | {s.get('backend')} |\n"
+                f"| Robot | {s.get('robot_state') or '—'} |\n"
+                f"| Safety | {s.get('safety') or '—'}{' (hold)' if s.get('hold') else ''} |\n"
+                f"| Enable pressed | {'yes' if s.get('operator_enable') else 'no'} |\n"
+                f"| E-stop | {'ENGAGED' if s.get('estop') else 'released'} |\n"
+                f"| Nearest | {near} |")
+
+    @staticmethod
+    def _faults_md(s: dict) -> str:
+        fault = s.get("fault")
+        lines = [f"**Fault:** {fault['code']}: {fault['message']}" if fault
+                 else "**Fault:** none"]
+        hist = s.get("fault_history") or []
+        if hist:
+            lines.append("**History:**\n\n" + "\n".join(f"- {m}" for m in hist[-8:]))
+        cond = s.get("conditions") or []
+        if cond:
+            lines.append("**Conditions:** " + ", ".join(cond))
+        return "\n\n".join(lines)
+
+    @staticmethod
+    def _loop_md(s: dict) -> str:
+        lp, st = s.get("loop") or {}, s.get("streams") or {}
+        return ("| Loop | |\n|---|---|\n"
+                f"| Rate | {_fmt(lp.get('rate_hz'), '{:.0f}')} Hz |\n"
+                f"| Lateness p50 / p99 | {_fmt(lp.get('late_p50_ms'), '{:.3f}')} / "
+                f"{_fmt(lp.get('late_p99_ms'), '{:.3f}')} ms |\n"
+                f"| Missed | {lp.get('missed', 0)} of {lp.get('ticks', 0)} |\n"
+                f"| Pose age | {_fmt(st.get('pose_age_ms'), '{:.1f}')} ms |\n"
+                f"| Force age | {_fmt(st.get('force_age_ms'), '{:.1f}')} ms |\n"
+                f"| Snapshot age | {_fmt(st.get('snapshot_age_ms'), '{:.1f}')} ms |")
+
+    @staticmethod
+    def _trial_md(t: dict) -> str:
+        rows = ["| Anatomy | Damage (mm³) | Min distance (mm) |", "|---|---|---|"]
+        dmg, mind = t.get("damage_mm3") or {}, t.get("min_distance_mm") or {}
+        for name in dmg:
+            rows.append(f"| {name} | {_fmt(dmg[name], '{:.3f}')} | {_fmt(mind.get(name))} |")
+        return (f"**Drilled:** {_fmt(t.get('drilled_mm3'), '{:.2f}')} mm³ in "
+                f"{_fmt(t.get('duration_s'), '{:.1f}')} s\n\n" + "\n".join(rows))
+
+    def close(self) -> None:
+        """Detach the callbacks (the server is the caller's to stop)."""
+        for h in self.inputs.values():
+            h.remove_update_callback()
+
+
+def _escape(text: str) -> str:
+    return (str(text).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;"))

@@ -1,0 +1,421 @@
+"""The console's 3D scene: anatomy, robot and drill, forces, proximity, the virtual hand.
+
+World frame of the viewer = the **image** frame (LPS, mm; +z superior is "up"). The scene tree
+mirrors the frame tree (DESIGN §11):
+
+- ``/anatomy/<name>``: the critical anatomies (one mesh each, Slicer colour), sent once;
+  ``/anatomy/bone/<chunk>`` the remaining drillable material (semi-transparent, one mesh
+  per display chunk, re-meshed where drilled) and ``/anatomy/damage/<chunk>`` damaged
+  critical voxels (red);
+- ``/robot`` at ``Console.T_image_robot``; ``/robot/ee`` at the snapshot's ``T_robot_ee``;
+  ``/robot/ee/drill`` with its ``shaft`` and ``burr`` (burr centre at the loop's
+  ``p_ee_tip`` in the ee frame, live burr radius);
+- ``/forces/{hand,fixture,compliance}``: ``F_H``, ``F_SDF``, ``F_C`` from the burr centre,
+  :data:`FORCE_SCALE_MM_PER_N` mm per N, rotated from the robot into the image frame;
+- ``/proximity/lines``: burr centre → nearest point of every anatomy within τf (amber
+  between τ0 and τf, red inside τ0); ``/proximity/label``: the nearest anatomy and distance;
+- ``/hand``: the virtual hand, a translation gizmo the operator drags (image mm).
+
+:meth:`Scene.update` runs at ≈30 Hz on the app's UI thread, beside the 1 kHz loop that
+shares the GIL: it only assigns a few small arrays (viser sends only what changed), all in
+one ``server.atomic()`` block.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import trimesh
+import viser
+
+from ..frames import matrix_to_quat
+
+#: Force arrows: mm of arrow per N of force.
+FORCE_SCALE_MM_PER_N = 2.0
+#: Arrows shorter than this (mm) are hidden rather than drawn as a stub.
+MIN_ARROW_MM = 0.05
+#: (key, label, Snapshot attribute, colour RGB 0..255) of the force arrows.
+FORCES = (
+    ("hand", "F_H (hand)", "f_hand", (30, 90, 220)),
+    ("fixture", "F_SDF (fixture)", "f_sdf", (200, 40, 160)),
+    ("compliance", "F_C (compliance)", "f_c", (0, 160, 150)),
+)
+#: Proximity line colours by zone (beyond τf: not drawn).
+ZONE_AMBER = (255, 170, 0)
+ZONE_RED = (220, 20, 20)
+ZONE_GREEN = (40, 170, 60)  # beyond τf (legend only: such lines are not drawn)
+#: Colours of the drillable bone and of damaged critical voxels.
+BONE_OPACITY = 0.35
+DAMAGE_COLOR = (230, 0, 0)
+#: Initial camera distance from the anatomy (mm), clipping planes (mm).
+CAMERA_DISTANCE_MM = 150.0
+CAMERA_NEAR_MM = 1.0
+CAMERA_FAR_MM = 2000.0
+#: Camera direction from the anatomy centre (image frame: left, anterior, superior).
+CAMERA_DIRECTION = np.array([0.45, -0.6, 0.65])
+#: Burr and shaft look.
+BURR_COLOR = (212, 175, 55)
+SHAFT_COLOR = (150, 150, 160)
+SHAFT_RADIUS_MM = 0.6
+HAND_SCALE_MM = 10.0
+
+
+def force_legend_html() -> str:
+    """HTML legend of the force arrows (with their scale) and of the proximity lines."""
+    def swatch(rgb) -> str:
+        return f"<span style='color:{_css(rgb)};font-size:1.2em'>&#9632;</span>"
+
+    rows = "".join(f"<div>{swatch(c)} {label}</div>" for _, label, _, c in FORCES)
+    return (f"<div style='font-size:0.9em'><b>Forces</b> from the burr, "
+            f"{FORCE_SCALE_MM_PER_N:g} mm per N{rows}"
+            f"<div style='margin-top:4px'><b>Proximity</b> burr &rarr; nearest point</div>"
+            f"<div>{swatch(ZONE_AMBER)} &tau;0 &le; d &lt; &tau;f &nbsp; {swatch(ZONE_RED)} "
+            f"d &lt; &tau;0 &nbsp; (none beyond &tau;f)</div></div>")
+
+
+def _css(rgb) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+def _rgb255(color) -> tuple[int, int, int]:
+    """A 0..1 RGB colour (Slicer) as 0..255 ints."""
+    return tuple(int(min(255, max(0, round(float(c) * 255)))) for c in color[:3])
+
+
+def _same_mesh(handle, mesh) -> bool:
+    """Whether a mesh node already shows exactly ``mesh``."""
+    v, f = handle.vertices, handle.faces
+    return (v.shape == mesh.vertices.shape and f.shape == mesh.faces.shape
+            and np.array_equal(v, mesh.vertices) and np.array_equal(f, mesh.faces))
+
+
+def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, position) of a rigid 4×4 transform (viser's pose of a child in its parent)."""
+    return matrix_to_quat(T[:3, :3], tol=1e-3), np.asarray(T[:3, 3], dtype=np.float64)
+
+
+class Scene:
+    """The 3D scene of one :class:`~console.app.Console` on a viser server.
+
+    Args:
+        server: the running viser server (:func:`console.ui.server.open_server`).
+        console: the console; read: ``seg``, ``fields``, ``T_image_robot``,
+            ``loop.config.p_ee_tip``, ``params.current``, ``rig.drill``; called:
+            ``set_hand_image``, ``reset_hand``, ``hand_target_image``, ``tip_image``.
+        meshes: build anatomy and bone meshes (False: robot, forces and hand only).
+    """
+
+    def __init__(self, server: viser.ViserServer, console, *, meshes: bool = True) -> None:
+        self.server = server
+        self.console = console
+        self.updates_sent = 0
+        self.mesh_updates = 0
+        self._last_tick = -1
+        self._params = None
+        self._tau0 = self._tauf = None
+        self._burr_r = float(console.params.current.burr_radius_mm)
+        self._R_image_robot = np.array(console.T_image_robot[:3, :3], dtype=np.float64)
+        self._p_ee_tip = np.array(console.loop.config.p_ee_tip, dtype=np.float64)
+        self._arrow_pts = {k: np.zeros((1, 2, 3), np.float32) for k, *_ in FORCES}
+        self._label_text = ""
+        self.dragging = False  # the operator holds the hand gizmo
+        self.center_mm, self.extent_mm = self._anatomy_box()
+
+        scene = server.scene
+        scene.set_up_direction("+z")
+        self.anatomy: dict[str, viser.MeshHandle] = {}
+        self.bone: dict[tuple, viser.MeshHandle] = {}
+        self.damage: dict[tuple, viser.MeshHandle] = {}
+        self._mesher = None
+        self._retake = np.zeros((0, 3), np.int64)
+        self.last_mesh_s = 0.0
+        self._add_grid()
+        if meshes:
+            self._add_critical_meshes()
+            self._add_bone()
+        self._add_robot()
+        self._add_forces()
+        self._add_proximity()
+        self._add_hand()
+        self._set_initial_camera()
+        server.on_client_connect(self._on_connect)
+
+    # ------------------------------------------------------------------ building
+    def _anatomy_box(self) -> tuple[np.ndarray, float]:
+        """Centre (3,) image mm and largest side (mm) of the box around every segment."""
+        boxes = [st.bbox_mm for st in self.console.stats.values() if st.bbox_mm is not None]
+        if not boxes:
+            return np.zeros(3), 50.0
+        lo = np.min([b[0] for b in boxes], axis=0)
+        hi = np.max([b[1] for b in boxes], axis=0)
+        return (lo + hi) / 2.0, float(np.max(hi - lo))
+
+    def _add_grid(self) -> None:
+        """100 mm grid, 10 mm cells, in the axial plane under the anatomy."""
+        boxes = [st.bbox_mm for st in self.console.stats.values() if st.bbox_mm is not None]
+        z = min(b[0][2] for b in boxes) if boxes else 0.0
+        self.grid = self.server.scene.add_grid(
+            "/grid", width=100.0, height=100.0, plane="xy", cell_size=10.0, section_size=50.0,
+            fade_distance=600.0, position=(self.center_mm[0], self.center_mm[1], z))
+
+    def _add_critical_meshes(self) -> None:
+        """``/anatomy/<name>``: every critical anatomy once, with its Slicer colour."""
+        from ..anatomy import meshes
+
+        names = list(self.console.fields.names)
+        for m in meshes.anatomy_meshes(self.console.seg, names=names):
+            self.anatomy[m.name] = self.server.scene.add_mesh_simple(
+                f"/anatomy/{m.name}", vertices=m.vertices, faces=m.faces,
+                color=_rgb255(m.color), side="double")
+
+    def _add_bone(self) -> None:
+        """``/anatomy/bone/*`` and ``/anatomy/damage/*``: the drill volume's display chunks."""
+        from ..anatomy import meshes
+
+        self._bone_rgb = _rgb255(meshes.bone_color(self.console.seg))
+        self._mesher = meshes.BoneMesher(self.console.rig.drill)
+        self._apply_chunks(self._mesher.initial())
+
+    def _add_robot(self) -> None:
+        """``/robot`` (image ← robot), ``/robot/ee`` (robot ← ee), ``/robot/ee/drill``."""
+        scene = self.server.scene
+        q, t = _pose(self.console.T_image_robot)
+        self.robot = scene.add_frame("/robot", axes_length=10.0, axes_radius=0.5, wxyz=q,
+                                     position=t)
+        self.ee = scene.add_frame("/robot/ee", axes_length=8.0, axes_radius=0.4)
+        self.drill = scene.add_frame("/robot/ee/drill", show_axes=False)
+        tip = self._p_ee_tip
+        if np.linalg.norm(tip) > 1e-6:
+            shaft = trimesh.creation.cylinder(radius=SHAFT_RADIUS_MM, segment=[tip, [0, 0, 0]],
+                                              sections=16)
+            self.shaft = scene.add_mesh_simple(
+                "/robot/ee/drill/shaft", vertices=np.asarray(shaft.vertices, np.float32),
+                faces=np.asarray(shaft.faces, np.int32), color=SHAFT_COLOR)
+        self.burr = scene.add_icosphere("/robot/ee/drill/burr", radius=self._burr_r,
+                                        color=BURR_COLOR, subdivisions=3, position=tip)
+        self.tip_axes = scene.add_frame("/robot/ee/drill/burr/axes", axes_length=5.0,
+                                        axes_radius=0.2)
+
+    def _add_forces(self) -> None:
+        """One arrow node per force (hidden until the first valid snapshot)."""
+        self.arrows: dict[str, viser.ArrowsHandle] = {}
+        for key, _, _, color in FORCES:
+            self.arrows[key] = self.server.scene.add_arrows(
+                f"/forces/{key}", points=self._arrow_pts[key], colors=color,
+                shaft_radius=0.25, head_radius=0.6, head_length=1.5, visible=False)
+
+    def _add_proximity(self) -> None:
+        self.lines = self.server.scene.add_line_segments(
+            "/proximity/lines", points=np.zeros((1, 2, 3), np.float32), colors=ZONE_AMBER,
+            thickness=3.0, thickness_units="screen", visible=False)
+        self.label = self.server.scene.add_label(
+            "/proximity/label", text="", visible=False, anchor="bottom-left",
+            font_screen_scale=1.0)
+
+    def _add_hand(self) -> None:
+        """``/hand``: translation-only gizmo; dragging pulls the burr toward it."""
+        self.hand = self.server.scene.add_transform_controls(
+            "/hand", scale=HAND_SCALE_MM, disable_rotations=True, depth_test=False,
+            position=self.console.tip_image())
+        self.hand.on_update(self._on_hand)
+
+    def _set_initial_camera(self) -> None:
+        pos, look = self.camera_pose()
+        cam = self.server.initial_camera
+        cam.position, cam.look_at = pos, look
+        cam.up = (0.0, 0.0, 1.0)
+        cam.near, cam.far = CAMERA_NEAR_MM, CAMERA_FAR_MM
+
+    def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, look_at) image mm: :data:`CAMERA_DISTANCE_MM` from the anatomy centre."""
+        d = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+        return self.center_mm + CAMERA_DISTANCE_MM * d, self.center_mm.copy()
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        """Surgical-scale camera for every new browser tab."""
+        pos, look = self.camera_pose()
+        with client.atomic():
+            client.camera.near = CAMERA_NEAR_MM
+            client.camera.far = CAMERA_FAR_MM
+            client.camera.position = pos
+            client.camera.look_at = look
+
+    # ------------------------------------------------------------------ hand
+    def _on_hand(self, event) -> None:
+        """Gizmo moved by the operator: the hand target follows it (image mm)."""
+        phase = getattr(event, "phase", "update")
+        if phase == "start":
+            self.dragging = True
+        elif phase == "end":
+            self.dragging = False
+        p = np.asarray(event.target.position, dtype=np.float64)
+        if phase != "start" and np.all(np.isfinite(p)):
+            self.console.set_hand_image(p)
+
+    def reset_hand(self) -> None:
+        """Let go of the burr (no pull) and put the gizmo back on it."""
+        self.console.reset_hand()
+        self.dragging = False
+        self.hand.position = self.console.tip_image()
+
+    # ------------------------------------------------------------------ 30 Hz
+    def update(self, snap) -> bool:
+        """Push one snapshot: ee pose, burr radius, arrows, proximity lines and label, hand.
+
+        Returns False (nothing sent) when ``snap`` is None or the same tick as last time.
+        """
+        if snap is None or snap.tick == self._last_tick:
+            return False
+        self._last_tick = snap.tick
+        self._sync_params()
+        with self.server.atomic():
+            self._update_ee(snap)
+            self._update_forces(snap)
+            self._update_proximity(snap)
+            self._update_hand(snap)
+        self.updates_sent += 1
+        return True
+
+    def _sync_params(self) -> None:
+        """τ0/τf arrays and burr radius when the live parameters changed (rare)."""
+        p = self.console.params.current
+        if p is self._params:
+            return
+        self._params = p
+        self._tau0 = np.array([f.tau0_mm for f in p.fixture])
+        self._tauf = np.array([f.tauf_mm for f in p.fixture])
+        if p.burr_radius_mm != self._burr_r:
+            self._burr_r = float(p.burr_radius_mm)
+            self.burr.radius = self._burr_r
+
+    def _update_ee(self, snap) -> None:
+        T = snap.T_robot_ee
+        if not np.all(np.isfinite(T)):
+            return  # an invalid pose: leave the drill where it was last seen
+        try:
+            q, t = _pose(T)
+        except ValueError:
+            return
+        self.ee.wxyz = q
+        self.ee.position = t
+
+    def _update_forces(self, snap) -> None:
+        tip = snap.p_image_tip
+        tip_ok = bool(np.all(np.isfinite(tip)))
+        for key, _, attr, _ in FORCES:
+            handle = self.arrows[key]
+            f = getattr(snap, attr)
+            if not tip_ok or not np.all(np.isfinite(f)):
+                handle.visible = False  # invalid tick: show nothing, never a zero arrow
+                continue
+            v = self._R_image_robot @ f
+            v *= FORCE_SCALE_MM_PER_N
+            if math.sqrt(float(v @ v)) < MIN_ARROW_MM:
+                handle.visible = False
+                continue
+            pts = self._arrow_pts[key]
+            pts[0, 0] = tip
+            pts[0, 1] = tip + v
+            handle.points = pts
+            handle.visible = True
+
+    def _update_proximity(self, snap) -> None:
+        tip, d, n = snap.p_image_tip, snap.distances_mm, snap.directions_image
+        ok = np.all(np.isfinite(tip))
+        near = ok & np.isfinite(d) & ~snap.far & (d < self._tauf)
+        if not ok or not near.any():
+            self.lines.visible = False
+        else:
+            k = np.flatnonzero(near)
+            pts = np.empty((k.size, 2, 3), np.float32)
+            pts[:, 0] = tip
+            pts[:, 1] = tip - (d[k] + self._burr_r)[:, None] * n[k]
+            cols = np.empty((k.size, 2, 3), np.uint8)
+            cols[:] = np.where((d[k] < self._tau0[k])[:, None], ZONE_RED, ZONE_AMBER)[:, None]
+            self.lines.points = pts
+            self.lines.colors = cols
+            self.lines.visible = True
+        text = self._label(snap) if ok else ""
+        if text:
+            self.label.position = tip
+            if text != self._label_text:
+                self.label.text = text
+                self._label_text = text
+        self.label.visible = bool(text)
+
+    def _label(self, snap) -> str:
+        """``"<nearest>: d mm"`` (``"> d mm"`` where beyond the fields), or "" if none."""
+        if snap.nearest is None:
+            return ""
+        k = self.console.fields.names.index(snap.nearest)
+        d = float(snap.distances_mm[k])
+        if not math.isfinite(d):
+            return ""
+        return f"{snap.nearest}: {'> ' if snap.far[k] else ''}{d:.1f} mm"
+
+    def _update_hand(self, snap) -> None:
+        """With no hand target (released or reset), the gizmo rides on the burr."""
+        if self.dragging or self.console.hand_target_image() is not None:
+            return
+        tip = snap.p_image_tip
+        if np.all(np.isfinite(tip)) and np.max(np.abs(self.hand.position - tip)) > 0.01:
+            self.hand.position = tip
+
+    # ------------------------------------------------------------------ meshes (≈2 Hz)
+    def update_meshes(self) -> int:
+        """Re-mesh the bone chunks the drill changed, add or replace damage chunks.
+
+        Returns the number of chunk nodes added, replaced or removed. The chunks taken last
+        time are re-meshed once more: ``DrillVolume.take_dirty_chunks`` (read, then clear)
+        runs on this thread while the loop thread drills, so a mark set between its two
+        steps would be lost; the burr is then in one of the chunks just taken, and meshing
+        them again a moment later shows that change.
+        """
+        if self._mesher is None:
+            return 0
+        t0 = time.perf_counter()
+        dirty = self.console.rig.drill.take_dirty_chunks()
+        again = self._retake
+        self._retake = dirty
+        if len(again):
+            dirty = np.concatenate([dirty, again]) if len(dirty) else again
+        if not len(dirty):
+            return 0
+        n = self._apply_chunks(self._mesher.update(dirty))
+        self.mesh_updates += 1
+        self.last_mesh_s = time.perf_counter() - t0
+        return n
+
+    def _apply_chunks(self, changes) -> int:
+        """Add, replace or remove bone/damage chunk nodes; the number of nodes touched.
+
+        ``changes``: ``meshes.MeshChanges`` (chunk key → Mesh; empty Mesh: remove). A chunk
+        whose mesh is identical to the one shown is left alone.
+        """
+        touched = 0
+        for group, nodes, opacity in (("bone", self.bone, BONE_OPACITY),
+                                      ("damage", self.damage, None)):
+            for key, mesh in getattr(changes, group).items():
+                old = nodes.get(key)
+                if mesh.is_empty:
+                    if old is not None:
+                        old.remove()
+                        del nodes[key]
+                        touched += 1
+                    continue
+                if old is not None and _same_mesh(old, mesh):
+                    continue
+                color = self._bone_rgb if group == "bone" else DAMAGE_COLOR
+                # Same name: viser replaces the node in place (no flicker, no remove).
+                nodes[key] = self.server.scene.add_mesh_simple(
+                    f"/anatomy/{group}/{key[0]}_{key[1]}_{key[2]}", vertices=mesh.vertices,
+                    faces=mesh.faces, color=color, opacity=opacity,
+                    cast_shadow=False, receive_shadow=False)
+                touched += 1
+        return touched
+
+    def close(self) -> None:
+        """Remove this scene's nodes (the server itself is the caller's to stop)."""
+        self.hand.remove_update_callback()

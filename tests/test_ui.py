@@ -1,0 +1,355 @@
+"""The viser scene and panels (console/ui) on the embedded phantom, without a browser.
+
+The loop runs without its thread: ``console.loop.tick()`` makes the snapshots. A browser's
+change of an input is reproduced as viser delivers it (``_gui_api._handle_gui_updates``):
+the handle's value is set, then its callbacks run with the client in the event.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+
+import numpy as np
+import pytest
+import viser
+
+from console.anatomy.phantom import make_phantom
+from console.anatomy.sdf import load_or_build
+from console.app import Console
+from console.control.params import ParamEvent
+from console.ui import LABELS, TAB_NAMES, ConsoleUI, PortInUseError, open_server
+from console.ui import scene as scene_mod
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    seg = make_phantom()
+    fields, _ = load_or_build(seg)
+    return seg, fields
+
+
+@pytest.fixture()
+def console(phantom):
+    seg, fields = phantom
+    c = Console(seg, fields)
+    c.loop.tick()
+    return c
+
+
+@pytest.fixture()
+def server():
+    srv = open_server("127.0.0.1", 0)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture()
+def ui(server, console):
+    u = ConsoleUI(server, console)
+    yield u
+    u.close()
+
+
+class FakeClient:
+    """Stands in for the browser tab that made a change (records notifications)."""
+
+    client_id = 1
+
+    def __init__(self) -> None:
+        self.notifications: list[tuple[str, str]] = []
+
+    def add_notification(self, title, body, **kw):
+        self.notifications.append((title, body))
+
+
+def client_set(handle, value, client=None):
+    """Apply a browser's change to a GUI input as viser does (value, then callbacks)."""
+    client = client or FakeClient()
+    handle._impl.value = type(handle._impl.value)(value)
+    handle._impl.update_timestamp = 1e12  # "just now" (a browser edit, not stale)
+    for cb in list(handle._impl.update_cb):
+        cb(viser.GuiEvent(client=client, client_id=client.client_id, target=handle))
+    return client
+
+
+def click(button):
+    for cb in list(button._impl.update_cb):
+        cb(viser.GuiEvent(client=FakeClient(), client_id=1, target=button))
+
+
+def ui_events(console, source="ui"):
+    return [e for e in console.loop.events if isinstance(e, ParamEvent) and e.source == source]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------------- server
+def test_busy_port_is_refused_not_moved():
+    first = open_server("127.0.0.1", free_port())
+    try:
+        port = first.get_port()
+        with pytest.raises(PortInUseError, match=f"port {port} is in use.*--port"):
+            open_server("127.0.0.1", port)
+        assert issubclass(PortInUseError, OSError)
+    finally:
+        first.stop()
+
+
+# ---------------------------------------------------------------------- scene
+def test_every_critical_anatomy_is_a_mesh_in_image_mm(ui, console):
+    assert set(ui.scene.anatomy) == set(console.fields.names)
+    spacing = float(np.max(console.seg.spacing_mm))
+    for name, handle in ui.scene.anatomy.items():
+        assert handle.name == f"/anatomy/{name}"
+        v = handle.vertices
+        assert v.shape[0] > 100 and handle.faces.shape[0] > 100
+        lo, hi = (np.asarray(b) for b in console.stats[name].bbox_mm)
+        assert np.all(v.min(axis=0) >= lo - spacing) and np.all(v.max(axis=0) <= hi + spacing)
+        seg_color = next(s.color for s in console.seg.segments if s.name == name)
+        assert handle.color == scene_mod._rgb255(seg_color)
+    # Drillable bone: chunks, semi-transparent, below /anatomy/bone.
+    assert ui.scene.bone
+    for key, h in ui.scene.bone.items():
+        assert h.name == f"/anatomy/bone/{key[0]}_{key[1]}_{key[2]}"
+        assert h.opacity == pytest.approx(scene_mod.BONE_OPACITY)
+    assert not ui.scene.damage
+
+
+def test_drill_pose_in_the_scene_tree(ui, console):
+    ui.update()
+    snap = console.snapshot
+    assert np.allclose(ui.scene.robot.position, console.T_image_robot[:3, 3])
+    assert np.allclose(ui.scene.ee.position, snap.T_robot_ee[:3, 3])
+    assert np.allclose(ui.scene.burr.position, console.loop.config.p_ee_tip)
+    # The burr in the image frame is where the loop says the tip is.
+    T = console.T_image_robot @ snap.T_robot_ee
+    tip = T[:3, :3] @ ui.scene.burr.position + T[:3, 3]
+    assert np.allclose(tip, snap.p_image_tip, atol=1e-6)
+    # Live burr radius.
+    console.update_params({"burr_radius_mm": 1.5}, "api")
+    console.loop.tick()
+    ui.update()
+    assert ui.scene.burr.radius == pytest.approx(1.5)
+
+
+def test_updates_sent_counts_new_snapshots_only(ui, console):
+    n = ui.updates_sent
+    assert ui.update() is True
+    assert ui.update() is False  # same tick: nothing sent
+    console.loop.tick()
+    assert ui.update() is True
+    assert ui.updates_sent == n + 2
+
+
+def _snap_with_forces(console, f_hand, f_sdf, f_c):
+    return dataclasses.replace(console.snapshot, tick=console.snapshot.tick + 1000,
+                               f_hand=np.asarray(f_hand, float), f_sdf=np.asarray(f_sdf, float),
+                               f_c=np.asarray(f_c, float))
+
+
+def test_force_arrows_scaled_in_image_frame_and_hidden_when_invalid(ui, console):
+    snap = _snap_with_forces(console, [0, 0, -3.0], [0, 0, 1.0], [0.5, 0, 0])
+    ui.scene.update(snap)
+    arrows = ui.scene.arrows
+    assert all(a.visible for a in arrows.values())
+    R = console.T_image_robot[:3, :3]
+    p = arrows["hand"].points[0]
+    assert np.allclose(p[0], snap.p_image_tip, atol=1e-4)
+    expect = snap.p_image_tip + scene_mod.FORCE_SCALE_MM_PER_N * (R @ snap.f_hand)
+    assert np.allclose(p[1], expect, atol=1e-4)
+    # An invalid tick (NaN): no arrow at all, never a zero-length one.
+    nan = [np.nan] * 3
+    ui.scene.update(dataclasses.replace(_snap_with_forces(console, nan, nan, [0, 0, 0]),
+                                        tick=snap.tick + 1))
+    assert not any(a.visible for a in arrows.values())
+
+
+def _near(console, distances, far=None, tick_offset=2000):
+    s = console.snapshot
+    A = len(console.fields.names)
+    dirs = np.tile([0.0, 0.0, 1.0], (A, 1))
+    return dataclasses.replace(s, tick=s.tick + tick_offset,
+                               distances_mm=np.asarray(distances, float),
+                               directions_image=dirs,
+                               far=np.zeros(A, bool) if far is None else np.asarray(far),
+                               nearest=console.fields.names[int(np.argmin(distances))])
+
+
+def test_proximity_lines_coloured_by_zone(ui, console):
+    r = console.params.current.burr_radius_mm
+    tau0 = console.params.current.fixture[0].tau0_mm  # 1.0 (dental stone)
+    tauf = console.params.current.fixture[0].tauf_mm  # 4.0
+    # Inside τ0: red, ending on the anatomy's surface (p − (d + r) n).
+    snap = _near(console, [0.5 * tau0, 20.0, 20.0])
+    ui.scene.update(snap)
+    lines = ui.scene.lines
+    assert lines.visible and lines.points.shape == (1, 2, 3)
+    assert tuple(lines.colors[0, 0]) == scene_mod.ZONE_RED
+    end = snap.p_image_tip - (0.5 * tau0 + r) * np.array([0, 0, 1.0])
+    assert np.allclose(lines.points[0, 1], end, atol=1e-4)
+    assert ui.scene.label.visible and "Bony Labyrinth: 0.5 mm" in ui.scene.label.text
+    # Between τ0 and τf: amber; two anatomies in range → two lines.
+    ui.scene.update(_near(console, [(tau0 + tauf) / 2, 0.5 * tau0, 20.0], tick_offset=2001))
+    cols = [tuple(c) for c in lines.colors[:, 0]]
+    assert lines.points.shape[0] == 2 and cols == [scene_mod.ZONE_AMBER, scene_mod.ZONE_RED]
+    # Beyond τf, or beyond the field (a lower bound): no line.
+    ui.scene.update(_near(console, [tauf + 0.1, 2.0, 30.0], far=[False, True, True],
+                          tick_offset=2002))
+    assert not lines.visible
+
+
+# ---------------------------------------------------------------------- panels
+def _slider(ui, anatomy, field):
+    return ui.panels.inputs[("anatomies", anatomy, field)]
+
+
+def test_api_change_moves_slider_without_a_ui_request(ui, console):
+    ui.refresh_panels()
+    console.update_params({"anatomies": {"Bony Labyrinth": {"tau0_mm": 2.0}}}, "api")
+    console.update_params({"vf_on": False}, "api")
+    console.loop.tick()
+    ui.refresh_panels()
+    assert _slider(ui, "Bony Labyrinth", "tau0_mm").value == pytest.approx(2.0)
+    assert ui.panels.inputs[("vf_on",)].value is False
+    console.loop.tick()
+    assert ui_events(console) == []
+    assert len(ui_events(console, "api")) == 2
+
+
+def test_slider_change_is_one_ui_request(ui, console):
+    client_set(_slider(ui, "Facial Nerve", "tauf_mm"), 5.0)
+    console.loop.tick()
+    events = ui_events(console)
+    assert [e.name for e in events] == ["fixture"]
+    k = console.fields.names.index("Facial Nerve")
+    assert console.params.current.fixture[k].tauf_mm == pytest.approx(5.0)
+    # The refresh that follows shows the same value and sends nothing new.
+    ui.refresh_panels()
+    console.loop.tick()
+    assert _slider(ui, "Facial Nerve", "tauf_mm").value == pytest.approx(5.0)
+    assert len(ui_events(console)) == 1
+
+
+def test_other_inputs_go_through_update_params(ui, console):
+    client_set(ui.panels.inputs[("mode",)], "passive")
+    client_set(ui.panels.inputs[("drill_on",)], True)
+    client_set(ui.panels.inputs[("gains", "translation_gain")], 2.0)
+    client_set(ui.panels.inputs[("anatomies", "Sigmoid Sinus", "enabled")], False)
+    console.loop.tick()
+    p = console.params.current
+    assert p.mode == "passive" and p.drill_on and p.gains.translation_gain == 2.0
+    assert p.enabled[console.fields.names.index("Sigmoid Sinus")] is False
+    assert {e.name for e in ui_events(console)} == {"mode", "drill_on", "gains", "enabled"}
+
+
+def test_tau0_not_below_tauf_is_refused_and_snaps_back(ui, console):
+    slider = _slider(ui, "Bony Labyrinth", "tau0_mm")
+    before = slider.value
+    client = client_set(slider, 4.5)  # τf is 4.0
+    assert slider.value == pytest.approx(before)
+    assert client.notifications and "tau" in client.notifications[0][1].lower()
+    assert "Refused" in ui.panels.fixture_error.content
+    console.loop.tick()
+    assert ui_events(console) == []
+    assert console.params.current.fixture[0].tau0_mm == pytest.approx(before)
+
+
+def test_preset_button_applies_to_every_anatomy_and_syncs(ui, console):
+    ui.panels.preset.value = "temporal_bone"
+    click(ui.panels.buttons["apply_preset"])
+    console.loop.tick()
+    ui.refresh_panels()
+    for name in console.fields.names:
+        assert _slider(ui, name, "tau0_mm").value == pytest.approx(0.5)
+        assert _slider(ui, name, "lam").value == pytest.approx(2.0)
+    assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == ["ui"]
+
+
+def test_estop_button_latches_a_fault(ui, console):
+    click(ui.panels.buttons["estop"])
+    assert console.loop.operator_estop is True
+    console.loop.tick()
+    assert console.snapshot.safety == "fault"
+    ui.refresh_panels()
+    assert "E-STOP" in ui.panels.banner.content
+    assert "estop" in ui.panels.faults_md.content
+
+
+def test_labels_and_tabs_for_the_browser(ui, console):
+    assert tuple(ui.tabs) == TAB_NAMES
+    assert ui.panels.buttons["estop"].label == LABELS["estop"] == "E-STOP"
+    for name in console.fields.names:
+        assert ui.panels.anatomy_folders[name].label == name
+        assert _slider(ui, name, "tau0_mm").label == "τ0 (mm)"
+        assert _slider(ui, name, "tauf_mm").label == "τf (mm)"
+        assert _slider(ui, name, "lam").label == "λ (1/mm)"
+
+
+# ---------------------------------------------------------------------- hand
+def test_hand_gizmo_pulls_and_resets(ui, console):
+    h = ui.scene.hand
+    target = console.tip_image() + np.array([1.0, -2.0, -3.0])
+    for phase in ("start", "update", "end"):
+        h._impl.position = target
+        for cb in list(h._impl_aux.update_cb):
+            cb(viser.TransformControlsEvent(client=None, client_id=1, target=h, phase=phase))
+    assert np.allclose(console.hand_target_image(), target)
+    assert not ui.scene.dragging
+    console.loop.tick()
+    ui.update()
+    assert np.allclose(h.position, target)  # left where the operator put it
+    click(ui.panels.buttons["reset_hand"])
+    assert console.hand_target_image() is None
+    assert np.allclose(h.position, console.tip_image())
+
+
+# ---------------------------------------------------------------------- plots
+def test_plots_show_the_last_seconds(ui, console):
+    times = []
+    for _ in range(5):
+        for _ in range(40):
+            console.loop.tick()
+        ui.update()
+        times.append(console.snapshot.t_s)
+    ui.refresh_panels()
+    t, *dist = ui.panels.distance_plot.data
+    assert t.shape == (5,) and t[-1] == 0.0 and np.all(np.diff(t) > 0)
+    assert np.allclose(t, np.array(times) - times[-1])  # seconds before the newest sample
+    assert len(dist) == len(console.fields.names)
+    assert np.all(np.concatenate(dist) <= 10.0)
+
+
+# ---------------------------------------------------------------------- drilling
+def test_drilling_re_meshes_only_the_touched_bone_chunks(ui, console):
+    assert ui.update_meshes() == 0  # nothing drilled yet
+    before = dict(ui.scene.bone)
+    p = console.tip_image() - np.array([0.0, 0.0, 7.0])  # 2 mm into the top of the block
+    console.update_params({"drill_on": True}, "ui")
+    res = console.rig.drill.remove_sphere(p, 2.0)
+    assert res.removed_mm3 > 1.0
+    n = ui.update_meshes()
+    after = ui.scene.bone
+    changed = [k for k in after if after[k] is not before.get(k)]
+    assert 0 < n == len(changed) < len(before)
+    # The second pass (re-mesh of the same chunks) finds nothing new to send.
+    assert ui.update_meshes() == 0
+    assert ui.update_meshes() == 0
+
+
+def test_damage_shows_as_red_chunks(ui, console):
+    drill = console.rig.drill
+    ijk = np.argwhere(np.asarray(drill.critical_index) == 1)[0]  # a Bony Labyrinth voxel
+    p = (drill.T_image_ijk @ np.append(ijk, 1.0))[:3]
+    drill.remove_sphere(p, 1.0)
+    assert drill.damage_mm3()["Bony Labyrinth"] > 0
+    assert ui.update_meshes() > 0
+    assert ui.scene.damage
+    for key, h in ui.scene.damage.items():
+        assert h.name == f"/anatomy/damage/{key[0]}_{key[1]}_{key[2]}"
+        assert h.color == scene_mod.DAMAGE_COLOR
+        assert np.min(np.linalg.norm(h.vertices - p, axis=1)) < 1.5
