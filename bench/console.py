@@ -92,13 +92,23 @@ def move_hand(proc: ConsoleProcess, stop: threading.Event, centre, radius_mm: fl
         stop.wait(0.05)
 
 
-def phase(proc: ConsoleProcess, counters: list[FrameCounter], seconds: float) -> dict:
+def wait(pages: list, seconds: float) -> None:
+    """Sleep ``seconds`` while Playwright dispatches the pages' events (its sync API only
+    delivers them inside its own calls, never during ``time.sleep``)."""
+    if pages:
+        pages[0].wait_for_timeout(seconds * 1e3)
+    else:
+        time.sleep(seconds)
+
+
+def phase(proc: ConsoleProcess, pages: list, counters: list[FrameCounter],
+          seconds: float) -> dict:
     """Measure one phase of ``seconds`` with the pages already open."""
     s0 = proc.get("/api/status")
     c0 = cpu_seconds(proc.pid())
     f0 = [c.read() for c in counters]
     t0 = time.monotonic()
-    time.sleep(seconds)
+    wait(pages, seconds)
     dt = time.monotonic() - t0
     s1 = proc.get("/api/status")
     c1 = cpu_seconds(proc.pid())
@@ -116,6 +126,8 @@ def phase(proc: ConsoleProcess, counters: list[FrameCounter], seconds: float) ->
         "updates_per_s": [(b[1] - a[1]) / dt for a, b in zip(f0, f1, strict=True)],
         "frames_per_s": [(b[0] - a[0]) / dt for a, b in zip(f0, f1, strict=True)],
         "safety": s1["safety"],
+        "faults": s1["fault_history"],
+        "scheduling": s1["loop"]["scheduling"],
     }
 
 
@@ -157,8 +169,9 @@ def main() -> int:
                 for n in (0, 1, 2):
                     while len(pages) < n:
                         pages.append(open_page(browser, proc.viewer_url))
-                    time.sleep(2.0)  # settle after the page load
-                    results.append(phase(proc, [c for _, c in pages], args.seconds))
+                    wait([p for p, _ in pages], 2.0)  # settle after the page load
+                    results.append(phase(proc, [p for p, _ in pages], [c for _, c in pages],
+                                         args.seconds))
                     print(f"phase {n} clients done", file=sys.stderr)
                 browser.close()
         finally:
@@ -182,6 +195,10 @@ def report(results: list[dict], as_json: bool) -> None:
               f"{r['late_p99_ms'] / base['late_p99_ms']:>8.2f}{r['missed_pct']:>10.3f}"
               f"{_ratio(r['missed_pct'], base['missed_pct']):>8}{r['cpu_pct']:>8.0f}"
               f"{ups:>24}")
+    for r in results:
+        if r["faults"]:
+            print(f"{r['clients']} clients: safety {r['safety']}, faults {r['faults']}")
+    print(f"loop thread scheduling: {results[0]['scheduling']}")
     worst = results[-1]
     ok_late = all(r["late_p99_ms"] <= 0.5 for r in results)
     ok_missed = all(r["missed_pct"] <= 0.1 for r in results)

@@ -80,6 +80,7 @@ class ConsoleOptions:
     rate_hz: float = 1000.0
     seed: int = 0
     switch_interval_s: float = 1e-4  # DESIGN §6: the loop needs the GIL back quickly
+    realtime_priority: int | None = 10  # SCHED_FIFO for the loop thread where permitted
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -124,7 +125,7 @@ class Console:
         self.backend.reset_hand()
         self.backend.state_command("enable")
         self._realtime = configure_realtime(switch_interval_s=self.options.switch_interval_s)
-        self.thread = LoopThread(self.loop)
+        self.thread = LoopThread(self.loop, realtime_priority=self.options.realtime_priority)
         self.thread.start()
 
     def stop(self) -> None:
@@ -175,7 +176,8 @@ class Console:
                                                  "t_s": fault.t_s},
             "conditions": list(snap.conditions) if snap else [],
             "fault_history": list(dict.fromkeys(self.loop.faults)),
-            "loop": self.loop_stats(),
+            "loop": {**self.loop_stats(), "scheduling": self.thread.scheduling
+                     if self.thread is not None else None},
             "streams": {"pose_age_ms": snap.pose_age_ms if snap else None,
                         "force_age_ms": snap.force_age_ms if snap else None,
                         "snapshot_age_ms": (time.monotonic() - snap.t_s) * 1e3

@@ -65,7 +65,8 @@ class ConsoleProcess:
         output if it exits or times out first)."""
         t0 = time.perf_counter()
         self.proc = subprocess.Popen(
-            [sys.executable, "-u", "-m", "console.cli", *self.args], env=self.env,
+            [sys.executable, "-u", *(os.environ.get("VFCONSOLE_LAUNCH", "-m console.cli")
+                                     .split()), *self.args], env=self.env,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             cwd=str(Path(__file__).resolve().parents[1]))
         threading.Thread(target=self._read, daemon=True).start()

@@ -330,11 +330,16 @@ class ControlLoop:
 class LoopThread:
     """Runs :meth:`ControlLoop.tick` at the loop rate on absolute deadlines, in a thread."""
 
-    def __init__(self, loop: ControlLoop, timer=None) -> None:
+    def __init__(self, loop: ControlLoop, timer=None, realtime_priority: int | None = None
+                 ) -> None:
         from .timing import LoopTimer
 
         self.loop = loop
         self.timer = timer or LoopTimer(loop.dt)
+        #: SCHED_FIFO priority asked for the loop thread (None: normal scheduling), and
+        #: what the OS granted (``timing.set_thread_realtime_priority``'s answer).
+        self.realtime_priority = realtime_priority
+        self.scheduling = "normal"
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vfconsole-loop", daemon=True)
         self.error: BaseException | None = None
@@ -351,6 +356,10 @@ class LoopThread:
 
     def _run(self) -> None:
         try:
+            if self.realtime_priority is not None:
+                from .timing import set_thread_realtime_priority
+
+                self.scheduling = set_thread_realtime_priority(self.realtime_priority)
             self.timer.start()
             last = 0
             while not self._stop.is_set():

@@ -39,6 +39,7 @@ __all__ = [
     "RealtimeSettings",
     "configure_realtime",
     "restore_realtime",
+    "set_thread_realtime_priority",
 ]
 
 #: Spin this long (s) before each deadline: covers the usual wake-up latency of
@@ -281,3 +282,30 @@ def restore_realtime(previous: RealtimeSettings) -> None:
     # gc.unfreeze() releases everything; if another part froze objects before, keep them.
     if previous.gc_froze and previous.gc_freeze_count == 0:
         gc.unfreeze()
+
+
+def set_thread_realtime_priority(priority: int = 10) -> str:
+    """Ask the OS to schedule the **calling thread** SCHED_FIFO at ``priority`` (1..99).
+
+    Other processes (a browser rendering the console in software WebGL on the same two
+    cores) otherwise preempt the loop thread for whole scheduler slices. Linux applies
+    ``sched_setscheduler(0, ...)`` to the calling thread only. The thread sleeps most of
+    each period and spins ≤ ``DEFAULT_SPIN_S``, so it cannot starve the machine.
+
+    Returns ``"SCHED_FIFO <priority>"`` when granted, else the reason it was not (no
+    permission, unsupported OS); never raises for those.
+    """
+    import os
+
+    if isinstance(priority, bool) or not isinstance(priority, numbers.Integral) or \
+            not 1 <= priority <= 99:
+        raise ValueError(f"priority must be an integer in 1..99, got {priority!r}")
+    if not hasattr(os, "sched_setscheduler"):
+        return "not supported on this OS"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except PermissionError:
+        return "not permitted (needs CAP_SYS_NICE or an rtprio limit)"
+    except OSError as exc:
+        return f"refused: {exc.strerror}"
+    return f"SCHED_FIFO {int(priority)}"

@@ -84,6 +84,24 @@ def _rgb255(color) -> tuple[int, int, int]:
     return tuple(int(min(255, max(0, round(float(c) * 255)))) for c in color[:3])
 
 
+def anatomy_box(stats) -> tuple[np.ndarray, float]:
+    """Centre (3,) image mm and largest side (mm) of the box around every segment
+    (``stats``: ``SegmentStats`` of the segmentation)."""
+    boxes = [st.bbox_mm for st in stats if st.bbox_mm is not None]
+    if not boxes:
+        return np.zeros(3), 50.0
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    return (lo + hi) / 2.0, float(np.max(hi - lo))
+
+
+def camera_pose(center_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Initial camera (position, look_at), image mm: :data:`CAMERA_DISTANCE_MM` from the
+    anatomy centre along :data:`CAMERA_DIRECTION`, +z up."""
+    d = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+    return np.asarray(center_mm) + CAMERA_DISTANCE_MM * d, np.array(center_mm, dtype=float)
+
+
 def _same_mesh(handle, mesh) -> bool:
     """Whether a mesh node already shows exactly ``mesh``."""
     v, f = handle.vertices, handle.faces
@@ -144,13 +162,7 @@ class Scene:
 
     # ------------------------------------------------------------------ building
     def _anatomy_box(self) -> tuple[np.ndarray, float]:
-        """Centre (3,) image mm and largest side (mm) of the box around every segment."""
-        boxes = [st.bbox_mm for st in self.console.stats.values() if st.bbox_mm is not None]
-        if not boxes:
-            return np.zeros(3), 50.0
-        lo = np.min([b[0] for b in boxes], axis=0)
-        hi = np.max([b[1] for b in boxes], axis=0)
-        return (lo + hi) / 2.0, float(np.max(hi - lo))
+        return anatomy_box(self.console.stats.values())
 
     def _add_grid(self) -> None:
         """100 mm grid, 10 mm cells, in the axial plane under the anatomy."""
@@ -229,9 +241,7 @@ class Scene:
         cam.near, cam.far = CAMERA_NEAR_MM, CAMERA_FAR_MM
 
     def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position, look_at) image mm: :data:`CAMERA_DISTANCE_MM` from the anatomy centre."""
-        d = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
-        return self.center_mm + CAMERA_DISTANCE_MM * d, self.center_mm.copy()
+        return camera_pose(self.center_mm)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         """Surgical-scale camera for every new browser tab."""

@@ -1,0 +1,226 @@
+"""End to end through a real browser: ``vfconsole run`` in a child process, Debian's chromium
+driven by Playwright (``executable_path=/usr/bin/chromium``; never ``playwright install``).
+
+One console process and one page serve the whole module, in the order an operator would
+work: connect, see the anatomies, tune τ0 with the slider (seen by the API), change a
+parameter through the API (seen in the slider), drag the virtual hand (a hand force),
+press E-STOP (state changes, the loop holds), then Ctrl-C (clean exit, robot held).
+A screenshot goes to ``test-artifacts/`` (or ``$VFCONSOLE_ARTIFACTS``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.anatomy.phantom import make_phantom
+from console.launch import ConsoleProcess
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-quic",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync"]
+VIEWPORT = {"width": 1280, "height": 800}
+LAB = "Bony Labyrinth"
+ARTIFACTS = Path(os.environ.get("VFCONSOLE_ARTIFACTS",
+                                Path(__file__).resolve().parents[1] / "test-artifacts"))
+
+
+def _unavailable(reason: str):
+    if os.environ.get("CI"):
+        pytest.fail(f"browser tests cannot run in CI: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def console_process(tmp_path_factory):
+    proc = ConsoleProcess(env={"VFCONSOLE_CACHE": str(tmp_path_factory.mktemp("cache"))})
+    proc.start()
+    yield proc
+    proc.kill()  # normally stopped (and checked) by test_ctrl_c_stops_cleanly
+
+
+@pytest.fixture(scope="module")
+def page(console_process):
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        _unavailable("playwright is not installed (pip install -e '.[test]')")
+    if not Path(CHROMIUM).exists():
+        _unavailable(f"{CHROMIUM} is missing (apt-get install chromium)")
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        pg = browser.new_page(viewport=VIEWPORT)
+        pg.set_default_timeout(30_000)
+        pg.goto(console_process.viewer_url)
+        pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
+                             "!document.body.innerText.includes('Connecting')", timeout=90_000)
+        yield pg
+        browser.close()
+
+
+def wait_until(predicate, timeout_s: float = 10.0, page=None):
+    """Poll ``predicate`` (letting the page process events) until true; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value or time.monotonic() > deadline:
+            return value
+        if page is not None:
+            page.wait_for_timeout(100)
+        else:
+            time.sleep(0.1)
+
+
+def fixture_input(page, anatomy: str, label: str):
+    """The number box of slider ``label`` in the folder of ``anatomy`` (Virtual fixture tab).
+
+    viser's slider labels point at a div, not at the input, so ``get_by_label`` cannot find
+    them: take the folder by its title, then the input beside the label."""
+    folder = page.locator("div[data-with-border='true']").filter(
+        has=page.locator(":scope > div", has_text=anatomy))
+    return folder.locator(f"xpath=.//label[normalize-space()='{label}']"
+                          "/ancestor::div[.//input[@inputmode='decimal']][1]"
+                          ).locator("input[inputmode='decimal']").first
+
+
+def test_page_connects_and_lists_the_anatomies(page, console_process):
+    text = page.inner_text("body")
+    for name in console_process.get("/api/params")["anatomies"]:
+        assert name in text, f"{name} missing from the Live panel"
+    assert "sim" in text and "E-STOP" in text
+
+
+def test_tau0_slider_reaches_the_api(page, console_process):
+    page.get_by_role("tab", name="Virtual fixture").click()
+    box = fixture_input(page, LAB, "τ0 (mm)")
+    box.fill("2.5")
+    box.press("Enter")
+    got = wait_until(lambda: console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"]
+                     == 2.5, page=page)
+    assert got, console_process.get("/api/params")["anatomies"][LAB]
+
+
+def test_api_change_moves_the_slider(page, console_process):
+    status, doc = console_process.send("PUT", "/api/params",
+                                       {"anatomies": {LAB: {"tau0_mm": 0.5}}})
+    assert status == 200 and doc["anatomies"][LAB]["tau0_mm"] == 0.5
+    box = fixture_input(page, LAB, "τ0 (mm)")
+    assert wait_until(lambda: _as_float(box.input_value()) == 0.5, page=page), \
+        box.input_value()
+
+
+def test_bad_value_from_the_slider_is_refused(page, console_process):
+    box = fixture_input(page, LAB, "τ0 (mm)")
+    box.fill("6")  # above τf = 4 mm: must be refused, the slider snaps back
+    box.press("Enter")
+    assert wait_until(lambda: "Refused" in page.inner_text("body"), page=page)
+    assert console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"] == 0.5
+    assert wait_until(lambda: _as_float(box.input_value()) == 0.5, page=page)
+
+
+def test_dragging_the_virtual_hand_makes_a_hand_force(page, console_process):
+    page.get_by_role("tab", name="Live").click()
+    status = console_process.get("/api/status")
+    assert status["hand"]["target_image_mm"] is None
+    tip = np.array(status["tip_image_mm"])
+    x, y = _hand_on_screen(page, tip)
+    dragged = False
+    # The gizmo's arrows are thin on screen: try points along the projected axes until one
+    # grabs it (each try is a real mouse drag in the canvas). A short drag (≈3 mm): the
+    # simulated hand pulls at the burr, 150 mm below the sensor, whose moment range
+    # (500 N·mm) a lateral pull above ≈3 N saturates.
+    for px, py in _candidate_points(x, y, tip, page):
+        page.mouse.move(px, py)
+        page.mouse.down()
+        for k in range(1, 6):
+            page.mouse.move(px + 2 * k, py + 1.5 * k)
+            page.wait_for_timeout(20)
+        page.mouse.up()
+        page.wait_for_timeout(150)
+        if console_process.get("/api/status")["hand"]["target_image_mm"] is not None:
+            dragged = True
+            break
+    assert dragged, "no drag of the hand gizmo reached the console"
+    target = np.array(console_process.get("/api/status")["hand"]["target_image_mm"])
+    assert np.linalg.norm(target - tip) > 0.5
+    force = wait_until(lambda: (console_process.get("/api/status")["hand"]["force_n"] or 0.0)
+                       > 0.2, page=page)
+    assert force, console_process.get("/api/status")
+    assert console_process.get("/api/status")["conditions"] == []
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "console_hand.png"))
+
+
+def test_estop_button_holds_the_loop(page, console_process):
+    console_process.send("POST", "/api/enable")
+    page.get_by_role("button", name="E-STOP", exact=True).click()
+    doc = wait_until(lambda: (d := console_process.get("/api/status"))["estop"] and d,
+                     page=page)
+    assert doc and doc["hold"] is True and "estop" in doc["conditions"]
+    assert doc["safety"] == "fault"
+    assert wait_until(lambda: console_process.get("/api/status")["robot_state"] != "ENABLED",
+                      page=page)
+    assert wait_until(lambda: "E-STOP ENGAGED" in page.inner_text("body"), page=page)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "console_estop.png"))
+
+
+def test_ctrl_c_stops_cleanly(page, console_process):
+    code = console_process.stop()
+    out = console_process.output
+    assert code == 0, out[-2000:]
+    assert "robot held" in out and "vfconsole stopped." in out
+    assert "Traceback" not in out, out[-3000:]
+
+
+# ---------------------------------------------------------------------- screen geometry
+def _as_float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+def _camera():
+    """The console's initial camera for the embedded phantom (the UI's own functions)."""
+    from console.ui.scene import anatomy_box, camera_pose
+
+    center, _ = anatomy_box(make_phantom().stats())
+    return camera_pose(center)
+
+
+def _project(p, page) -> tuple[float, float]:
+    """Screen pixel of image point ``p`` for the initial camera (three.js perspective, vertical
+    fov 75°, +z up, the canvas filling the viewport)."""
+    pos, look = _camera()
+    f = (look - pos) / np.linalg.norm(look - pos)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = np.asarray(p) - pos
+    w, h = VIEWPORT["width"], VIEWPORT["height"]
+    t = math.tan(math.radians(75.0) / 2)
+    nx = (d @ r) / ((d @ f) * t * (w / h))
+    ny = (d @ u) / ((d @ f) * t)
+    return (nx + 1) / 2 * w, (1 - ny) / 2 * h
+
+
+def _hand_on_screen(page, tip) -> tuple[float, float]:
+    return _project(tip, page)
+
+
+def _candidate_points(x, y, tip, page):
+    """Points along the gizmo's projected x, y, z arrows (10 mm long), nearest first."""
+    from console.ui.scene import HAND_SCALE_MM
+
+    pts = []
+    for frac in (0.6, 0.75, 0.45, 0.9, 0.3):
+        for axis in np.eye(3):
+            pts.append(_project(tip + frac * HAND_SCALE_MM * axis, page))
+    return pts
