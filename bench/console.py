@@ -128,6 +128,7 @@ def phase(proc: ConsoleProcess, pages: list, counters: list[FrameCounter],
         "safety": s1["safety"],
         "faults": s1["fault_history"],
         "scheduling": s1["loop"]["scheduling"],
+        "threads_scheduling": s1["ui"]["threads_scheduling"],
     }
 
 
@@ -198,7 +199,8 @@ def report(results: list[dict], as_json: bool) -> None:
     for r in results:
         if r["faults"]:
             print(f"{r['clients']} clients: safety {r['safety']}, faults {r['faults']}")
-    print(f"loop thread scheduling: {results[0]['scheduling']}")
+    print(f"loop thread scheduling: {results[0]['scheduling']}; other threads: "
+          f"{results[0]['threads_scheduling']}")
     worst = results[-1]
     ok_late = all(r["late_p99_ms"] <= 0.5 for r in results)
     ok_missed = all(r["missed_pct"] <= 0.1 for r in results)

@@ -468,6 +468,9 @@ class ServeOptions:
     scene_hz: float = 30.0  # scene updates (poses, arrows, lines)
     panel_hz: float = 5.0  # panels (status, metrics, plots)
     mesh_hz: float = 2.0  # re-meshing of drilled bone
+    #: SCHED_FIFO priority for the console's other threads (UI, servers), below the loop's;
+    #: None leaves them normal. See ``timing.raise_process_threads``.
+    threads_priority: int | None = 1
 
 
 class ConsoleServer:
@@ -495,6 +498,7 @@ class ConsoleServer:
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self.ui_error: BaseException | None = None
+        self.scheduling = "normal"  # of the threads other than the loop
 
     @property
     def viewer_url(self) -> str:
@@ -531,6 +535,31 @@ class ConsoleServer:
         self._spawn("vfconsole-api", lambda: self._uvicorn.run(sockets=[api_sock]))
         self.console.start()
         self._spawn("vfconsole-ui", self._ui_loop)
+        self.scheduling = self._raise_threads()
+        self.console.status_sections["ui"] = self._ui_status
+
+    def _ui_status(self) -> dict:
+        """The ``ui`` section of ``GET /api/status``: browsers connected, scene updates."""
+        return {"clients": len(self.viser.get_clients()) if self.viser is not None else 0,
+                "scene_updates_sent": self.ui.updates_sent if self.ui is not None else 0,
+                "threads_scheduling": self.scheduling}
+
+    def _raise_threads(self) -> str:
+        """The other threads just above normal scheduling, when the loop got real time."""
+        from .control.timing import raise_process_threads
+
+        loop = self.console.thread
+        if self.options.threads_priority is None or loop is None:
+            return "normal"
+        deadline = time.monotonic() + 1.0
+        while loop.scheduling == "normal" and time.monotonic() < deadline:
+            time.sleep(0.01)  # the loop thread sets its own scheduling as it starts
+        if not loop.scheduling.startswith("SCHED_FIFO"):
+            return "normal"
+        outcomes = raise_process_threads(self.options.threads_priority,
+                                         exclude=(loop.native_id,))
+        granted = sum(v.startswith("SCHED_FIFO") for v in outcomes.values())
+        return f"SCHED_FIFO {self.options.threads_priority} ({granted} threads)"
 
     def _spawn(self, name: str, target) -> None:
         t = threading.Thread(target=target, name=name, daemon=True)

@@ -39,6 +39,7 @@ __all__ = [
     "RealtimeSettings",
     "configure_realtime",
     "restore_realtime",
+    "raise_process_threads",
     "set_thread_realtime_priority",
 ]
 
@@ -284,8 +285,9 @@ def restore_realtime(previous: RealtimeSettings) -> None:
         gc.unfreeze()
 
 
-def set_thread_realtime_priority(priority: int = 10) -> str:
-    """Ask the OS to schedule the **calling thread** SCHED_FIFO at ``priority`` (1..99).
+def set_thread_realtime_priority(priority: int = 10, tid: int = 0) -> str:
+    """Ask the OS to schedule thread ``tid`` (0: the **calling thread**; else a Linux thread
+    id, ``threading.get_native_id()``) SCHED_FIFO at ``priority`` (1..99).
 
     Other processes (a browser rendering the console in software WebGL on the same two
     cores) otherwise preempt the loop thread for whole scheduler slices. Linux applies
@@ -303,9 +305,38 @@ def set_thread_realtime_priority(priority: int = 10) -> str:
     if not hasattr(os, "sched_setscheduler"):
         return "not supported on this OS"
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(int(priority)))
     except PermissionError:
         return "not permitted (needs CAP_SYS_NICE or an rtprio limit)"
     except OSError as exc:
         return f"refused: {exc.strerror}"
     return f"SCHED_FIFO {int(priority)}"
+
+
+def raise_process_threads(priority: int = 1, exclude: tuple[int, ...] = ()) -> dict[int, str]:
+    """SCHED_FIFO ``priority`` for every thread of this process except ``exclude`` (Linux
+    thread ids) and threads already real-time; {tid: outcome}.
+
+    Why: with the loop thread alone real-time, a normal thread holding the GIL can be
+    preempted by another process (a browser rendering in software) and the loop then waits
+    for the GIL for a whole scheduler slice (priority inversion). Raised a little above
+    normal (below the loop), the console's other threads, idle most of the time, finish
+    their GIL turn first. Threads created later by a raised thread inherit the policy.
+    """
+    import os
+
+    out: dict[int, str] = {}
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return out
+    for tid in tids:
+        if tid in exclude:
+            continue
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue
+        except OSError:
+            continue  # the thread ended meanwhile
+        out[tid] = set_thread_realtime_priority(priority, tid)
+    return out
