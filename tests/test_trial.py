@@ -387,3 +387,25 @@ def test_structure_entry_and_clear_approach_known_answer():
     plan = scenarios.novice(seg, "target", approach=u)
     d, _, _, _ = fields.query_batch(np.linspace(plan.start_image, plan.target(1e9), 50))
     assert d[:, fields.index("above")].min() > 1.0
+
+
+@pytest.mark.parametrize("vf_on", [True, False])
+def test_refused_load_compensation_is_an_invalid_force_sample(phantom, vf_on):
+    """A gravity model outside its fitted range answers NaN: the loop must hold and latch
+    force_invalid the same tick (with the fixture off too, where no NaN reaches F_C)."""
+    seg, fields = phantom
+    sim, loop = sim_loop(fields)
+    loop.params.request("test", vf_on=vf_on)
+    refuse = [False]
+
+    def gravity(T_robot_ee, w_ee):
+        return np.full(6, np.nan) if refuse[0] else w_ee
+
+    loop.config.gravity = gravity
+    press_enable(loop, ticks=2)
+    assert not loop.tick().hold
+    refuse[0] = True
+    snap = loop.tick()
+    assert snap.hold and snap.safety == "fault"
+    assert loop.decision.fault.code == "force_invalid"
+    assert np.all(np.isnan(snap.f_hand)) and np.all(snap.f_c == 0.0)

@@ -28,6 +28,7 @@ on the absolute-deadline timer; :meth:`ControlLoop.tick` is also called directly
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -143,6 +144,7 @@ class ControlLoop:
         self.events: list = []  # ParamEvent and SafetyEvent records, in order
         self.faults: list[str] = []  # every fault message latched during the run
         self.hold = True
+        self._compensated_ok = True  # this tick's load compensation gave a finite wrench
         self.decision = None
         # Operator inputs (the UI's enable/deadman, e-stop and acknowledge buttons); a
         # scripted operator in trials. Written by other threads, read once per tick.
@@ -179,8 +181,14 @@ class ControlLoop:
         T = cp.T
         usable = cp.ok and cf.ok
         nearest = -1
+        self._compensated_ok = True
         if usable:
+            # Load compensation may refuse (a gravity model outside its fitted range answers
+            # NaN): then the hand force is unknown — an invalid force sample, never a guess.
             w_ee = self.config.gravity(T, cf.wrench)
+            if not _finite6(w_ee):
+                self._compensated_ok = usable = False
+        if usable:
             R = T[:3, :3]
             self._f_hand[:] = R @ w_ee[:3]
             p_robot_tip = T[:3, :3] @ self.config.p_ee_tip + T[:3, 3]
@@ -260,7 +268,8 @@ class ControlLoop:
             # safety layer's force_saturated); a driver's saturation flag without such values
             # makes the sample invalid (force_invalid) — never a usable reading.
             force=cf.wrench if cf.t_s > 0 else None, force_age_s=st.t_s - cf.t_s,
-            force_valid=cf.valid and (not cf.saturated or self._at_range(cf.wrench)),
+            force_valid=cf.valid and (not cf.saturated or self._at_range(cf.wrench))
+            and self._compensated_ok,
             pose_valid=cp.ok,
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
             cmd_linear_speed=self._cmd_speed[0], cmd_angular_speed=self._cmd_speed[1],
@@ -325,6 +334,11 @@ class ControlLoop:
             self.backend.servo_cf(self._cmd)
         else:
             self.backend.servo_cv(self._cmd)
+
+
+def _finite6(w) -> bool:
+    """All six wrench components finite (no temporary array: called every tick)."""
+    return len(w) == 6 and all(math.isfinite(x) for x in w)
 
 
 class LoopThread:
