@@ -8,6 +8,7 @@ Subcommands::
     vfconsole sdf query      distance/direction to every anatomy at a point (image mm)
     vfconsole sdf export     one anatomy's field as NRRD in the image frame (opens in Slicer)
     vfconsole trial          a headless trial: loop + simulated REMS + scripted surgeon
+    vfconsole calibrate      pivot, hand-eye, registration from recorded data
 
 ``SOURCE`` is ``phantom`` (embedded), a Slicer ``.seg.nrrd`` / label-map ``.nrrd`` file, or a
 FIVRS PNG-stack folder; every command that takes a SOURCE takes ``--labels``, ``--spacing``
@@ -465,6 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, metavar="PATH",
                         help="NRRD file (one anatomy) or folder (several)")
     export.set_defaults(func=cmd_sdf_export)
+
+    from .calibration.commands import add_calibrate_parser
+
+    add_calibrate_parser(sub)
     return parser
 
 

@@ -68,3 +68,13 @@ def rt143(shared_data):
 
     return read_png_stack(shared_data / "anatomy/stacks/RT143_256",
                           read_label_table(shared_data / "anatomy/labels.csv"), 0.192198)
+
+
+@pytest.fixture(scope="session")
+def phantom():
+    """The embedded phantom and its distance fields (built once per test session)."""
+    from console.anatomy.phantom import make_phantom
+    from console.anatomy.sdf import build_sdf
+
+    seg = make_phantom()
+    return seg, build_sdf(seg, progress=False)

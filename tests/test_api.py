@@ -15,8 +15,6 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from console.anatomy.phantom import make_phantom
-from console.anatomy.sdf import load_or_build
 from console.api import make_api
 from console.app import (
     CommandError,
@@ -31,13 +29,6 @@ from console.app import (
 from console.cli import main
 
 LAB = "Bony Labyrinth"
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    seg = make_phantom()
-    fields, _ = load_or_build(seg)
-    return seg, fields
 
 
 @pytest.fixture()

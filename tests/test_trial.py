@@ -27,13 +27,6 @@ from console.robots.sim_physics import load_wrench_robot, wrench_robot_to_ee
 from console.trial import TrialSpec, run_trial
 
 
-@pytest.fixture(scope="module")
-def phantom():
-    seg = make_phantom()
-    fields, _ = load_or_build(seg, progress=False)
-    return seg, fields
-
-
 def sim_loop(fields):
     """A simulator (robot enabled) and a loop on it whose operator has not pressed enable."""
     sim = SimulatedREMS()

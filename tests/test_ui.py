@@ -14,19 +14,10 @@ import numpy as np
 import pytest
 import viser
 
-from console.anatomy.phantom import make_phantom
-from console.anatomy.sdf import load_or_build
 from console.app import Console
 from console.control.params import ParamEvent
 from console.ui import LABELS, TAB_NAMES, ConsoleUI, PortInUseError, open_server
 from console.ui import scene as scene_mod
-
-
-@pytest.fixture(scope="module")
-def phantom():
-    seg = make_phantom()
-    fields, _ = load_or_build(seg)
-    return seg, fields
 
 
 @pytest.fixture()
