@@ -284,3 +284,77 @@ def test_configure_realtime_without_freezing():
         configure_realtime(switch_interval_s=0.0)
     with pytest.raises(ValueError, match="previous"):
         restore_realtime(None)
+
+
+# ---------------------------------------------------------------------- OS scheduling
+def _in_thread(fn):
+    """Run ``fn`` in a fresh thread (scheduling changes die with it); its result."""
+    import threading
+
+    out = []
+    t = threading.Thread(target=lambda: out.append(fn()))
+    t.start()
+    t.join()
+    return out[0]
+
+
+@pytest.mark.parametrize("bad", [0, 100, -1, 1.5, True, "10"])
+def test_realtime_priority_is_validated(bad):
+    from console.control.timing import set_thread_realtime_priority
+
+    with pytest.raises(ValueError, match="priority"):
+        set_thread_realtime_priority(bad)
+
+
+def test_realtime_priority_is_granted_or_says_why():
+    import os
+
+    from console.control.timing import set_thread_realtime_priority
+
+    def attempt():
+        outcome = set_thread_realtime_priority(7)
+        return outcome, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+    outcome, policy, prio = _in_thread(attempt)
+    if outcome.startswith("SCHED_FIFO"):
+        assert outcome == "SCHED_FIFO 7" and policy == os.SCHED_FIFO and prio == 7
+    else:  # an unprivileged machine: the thread is left as it was, and the reason is given
+        assert policy == os.SCHED_OTHER and ("permitted" in outcome or "refused" in outcome)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the calling thread is untouched
+
+
+def test_raise_process_threads_skips_excluded_and_realtime_threads():
+    import os
+    import threading
+
+    from console.control.timing import raise_process_threads, set_thread_realtime_priority
+
+    stop = threading.Event()
+    ids = {}
+
+    def worker(name, rt):
+        ids[name] = threading.get_native_id()
+        if rt:
+            set_thread_realtime_priority(9)
+        stop.wait()
+
+    threads = [threading.Thread(target=worker, args=(n, n == "rt")) for n in ("a", "b", "rt")]
+    for t in threads:
+        t.start()
+    while len(ids) < 3:
+        stop.wait(0.01)
+    me = threading.get_native_id()
+    try:
+        outcomes = _in_thread(lambda: raise_process_threads(2, exclude=(ids["b"], me),
+                                                            only=tuple(ids.values())))
+        assert ids["b"] not in outcomes and me not in outcomes
+        granted = outcomes.get(ids["a"], "")
+        if granted.startswith("SCHED_FIFO"):
+            assert os.sched_getparam(ids["a"]).sched_priority == 2
+            assert ids["rt"] not in outcomes  # already real-time: left at its priority
+            assert os.sched_getparam(ids["rt"]).sched_priority == 9
+        assert os.sched_getscheduler(ids["b"]) == os.SCHED_OTHER
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()

@@ -313,9 +313,10 @@ def set_thread_realtime_priority(priority: int = 10, tid: int = 0) -> str:
     return f"SCHED_FIFO {int(priority)}"
 
 
-def raise_process_threads(priority: int = 1, exclude: tuple[int, ...] = ()) -> dict[int, str]:
-    """SCHED_FIFO ``priority`` for every thread of this process except ``exclude`` (Linux
-    thread ids) and threads already real-time; {tid: outcome}.
+def raise_process_threads(priority: int = 1, exclude: tuple[int, ...] = (),
+                          only: tuple[int, ...] | None = None) -> dict[int, str]:
+    """SCHED_FIFO ``priority`` for every thread of this process (or those of ``only``) except
+    ``exclude`` (Linux thread ids) and threads already real-time; {tid: outcome}.
 
     Why: with the loop thread alone real-time, a normal thread holding the GIL can be
     preempted by another process (a browser rendering in software) and the loop then waits
@@ -331,7 +332,7 @@ def raise_process_threads(priority: int = 1, exclude: tuple[int, ...] = ()) -> d
     except OSError:
         return out
     for tid in tids:
-        if tid in exclude:
+        if tid in exclude or (only is not None and tid not in only):
             continue
         try:
             if os.sched_getscheduler(tid) != os.SCHED_OTHER:
