@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import types
 
@@ -18,6 +19,7 @@ from console.calibration.commands import (
     read_points_csv,
     read_poses,
 )
+from console.calibration.errors import CalibrationError
 from console.frames import apply, axis_angle_to_matrix, invert, make_transform, matrix_to_quat
 
 PIVOT_DIR = "calib/scikit-surgery_pivot/PivotCalibration"
@@ -145,6 +147,63 @@ def test_bad_pose_folders(tmp_path):
     (bad / "b.txt").write_text("2 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
     with pytest.raises(PoseFileError, match=r"b\.txt: rotation is not orthonormal"):
         read_poses(bad)
+
+
+def test_folder_is_read_in_numeric_order(tmp_path):
+    """pose1..pose12 come back as 1, 2, …, 12 (not 1, 10, 11, 12, 2, …): hand-eye pairs pose i
+    of one folder with pose i of the other, so plain name order would mispair them."""
+    from console.calibration.handeye_cli import load_poses
+
+    T = sim_poses(n=12)
+    folder = tmp_path / "poses"
+    folder.mkdir()
+    for i, t in enumerate(T, start=1):
+        np.savetxt(folder / f"pose{i}.txt", t)
+    (folder / ".pose0.txt").write_text("hidden, skipped\n")
+    (folder / "notes.md").write_text("not a pose\n")
+    assert sorted(p.name for p in folder.glob("pose*.txt"))[:3] == [
+        "pose1.txt", "pose10.txt", "pose11.txt"]
+    np.testing.assert_allclose(read_poses(folder), T)
+    np.testing.assert_allclose(load_poses(folder), T)
+
+
+def test_pivot_and_hand_eye_share_one_reader(capsys, tmp_path):
+    """The same bad file gives the same error text from both actions, and one error class."""
+    from console.calibration import handeye_cli, pose_files
+
+    assert PoseFileError is pose_files.PoseFileError is handeye_cli.PoseFileError
+    assert issubclass(PoseFileError, CalibrationError)
+    assert read_poses is pose_files.read_poses is handeye_cli.load_poses
+    good = tmp_path / "good.csv"
+    good.write_text("\n".join(",".join(f"{v:.12g}" for v in [*t[:3, 3],
+                                                               *matrix_to_quat(t[:3, :3])])
+                              for t in sim_poses(n=20)) + "\n")
+    bad_folder = tmp_path / "bad"
+    bad_folder.mkdir()
+    np.savetxt(bad_folder / "pose1.txt", np.eye(4))
+    (bad_folder / "pose2.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 zero\n0 0 0 1\n")
+    bad_csv = tmp_path / "bad.csv"
+    bad_csv.write_text("x_mm,y_mm,z_mm,qw,qx,qy,qz\n1,2,3,1,0,0,0\n1,2,3,0.5,0.5,0.5,0.6\n")
+    for bad, what in ((bad_folder, r"pose2\.txt: line 3: not numbers"),
+                      (bad_csv, r"bad\.csv: line 3: quaternion .* norm")):
+        code_p, _, err_p = run_cli(capsys, "calibrate", "pivot", str(bad))
+        code_h, _, err_h = run_cli(capsys, "calibrate", "hand-eye", "--robot", str(bad),
+                                   "--tracker", str(good))
+        assert code_p == code_h == 2
+        assert err_p == err_h and re.search(what, err_p), (err_p, err_h)
+        with pytest.raises(PoseFileError, match=what):
+            read_poses(bad)
+
+
+def test_pivot_warns_about_metres(capsys, tmp_path):
+    T = sim_poses(tip=(0.002, -0.001, 0.15), pivot=(0.01, 0.02, -0.8))  # a file in metres
+    path = tmp_path / "metres.csv"
+    path.write_text("\n".join(",".join(f"{v:.12g}" for v in [*t[:3, 3],
+                                                               *matrix_to_quat(t[:3, :3])])
+                              for t in T) + "\n")
+    code, _, err = run_cli(capsys, "calibrate", "pivot", str(path), "--json")
+    assert code == 0
+    assert "metres.csv: every translation is below 5 mm: are these poses in metres?" in err
 
 
 # --------------------------------------------------------------------------- register

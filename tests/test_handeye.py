@@ -29,6 +29,7 @@ from console.calibration.handeye import (
     solve_axyb_shah,
 )
 from console.calibration.handeye_cli import PoseFileError, add_handeye_action, load_poses
+from console.calibration.pose_files import read_poses
 from console.frames import (
     axis_angle_to_matrix,
     invert_rigid,
@@ -339,6 +340,8 @@ def test_load_poses_csv_header_by_name(tmp_path):
 
 
 def test_load_poses_errors_name_the_file(tmp_path):
+    # handeye_cli.load_poses is the shared reader under its old name (messages: pose_files).
+    assert load_poses is read_poses
     with pytest.raises(PoseFileError, match="no such file"):
         load_poses(tmp_path / "missing.csv")
     f = tmp_path / "bad.csv"
@@ -346,24 +349,45 @@ def test_load_poses_errors_name_the_file(tmp_path):
     with pytest.raises(PoseFileError, match=r"bad\.csv: line 1: quaternion .* norm"):
         load_poses(f)
     f.write_text("x,y,z,qw,qx,qy,qz\n1,2,3,1,0,0\n")
-    with pytest.raises(PoseFileError, match="line 2 has 6 values"):
+    with pytest.raises(PoseFileError, match=r"bad\.csv: line 2: 6 fields, expected 7"):
         load_poses(f)
     f.write_text("x,y,z,qw,qx,qy\n")
-    with pytest.raises(PoseFileError, match="'qz' found 0 times"):
+    with pytest.raises(PoseFileError, match=r"lacks column\(s\) qz"):
+        load_poses(f)
+    f.write_text("x,y,z,qw,qx,qy,qz,x_mm\n1,2,3,1,0,0,0,1\n")
+    with pytest.raises(PoseFileError, match="names column.s. x more than once"):
         load_poses(f)
     d = tmp_path / "folder"
     d.mkdir()
     with pytest.raises(PoseFileError, match="no \\*.txt pose files"):
         load_poses(d)
     np.savetxt(d / "a.txt", np.eye(3))
-    with pytest.raises(PoseFileError, match=r"a\.txt: expected a 4x4 matrix"):
+    with pytest.raises(PoseFileError, match=r"a\.txt: line 1: 3 values, a 4×4 matrix row"):
         load_poses(d)
     M = np.eye(4)
     M[0, 0] = 2.0
     np.savetxt(d / "a.txt", M)
-    with pytest.raises(PoseFileError, match="not a rotation"):
+    with pytest.raises(PoseFileError, match=r"a\.txt: rotation is not orthonormal"):
         load_poses(d)
-    assert issubclass(PoseFileError, ValueError)
+    M = np.diag([1.0, 1.0, -1.0, 1.0])
+    np.savetxt(d / "a.txt", M)
+    with pytest.raises(PoseFileError, match=r"a\.txt: rotation has det ≤ 0"):
+        load_poses(d)
+    assert issubclass(PoseFileError, CalibrationError) and issubclass(PoseFileError, ValueError)
+
+
+def test_cli_warns_about_metres(tmp_path, capsys):
+    rng = np.random.default_rng(13)
+    X, Y = _truth(rng)
+    A = _robot_poses(22, rng)
+    B = _tracker_poses(A, X, Y, rng)
+    A[:, :3, 3] /= 1000.0  # robot poses written in metres
+    _write_csv(tmp_path / "robot_m.csv", A)
+    _write_csv(tmp_path / "tracker.csv", B)
+    _run(["calibrate", "hand-eye", "--robot", str(tmp_path / "robot_m.csv"),
+          "--tracker", str(tmp_path / "tracker.csv"), "--json"])
+    err = capsys.readouterr().err
+    assert "robot_m.csv: every translation is below 5 mm" in err and "tracker.csv" not in err
 
 
 def test_cli_count_mismatch(tmp_path):

@@ -1,9 +1,11 @@
-"""The ``vfconsole calibrate`` command for recorded data (issue 5 §5), and its file readers.
+"""The ``vfconsole calibrate`` command for recorded data (issue 5 §5).
 
 ``vfconsole calibrate pivot POSES_DIR_OR_FILE [--method aos|ransac|sphere] [--json]``
-    POSES: a folder of 4×4 text files (``T_tracker_marker``, mm; taken in file-name order), one
-    text file of stacked 4×4 matrices, or one CSV with a row ``x,y,z,qw,qx,qy,qz`` per pose
-    (mm, quaternion w-first; an optional header row naming those columns, in any order).
+    POSES: a folder of 4×4 text files (``T_tracker_marker``, mm; taken in natural file-name
+    order, ``pose2`` before ``pose10``), one text file of stacked 4×4 matrices, or one CSV with
+    a row ``x,y,z,qw,qx,qy,qz`` per pose (mm, quaternion w-first; an optional header row naming
+    those columns, in any order). Read by :func:`.pose_files.read_poses`, the reader every
+    calibrate action shares; poses that look like metres get a warning on stderr.
 ``vfconsole calibrate register --image-points MARKUPS --measured-points FILE
 [--targets MARKUPS] [--fle MM] [--unordered] [--json]``
     Image fiducials from a Slicer markups file (LPS mm after conversion); measured points as
@@ -23,16 +25,16 @@ them into exit status 2 and ``vfconsole: error: …``.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..frames import make_transform, quat_to_matrix
 from .errors import CalibrationError
 from .markups import read_markups
-from .pivot import METHODS, calibrate_pivot, validate_poses
+from .pivot import METHODS, calibrate_pivot
+from .pose_files import PoseFileError, read_numeric_csv, read_poses, read_text, units_warnings
 from .registration import register_points, tre_map
 
 __all__ = [
@@ -44,155 +46,12 @@ __all__ = [
     "read_poses",
 ]
 
-_POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-#: A CSV quaternion whose norm is further than this from 1 is refused (wrong column order or
-#: not a quaternion), rather than silently normalised.
-_QUAT_NORM_TOL = 1e-3
 #: TRE region reported with --targets: their bounding box grown by this, sampled at this step.
 _TRE_REGION_MARGIN_MM = 10.0
 _TRE_REGION_STEP_MM = 2.0
 
 
-class PoseFileError(CalibrationError):
-    """A pose or point file was refused; the message names the file and what is wrong."""
-
-
 # --------------------------------------------------------------------------- readers
-
-
-def read_poses(path) -> np.ndarray:
-    """Poses ``T_tracker_marker`` (N, 4, 4), mm, from a folder, a matrix file or a CSV.
-
-    * folder: every ``*.txt`` file (sorted by name) holds one 4×4 matrix;
-    * a file with commas: CSV rows ``x,y,z,qw,qx,qy,qz`` (see the module docstring);
-    * any other file: whitespace-separated stacked 4×4 matrices (4N rows of 4 numbers).
-
-    Raises :class:`PoseFileError` naming the file (and row) for unreadable, malformed or
-    non-rigid poses.
-    """
-    path = Path(path)
-    if path.is_dir():
-        files = sorted(p for p in path.glob("*.txt") if p.is_file())
-        if not files:
-            raise PoseFileError(f"{path}: no *.txt pose files (4×4 matrices) in the folder")
-        mats = []
-        for f in files:
-            m = _read_matrix_text(f, _read_text(f))
-            if len(m) != 1:
-                raise PoseFileError(f"{f}: holds {len(m)} matrices; a pose file in a folder "
-                                    "holds one 4×4")
-            try:
-                mats.append(validate_poses(m, name=str(f))[0])
-            except CalibrationError as exc:
-                raise PoseFileError(str(exc).replace(f"{f}[0]", str(f))) from None
-        return np.stack(mats)
-    text = _read_text(path)
-    T = _read_pose_csv(path, text) if "," in text else _read_matrix_text(path, text)
-    try:
-        return validate_poses(T, name=str(path))
-    except CalibrationError as exc:
-        raise PoseFileError(str(exc)) from None
-
-
-def _read_text(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise PoseFileError(f"{path}: no such file or folder") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PoseFileError(f"{path}: cannot read: {exc}") from None
-
-
-def _read_matrix_text(path: Path, text: str) -> np.ndarray:
-    """Stacked 4×4 matrices (N, 4, 4) from whitespace-separated text; '#' starts a comment."""
-    rows = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        try:
-            vals = [float(v) for v in line.split()]
-        except ValueError:
-            raise PoseFileError(f"{path}: line {lineno}: not numbers: {line!r}") from None
-        if len(vals) != 4:
-            raise PoseFileError(f"{path}: line {lineno}: {len(vals)} values, a 4×4 matrix row "
-                                "has 4")
-        rows.append(vals)
-    if not rows or len(rows) % 4:
-        raise PoseFileError(f"{path}: {len(rows)} matrix rows; expected a multiple of 4 "
-                            "(stacked 4×4 matrices)")
-    return np.array(rows).reshape(-1, 4, 4)
-
-
-def _csv_rows(path: Path, text: str) -> list[tuple[int, list[str]]]:
-    """Non-empty, non-comment CSV rows with their line numbers."""
-    out = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        out.append((lineno, [f.strip() for f in next(csv.reader([line]))]))
-    if not out:
-        raise PoseFileError(f"{path}: no rows")
-    return out
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
-
-
-def _header_map(path: Path, header: list[str], wanted: tuple[str, ...]) -> list[int]:
-    """Column index of each ``wanted`` name in a header row (``x_mm`` accepted for ``x``)."""
-    names = [h.lower().removesuffix("_mm") for h in header]
-    missing = [w for w in wanted if w not in names]
-    if missing:
-        raise PoseFileError(f"{path}: header {','.join(header)!r} lacks column(s) "
-                            f"{', '.join(missing)} (expected {','.join(wanted)})")
-    return [names.index(w) for w in wanted]
-
-
-def _numeric_table(path: Path, text: str, wanted: tuple[str, ...]) -> tuple[np.ndarray, list]:
-    """Rows of the ``wanted`` columns as floats (M, len(wanted)) and their line numbers."""
-    rows = _csv_rows(path, text)
-    idx = list(range(len(wanted)))
-    if not any(_is_number(f) for f in rows[0][1]):          # a header row names columns
-        idx = _header_map(path, rows[0][1], wanted)
-        rows = rows[1:]
-        if not rows:
-            raise PoseFileError(f"{path}: a header but no data rows")
-    out = np.empty((len(rows), len(wanted)))
-    for k, (lineno, fields) in enumerate(rows):
-        if len(fields) < max(idx) + 1 or (idx == list(range(len(wanted)))
-                                           and len(fields) != len(wanted)):
-            raise PoseFileError(f"{path}: line {lineno}: {len(fields)} fields, expected "
-                                f"{len(wanted)} ({','.join(wanted)})")
-        for j, i in enumerate(idx):
-            try:
-                v = float(fields[i])
-            except ValueError:
-                raise PoseFileError(f"{path}: line {lineno}: {wanted[j]} is not a number: "
-                                    f"{fields[i]!r}") from None
-            if not np.isfinite(v):
-                raise PoseFileError(f"{path}: line {lineno}: {wanted[j]} is not finite")
-            out[k, j] = v
-    return out, [r[0] for r in rows]
-
-
-def _read_pose_csv(path: Path, text: str) -> np.ndarray:
-    """CSV ``x,y,z,qw,qx,qy,qz`` rows (mm, w-first) → (N, 4, 4); quaternions must be unit."""
-    table, lines = _numeric_table(path, text, _POSE_COLUMNS)
-    T = np.empty((len(table), 4, 4))
-    for k, row in enumerate(table):
-        q = row[3:]
-        norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > _QUAT_NORM_TOL:
-            raise PoseFileError(f"{path}: line {lines[k]}: quaternion (qw,qx,qy,qz) has norm "
-                                f"{norm:.6g}, not 1 (columns must be x,y,z,qw,qx,qy,qz)")
-        T[k] = make_transform(quat_to_matrix(q), row[:3])
-    return T
 
 
 def read_points_csv(path) -> tuple[np.ndarray, list[str] | None]:
@@ -206,7 +65,7 @@ def read_points_csv(path) -> tuple[np.ndarray, list[str] | None]:
     if name.endswith(".fcsv") or name.endswith(".json"):
         mk = read_markups(path)
         return mk.positions_lps, mk.labels
-    table, _ = _numeric_table(path, _read_text(path), ("x", "y", "z"))
+    table, _ = read_numeric_csv(path, read_text(path), ("x", "y", "z"))
     return table, None
 
 
@@ -228,6 +87,8 @@ def _targets(path) -> dict[str, np.ndarray]:
 def cmd_calibrate_pivot(args) -> int:
     """``calibrate pivot``: print the pivot result (text or ``--json``); 0 on success."""
     T = read_poses(args.poses)
+    for w in units_warnings(T, str(args.poses)):
+        print(f"warning: {w}", file=sys.stderr)
     try:
         res = calibrate_pivot(T, args.method)
     except CalibrationError as exc:
@@ -373,8 +234,9 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
                     "(refused below 15 deg or when rank-deficient) and a 95 % bootstrap "
                     "radius of the tip.")
     pivot.add_argument("poses", metavar="POSES_DIR_OR_FILE",
-                       help="folder of 4x4 text files (mm, file-name order), a file of stacked "
-                            "4x4 matrices, or a CSV of x,y,z,qw,qx,qy,qz rows (mm, w-first)")
+                       help="folder of 4x4 text files (mm, natural file-name order: pose2 "
+                            "before pose10), a file of stacked 4x4 matrices, or a CSV of "
+                            "x,y,z,qw,qx,qy,qz rows (mm, w-first)")
     pivot.add_argument("--method", choices=METHODS, default="aos",
                        help="aos: algebraic one-step least squares (default); ransac: AOS "
                             "with RANSAC outlier rejection (4 mm, seed 0); sphere: sphere fit")
