@@ -278,3 +278,12 @@ def test_strict_json_helper_catches_nan():
     with pytest.raises(AssertionError):
         strict_json(R())
     assert math.isnan(json.loads('{"a": NaN}')["a"])  # what plain json would have let through
+
+
+def test_time_within_counts_follow_live_thresholds(client, console):
+    names = console.fields.names
+    client.put("/api/params", json={"anatomies": {n: {"tauf_mm": 8.0, "tau0_mm": 7.5}
+                                                  for n in names}})
+    ticks(console, 1)
+    np.testing.assert_array_equal(console.rig.metrics.tauf, [8.0] * len(names))
+    np.testing.assert_array_equal(console.rig.metrics.tau0, [7.5] * len(names))

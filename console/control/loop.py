@@ -51,6 +51,10 @@ def no_compensation(T_robot_ee: np.ndarray, w_ee: np.ndarray) -> np.ndarray:
     return w_ee
 
 
+_NAN6 = np.full(6, np.nan)
+_NAN6.setflags(write=False)
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """What the loop publishes each tick (arrays are copies: safe to keep and read).
@@ -80,6 +84,19 @@ class Snapshot:
     conditions: tuple[str, ...] = ()
     pose_age_ms: float = float("nan")
     force_age_ms: float = float("nan")
+    # For the session record (``console/session``); defaults keep older producers working.
+    #: raw sensor wrench ``[f (N), m (N·mm)]`` in the ee frame (read-only; NaN: no sample).
+    w_raw_ee: np.ndarray = _NAN6
+    #: the wrench after load compensation (ee frame; NaN where it was refused or unusable).
+    w_comp_ee: np.ndarray = _NAN6
+    #: drill switched on, and the voxels removed this tick: (A+1,) int64 ``[bone, damage
+    #: per anatomy]`` (None: nothing removed / drill off).
+    drill_on: bool = False
+    removed: np.ndarray | None = None
+    #: operator inputs this tick, and the parameters in force (immutable, not a copy).
+    enable: bool = False
+    estop: bool = False
+    params: object = None
 
 
 @dataclass
@@ -156,6 +173,11 @@ class ControlLoop:
         self.snapshot: Snapshot | None = None
         # Called with the tick index before each tick (a scripted hand in trials).
         self.pre_tick: Callable[[int], None] | None = None
+        #: Called with each tick's snapshot once it is published (the session recorder).
+        #: It must return at once (queue, never block); an exception it raises is counted in
+        #: ``sink_errors`` and never reaches the loop.
+        self.sink: Callable[[Snapshot], None] | None = None
+        self.sink_errors = 0
 
     def _check_margin(self, p) -> None:
         """Refuse parameters whose τf + burr radius the distance fields do not cover."""
@@ -182,10 +204,13 @@ class ControlLoop:
         usable = cp.ok and cf.ok
         nearest = -1
         self._compensated_ok = True
+        w_comp = _NAN6
+        removed = None
         if usable:
             # Load compensation may refuse (a gravity model outside its fitted range answers
             # NaN): then the hand force is unknown — an invalid force sample, never a guess.
             w_ee = self.config.gravity(T, cf.wrench)
+            w_comp = np.array(w_ee, dtype=np.float64)  # (a hook may reuse its buffer)
             if not _finite6(w_ee):
                 self._compensated_ok = usable = False
         if usable:
@@ -217,6 +242,7 @@ class ControlLoop:
         self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and usable:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
+            removed = counts.copy()  # the drill's buffer is overwritten next tick
             if self.metrics is not None:
                 self.metrics.update(self.dt, self._dist, counts)
         elif self.metrics is not None and usable:
@@ -232,8 +258,17 @@ class ControlLoop:
             nearest=self.fields.names[nearest] if nearest >= 0 else None,
             faults=faults, safety=decision.state, conditions=decision.conditions,
             pose_age_ms=(st.t_s - cp.t_s) * 1e3 if cp.ok else float("nan"),
-            force_age_ms=(st.t_s - cf.t_s) * 1e3 if cf.ok else float("nan"))
+            force_age_ms=(st.t_s - cf.t_s) * 1e3 if cf.ok else float("nan"),
+            w_raw_ee=cf.wrench if cf.t_s > 0 else _NAN6, w_comp_ee=w_comp,
+            drill_on=P.drill_on, removed=removed, enable=self.operator_enable,
+            estop=self.operator_estop, params=P)
         self.snapshot = snap
+        sink = self.sink
+        if sink is not None:
+            try:
+                sink(snap)
+            except Exception:  # the record must never stop the loop
+                self.sink_errors += 1
         return snap
 
     def _gate_robot(self, hold: bool, state: OperatingState) -> None:
@@ -292,6 +327,10 @@ class ControlLoop:
             self._arrays = self._param_obj.arrays()
             if self._param_obj.gains != old.gains:
                 self._set_gains(self._param_obj.gains)
+            if self._param_obj.fixture != old.fixture and self.metrics is not None:
+                # Time within τ0/τf is counted against the thresholds in force.
+                self.metrics.set_thresholds([f.tau0_mm for f in self._param_obj.fixture],
+                                            [f.tauf_mm for f in self._param_obj.fixture])
 
     def _set_gains(self, gains: AdmittanceGains) -> None:
         """Admittance gains: the console's own law (velocity path) and, where the backend

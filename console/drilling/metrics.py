@@ -63,6 +63,15 @@ class TrialMetrics:
         self._none = np.zeros(0, np.int64)  # "no counts" for the kernel
         self.reset()
 
+    def set_thresholds(self, tau0, tauf) -> None:
+        """New τ0/τf (mm, scalar or (A,)) for the time-within counts from now on (a live
+        parameter change); MetricsError unless ``tau0 < tauf`` for every anatomy."""
+        A = len(self.names)
+        t0, tf = _thresholds(tau0, A, "tau0"), _thresholds(tauf, A, "tauf")
+        if np.any(t0 >= tf):
+            raise MetricsError(f"tau0 {t0.tolist()} must be below tauf {tf.tolist()}")
+        self.tau0, self.tauf = t0, tf
+
     def reset(self) -> None:
         """Start a new trial: everything back to zero (minimum distances to +inf)."""
         self._min[:] = np.inf
