@@ -86,9 +86,9 @@ class Snapshot:
     force_age_ms: float = float("nan")
     # For the session record (``console/session``); defaults keep older producers working.
     #: raw sensor wrench ``[f (N), m (N·mm)]`` in the ee frame (read-only; NaN: no sample).
-    w_raw_ee: np.ndarray = _NAN6
+    w_raw_ee: np.ndarray = field(default_factory=lambda: _NAN6)
     #: the wrench after load compensation (ee frame; NaN where it was refused or unusable).
-    w_comp_ee: np.ndarray = _NAN6
+    w_comp_ee: np.ndarray = field(default_factory=lambda: _NAN6)
     #: drill switched on, and the voxels removed this tick: (A+1,) int64 ``[bone, damage
     #: per anatomy]`` (None: nothing removed / drill off).
     drill_on: bool = False
