@@ -1,0 +1,441 @@
+"""The REMS backend over real ROS 1: a rosmaster on loopback, the sim node, the real loop.
+
+Issue 7 §4: the compliance wrench arrives at ≥ 95 % of the configured rate; a hand force in
+the simulator moves the robot through its admittance law with the console's F_C applied and
+the fixture holds the drill off the anatomy as in-process; units convert (a 1 mm move reads
+1 mm, mm and SI robots); a killed sim node is detected, the loop holds and latches, and the
+robot coming back is not re-enabled; no command is sent while the state is not ENABLED.
+
+The sim node runs as a subprocess (a killable robot; rospy allows one node per process); the
+console's backend runs in this process. Without ROS the tests skip with the reason, and fail
+when ``CI`` is set (CI installs ROS: see README).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.robots import ros1
+
+ROOT = Path(__file__).resolve().parents[1]
+RATE_HZ = 200.0
+
+_ok, _why = ros1.available()
+if not _ok:
+    if os.environ.get("CI"):
+        pytest.fail(f"ROS 1 is required in CI: {_why}", pytrace=False)
+    pytest.skip(f"ROS 1 not importable: {_why}", allow_module_level=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def rosmaster():
+    """A real ``rosmaster`` on a free loopback port; ROS_MASTER_URI set for this process and
+    the sim nodes; torn down after the module."""
+    port = _free_port()
+    home = tempfile.mkdtemp(prefix="vfconsole-ros-")
+    env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}",
+               ROS_HOSTNAME="127.0.0.1", ROS_HOME=home, ROS_LOG_DIR=home)
+    saved = {k: os.environ.get(k) for k in ("ROS_MASTER_URI", "ROS_HOSTNAME", "ROS_HOME",
+                                            "ROS_LOG_DIR")}
+    exe = "/usr/bin/rosmaster" if Path("/usr/bin/rosmaster").exists() else "rosmaster"
+    proc = subprocess.Popen([exe, "--core", "-p", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.environ.update({k: env[k] for k in saved})
+    r = ros1.ros()
+    deadline = time.monotonic() + 10
+    while not r.rosgraph.is_master_online(env["ROS_MASTER_URI"]):
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail("rosmaster did not come up")
+        time.sleep(0.05)
+    ros1.ensure_node("vfconsole_test")
+    yield env
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+class Node:
+    """A sim node subprocess, its stats and its control topic."""
+
+    def __init__(self, env, ns: str, *args: str) -> None:
+        r = ros1.ros()
+        self.ns = ns
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "console.robots.sim_node", "--ns", ns, "--rate",
+             str(RATE_HZ), *args], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, text=True)
+        self.stats: dict = {}
+        self._sub = r.rospy.Subscriber(ros1.join_ns(ns, "sim/stats"), r.std_msgs.String,
+                                       self._on_stats, queue_size=1)
+        self._pub = r.rospy.Publisher(ros1.join_ns(ns, "sim/control"), r.std_msgs.String,
+                                      queue_size=10, latch=False)
+        self.wait_for(lambda s: True, 30, "the sim node's first stats")
+        deadline = time.monotonic() + 5  # our publisher connected to the node
+        while self._pub.get_num_connections() < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    def _on_stats(self, msg) -> None:
+        self.stats = json.loads(msg.data)
+
+    def control(self, **doc) -> None:
+        self._pub.publish(ros1.ros().std_msgs.String(data=json.dumps(doc)))
+
+    def wait_for(self, pred, timeout_s: float, what: str) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"sim node exited: {self.proc.stdout.read()}")
+            s = self.stats
+            if s and pred(s):
+                return s
+            time.sleep(0.01)
+        pytest.fail(f"timed out waiting for {what}; last stats {self.stats}")
+
+    def fresh_stats(self) -> dict:
+        t = self.stats.get("t", 0)
+        return self.wait_for(lambda s: s["t"] > t, 2, "fresh stats")
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait(5)
+
+    def close(self) -> None:
+        self._sub.unregister()
+        self._pub.unregister()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    from console.anatomy.phantom import make_phantom
+    from console.anatomy.sdf import load_or_build
+
+    seg = make_phantom()
+    fields, _ = load_or_build(seg, progress=False)
+    return seg, fields
+
+
+def _plan(seg, fields, target="Bony Labyrinth"):
+    """Start 8 mm before the target's surface; the hand pulls 3 mm inside it (image mm)."""
+    from console.robots import scenarios
+
+    u = scenarios.clear_approach(seg, fields, target)
+    entry = scenarios.structure_entry(seg, target, u)
+    return entry - 8.0 * u, entry + 3.0 * u
+
+
+def _params(fields):
+    from console.control.params import LiveParams
+
+    return LiveParams.from_preset(fields.names, vf_on=True, drill_on=False)
+
+
+def ros_rig(seg, fields, backend, start_image):
+    """The loop on the REMS backend, wired as ``trial.sim_rig`` (ground-truth load
+    compensation from the same simulator model the node runs)."""
+    from console.control.loop import ControlLoop, LoopConfig
+    from console.control.params import ParamStore
+    from console.frames import invert
+    from console.robots.sim_node import make_sim
+    from console.trial import place_anatomy
+
+    model = make_sim(seed=0)
+    T_robot_image = place_anatomy(model, start_image)
+    bias = model.sensor_bias()
+
+    def compensate(T_robot_ee, w_ee):
+        return w_ee - model.ground_truth_load(T_robot_ee) - bias
+
+    cfg = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=model.T_ee_tip[:3, 3],
+                     gravity=compensate, rate_hz=RATE_HZ)
+    loop = ControlLoop(backend, fields, ParamStore(_params(fields)), cfg)
+    for _ in range(3):  # load every compiled kernel before the timed thread runs
+        backend.wait_for_data(0.1)
+        loop.tick()
+    return loop, T_robot_image
+
+
+def start_thread(loop, backend):
+    from console.control.loop import LoopThread
+    from console.robots.rems import RobotPacedTimer
+
+    th = LoopThread(loop, timer=RobotPacedTimer(backend, 1.0 / RATE_HZ))
+    th.start()
+    return th
+
+
+@pytest.fixture(scope="module", autouse=True)
+def realtime():
+    """The interpreter settings the console runs its loop under (DESIGN §6): without
+    ``gc.freeze`` a full collection of this test process's heap pauses every thread for
+    100-150 ms (measured), longer than ``stale_s``, and the loop rightly latches."""
+    from console.control.timing import configure_realtime, restore_realtime
+
+    gc.collect()
+    previous = configure_realtime(switch_interval_s=5e-4)
+    yield
+    restore_realtime(previous)
+
+
+def _ticks(loop, n: int) -> None:
+    k = loop.tick_index + n
+    deadline = time.monotonic() + 5
+    while loop.tick_index < k and time.monotonic() < deadline:
+        time.sleep(0.002)
+
+
+def press_enable(loop):
+    """The operator presses enable: released for a few ticks, then pressed (an edge)."""
+    loop.operator_enable = False
+    _ticks(loop, 3)
+    loop.operator_enable = True
+    deadline = time.monotonic() + 2
+    while loop.safety.state != "active" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert loop.safety.state == "active", (loop.decision, loop.faults)
+
+
+@pytest.fixture(scope="module")
+def rems(rosmaster):
+    """The REMS sim node (mm, enables in its GUI) and the console's backend on it."""
+    from console.robots.rems import make_rems_backend
+
+    node = Node(rosmaster, "/REMS/Research")
+    backend = make_rems_backend("/REMS/Research", RATE_HZ, "mm")
+    yield node, backend
+    backend.close()
+    node.close()
+
+
+def test_not_enabled_no_command_and_gui_enable(rems, phantom):
+    node, backend = rems
+    r = ros1.ros()
+    seen = []
+    sub = r.rospy.Subscriber("/REMS/Research/compliance/servo_cf", r.geometry_msgs.WrenchStamped,
+                             lambda m: seen.append(m), queue_size=100)
+    seg, fields = phantom
+    start, _ = _plan(seg, fields)
+    loop, _ = ros_rig(seg, fields, backend, start)
+    th = start_thread(loop, backend)
+    try:
+        node.control(reset_stats=True)
+        loop.operator_enable = True  # the console's operator presses enable: robot DISABLED
+        backend.state_command("enable")  # the REMS enables in its GUI: a notice, no failure
+        assert "GUI" in backend.notice
+        time.sleep(0.5)
+        s = node.fresh_stats()
+        assert s["state"] == "DISABLED"
+        assert loop.hold and loop.tick_index > 0.4 * RATE_HZ
+        assert seen == [] and s["servo_cf_count"] == 0 and s["cmds_while_not_enabled"] == 0
+        assert backend.topic_status()["suppressed"] > 0
+    finally:
+        th.stop()
+        sub.unregister()
+    assert th.error is None
+
+
+def test_rate_hand_force_and_fixture_match_in_process(rems, phantom):
+    """Hand pulls the burr into the labyrinth: the robot moves by its admittance, the
+    console's F_C stops it short of the surface, as the in-process simulator does."""
+    from console.trial import sim_rig
+
+    node, backend = rems
+    seg, fields = phantom
+    start, pull = _plan(seg, fields)
+    k = fields.names.index("Bony Labyrinth")
+    seconds = 4.0
+
+    # In-process reference: the same simulator, the same hand target, 1 kHz stepped.
+    rig = sim_rig(seg, fields, _params(fields), start)
+    rig.sim.reset_hand()
+    rig.sim.state_command("enable")
+    T = rig.T_robot_image
+    hand_robot = T[:3, :3] @ pull + T[:3, 3]
+
+    def hand(tick):
+        rig.loop.operator_enable = tick >= 1
+        if tick == 2:
+            rig.sim.set_hand_target(hand_robot)
+
+    rig.loop.pre_tick = hand
+    for _ in range(int(seconds * 1000)):
+        snap = rig.loop.tick()
+    ref_d, ref_fc = snap.distances_mm[k], snap.f_c.copy()
+    assert not snap.hold and 0.0 < ref_d < 2.0
+
+    # Over ROS.
+    loop, T2 = ros_rig(seg, fields, backend, start)
+    np.testing.assert_allclose(T2, T)
+    node.control(gui="enable", reset_hand=True)
+    node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
+    th = start_thread(loop, backend)
+    try:
+        press_enable(loop)
+        tip0 = np.array(node.fresh_stats()["tip_robot_mm"])
+        node.control(reset_stats=True, hand_target=hand_robot.tolist())
+        time.sleep(seconds)
+        s = node.fresh_stats()
+        snap = loop.snapshot
+    finally:
+        th.stop()
+        node.control(hand_target=None, gui="disable")
+    assert th.error is None and not loop.faults, loop.faults
+    # The compliance wrench arrived at the configured rate.
+    assert s["servo_cf_rate_hz"] >= 0.95 * RATE_HZ, s
+    assert s["servo_cf_count"] >= 0.95 * RATE_HZ * (seconds - 0.3), s
+    # The hand moved the robot (admittance), the fixture held it off the surface...
+    moved = np.linalg.norm(np.array(s["tip_robot_mm"]) - tip0)
+    assert moved > 5.0
+    assert np.linalg.norm(s["f_hand_n"]) > 1.0  # the hand still pulls
+    d = snap.distances_mm[k]
+    assert 0.0 < d < 2.0
+    # ...as in-process: same standoff, same F_C.
+    assert abs(d - ref_d) < 0.15, (d, ref_d)
+    np.testing.assert_allclose(snap.f_c, ref_fc, atol=0.3 + 0.05 * np.linalg.norm(ref_fc))
+    assert np.linalg.norm(snap.f_c) > 1.0
+
+
+def _move_reads(node, backend, dx_mm: float) -> tuple[float, float]:
+    """move_cp by ``dx_mm`` along x: (the backend's reading of the move, the truth)."""
+    node.control(hand_target=None)  # no hand pulling back after the move
+    time.sleep(0.05)
+    T0 = backend.measured_cp().T.copy()
+    tip0 = np.array(node.fresh_stats()["tip_robot_mm"])
+    T1 = T0.copy()
+    T1[0, 3] += dx_mm
+    backend.move_cp(T1)
+    deadline = time.monotonic() + 3
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+        s = node.fresh_stats()
+        if abs(np.linalg.norm(np.array(s["tip_robot_mm"]) - tip0) - abs(dx_mm)) < 1e-6:
+            break
+    time.sleep(0.05)
+    T2 = backend.measured_cp().T
+    truth = np.array(node.fresh_stats()["tip_robot_mm"]) - tip0
+    return float(T2[0, 3] - T0[0, 3]), float(truth[0])
+
+
+def test_units_mm_robot_1mm_reads_1mm(rems):
+    node, backend = rems
+    assert backend.check_units() > 100
+    node.control(gui="enable")
+    node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
+    try:
+        read, truth = _move_reads(node, backend, 1.0)
+    finally:
+        node.control(gui="disable")
+    assert read == pytest.approx(1.0, abs=1e-6) and truth == pytest.approx(1.0, abs=1e-6)
+
+
+def test_units_si_robot_converted_and_wrong_setting_refused(rosmaster):
+    from console.robots.rems import UnitsError, make_rems_backend
+
+    node = Node(rosmaster, "/SI/arm", "--units", "m", "--remote-enable")
+    try:
+        b = make_rems_backend("/SI/arm", RATE_HZ, "m", remote_enable=True)
+        try:
+            # (Refused while b holds the topics: rospy shares one topic per process, and
+            # tearing a topic down and re-creating it at once races its reconnection.)
+            with pytest.raises(UnitsError, match="units='m'"):
+                make_rems_backend("/SI/arm", RATE_HZ, "mm")  # never guessed silently
+            from console.robots.sim_node import make_sim
+
+            np.testing.assert_allclose(b.measured_cp().T, make_sim().measured_cp().T,
+                                       atol=1e-6)  # the flange in mm, as in-process
+            b.state_command("enable")  # an SI CRTK robot enables over state_command
+            node.wait_for(lambda s: s["state"] == "ENABLED", 2, "remote enable")
+            read, truth = _move_reads(node, b, 1.0)
+            assert read == pytest.approx(1.0, abs=1e-6) and truth == pytest.approx(1.0, abs=1e-6)
+            w = b.measured_cf().wrench  # moments in N·mm (N·m on the wire)
+            assert np.abs(w[3:]).max() > 1.0
+        finally:
+            b.close()
+    finally:
+        node.close()
+
+
+def test_killed_node_holds_latches_and_is_not_reenabled(rosmaster, phantom):
+    from console.robots.rems import make_rems_backend
+
+    seg, fields = phantom
+    start, _ = _plan(seg, fields)
+    node = Node(rosmaster, "/REMS/Kill")
+    backend = make_rems_backend("/REMS/Kill", RATE_HZ, "mm")
+    loop, _ = ros_rig(seg, fields, backend, start)
+    node.control(gui="enable", reset_hand=True)
+    node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
+    th = start_thread(loop, backend)
+    node2 = None
+    try:
+        press_enable(loop)
+        time.sleep(0.2)
+        assert not loop.hold
+        t_kill = time.monotonic()
+        node.kill()
+        while not (loop.hold and loop.faults) and time.monotonic() - t_kill < 2:
+            time.sleep(0.002)
+        detect_s = time.monotonic() - t_kill
+        assert loop.hold and loop.faults, loop.decision
+        # The same budget as the simulator's faults: stale_s (0.1 s) + a few robot periods.
+        assert detect_s < 0.1 + 0.05, detect_s
+        assert loop.safety.state == "fault"
+        assert backend.operating_state().state.value == "FAULT"
+        assert "lost" in backend.notice
+        st = backend.topic_status()
+        assert st["measured_cf"]["stale"] and not st["connected"]
+        # The robot comes back (enabled in its GUI again): reconnected, never re-enabled by
+        # the console: the fault stays latched until the operator acknowledges and enables.
+        node2 = Node(rosmaster, "/REMS/Kill")
+        node2.control(gui="enable")
+        # (the holding loop pauses it as soon as it reads ENABLED)
+        node2.wait_for(lambda s: s["state"] in ("ENABLED", "PAUSED"), 3,
+                       "GUI enable after restart")
+        deadline = time.monotonic() + 3
+        while not backend.connected() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        assert backend.connected()
+        assert backend.operating_state().state.value in ("ENABLED", "PAUSED")
+        assert loop.hold and loop.safety.state == "fault"
+        s = node2.wait_for(lambda s: s["state"] == "PAUSED", 2, "the loop's pause")
+        assert s["state"] == "PAUSED"  # the holding loop paused it (the REMS path's hold)
+        assert backend.topic_status()["state_command"]["sent"] >= 1
+    finally:
+        th.stop()
+        backend.close()
+        if node2 is not None:
+            node2.close()
+        node.close()
+    assert th.error is None
