@@ -18,6 +18,9 @@ Routes::
     PUT  /api/params       partial parameter document; 422 on bad values
     POST /api/enable | /api/disable | /api/estop | /api/estop/release | /api/faults/ack
     GET  /api/trial        trial metrics (drilled volume, damage, minimum distances)
+    GET|POST /api/replay   replay position, play/pause, speed, seek (``--replay`` only)
+    GET  /api/session      recording state; POST /api/session/start|stop|note
+    GET  /api/sessions     recorded sessions; POST /api/sessions/report -> /reports/<file>
     POST /api/hand         {"p_image_mm": [x, y, z]} virtual-hand target; /api/hand/reset
 """
 
@@ -151,6 +154,93 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         """Put the virtual hand on the burr (no pull)."""
         console.reset_hand()
         return {"p_image_mm": None}
+
+    @app.get("/api/replay", dependencies=auth)
+    def get_replay() -> dict:
+        """The replay's position, length, play state and speed (404 when not a replay)."""
+        if not hasattr(console, "replay_status"):
+            raise HTTPException(status_code=404, detail="not a replay (vfconsole run --replay)")
+        return console.replay_status()
+
+    @app.post("/api/replay", dependencies=auth)
+    def post_replay(doc: Annotated[Any, Body(examples=[{"playing": True, "speed": 2.0}])]
+                    ) -> dict:
+        """Play/pause, speed (0.1..16) and seek (``t_s`` from the start) of a replay."""
+        if not hasattr(console, "control"):
+            raise HTTPException(status_code=404, detail="not a replay (vfconsole run --replay)")
+        try:
+            return console.control(doc)
+        except CommandError as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
+
+    def sessions():
+        live = getattr(console, "sessions", None)
+        if live is None:
+            raise HTTPException(status_code=404, detail="this console does not record "
+                                "(a replay)")
+        return live
+
+    def session_call(fn, *args):
+        from .session import SessionError
+
+        try:
+            return fn(*args)
+        except (SessionError, ValueError) as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
+
+    @app.get("/api/session", dependencies=auth)
+    def get_session() -> dict:
+        """Whether a session is being recorded, its folder, samples and drops."""
+        return sessions().status()
+
+    @app.post("/api/session/start", dependencies=auth)
+    def post_session_start(doc: Annotated[Any, Body(examples=[{"name": "cadaver-3-left",
+                                                                "notes": "VF on"}])]) -> dict:
+        """Start recording a session (``name``, optional ``notes``)."""
+        doc = doc if isinstance(doc, dict) else {}
+        folder = session_call(sessions().start, str(doc.get("name", "session")),
+                              str(doc.get("notes", "")), "api")
+        return {"folder": str(folder), **sessions().status()}
+
+    @app.post("/api/session/stop", dependencies=auth)
+    def post_session_stop() -> dict:
+        """Stop the recording (the end marker and final meta are written)."""
+        session_call(sessions().stop, "api")
+        return sessions().status()
+
+    @app.post("/api/session/note", dependencies=auth)
+    def post_session_note(doc: Annotated[Any, Body(examples=[{"text": "bleeding"}])]) -> dict:
+        """An operator note in the running session (fsynced before the answer)."""
+        text = doc.get("text") if isinstance(doc, dict) else None
+        if not isinstance(text, str):
+            raise HTTPException(status_code=422, detail="text must be a string")
+        session_call(sessions().note, text, "api")
+        return sessions().status()
+
+    @app.get("/api/sessions", dependencies=auth)
+    def get_sessions() -> list[dict]:
+        """The recorded sessions, newest first."""
+        return sessions().list()
+
+    @app.post("/api/sessions/report", dependencies=auth)
+    def post_report(doc: Annotated[Any, Body(examples=[{"ids": ["20261215-101500-a"]}])]
+                    ) -> dict:
+        """Write the HTML report of sessions ``ids``; its path and URL (``/reports/...``)."""
+        ids = doc.get("ids") if isinstance(doc, dict) else None
+        if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+            raise HTTPException(status_code=422, detail="ids must be a list of session ids")
+        path = session_call(sessions().report, ids)
+        return {"path": str(path), "url": f"/reports/{path.name}"}
+
+    @app.get("/reports/{name}", response_class=HTMLResponse, dependencies=auth)
+    def get_report(name: str) -> str:
+        """A report written by ``POST /api/sessions/report`` (self-contained HTML)."""
+        live = sessions()
+        path = (live.root / name).resolve()
+        if (path.parent != live.root.resolve() or not name.startswith("report-")
+                or path.suffix != ".html" or not path.is_file()):
+            raise HTTPException(status_code=404, detail=f"no report {name!r}")
+        return path.read_text(encoding="utf-8")
 
     assets = web_assets_dir()
 

@@ -15,6 +15,7 @@ until calibration lands).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import threading
 import time
@@ -32,7 +33,17 @@ from .control.virtual_fixture import MODES, PRESETS, TAU_F_MAX_MM, FixtureParams
 from .frames import apply, invert
 from .trial import sim_rig
 
-BACKENDS = ("sim",)
+BACKENDS = ("sim", "rems")
+
+#: Shown in the status and the UI banner while the REMS backend runs on the simulator's model.
+SIM_GROUND_TRUTH_WARNING = "SIM GROUND TRUTH — not for a real robot"
+
+#: Why ``--backend rems`` without a calibration does not start.
+NEEDS_CALIBRATION = (
+    "--backend rems needs the geometry from a calibration: T_image_robot (registration), "
+    "p_ee_tip (pivot / hand-eye) and the drill's load compensation. Pass --calibration FILE, "
+    "or --sim-ground-truth when driving `vfconsole sim-node` (the simulator's own model; "
+    "never for a real robot). Refusing to start rather than guess the geometry.")
 
 #: Slider bounds the panels and the API share (the validators enforce the hard ones).
 PARAM_BOUNDS = {
@@ -81,11 +92,27 @@ class ConsoleOptions:
     seed: int = 0
     switch_interval_s: float = 1e-4  # DESIGN §6: the loop needs the GIL back quickly
     realtime_priority: int | None = 10  # SCHED_FIFO for the loop thread where permitted
+    # The REMS backend (``--backend rems``): CRTK namespace, the robot's Cartesian length
+    # unit, and where the geometry comes from: a calibration file, or (only against
+    # ``vfconsole sim-node``) the simulator's ground truth. ``rate_hz`` is the robot's rate.
+    ns: str = "/REMS/Research"
+    units: str = "mm"
+    calibration: str | None = None
+    sim_ground_truth: bool = False
+    warmup_ticks: int = 5  # ticks before the loop thread starts (loads compiled kernels)
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r}: valid {', '.join(BACKENDS)}")
         preset(self.preset)  # ValueError listing the presets
+        if self.backend != "rems" and (self.sim_ground_truth or self.calibration):
+            raise ValueError("--sim-ground-truth and --calibration apply to --backend rems "
+                             "(the sim backend is its own ground truth)")
+        if self.backend == "rems":
+            if self.sim_ground_truth and self.calibration:
+                raise ValueError("--sim-ground-truth and --calibration exclude each other")
+            if not self.sim_ground_truth and not self.calibration:
+                raise ValueError(NEEDS_CALIBRATION)
 
 
 class Console:
@@ -95,7 +122,9 @@ class Console:
     """
 
     def __init__(self, seg: Segmentation, fields: SDFSet, options: ConsoleOptions | None = None,
-                 source: str = "") -> None:
+                 source: str = "", sessions_dir=None) -> None:
+        from .session.live import LiveSessions
+
         self.options = opt = options or ConsoleOptions()
         self.seg = seg
         self.fields = fields
@@ -105,8 +134,16 @@ class Console:
         params = LiveParams.from_preset(fields.names, opt.preset, mode=opt.mode,
                                         burr_radius_mm=opt.burr_radius_mm)
         start = start_point(seg, stats=list(self.stats.values()))
-        self.rig = sim_rig(seg, fields, params, start, seed=opt.seed, rate_hz=opt.rate_hz)
-        self.backend = self.rig.sim
+        self._start_image = start
+        #: ``<ns>/sim/control`` publisher: the virtual hand of ``vfconsole sim-node`` (REMS
+        #: backend with --sim-ground-truth only); None otherwise.
+        self._sim_control = None
+        if opt.backend == "rems":
+            self.rig = self._rems_rig(params, start)
+            self.backend = self.rig.backend
+        else:
+            self.rig = sim_rig(seg, fields, params, start, seed=opt.seed, rate_hz=opt.rate_hz)
+            self.backend = self.rig.sim
         self.loop = self.rig.loop
         self.params = self.rig.params
         self.T_image_robot = invert(self.rig.T_robot_image)
@@ -118,24 +155,164 @@ class Console:
         #: Extra sections of :meth:`status` (name → callable returning a JSON-ready dict),
         #: e.g. the UI's update counters, registered by the server that owns them.
         self.status_sections: dict = {}
+        self.status_sections["geometry"] = self._geometry_status
+        if opt.backend == "rems":
+            self.status_sections["backend_topics"] = self._backend_topics
+        #: Session recording (the Session tab and ``/api/session``); ``sessions_dir``: None
+        #: for ``$VFCONSOLE_SESSIONS`` or ``./sessions``.
+        self.sessions = LiveSessions(self, sessions_dir)
+        self.status_sections["session"] = self.sessions.status
+
+    # ------------------------------------------------------------------ REMS backend
+    def _rems_rig(self, params: LiveParams, start: np.ndarray) -> RemsRig:
+        """The loop on the REMS over CRTK/ROS 1 (``console/robots/rems.py``).
+
+        Connects (RosUnavailable with the install hint; RuntimeError: no master, no robot,
+        or no sim node for --sim-ground-truth; UnitsError), then wires the geometry: with
+        ``sim_ground_truth`` the simulator model the sim node runs (``sim_node.make_sim``:
+        T_ee_tip, load, bias; the anatomy placed as ``sim_rig`` places it), otherwise the
+        calibration file (:func:`load_rig_calibration`).
+        """
+        from .control.loop import ControlLoop, LoopConfig
+        from .control.params import ParamStore
+        from .drilling.metrics import TrialMetrics
+        from .drilling.volume import DrillVolume
+        from .robots.rems import make_rems_backend
+
+        opt = self.options
+        geometry = None if opt.sim_ground_truth else \
+            load_rig_calibration(opt.calibration, opt.burr_radius_mm)
+        backend = make_rems_backend(opt.ns, opt.rate_hz, opt.units)
+        try:
+            if opt.sim_ground_truth:
+                T_robot_image, p_ee_tip, compensate = self._sim_ground_truth(start)
+                self._sim_control = self._connect_sim_control(backend)
+                source = "sim-ground-truth"
+            else:
+                T_robot_image, p_ee_tip, compensate, source = geometry
+            config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=p_ee_tip,
+                                gravity=compensate, rate_hz=opt.rate_hz)
+            drill = DrillVolume.from_segmentation(self.seg, critical=list(self.fields.names))
+            ref = params.fixture[0]
+            metrics = TrialMetrics(self.fields.names, ref.tau0_mm, ref.tauf_mm,
+                                   voxel_volume_mm3=self.seg.voxel_volume_mm3)
+            store = ParamStore(params)
+            loop = ControlLoop(backend, self.fields, store, config, drill, metrics)
+        except BaseException:
+            if self._sim_control is not None:
+                self._sim_control.unregister()
+            backend.close()
+            raise
+        return RemsRig(backend, loop, store, drill, metrics, T_robot_image, source)
+
+    def _sim_ground_truth(self, start: np.ndarray):
+        """(T_robot_image, p_ee_tip, load compensation) from the sim node's own model."""
+        from .robots.sim_node import make_sim
+        from .trial import place_anatomy
+
+        model = make_sim(self.options.seed)
+        T_robot_image = place_anatomy(model, start)
+        bias = model.sensor_bias()
+
+        def compensate(T_robot_ee, w_ee):
+            return w_ee - model.ground_truth_load(T_robot_ee) - bias
+
+        return T_robot_image, model.T_ee_tip[:3, 3].copy(), compensate
+
+    def _connect_sim_control(self, backend):
+        """The publisher of ``<ns>/sim/control``, once the sim node subscribes it.
+
+        No subscriber means no ``vfconsole sim-node`` on the namespace (a real robot?):
+        the simulator's ground truth would then be wrong geometry, so refuse."""
+        from .robots import ros1
+
+        r = ros1.ros()
+        topic = ros1.join_ns(self.options.ns, "sim/control")
+        pub = r.rospy.Publisher(topic, r.std_msgs.String, queue_size=10)
+        deadline = time.monotonic() + backend.config.connect_timeout_s
+        while pub.get_num_connections() < 1:
+            if time.monotonic() > deadline:
+                pub.unregister()
+                raise RuntimeError(
+                    f"--sim-ground-truth: nothing subscribes {topic}, so {self.options.ns} "
+                    "is not `vfconsole sim-node`. The simulator's ground truth is only for "
+                    "the sim node; a real robot needs --calibration FILE.")
+            time.sleep(0.01)
+        return pub
+
+    def _sim_control_send(self, **doc) -> None:
+        from .robots import ros1
+
+        self._sim_control.publish(ros1.ros().std_msgs.String(data=json.dumps(doc)))
+
+    @property
+    def has_virtual_hand(self) -> bool:
+        """Whether the console drives a virtual hand (the simulator in-process, or the sim
+        node's over ``<ns>/sim/control``); a real robot is moved by the surgeon's hand."""
+        return self.options.backend == "sim" or self._sim_control is not None
+
+    def _backend_topics(self) -> dict:
+        """The ``backend_topics`` status section: the REMS backend's ``topic_status()``
+        (per topic count/age/rate/stale, sent counts, connected, state, notice) and
+        ``enable_hint``: what the operator must do in the robot's own GUI (None when
+        nothing)."""
+        doc = self.backend.topic_status()
+        hint = None
+        if doc.get("state") == "DISABLED" and not self.backend.config.remote_enable:
+            hint = ("enable the robot in its own GUI (Research mode); the console's Enable "
+                    "is the deadman of the fixture and safety layer")
+        doc["enable_hint"] = hint
+        return doc
+
+    def _geometry_status(self) -> dict:
+        """The ``geometry`` status section: where T_image_robot, p_ee_tip and the load
+        compensation come from, and the warning the UI shows (None when none)."""
+        if self.options.backend == "sim":
+            return {"source": "simulator", "warning": None}
+        src = self.rig.geometry_source
+        return {"source": src,
+                "warning": SIM_GROUND_TRUTH_WARNING if src == "sim-ground-truth" else None}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
-        """Enable the simulated robot and start the loop thread (real time)."""
-        self.backend.reset_hand()
-        self.backend.state_command("enable")
-        self._realtime = configure_realtime(switch_interval_s=self.options.switch_interval_s)
-        self.thread = LoopThread(self.loop, realtime_priority=self.options.realtime_priority)
+        """Start the loop thread (real time). The simulator is enabled here; the REMS
+        enables in its own GUI (the backend's notice says so), its loop follows the robot's
+        ``measured_cf`` (:class:`~console.robots.rems.RobotPacedTimer`)."""
+        opt = self.options
+        timer = None
+        self._realtime = configure_realtime(switch_interval_s=opt.switch_interval_s)
+        if opt.backend == "rems":
+            from .robots.rems import RobotPacedTimer
+
+            if self._sim_control is not None:
+                self._sim_control_send(reset_hand=True)
+            self.backend.state_command("enable")  # the REMS: a notice (enable in its GUI)
+            for _ in range(opt.warmup_ticks):  # the first kernel calls stall: not timed
+                self.backend.wait_for_data(0.1)
+                self.loop.tick()
+            timer = RobotPacedTimer(self.backend, 1.0 / opt.rate_hz)
+        else:
+            self.backend.reset_hand()
+            self.backend.state_command("enable")
+        self.thread = LoopThread(self.loop, timer=timer,
+                                 realtime_priority=opt.realtime_priority)
         self.thread.start()
 
     def stop(self) -> None:
-        """Hold the robot, stop the loop, disable the robot (idempotent)."""
+        """Hold the robot, stop the loop, disable the robot (idempotent); the REMS backend
+        is closed (topics unregistered)."""
         self.loop.operator_enable = False
         if self.thread is not None and self.thread.is_alive():
             time.sleep(5 * self.loop.dt)  # a few ticks: the loop commands its hold itself
             self.thread.stop()
+        self.sessions.close()  # after the last tick: the recording ends with the hold
         self.backend.servo_cf(np.zeros(6))
         self.backend.state_command("disable")
+        if self.options.backend == "rems":
+            if self._sim_control is not None:
+                self._sim_control.unregister()
+                self._sim_control = None
+            self.backend.close()
         if self._realtime is not None:
             restore_realtime(self._realtime)
             self._realtime = None
@@ -324,6 +501,11 @@ class Console:
     # ------------------------------------------------------------------ operator
     def enable(self, source: str = "ui") -> None:
         """The operator's enable (a press: the safety layer needs a fresh edge while idle)."""
+        if self.options.backend == "rems" and \
+                self.backend.operating_state().state.value == "DISABLED":
+            # The REMS enables in its own GUI: the backend does not send it, and its notice
+            # tells the operator so (this press is the console's deadman, as with the sim).
+            self.backend.state_command("enable")
         if self.loop.operator_enable:
             # Already pressed (e.g. after a fault): release for one tick so the next press
             # is a real edge, as a deadman pedal would be lifted and pressed again.
@@ -354,16 +536,28 @@ class Console:
         return None if self._hand_image is None else self._hand_image.copy()
 
     def set_hand_image(self, p_image) -> None:
-        """Pull the burr toward ``p_image`` (3,) image mm through the simulator's hand spring."""
+        """Pull the burr toward ``p_image`` (3,) image mm through the simulator's hand spring
+        (in-process, or the sim node's over ``<ns>/sim/control``). With a real robot there
+        is no virtual hand: :class:`CommandError`."""
+        if not self.has_virtual_hand:
+            raise CommandError("no virtual hand with a real robot (--backend rems with a "
+                               "calibration): the surgeon's hand moves the drill")
         p = np.asarray(p_image, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             raise CommandError(f"hand target {p.tolist()} is not finite")
+        p_robot = apply(self.rig.T_robot_image, p)
         self._hand_image = p
-        self.backend.set_hand_target(apply(self.rig.T_robot_image, p))
+        if self._sim_control is not None:
+            self._sim_control_send(hand_target=[float(v) for v in p_robot])
+        else:
+            self.backend.set_hand_target(p_robot)
 
     def reset_hand(self) -> None:
-        """Put the hand on the burr: no pull."""
-        self.backend.reset_hand()
+        """Put the hand on the burr: no pull (nothing to do without a virtual hand)."""
+        if self._sim_control is not None:
+            self._sim_control_send(reset_hand=True)
+        elif self.options.backend == "sim":
+            self.backend.reset_hand()
         self._hand_image = None
 
     def tip_image(self) -> np.ndarray:
@@ -371,7 +565,12 @@ class Console:
         snap = self.snapshot
         if snap is not None and np.all(np.isfinite(snap.p_image_tip)):
             return snap.p_image_tip.copy()
-        return apply(self.T_image_robot, self.backend.tip_robot())
+        if self.options.backend == "sim":
+            return apply(self.T_image_robot, self.backend.tip_robot())
+        cp = self.backend.measured_cp()
+        if not cp.ok:
+            return self._start_image.copy()  # (where the geometry puts the burr's home)
+        return apply(self.T_image_robot, apply(cp.T, self.loop.config.p_ee_tip))
 
 
 def _hex(rgb) -> str:
@@ -406,8 +605,66 @@ def _finite_or_none(x):
     return x
 
 
+@dataclass
+class RemsRig:
+    """The loop wired to the REMS over CRTK/ROS 1 (the counterpart of ``trial.SimRig``).
+
+    ``geometry_source``: ``"sim-ground-truth"`` or ``"calibration <file>"``."""
+
+    backend: object  # console.robots.rems.RemsBackend (imported lazily: ROS is optional)
+    loop: object
+    params: object
+    drill: object
+    metrics: object
+    T_robot_image: np.ndarray
+    geometry_source: str
+
+
+def load_rig_calibration(path: str, burr_radius_mm: float):
+    """``(T_robot_image, p_ee_tip, compensate, source)`` for the loop from the calibration
+    file ``path`` (``console/calibration/store.py``).
+
+    The file must load (the store's checks: schema, a tool with this ``burr_radius_mm``,
+    every result in force reproduced from its samples) and be complete — pivot, hand-eye,
+    registration (not stale) and gravity — so that ``T_image_robot`` (registration),
+    ``p_ee_tip`` (hand-eye ∘ pivot, mm) and the load compensation (the gravity model) all
+    come from it; otherwise ValueError (CalibrationError) saying what is wrong: geometry is
+    never filled in with a default. A registration to the reference marker (it needs the
+    live tracker pose every tick) is refused until the tracker is wired into the loop.
+    """
+    try:
+        from .calibration.store import CalibrationStore, Tool
+    except ImportError:
+        raise ValueError(f"--calibration {path}: this build has no calibration store to "
+                         "load it with (console/calibration/store.py); --backend rems cannot "
+                         "start without one (--sim-ground-truth only for `vfconsole "
+                         "sim-node`)") from None
+    from pathlib import Path
+
+    # The console has no tool name of its own yet: the file's name, with the console's burr
+    # radius, so a file for another burr size is refused by the store.
+    try:
+        name = json.loads(Path(path).read_text(encoding="utf-8"))["tool"]["name"]
+    except Exception:  # unreadable or malformed: the store's load names the problem
+        name = None
+    tool = Tool(name if isinstance(name, str) and name.strip() else "(unnamed tool)",
+                burr_radius_mm)
+    cs = CalibrationStore.load(path, tool).calibration_set()
+    if not cs.complete:
+        why = [f"no {k} calibration in force" for k in cs.missing()] + list(cs.warnings)
+        raise ValueError(f"--calibration {path}: incomplete for the loop: {'; '.join(why)}. "
+                         "--backend rems needs pivot, hand-eye, registration and gravity")
+    if cs.needs_reference_marker:
+        raise ValueError(f"--calibration {path}: the registration is to the reference marker, "
+                         "which needs the live tracker pose in the loop (not wired yet); "
+                         "register in the robot or tracker frame")
+    T = np.asarray(cs.T_image_robot(), dtype=float)
+    p = np.asarray(cs.p_ee_tip, dtype=float).reshape(3)
+    return invert(T), p, cs.compensate, f"calibration {path}"
+
+
 __all__ = ["Console", "ConsoleOptions", "CommandError", "PARAM_BOUNDS", "PRESETS",
-           "start_point"]
+           "RemsRig", "SIM_GROUND_TRUTH_WARNING", "load_rig_calibration", "start_point"]
 
 
 # ====================================================================== serving
@@ -523,6 +780,7 @@ class ConsoleServer:
             t0 = time.perf_counter()
             self.viser = ui.open_server(opt.host, opt.port)
             self.ui = ui.ConsoleUI(self.viser, self.console)
+            self.ui.panels.session_tab.api_url = self.api_url  # reports open from the API
             self.log(f"scene ready in {time.perf_counter() - t0:.1f} s")
         except BaseException:
             api_sock.close()

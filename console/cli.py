@@ -9,6 +9,8 @@ Subcommands::
     vfconsole sdf export     one anatomy's field as NRRD in the image frame (opens in Slicer)
     vfconsole trial          a headless trial: loop + simulated REMS + scripted surgeon
     vfconsole calibrate      pivot, hand-eye, registration from recorded data
+    vfconsole sim-node       the simulated REMS as a ROS 1 CRTK node (for --backend rems)
+    vfconsole sessions       recorded sessions: list, show, export, report
 
 ``SOURCE`` is ``phantom`` (embedded), a Slicer ``.seg.nrrd`` / label-map ``.nrrd`` file, or a
 FIVRS PNG-stack folder; every command that takes a SOURCE takes ``--labels``, ``--spacing``
@@ -185,7 +187,14 @@ def cmd_run(args) -> int:
     if args.summary:
         return _pipeline_summary(args)
     from .anatomy.sdf import load_or_build
-    from .app import Console, ConsoleOptions, ConsoleServer, ServeOptions, is_loopback
+    from .app import (
+        SIM_GROUND_TRUTH_WARNING,
+        Console,
+        ConsoleOptions,
+        ConsoleServer,
+        ServeOptions,
+        is_loopback,
+    )
 
     t_start = time.perf_counter()
     token = args.token
@@ -198,9 +207,19 @@ def cmd_run(args) -> int:
               f"port {args.port} can press enable. The REST API needs the token "
               f"{token} (Authorization: Bearer ...).", file=sys.stderr)
     serve = ServeOptions(host=args.host, port=args.port, api_port=args.api_port, token=token)
+    rate = args.rate if args.rate is not None else (200.0 if args.backend == "rems" else 1000.0)
     options = ConsoleOptions(backend=args.backend, preset=args.preset, mode=args.mode,
-                             burr_radius_mm=args.burr_radius)
+                             burr_radius_mm=args.burr_radius, rate_hz=rate, seed=args.seed,
+                             ns=args.ns,
+                             units=args.units, calibration=args.calibration,
+                             sim_ground_truth=args.sim_ground_truth)
+    if args.backend == "rems":
+        code = _check_rems(options)  # calibration and ROS, before the slow steps
+        if code:
+            return code
     _check_ports(serve)  # fail at once, before the slow steps
+    if args.replay:
+        return _serve_replay(args, serve, t_start)
     print(f"[1/4] loading anatomy {args.source} ...", flush=True)
     seg = _load(args)
     print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
@@ -209,7 +228,16 @@ def cmd_run(args) -> int:
           flush=True)
     print(f"[3/4] loop against the {args.backend} backend "
           f"({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    console = Console(seg, fields, options, source=args.source)
+    try:
+        console = Console(seg, fields, options, source=args.source,
+                          sessions_dir=args.sessions_dir)
+    except (ImportError, RuntimeError) as exc:  # ROS missing, no master/robot, units
+        print(f"vfconsole: error: {args.backend} backend: {exc}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    if options.sim_ground_truth:
+        print(f"WARNING: {SIM_GROUND_TRUTH_WARNING}: the geometry (T_image_robot, p_ee_tip) "
+              "and the load compensation are the simulator's own model, right only for "
+              f"`vfconsole sim-node` on {options.ns}.", file=sys.stderr, flush=True)
     server = ConsoleServer(console, serve)
     print(f"[4/4] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
     server.start()
@@ -221,6 +249,46 @@ def cmd_run(args) -> int:
 
         webbrowser.open(server.viewer_url)
     return _serve_until_interrupted(server)
+
+
+def _serve_replay(args, serve, t_start: float) -> int:
+    """``run --replay SESSION``: the recorded session through the console, no robot."""
+    from .app import ConsoleServer
+    from .replay import ReplayConsole
+    from .session import load_session, resolve
+
+    session = load_session(resolve(args.replay, args.sessions_dir))
+    for problem in session.problems:
+        print(f"warning: {session.id}: {problem}", file=sys.stderr)
+    if args.source == "phantom" and session.meta.get("anatomy", {}).get("source"):
+        args.source = session.meta["anatomy"]["source"]  # the recorded anatomy by default
+    print(f"[1/2] loading anatomy {args.source} for the replay of {session.id} ...",
+          flush=True)
+    console = ReplayConsole(session, _load(args))
+    server = ConsoleServer(console, serve)
+    print(f"[2/2] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+    server.start()
+    print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s (REPLAY of {session.id}:"
+          " no robot)\n"
+          f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+          "Ctrl-C stops.", flush=True)
+    return _serve_until_interrupted(server)
+
+
+def _check_rems(options) -> int:
+    """``run --backend rems``'s early checks: the calibration loads, ROS 1 imports (the
+    install hint otherwise). 0 when fine, else the exit status (message printed)."""
+    from .app import load_rig_calibration
+    from .robots import ros1
+
+    if options.calibration:
+        # ValueError (CalibrationError): exit 2 with the message, before the slow steps
+        load_rig_calibration(options.calibration, options.burr_radius_mm)
+    ok, why = ros1.available()
+    if not ok:
+        print(f"vfconsole: error: --backend rems: {why}", file=sys.stderr)
+        return EXIT_INPUT_ERROR
+    return 0
 
 
 def _has_display() -> bool:
@@ -323,8 +391,14 @@ def cmd_trial(args) -> int:
             args.lam if args.lam is not None else base.lam)
     spec = TrialSpec(scenario=args.scenario, target=args.target, vf_on=args.vf == "on",
                      preset=args.preset, fixture=fixture, seconds=args.seconds,
-                     seed=args.seed, fast=args.fast, burr_radius_mm=args.burr_radius)
-    doc = run_trial(seg, fields, spec)
+                     seed=args.seed, fast=args.fast, burr_radius_mm=args.burr_radius,
+                     record=args.record, sessions_dir=args.sessions_dir,
+                     session_name=args.name, notes=args.notes or "")
+
+    def announce(folder) -> None:
+        print(f"recording: {folder}", file=sys.stderr, flush=True)
+
+    doc = run_trial(seg, fields, spec, announce=announce)
     if args.json:
         print(json.dumps(doc))
         return 0
@@ -341,6 +415,8 @@ def cmd_trial(args) -> int:
               f"p99 {loop['late_p99_ms']:.3f} ms, missed {loop['missed']}")
     if doc["faults"]:
         print("faults: " + "; ".join(doc["faults"]))
+    if "session" in doc:
+        print(f"session: {doc['session']}")
     return 0
 
 
@@ -370,8 +446,26 @@ def build_parser() -> argparse.ArgumentParser:
                     "serve the console (viser 3D scene and panels) and the REST API on "
                     "localhost. Ctrl-C holds the robot and stops.")
     _source_args(run, default="phantom")
-    run.add_argument("--backend", default="sim", choices=["sim"],
-                     help="robot backend (default: the simulated REMS)")
+    run.add_argument("--backend", default="sim", choices=["sim", "rems"],
+                     help="robot backend: sim (the simulated REMS in-process, default) or "
+                          "rems (the REMS, or `vfconsole sim-node`, over CRTK on ROS 1)")
+    run.add_argument("--ns", default="/REMS/Research",
+                     help="rems: the robot's CRTK namespace (default %(default)s)")
+    run.add_argument("--rate", type=float, metavar="HZ",
+                     help="loop rate; rems: the robot's stream rate, which paces the loop "
+                          "(default: 200 rems, 1000 sim)")
+    run.add_argument("--units", choices=["mm", "m"], default="mm",
+                     help="rems: the robot's Cartesian length unit (the REMS: mm; SI CRTK "
+                          "robots: m); checked against the robot's pose at start-up")
+    run.add_argument("--calibration", metavar="FILE",
+                     help="rems: the calibration (registration, pivot/hand-eye, load model); "
+                          "required with a real robot")
+    run.add_argument("--sim-ground-truth", action="store_true",
+                     help="rems against `vfconsole sim-node` only: take the geometry and "
+                          "load model from the simulator (never for a real robot)")
+    run.add_argument("--seed", type=int, default=0,
+                     help="simulator seed (sensor noise; --sim-ground-truth: the sim node's "
+                          "--seed)")
     run.add_argument("--host", default="127.0.0.1",
                      help="address to bind (default 127.0.0.1; anything else exposes an "
                           "unauthenticated 3D page and needs an API token)")
@@ -381,6 +475,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--open-browser", action=argparse.BooleanOptionalAction, default=None,
                      help="open the console in the default browser (default: when there is "
                           "a display)")
+    run.add_argument("--replay", metavar="SESSION",
+                     help="replay a recorded session (folder name or unique prefix) through "
+                          "the console: scene, plots, metrics; no robot, nothing commanded")
+    run.add_argument("--sessions-dir", metavar="DIR",
+                     help="where sessions are recorded and read (default: "
+                          "$VFCONSOLE_SESSIONS or ./sessions)")
     run.add_argument("--summary", action="store_true",
                      help="print the pipeline summary (fields, a descent onto a structure) "
                           "and exit without serving")
@@ -421,6 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
     trial.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
                        help="distance-field crop margin")
     trial.add_argument("--json", action="store_true", help="one JSON document")
+    trial.add_argument("--record", action="store_true",
+                       help="record the trial as a session (see 'vfconsole sessions')")
+    trial.add_argument("--sessions-dir", metavar="DIR",
+                       help="where sessions go (default: $VFCONSOLE_SESSIONS or ./sessions)")
+    trial.add_argument("--name", metavar="NAME", help="session name (default: trial-...)")
+    trial.add_argument("--notes", metavar="TEXT", help="operator notes for the session")
     trial.set_defaults(func=cmd_trial)
 
     anatomy = sub.add_parser("anatomy", help="inspect segmentations").add_subparsers(
@@ -467,9 +573,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="NRRD file (one anatomy) or folder (several)")
     export.set_defaults(func=cmd_sdf_export)
 
+    from .robots.sim_node import add_sim_node_parser
+
+    add_sim_node_parser(sub)
     from .calibration.commands import add_calibrate_parser
 
     add_calibrate_parser(sub)
+    from .session.commands import add_sessions_parser
+
+    add_sessions_parser(sub)
     return parser
 
 

@@ -45,6 +45,12 @@ class TrialSpec:
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
     command: str = "compliance"  # or "velocity": the console runs the admittance law
+    #: Record the trial as a session (``console.session``) in ``sessions_dir`` (None: the
+    #: default, ``$VFCONSOLE_SESSIONS`` or ``./sessions``) named ``session_name``.
+    record: bool = False
+    sessions_dir: str | None = None
+    session_name: str | None = None
+    notes: str = ""
 
 
 def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenarios.Scenario:
@@ -108,8 +114,41 @@ def sim_rig(seg: Segmentation, fields: SDFSet, params: LiveParams, start_image: 
     return SimRig(sim, loop, store, drill, metrics, T_robot_image)
 
 
-def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
-    """Run one trial and return its metrics (the ``vfconsole trial --json`` document)."""
+def start_recording(seg: Segmentation, fields: SDFSet, spec: TrialSpec, rig: SimRig,
+                    scenario_name: str):
+    """A :class:`console.session.Recorder` started on ``rig``'s loop for this trial."""
+    from .session import Recorder, session_meta, sessions_dir
+
+    loop = rig.loop
+    name = spec.session_name or f"trial-{scenario_name}-vf{'on' if spec.vf_on else 'off'}"
+    gravity = loop.config.gravity
+    calibration = {
+        "T_image_robot": loop.config.T_image_robot, "p_ee_tip_mm": loop.config.p_ee_tip,
+        "gravity": f"{gravity.__module__}.{gravity.__qualname__}",
+        "note": "simulated: ground-truth placement and the simulator's exact load model",
+    }
+    spec_doc = dataclasses.asdict(spec)
+    meta = session_meta(
+        seg=seg, fields=fields, params=rig.params.current, calibration=calibration,
+        backend="sim", notes=spec.notes, subject=seg.source or "phantom",
+        config={"trial": spec_doc, "scenario": scenario_name,
+                "loop": {"rate_hz": loop.config.rate_hz, "command": loop.config.command,
+                         "force_stale_s": loop.config.force_stale_s},
+                "safety": dataclasses.asdict(loop.safety.config)},
+        trial={"scenario": scenario_name, "target": spec.target, "vf_on": spec.vf_on,
+               "preset": spec.preset, "seed": spec.seed, "fast": spec.fast})
+    rec = Recorder(sessions_dir(spec.sessions_dir), name, fields.names, spec.rate_hz,
+                   meta=meta, time_base="ticks" if spec.fast else "clock", clock=loop.clock)
+    rec.start(loop)
+    return rec
+
+
+def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None) -> dict:
+    """Run one trial and return its metrics (the ``vfconsole trial --json`` document).
+
+    With ``spec.record`` the trial is recorded as a session; ``announce(folder)`` is called
+    once it has started, and the result gains ``"session"`` (the folder).
+    """
     if spec.target not in fields.names:
         raise ValueError(f"target {spec.target!r} has no distance field; fields: "
                          f"{', '.join(fields.names)}")
@@ -133,6 +172,34 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
         p_image = scen.target(tick * loop.dt)
         sim.set_hand_target(T_robot_image[:3, :3] @ p_image + T_robot_image[:3, 3])
 
+    rec = None
+    if spec.record:
+        rec = start_recording(seg, fields, spec, rig, scen.name)
+        rec.event("trial_start", scenario=scen.name, target=spec.target, vf_on=spec.vf_on,
+                  seconds=seconds, ticks=n_ticks)
+        if announce is not None:
+            announce(rec.folder)
+    try:
+        out = _run_ticks(spec, rig, hand, n_ticks)
+    finally:
+        if rec is not None:
+            rec.event("trial_stop", ticks=loop.tick_index, faults=sorted(set(loop.faults)),
+                      metrics=metrics.summary())
+            rec.stop()
+    out["scenario"] = scen.name
+    out["vf_on"] = spec.vf_on
+    out["ticks"] = loop.tick_index
+    out["faults"] = sorted(set(loop.faults))
+    if rec is not None:
+        out["session"] = str(rec.folder)
+        out["recording"] = {"samples": rec.samples, "dropped": rec.dropped,
+                            "stopped_reason": rec.stopped_reason}
+    return out
+
+
+def _run_ticks(spec: TrialSpec, rig: SimRig, hand, n_ticks: int) -> dict:
+    """The trial's ticks (fast or on the loop thread); its metrics and loop statistics."""
+    sim, loop, metrics = rig.sim, rig.loop, rig.metrics
     loop_stats = {}
     if spec.fast:
         loop.pre_tick = hand
@@ -156,9 +223,5 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> dict:
         loop_stats = dataclasses.asdict(thread.timer.stats())
     sim.state_command("disable")
     out = metrics.summary()
-    out["scenario"] = scen.name
-    out["vf_on"] = spec.vf_on
-    out["ticks"] = loop.tick_index
     out["loop"] = loop_stats or {"rate_hz": None, "note": "fast mode: stepped, not timed"}
-    out["faults"] = sorted(set(loop.faults))
     return out

@@ -14,18 +14,13 @@ when ``CI`` is set (CI installs ROS: see README).
 from __future__ import annotations
 
 import gc
-import json
 import os
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_fixtures import Node, master_env
 
 from console.robots import ros1
 
@@ -39,101 +34,10 @@ if not _ok:
     pytest.skip(f"ROS 1 not importable: {_why}", allow_module_level=True)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def rosmaster():
-    """A real ``rosmaster`` on a free loopback port; ROS_MASTER_URI set for this process and
-    the sim nodes; torn down after the module."""
-    port = _free_port()
-    home = tempfile.mkdtemp(prefix="vfconsole-ros-")
-    env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}",
-               ROS_HOSTNAME="127.0.0.1", ROS_HOME=home, ROS_LOG_DIR=home)
-    saved = {k: os.environ.get(k) for k in ("ROS_MASTER_URI", "ROS_HOSTNAME", "ROS_HOME",
-                                            "ROS_LOG_DIR")}
-    exe = "/usr/bin/rosmaster" if Path("/usr/bin/rosmaster").exists() else "rosmaster"
-    proc = subprocess.Popen([exe, "--core", "-p", str(port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.environ.update({k: env[k] for k in saved})
-    r = ros1.ros()
-    deadline = time.monotonic() + 10
-    while not r.rosgraph.is_master_online(env["ROS_MASTER_URI"]):
-        if time.monotonic() > deadline or proc.poll() is not None:
-            proc.kill()
-            pytest.fail("rosmaster did not come up")
-        time.sleep(0.05)
-    ros1.ensure_node("vfconsole_test")
-    yield env
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
-class Node:
-    """A sim node subprocess, its stats and its control topic."""
-
-    def __init__(self, env, ns: str, *args: str) -> None:
-        r = ros1.ros()
-        self.ns = ns
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "console.robots.sim_node", "--ns", ns, "--rate",
-             str(RATE_HZ), *args], env=env, cwd=ROOT, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True)
-        self.stats: dict = {}
-        self._sub = r.rospy.Subscriber(ros1.join_ns(ns, "sim/stats"), r.std_msgs.String,
-                                       self._on_stats, queue_size=1)
-        self._pub = r.rospy.Publisher(ros1.join_ns(ns, "sim/control"), r.std_msgs.String,
-                                      queue_size=10, latch=False)
-        self.wait_for(lambda s: True, 30, "the sim node's first stats")
-        deadline = time.monotonic() + 5  # our publisher connected to the node
-        while self._pub.get_num_connections() < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
-
-    def _on_stats(self, msg) -> None:
-        self.stats = json.loads(msg.data)
-
-    def control(self, **doc) -> None:
-        self._pub.publish(ros1.ros().std_msgs.String(data=json.dumps(doc)))
-
-    def wait_for(self, pred, timeout_s: float, what: str) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                pytest.fail(f"sim node exited: {self.proc.stdout.read()}")
-            s = self.stats
-            if s and pred(s):
-                return s
-            time.sleep(0.01)
-        pytest.fail(f"timed out waiting for {what}; last stats {self.stats}")
-
-    def fresh_stats(self) -> dict:
-        t = self.stats.get("t", 0)
-        return self.wait_for(lambda s: s["t"] > t, 2, "fresh stats")
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait(5)
-
-    def close(self) -> None:
-        self._sub.unregister()
-        self._pub.unregister()
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+    """The process's real ``rosmaster`` on loopback (``ros_fixtures.master_env``)."""
+    return master_env()
 
 
 @pytest.fixture(scope="module")

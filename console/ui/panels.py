@@ -26,6 +26,7 @@ import viser
 from ..app import PARAM_BOUNDS, PRESETS, CommandError
 from ..control.virtual_fixture import MODES
 from . import scene as scene_mod
+from .session_tab import SessionTab
 
 #: The tabs, in order; :attr:`Panels.tabs` maps each to its handle.
 TAB_NAMES = ("Live", "Virtual fixture", "Plots", "Calibration", "Session")
@@ -137,8 +138,7 @@ class Panels:
                 "Calibration (pivot, hand-eye, registration, gravity) arrives with the "
                 "calibration issue.")
         with self.tabs["Session"]:
-            self.session_note = gui.add_markdown(
-                "Session recording and reports arrive with the session issue.")
+            self.session_tab = SessionTab(server, console)
         for key in self.inputs:
             v = _lookup(doc, key)
             self._seen[key] = self._accepted[key] = v
@@ -147,9 +147,23 @@ class Panels:
     # ------------------------------------------------------------------ building
     def _button(self, name: str, action, **kw) -> viser.GuiButtonHandle:
         b = self.server.gui.add_button(LABELS[name], **kw)
-        b.on_click(lambda _: action())
+        b.on_click(lambda event: self._run(action, event))
         self.buttons[name] = b
         return b
+
+    def _run(self, action, event) -> None:
+        """A button's command; a refusal (e.g. Enable in a replay) is shown, never raised."""
+        try:
+            action()
+        except CommandError as exc:
+            self.refused.append(str(exc))
+            client = getattr(event, "client", None)
+            if client is not None:
+                try:
+                    client.add_notification("Refused", str(exc), color="red",
+                                            auto_close_seconds=6.0)
+                except Exception:  # the tab closed meanwhile
+                    pass
 
     def _build_live(self, doc: dict) -> None:
         gui, c = self.server.gui, self.console
@@ -163,7 +177,16 @@ class Panels:
         self._button("reset_hand", self._reset_hand, icon="hand-stop",
                      hint="Let go of the burr and put the hand back on it")
         self.loop_md = gui.add_markdown("")
+        #: The robot backend's topics (``status["backend_topics"]``: the REMS over ROS):
+        #: per topic age, rate, stale; connected; the backend's notice. Empty for the sim.
+        self.backend_md = gui.add_markdown("")
         self.trial_md = gui.add_markdown("")
+        if not getattr(c, "has_virtual_hand", True):
+            # A real robot: the surgeon's hand moves the drill; no gizmo, no reset.
+            self.buttons["reset_hand"].disabled = True
+            self.buttons["reset_hand"].visible = False
+            if self.scene is not None:
+                self.scene.hand.visible = False
         self.legend = gui.add_html(scene_mod.force_legend_html())
 
     def _reset_hand(self) -> None:
@@ -297,8 +320,10 @@ class Panels:
         self.status_md.content = self._status_md(status)
         self.faults_md.content = self._faults_md(status)
         self.loop_md.content = self._loop_md(status)
+        self.backend_md.content = self._backend_md(status)
         self.trial_md.content = self._trial_md(self.console.trial())
         self.sync_inputs()
+        self.session_tab.refresh()
         self._update_plots()
         self.refreshes += 1
 
@@ -340,8 +365,12 @@ class Panels:
     # ------------------------------------------------------------------ text
     @staticmethod
     def _banner_html(status: dict) -> str:
-        """One coloured line: e-stop / fault / hold / active."""
-        if status.get("estop"):
+        """One coloured line: replay / e-stop / fault / hold / active."""
+        replay = status.get("replay")
+        if replay:
+            bg, text = "#5b2a86", (f"REPLAY — {replay['session']} — no robot "
+                                   f"({replay['t_s']:.1f} / {replay['duration_s']:.1f} s)")
+        elif status.get("estop"):
             bg, text = "#c00000", "E-STOP ENGAGED — robot held"
         elif status.get("fault"):
             bg, text = "#c00000", f"FAULT — {status['fault']['message']}"
@@ -349,8 +378,13 @@ class Panels:
             bg, text = "#8a6d00", f"HOLD — safety {status.get('safety') or '—'}"
         else:
             bg, text = "#1e7b34", f"ACTIVE — safety {status.get('safety')}"
-        return (f"<div style='background:{bg};color:#fff;padding:4px 8px;border-radius:4px;"
+        html = (f"<div style='background:{bg};color:#fff;padding:4px 8px;border-radius:4px;"
                 f"font-weight:600'>{_escape(text)}</div>")
+        warning = (status.get("geometry") or {}).get("warning")
+        if warning:  # e.g. SIM GROUND TRUTH — not for a real robot
+            html += ("<div style='background:#6a1b9a;color:#fff;padding:4px 8px;margin-top:4px;"
+                     f"border-radius:4px;font-weight:700'>{_escape(warning)}</div>")
+        return html
 
     @staticmethod
     def _status_md(s: dict) -> str:
@@ -392,6 +426,32 @@ class Panels:
                 f"| Pose age | {_fmt(st.get('pose_age_ms'), '{:.1f}')} ms |\n"
                 f"| Force age | {_fmt(st.get('force_age_ms'), '{:.1f}')} ms |\n"
                 f"| Snapshot age | {_fmt(st.get('snapshot_age_ms'), '{:.1f}')} ms |")
+
+    @staticmethod
+    def _backend_md(s: dict) -> str:
+        """The backend's topics (REMS over ROS): connected, state, notice, then per topic
+        age / rate / stale (arriving) or messages sent; empty when the backend has none."""
+        bt = s.get("backend_topics")
+        if not bt:
+            return ""
+        lines = [f"**Robot link** {bt.get('ns', '')} ({bt.get('units', '')}): "
+                 f"{'connected' if bt.get('connected') else '**NOT CONNECTED**'}, "
+                 f"state {bt.get('state') or '—'}, suppressed {bt.get('suppressed', 0)}"]
+        if bt.get("enable_hint"):
+            lines.append(f"**Robot:** {bt['enable_hint']}")
+        if bt.get("notice"):
+            lines.append(f"**Notice:** {bt['notice']}")
+        rows = ["| Topic | Age (ms) | Rate (Hz) | |", "|---|---|---|---|"]
+        for name, t in bt.items():
+            if not isinstance(t, dict):
+                continue
+            if "sent" in t:
+                rows.append(f"| {name} | | | sent {t['sent']} |")
+            else:
+                rows.append(f"| {name} | {_fmt(t.get('age_ms'), '{:.1f}')} | "
+                            f"{_fmt(t.get('rate_hz'), '{:.0f}')} | "
+                            f"{'**STALE**' if t.get('stale') else 'ok'} |")
+        return "\n\n".join(lines) + "\n\n" + "\n".join(rows)
 
     @staticmethod
     def _trial_md(t: dict) -> str:

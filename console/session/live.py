@@ -1,0 +1,138 @@
+"""Recording from the running console: start/stop, notes, the session list, reports.
+
+The Session tab and the REST API (``/api/session/...``) both call one :class:`LiveSessions`
+owned by the :class:`~console.app.Console`, so a recording started in one shows in the
+other. The recorder is the same as for headless trials (``recorder.Recorder`` on the loop's
+per-tick sink, real-time time base): the loop never blocks on disk, and an operator's note
+is written and fsynced before the call returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from pathlib import Path
+
+from .reader import list_sessions, load_session, resolve
+from .recorder import Recorder, SessionError, session_meta, sessions_dir
+
+
+class LiveSessions:
+    """Session recording for one console.
+
+    Args:
+        console: the :class:`~console.app.Console` (its loop, anatomy, fields, parameters).
+        root: the sessions folder (None: ``$VFCONSOLE_SESSIONS`` or ``./sessions``).
+    """
+
+    def __init__(self, console, root=None) -> None:
+        self.console = console
+        self.root = sessions_dir(root)
+        self.recorder: Recorder | None = None
+        self._lock = threading.Lock()
+        self.last_folder: Path | None = None
+
+    @property
+    def recording(self) -> bool:
+        return self.recorder is not None and self.recorder.recording
+
+    def start(self, name: str = "session", notes: str = "", source: str = "ui") -> Path:
+        """Start recording a new session now; its folder. SessionError when one runs."""
+        name = (name or "session").strip() or "session"
+        with self._lock:
+            if self.recording:
+                raise SessionError(f"already recording {self.recorder.folder.name}: stop it "
+                                   "first")
+            c = self.console
+            loop = c.loop
+            gravity = loop.config.gravity
+            calibration = {
+                "T_image_robot": loop.config.T_image_robot,
+                "p_ee_tip_mm": loop.config.p_ee_tip,
+                "gravity": f"{gravity.__module__}.{gravity.__qualname__}",
+            }
+            meta = session_meta(
+                seg=c.seg, fields=c.fields, params=c.params.current, calibration=calibration,
+                backend=c.options.backend, notes=notes, source=c.source,
+                subject=c.source or "phantom",
+                config={"console": dataclasses.asdict(c.options),
+                        "loop": {"rate_hz": loop.config.rate_hz,
+                                 "command": loop.config.command,
+                                 "force_stale_s": loop.config.force_stale_s},
+                        "safety": dataclasses.asdict(loop.safety.config)})
+            rec = Recorder(self.root, name, c.fields.names, loop.config.rate_hz, meta=meta,
+                           time_base="clock", clock=loop.clock)
+            folder = rec.start(loop)
+            rec.event("recording_started_by", source=source)
+            self.recorder = rec
+            self.last_folder = folder
+            return folder
+
+    def stop(self, source: str = "ui") -> dict:
+        """Stop the running recording; its final meta. SessionError when none runs."""
+        with self._lock:
+            rec = self.recorder
+            if rec is None or rec.folder is None:
+                raise SessionError("not recording")
+            if rec.recording:
+                rec.event("recording_stopped_by", source=source)
+            meta = rec.stop()
+            self.recorder = None
+            return meta
+
+    def note(self, text: str, source: str = "ui") -> None:
+        """An operator note in the running session (written and fsynced now)."""
+        text = str(text).strip()
+        if not text:
+            raise SessionError("an empty note")
+        rec = self.recorder
+        if rec is None or not rec.recording:
+            raise SessionError("not recording: start a session to take notes")
+        rec.event("note", text=text, source=source)
+
+    def status(self) -> dict:
+        """What the Session tab and ``GET /api/session`` show."""
+        rec = self.recorder
+        doc = {"recording": self.recording, "root": str(self.root),
+               "folder": str(rec.folder) if rec is not None and rec.folder else None}
+        if rec is not None:
+            doc.update(samples=rec.samples, dropped=rec.dropped,
+                       stopped_reason=rec.stopped_reason)
+        return doc
+
+    def list(self, limit: int = 50) -> list[dict]:
+        """The newest sessions first: id, complete, samples, duration."""
+        out = []
+        for path in reversed(list_sessions(self.root)[-limit:]):
+            try:
+                import json
+
+                meta = json.loads((path / "meta.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                out.append({"id": path.name, "readable": False})
+                continue
+            out.append({"id": path.name, "readable": True,
+                        "complete": bool(meta.get("complete")),
+                        "samples": meta.get("samples"), "name": meta.get("name"),
+                        "start_time": meta.get("start_time")})
+        return out
+
+    def report(self, ids: list[str]) -> Path:
+        """Write the HTML report of sessions ``ids`` into the sessions folder; its path."""
+        from .report import render_report
+
+        if not ids:
+            raise SessionError("no sessions given for the report")
+        sessions = [load_session(resolve(i, self.root)) for i in ids]
+        out = self.root / f"report-{time.strftime('%Y%m%d-%H%M%S')}-{sessions[0].id}.html"
+        out.write_text(render_report(sessions), encoding="utf-8")
+        return out
+
+    def close(self) -> None:
+        """Stop a running recording (console shutdown: files closed, end marker written)."""
+        if self.recorder is not None:
+            try:
+                self.stop(source="shutdown")
+            except SessionError:
+                pass

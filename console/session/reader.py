@@ -1,0 +1,246 @@
+"""Reading sessions back: ``load_session(path)`` → samples and events as pandas DataFrames.
+
+A session that did not end cleanly (a crash, ``kill -9``, power loss) is read up to what
+reached the disk: the sample stream up to its last complete record batch, the events up to
+their last complete line. It is then ``complete == False`` and ``truncated == True``, and
+``gaps`` says what is missing:
+
+* ``end``: the recording has no end marker (no ``recording_stop`` event, ``meta.json`` not
+  completed). ``lost_s`` is a lower bound of the time lost after the last sample: the latest
+  of the last event's wall time and the sample file's modification time, minus the last
+  sample's wall time (real-time sessions; the data after the last flush is gone, and when
+  the process died after that is not recorded anywhere).
+* ``dropped``: tick indices missing inside the stream (the recorder's queue overflowed).
+* ``late``: consecutive samples further apart than 5 periods (real time: the loop missed its
+  slots or stalled).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from . import schema as sch
+from .recorder import EVENTS_FILE, META_FILE, SAMPLES_FILE, SessionError, sessions_dir
+
+
+def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
+    """The complete record batches of an Arrow IPC stream file, and what was wrong.
+
+    Returns the table (empty, with the schema of ``anatomies`` when not even the schema
+    survived) and ``{"batches", "truncated", "error", "bytes_read", "bytes"}``.
+    """
+    info = {"batches": 0, "truncated": False, "error": None, "bytes": 0, "ended": False}
+    batches: list[pa.RecordBatch] = []
+    schema = None
+    if not path.is_file():
+        info["truncated"] = True
+        info["error"] = "no sample file"
+    else:
+        info["bytes"] = path.stat().st_size
+        with pa.OSFile(str(path), "rb") as f:
+            try:
+                reader = pa.ipc.open_stream(f)
+                schema = reader.schema
+                while True:
+                    try:
+                        batches.append(reader.read_next_batch())
+                    except StopIteration:
+                        info["ended"] = True
+                        break
+            except (pa.ArrowInvalid, OSError, EOFError, pa.ArrowException) as exc:
+                info["truncated"] = True
+                info["error"] = str(exc)
+    info["batches"] = len(batches)
+    if schema is None:
+        schema = sch.schema(anatomies or [])
+    table = pa.Table.from_batches(batches, schema=schema)
+    return table, info
+
+
+def read_events(path: Path) -> tuple[list[dict], dict]:
+    """Every complete JSON line of ``events.jsonl``, and what was wrong."""
+    info = {"truncated": False, "bad_lines": 0}
+    out: list[dict] = []
+    if not path.is_file():
+        return out, {"truncated": True, "bad_lines": 0, "error": "no events file"}
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    if lines and lines[-1] != b"":
+        info["truncated"] = True  # a last line without its newline: cut by the crash
+    for raw in lines:
+        if not raw.strip():
+            continue
+        try:
+            out.append(json.loads(raw))
+        except json.JSONDecodeError:
+            info["bad_lines"] += 1
+    return out, info
+
+
+@dataclass
+class Session:
+    """One recorded session.
+
+    Attributes:
+        path: the session folder.
+        meta: ``meta.json`` (dict).
+        samples: one row per recorded tick (columns with units: ``console.session.schema``),
+            plus ``nearest`` (the anatomy name, or None).
+        events: one row per event (``seq``, ``kind``, ``t_s``, ``tick``, ``unix_s`` and each
+            kind's fields; absent fields NaN/None), in the order written.
+        complete: the recording ended cleanly (end marker present).
+        truncated: it did not (data after the last flush is lost).
+        gaps: what is missing (see the module docstring).
+        problems: readable notes on anything damaged.
+    """
+
+    path: Path
+    meta: dict
+    samples: pd.DataFrame
+    events: pd.DataFrame
+    complete: bool
+    truncated: bool
+    gaps: list[dict] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def id(self) -> str:
+        return self.path.name
+
+    @property
+    def anatomies(self) -> list[str]:
+        return list(self.meta.get("anatomies", []))
+
+    @property
+    def dt_s(self) -> float:
+        return float(self.meta.get("dt_s") or 1.0 / float(self.meta.get("rate_hz", 1000.0)))
+
+    def distance(self, name: str) -> pd.Series:
+        """The burr-surface distance (mm) to anatomy ``name`` per sample."""
+        return self.samples[self._col(name, "distance")]
+
+    def damaged_vox(self, name: str) -> pd.Series:
+        return self.samples[self._col(name, "damaged")]
+
+    def _col(self, name: str, what: str) -> str:
+        cols = self.meta.get("anatomy_columns", {})
+        if name not in cols:
+            raise SessionError(f"{self.path}: no anatomy {name!r}; anatomies: "
+                               f"{', '.join(self.anatomies)}")
+        return cols[name][what]
+
+    def sample_unix_s(self) -> np.ndarray:
+        """Wall time of each sample (real-time sessions: start wall time + ``t_s``)."""
+        return float(self.meta["start_unix_s"]) + self.samples["t_s"].to_numpy()
+
+
+def load_session(path) -> Session:
+    """Read the session folder ``path`` (see :class:`Session`); SessionError names what is
+    wrong when it is not a session at all."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SessionError(f"{path}: no such session folder")
+    meta_path = path / META_FILE
+    if not meta_path.is_file():
+        raise SessionError(f"{path}: not a session (no {META_FILE})")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SessionError(f"{meta_path}: unreadable ({exc})") from None
+    problems: list[str] = []
+    anatomies = meta.get("anatomies", [])
+    table, sinfo = read_samples(path / SAMPLES_FILE, anatomies)
+    if sinfo["truncated"]:
+        problems.append(f"{SAMPLES_FILE}: read {sinfo['batches']} complete batches; the rest "
+                        f"is cut ({sinfo['error']})")
+    samples = table.to_pandas()
+    if "nearest_index" in samples:
+        names = np.array(list(anatomies) + [None], dtype=object)
+        idx = samples["nearest_index"].to_numpy().astype(np.int64)
+        samples["nearest"] = pd.Series(names[np.where(idx < 0, len(anatomies), idx)],
+                                       index=samples.index, dtype=object)
+    ev, einfo = read_events(path / EVENTS_FILE)
+    if einfo.get("error"):
+        problems.append(f"{EVENTS_FILE}: {einfo['error']}")
+    if einfo["bad_lines"]:
+        problems.append(f"{EVENTS_FILE}: {einfo['bad_lines']} unreadable line(s) skipped")
+    events = pd.DataFrame(ev)
+    if events.empty:
+        events = pd.DataFrame(columns=["seq", "kind", "t_s", "tick", "unix_s"])
+    has_stop = bool((events["kind"] == "recording_stop").any())
+    complete = bool(meta.get("complete")) and has_stop
+    truncated = not complete
+    gaps = _gaps(meta, samples, events, complete, path)
+    if truncated:
+        problems.append("the recording did not end cleanly (no end marker): it was cut "
+                        "short, e.g. by a crash")
+    return Session(path, meta, samples, events, complete, truncated, gaps, problems)
+
+
+def _gaps(meta: dict, samples: pd.DataFrame, events: pd.DataFrame, complete: bool,
+          path: Path) -> list[dict]:
+    gaps: list[dict] = []
+    dt = float(meta.get("dt_s") or 1e-3)
+    if len(samples):
+        tick = samples["tick"].to_numpy()
+        t = samples["t_s"].to_numpy()
+        d = np.diff(tick)
+        for j in np.flatnonzero(d > 1):
+            gaps.append({"kind": "dropped", "t_s": float(t[j + 1]),
+                         "after_tick": int(tick[j]), "ticks_missing": int(d[j] - 1)})
+        if meta.get("time_base") == "clock":
+            dtt = np.diff(t)
+            for j in np.flatnonzero(dtt > 5 * dt):
+                gaps.append({"kind": "late", "t_s": float(t[j]), "duration_s": float(dtt[j])})
+    if not complete:
+        last_t = float(samples["t_s"].iloc[-1]) if len(samples) else None
+        gap = {"kind": "end", "last_sample_t_s": last_t, "lost_s": None}
+        if meta.get("time_base") == "clock" and "start_unix_s" in meta:
+            start = float(meta["start_unix_s"])
+            last_wall = start + (last_t if last_t is not None else 0.0)
+            evidence = [os.stat(p).st_mtime for p in (path / SAMPLES_FILE, path / EVENTS_FILE)
+                        if p.is_file()]
+            if len(events) and "unix_s" in events:
+                evidence.append(float(np.nanmax(events["unix_s"].to_numpy(dtype=float))))
+            gap["last_sample_unix_s"] = last_wall
+            gap["last_evidence_unix_s"] = max(evidence) if evidence else None
+            gap["lost_s"] = max(0.0, max(evidence) - last_wall) if evidence else None
+        gaps.append(gap)
+    return gaps
+
+
+# ------------------------------------------------------------------ finding sessions
+def list_sessions(root=None) -> list[Path]:
+    """The session folders under ``root`` (``sessions_dir`` rules), oldest first."""
+    root = sessions_dir(root)
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and (p / META_FILE).is_file())
+
+
+def resolve(session_id: str, root=None) -> Path:
+    """A session folder from its name, a unique prefix of it, or a path to it."""
+    p = Path(session_id)
+    if (p / META_FILE).is_file():
+        return p
+    base = sessions_dir(root)
+    if not base.is_dir():
+        raise SessionError(f"{base}: no sessions folder (set --sessions-dir or "
+                           f"VFCONSOLE_SESSIONS)")
+    if (base / session_id / META_FILE).is_file():
+        return base / session_id
+    found = [s for s in list_sessions(base) if s.name.startswith(session_id)]
+    if not found:
+        names = ", ".join(s.name for s in list_sessions(base)[-10:]) or "none"
+        raise SessionError(f"{base}: no session {session_id!r} (recent: {names})")
+    if len(found) > 1:
+        raise SessionError(f"{base}: {session_id!r} matches {len(found)} sessions: "
+                           f"{', '.join(s.name for s in found)}")
+    return found[0]

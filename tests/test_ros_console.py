@@ -1,0 +1,307 @@
+"""``vfconsole run --backend rems`` end to end over real ROS 1 (issue 7).
+
+A real ``rosmaster`` on loopback, ``vfconsole sim-node`` as a subprocess, and ``vfconsole run
+--backend rems --sim-ground-truth`` as a subprocess, driven through its REST API: the status
+shows the backend's topics (age, rate), the robot's state follows the sim node's GUI enable,
+the operator's enable makes the safety layer active, the virtual hand (``POST /api/hand``,
+forwarded on ``<ns>/sim/control``) moves the burr and the fixture holds it off the anatomy,
+drilling and metrics run, a killed sim node makes the console hold and latch a fault while
+it keeps serving, and Ctrl-C exits 0. In-process: the calibration path (a stand-in store) has
+no virtual hand (422); the start-up refusals (no calibration, no ROS) exit 2 with their
+message. Without ROS the ROS tests skip with the reason (fail under ``CI``); the refusals
+run everywhere.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from ros_fixtures import RATE_HZ, ROOT, Node, master_env, require_ros
+from test_calib_store import TOOL, _full_store, results  # noqa: F401  (a fixture)
+
+from console.app import NEEDS_CALIBRATION, SIM_GROUND_TRUTH_WARNING
+from console.cli import main
+from console.launch import ConsoleProcess, free_port
+from console.robots import ros1
+
+LAB = "Bony Labyrinth"
+
+
+@pytest.fixture(scope="module")
+def rosmaster():
+    """The process's real ``rosmaster`` on loopback (``ros_fixtures.master_env``)."""
+    require_ros()
+    return master_env()
+
+
+@pytest.fixture(scope="module")
+def phantom():
+    from console.anatomy.phantom import make_phantom
+    from console.anatomy.sdf import load_or_build
+
+    seg = make_phantom()
+    fields, _ = load_or_build(seg, progress=False)
+    return seg, fields
+
+
+def _run_args(*extra: str) -> list[str]:
+    return ["run", "--port", str(free_port()), "--api-port", str(free_port()),
+            "--no-open-browser", *extra]
+
+
+# ---------------------------------------------------------------------------- refusals
+def test_rems_without_calibration_exits_2_with_the_message(capsys):
+    assert main(_run_args("--backend", "rems")) == 2
+    err = capsys.readouterr().err
+    assert NEEDS_CALIBRATION in err and "--calibration FILE" in err
+    assert "--sim-ground-truth" in err
+
+
+def test_sim_ground_truth_and_calibration_are_rems_only(capsys):
+    assert main(_run_args("--sim-ground-truth")) == 2
+    assert "--backend rems" in capsys.readouterr().err
+    assert main(_run_args("--backend", "rems", "--sim-ground-truth",
+                          "--calibration", "x.json")) == 2
+    assert "exclude each other" in capsys.readouterr().err
+
+
+def test_calibration_without_a_store_is_refused(capsys, monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "console.calibration.store", None)  # not importable
+    cal = tmp_path / "cal.json"
+    cal.write_text("{}")
+    assert main(_run_args("--backend", "rems", "--calibration", str(cal))) == 2
+    err = capsys.readouterr().err
+    assert "calibration store" in err and "cannot start" in err
+
+
+def test_incomplete_or_foreign_calibration_is_refused(capsys, tmp_path):
+    from console.calibration.store import CalibrationStore, Tool
+
+    missing = tmp_path / "absent.json"
+    assert main(_run_args("--backend", "rems", "--calibration", str(missing))) == 2
+    assert "does not exist" in capsys.readouterr().err
+    empty = tmp_path / "empty.json"
+    CalibrationStore(empty, Tool("2 mm burr", 1.0)).save()
+    assert main(_run_args("--backend", "rems", "--calibration", str(empty))) == 2
+    err = capsys.readouterr().err
+    assert "incomplete" in err and "no pivot" in err and "no gravity" in err
+    # A file for another burr size than the console's --burr-radius (default 1.0 mm).
+    other = tmp_path / "other.json"
+    CalibrationStore(other, Tool("4 mm burr", 2.0)).save()
+    assert main(_run_args("--backend", "rems", "--calibration", str(other))) == 2
+    assert "other.json" in capsys.readouterr().err
+
+
+def test_a_complete_calibration_gives_the_loop_its_chain(tmp_path, results):  # noqa: F811
+    """A real store file (simulated pivot, hand-eye, gravity, registration; the store
+    tests' ``results``): the loop's T_robot_image, p_ee_tip and load compensation are the
+    calibration's, near the simulator's truth."""
+    from console.app import load_rig_calibration
+    from console.frames import apply
+
+    res = results
+    path = tmp_path / "setup.json"
+    _full_store(path, res).save()
+    T_robot_image, p_ee_tip, compensate, source = load_rig_calibration(
+        str(path), TOOL.burr_radius_mm)
+    robot, tr = res["robot"], res["tr"]
+    assert source == f"calibration {path}"
+    assert np.linalg.norm(p_ee_tip - robot.T_ee_tip[:3, 3]) <= 0.1
+    p = robot.tip_robot()
+    assert np.linalg.norm(apply(np.linalg.inv(T_robot_image), p)
+                          - apply(tr.T_image_robot, p)) <= 0.2
+    T = robot.measured_cp().T
+    w = robot.ground_truth_load(T) + robot.sensor_bias()
+    assert np.linalg.norm(compensate(T, w)[:3]) <= 0.1
+    with pytest.raises(ValueError, match="burr|tool"):
+        load_rig_calibration(str(path), TOOL.burr_radius_mm + 1.0)
+
+
+def test_rems_without_ros_exits_2_with_the_install_hint(capsys, monkeypatch):
+    monkeypatch.setattr(ros1, "available",
+                        lambda: (False, f"{ros1.INSTALL_HINT}\n(import error: simulated)"))
+    assert main(_run_args("--backend", "rems", "--sim-ground-truth")) == 2
+    err = capsys.readouterr().err
+    assert "apt-get install" in err and "python3-rospy" in err
+
+
+def test_rems_without_ros_subprocess_exits_2(tmp_path):
+    """The real command where ROS is absent (its folder replaced by an empty one)."""
+    probe = subprocess.run([sys.executable, "-c", "import rospy"], capture_output=True)
+    if probe.returncode == 0:
+        pytest.skip("rospy is importable without the Debian folder: cannot hide ROS here")
+    env = dict(os.environ, VFCONSOLE_ROS_PYTHONPATH=str(tmp_path))
+    p = subprocess.run([sys.executable, "-m", "console.cli", *_run_args(
+        "--backend", "rems", "--sim-ground-truth")], env=env, cwd=ROOT, capture_output=True,
+        text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "ROS 1 is not importable" in p.stderr and "apt-get install" in p.stderr
+
+
+# ---------------------------------------------------------------------------- over ROS
+def _wait_status(proc: ConsoleProcess, pred, timeout_s: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout_s
+    s = {}
+    while time.monotonic() < deadline:
+        s = proc.get("/api/status")
+        if pred(s):
+            return s
+        time.sleep(0.05)
+    pytest.fail(f"timed out waiting for {what}; status {s}\n{proc.output}")
+
+
+def test_console_over_ros_end_to_end(rosmaster):
+    ns = "/REMS/Console"
+    node = Node(rosmaster, ns, command=("-m", "console.cli", "sim-node"))
+    proc = ConsoleProcess(["--backend", "rems", "--sim-ground-truth", "--rate", str(RATE_HZ),
+                           "--ns", ns], env=rosmaster, ready_timeout_s=90)
+    try:
+        proc.start()
+        assert SIM_GROUND_TRUTH_WARNING in proc.output
+        # Topics and loop follow the robot's 200 Hz; the robot is DISABLED (its GUI).
+        # (Loose bounds: this machine may be shared; test_ros.py checks >= 95 % alone.)
+        s = _wait_status(proc, lambda s: (s["loop"]["rate_hz"] or 0) > 0.7 * RATE_HZ
+                         and all(s["backend_topics"][t]["rate_hz"] > 0.7 * RATE_HZ
+                                 for t in ("measured_cp", "measured_cf")),
+                         10, "topics at the robot's rate")
+        assert s["backend"] == "rems" and s["running"]
+        assert s["geometry"] == {"source": "sim-ground-truth",
+                                 "warning": SIM_GROUND_TRUTH_WARNING}
+        bt = s["backend_topics"]
+        assert bt["connected"] and bt["ns"] == ns and bt["units"] == "mm"
+        for topic in ("measured_cp", "measured_cf"):
+            assert bt[topic]["rate_hz"] > 0.7 * RATE_HZ and not bt[topic]["stale"]
+            assert 0 <= bt[topic]["age_ms"] < 50
+        assert s["robot_state"] == "DISABLED" and "GUI" in bt["enable_hint"]
+
+        # The operator's enable alone does not command a DISABLED robot.
+        proc.send("POST", "/api/enable")
+        time.sleep(0.3)
+        s = proc.get("/api/status")
+        assert s["hold"] and s["robot_state"] == "DISABLED"
+        assert s["backend_topics"]["compliance/servo_cf"]["sent"] == 0
+        assert "GUI" in s["backend_topics"]["notice"]
+        proc.send("POST", "/api/disable")
+
+        # The robot enabled in its GUI: the console sees it (and, holding, pauses it).
+        node.control(gui="enable", reset_stats=True)
+        _wait_status(proc, lambda s: s["robot_state"] in ("ENABLED", "PAUSED"), 3,
+                     "the GUI enable")
+        assert proc.send("POST", "/api/enable")[0] == 200
+        s = _wait_status(proc, lambda s: s["safety"] == "active" and not s["hold"]
+                         and s["robot_state"] == "ENABLED", 3, "safety active")
+        assert proc.send("PUT", "/api/params", {"drill_on": True})[0] == 200
+
+        # The virtual hand pulls the burr 20 mm down onto the labyrinth; the fixture holds.
+        tip0 = np.array(s["tip_image_mm"])
+        target = (tip0 + [0.0, 0.0, -20.0]).tolist()
+        code, doc = proc.send("POST", "/api/hand", {"p_image_mm": target})
+        assert code == 200, doc
+        sent0 = s["backend_topics"]["compliance/servo_cf"]["sent"]
+        seconds = 4.0
+        time.sleep(seconds)
+        s = proc.get("/api/status")
+        stats = node.fresh_stats()
+        trial = proc.get("/api/trial")
+        assert s["fault"] is None and not s["fault_history"], s["fault_history"]
+        assert not s["hold"] and s["hand"]["target_image_mm"] == target
+        tip = np.array(s["tip_image_mm"])
+        assert tip0[2] - tip[2] > 5.0  # the hand moved it (the robot's admittance)
+        assert s["nearest"]["name"] == LAB and 0.0 < s["nearest"]["distance_mm"] < 3.0
+        assert trial["min_distance_mm"][LAB] > 0.0  # never reached the labyrinth
+        assert trial["damage_mm3"][LAB] == 0.0 and trial["drilled_mm3"] > 1.0
+        sent = s["backend_topics"]["compliance/servo_cf"]["sent"] - sent0
+        assert sent > 0.7 * RATE_HZ * seconds
+        assert stats["servo_cf_rate_hz"] > 0.7 * RATE_HZ, stats
+        print(f"\nconsole over ROS: loop {s['loop']['rate_hz']:.1f} Hz (missed "
+              f"{s['loop']['missed']} of {s['loop']['ticks']}), servo_cf at the node "
+              f"{stats['servo_cf_rate_hz']:.1f} Hz, measured_cf -> servo_cf latency p50 "
+              f"{stats['latency_ms_p50']:.2f} ms, p99 {stats['latency_ms_p99']:.2f} ms")
+        assert stats["latency_ms_p50"] < 1e3 / RATE_HZ  # under one robot period
+        assert proc.send("POST", "/api/hand/reset")[0] == 200
+
+        # The robot dies: the console holds and latches a fault, and keeps serving.
+        t_kill = time.monotonic()
+        node.kill()
+        s = _wait_status(proc, lambda s: s["fault"] is not None and s["hold"], 2,
+                         "the fault after the sim node died")
+        detect_s = time.monotonic() - t_kill
+        assert detect_s < 0.5, detect_s  # (stale_s 0.1 s + this polling)
+        assert s["safety"] == "fault" and s["robot_state"] == "FAULT"
+        time.sleep(0.5)
+        s = proc.get("/api/status")
+        assert s["running"] and s["fault"] is not None and s["hold"]
+        assert not s["backend_topics"]["connected"]
+        assert s["backend_topics"]["measured_cf"]["stale"]
+    finally:
+        code = proc.stop()
+        node.close()
+    assert code == 0, proc.output
+    assert "vfconsole stopped." in proc.output
+
+
+def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
+    """With a calibration (a stand-in for the store's file: the ground-truth chain) the
+    console refuses the virtual hand (422, the UI hides the gizmo and the reset button) and
+    shows no ground-truth warning."""
+    from fastapi.testclient import TestClient
+
+    from console.api import make_api
+    from console.app import Console, ConsoleOptions, start_point
+    from console.robots.sim_node import make_sim
+    from console.trial import place_anatomy
+    from console.ui import ConsoleUI, open_server
+
+    seg, fields = phantom
+    model = make_sim()
+    T_robot_image = place_anatomy(model, start_point(seg))
+    bias = model.sensor_bias()
+    import console.app
+
+    loaded = []
+
+    def load(path, burr_radius_mm):
+        loaded.append((path, burr_radius_mm))
+        return (T_robot_image, model.T_ee_tip[:3, 3],
+                lambda T, w: w - model.ground_truth_load(T) - bias, f"calibration {path}")
+
+    monkeypatch.setattr(console.app, "load_rig_calibration", load)
+
+    ns = "/REMS/Calibrated"
+    node = Node(rosmaster, ns)
+    console = None
+    try:
+        console = Console(seg, fields, ConsoleOptions(backend="rems", ns=ns, rate_hz=RATE_HZ,
+                                                      calibration="setup.json"))
+        assert not console.has_virtual_hand and loaded == [("setup.json", 1.0)]
+        np.testing.assert_allclose(console.T_image_robot, np.linalg.inv(T_robot_image))
+        client = TestClient(make_api(console))
+        r = client.post("/api/hand", json={"p_image_mm": [0.0, 0.0, 0.0]})
+        assert r.status_code == 422 and "no virtual hand" in r.json()["detail"]
+        assert client.post("/api/hand/reset").status_code == 200
+        s = client.get("/api/status").json()
+        assert s["geometry"] == {"source": "calibration setup.json", "warning": None}
+        assert s["backend_topics"]["connected"]
+        server = open_server("127.0.0.1", 0)
+        try:
+            ui = ConsoleUI(server, console, meshes=False)
+            assert not ui.panels.buttons["reset_hand"].visible
+            assert not ui.scene.hand.visible
+            ui.panels.refresh()
+            assert "Robot link" in ui.panels.backend_md.content
+            assert SIM_GROUND_TRUTH_WARNING not in ui.panels.banner.content
+            gt = ui.panels._banner_html({"hold": True, "geometry": {
+                "source": "sim-ground-truth", "warning": SIM_GROUND_TRUTH_WARNING}})
+            assert SIM_GROUND_TRUTH_WARNING in gt  # the banner --sim-ground-truth shows
+            ui.close()
+        finally:
+            server.stop()
+    finally:
+        if console is not None:
+            console.stop()
+        node.close()
