@@ -146,6 +146,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
     ap.add_argument("--json", action="store_true", help="print one JSON document")
+    ap.add_argument("--clients", type=int, nargs="+", default=[0, 1, 2],
+                    help="browser pages open in each phase, in order (default 0 1 2; pages "
+                         "are opened or closed between phases)")
     args = ap.parse_args()
     from playwright.sync_api import sync_playwright
 
@@ -167,9 +170,11 @@ def main() -> int:
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 pages: list = []
-                for n in (0, 1, 2):
+                for n in args.clients:
                     while len(pages) < n:
                         pages.append(open_page(browser, proc.viewer_url))
+                    while len(pages) > n:
+                        pages.pop()[0].close()
                     wait([p for p, _ in pages], 2.0)  # settle after the page load
                     results.append(phase(proc, [p for p, _ in pages], [c for _, c in pages],
                                          args.seconds))

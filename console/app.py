@@ -122,7 +122,9 @@ class Console:
     """
 
     def __init__(self, seg: Segmentation, fields: SDFSet, options: ConsoleOptions | None = None,
-                 source: str = "", sessions_dir=None) -> None:
+                 source: str = "", sessions_dir=None, calibration_path=None,
+                 calibration_settings=None) -> None:
+        from .calibration.console_wizard import ConsoleCalibration
         from .session.live import LiveSessions
 
         self.options = opt = options or ConsoleOptions()
@@ -162,6 +164,14 @@ class Console:
         #: for ``$VFCONSOLE_SESSIONS`` or ``./sessions``.
         self.sessions = LiveSessions(self, sessions_dir)
         self.status_sections["session"] = self.sessions.status
+        #: The calibration wizard in the console (the Calibration tab and
+        #: ``/api/calibration``); its store file: ``calibration_path``, else
+        #: ``<sessions dir>/calibration-sim.json`` (sim) or ``--calibration`` /
+        #: ``<sessions dir>/calibration.json`` (rems). ``calibration_settings``: the
+        #: wizard's :class:`~console.calibration.wizard.WizardSettings` (tests: faster).
+        self.calibration = ConsoleCalibration(self, calibration_path,
+                                              settings=calibration_settings)
+        self.status_sections["calibration"] = self.calibration.status
 
     # ------------------------------------------------------------------ REMS backend
     def _rems_rig(self, params: LiveParams, start: np.ndarray) -> RemsRig:
@@ -834,10 +844,15 @@ class ConsoleServer:
         next_t = time.monotonic()
         try:
             while not self._stop.is_set():
-                self.ui.update()
+                # No browser: no scene to draw (a tab that connects gets the current state
+                # on the next update); the panels keep refreshing (they also drive the
+                # calibration wizard and the session list).
+                viewers = bool(self.viser.get_clients())
+                if viewers:
+                    self.ui.update()
                 if k % every_panel == 0:
                     self.ui.refresh_panels()
-                if k % every_mesh == 0:
+                if viewers and k % every_mesh == 0:
                     self.ui.update_meshes()
                 k += 1
                 next_t += period
