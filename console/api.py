@@ -22,6 +22,10 @@ Routes::
     GET  /api/session      recording state; POST /api/session/start|stop|note
     GET  /api/sessions     recorded sessions; POST /api/sessions/report -> /reports/<file>
     POST /api/hand         {"p_image_mm": [x, y, z]} virtual-hand target; /api/hand/reset
+    GET  /api/calibration  the wizard (every step), the calibration in force, fixture_allowed
+    POST /api/calibration/<action>  start | accept | refuse | retry | finish | undo |
+                           restart ({"step": name}) | simulate (simulator) | apply;
+                           a refused action answers 422 with why
 """
 
 from __future__ import annotations
@@ -154,6 +158,42 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         """Put the virtual hand on the burr (no pull)."""
         console.reset_hand()
         return {"p_image_mm": None}
+
+    def calibration():
+        cal = getattr(console, "calibration", None)
+        if cal is None:
+            raise HTTPException(status_code=404, detail="this console has no calibration "
+                                "wizard (a replay)")
+        return cal
+
+    @app.get("/api/calibration", dependencies=auth)
+    def get_calibration() -> dict:
+        """The calibration wizard's snapshot (every step: state, instruction, progress,
+        counts, quality, problems, live numbers), the calibration in force and
+        ``fixture_allowed``."""
+        return calibration().snapshot()
+
+    @app.post("/api/calibration/{action}", dependencies=auth)
+    def post_calibration(action: str, doc: Annotated[Any, Body(examples=[
+            {"reason": "the drill slipped"}])] = None) -> dict:
+        """A wizard action (``start``, ``accept``, ``refuse`` {reason}, ``retry``
+        {settings}, ``finish``, ``undo``, ``restart`` {step}, ``simulate``, ``apply``);
+        the snapshot after it. Refused (a failing step's accept, a wrong state): 422."""
+        from .calibration.console_wizard import ACTIONS
+        from .calibration.errors import CalibrationError
+
+        cal = calibration()
+        if action not in ACTIONS:
+            raise HTTPException(status_code=404, detail=f"no calibration action {action!r}; "
+                                f"valid: {', '.join(ACTIONS)}")
+        doc = doc if isinstance(doc, dict) else {}
+        kw = {k: doc[k] for k in ("reason", "step") if k in doc}
+        if isinstance(doc.get("settings"), dict):
+            kw["settings"] = doc["settings"]
+        try:
+            return cal.action(action, "api", **kw)
+        except (CalibrationError, ValueError, TypeError) as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
 
     @app.get("/api/replay", dependencies=auth)
     def get_replay() -> dict:

@@ -122,7 +122,9 @@ class Console:
     """
 
     def __init__(self, seg: Segmentation, fields: SDFSet, options: ConsoleOptions | None = None,
-                 source: str = "", sessions_dir=None) -> None:
+                 source: str = "", sessions_dir=None, calibration_path=None,
+                 calibration_settings=None) -> None:
+        from .calibration.console_wizard import ConsoleCalibration
         from .session.live import LiveSessions
 
         self.options = opt = options or ConsoleOptions()
@@ -162,6 +164,14 @@ class Console:
         #: for ``$VFCONSOLE_SESSIONS`` or ``./sessions``.
         self.sessions = LiveSessions(self, sessions_dir)
         self.status_sections["session"] = self.sessions.status
+        #: The calibration wizard in the console (the Calibration tab and
+        #: ``/api/calibration``); its store file: ``calibration_path``, else
+        #: ``<sessions dir>/calibration-sim.json`` (sim) or ``--calibration`` /
+        #: ``<sessions dir>/calibration.json`` (rems). ``calibration_settings``: the
+        #: wizard's :class:`~console.calibration.wizard.WizardSettings` (tests: faster).
+        self.calibration = ConsoleCalibration(self, calibration_path,
+                                              settings=calibration_settings)
+        self.status_sections["calibration"] = self.calibration.status
 
     # ------------------------------------------------------------------ REMS backend
     def _rems_rig(self, params: LiveParams, start: np.ndarray) -> RemsRig:

@@ -11,7 +11,8 @@ Per tick (DESIGN §1, §6, §9):
 5. query every anatomy's distance field; the force law (``vf_force_into``) in the robot frame;
 6. the safety layer (``safety.py``: enable, e-stop, invalid/stale/saturated sensor, pose,
    overruns, command limits; faults latched until acknowledged and re-enabled) decides HOLD
-   or GO; command ``servo_cf`` (compliance, the REMS path) — zero on HOLD;
+   or GO; command ``servo_cf`` (compliance, the REMS path) — zero on HOLD (or, in
+   *calibration motion*, no command at all: see below);
 7. drilling and trial metrics; publish one :class:`Snapshot` (single writer; readers take
    the reference, never a half-written state).
 
@@ -24,6 +25,34 @@ thread beside the loop (``bench/loop.py``, 30 s): p99 lateness 0.58 → 0.53 ms 
 ticks 0.67 → 0.31 %. The thread wrapper (:class:`LoopThread`) runs ticks
 on the absolute-deadline timer; :meth:`ControlLoop.tick` is also called directly by
 ``--fast`` trials, which then run as fast as they compute with identical results.
+
+Calibration motion (issue 5, the wizard's robot-driven sweeps). Normally a hold pauses the
+robot (:meth:`ControlLoop._gate_robot`), which also cancels any ``move_jp``: the gravity and
+hand-eye sweeps could never move, since the operator keeps hands off and does not press
+Enable. :meth:`ControlLoop.begin_calibration_motion` (only the console's calibration manager
+calls it, on the operator's Start of a robot-driven step) asks for a mode in which the loop,
+from its next tick:
+
+* evaluates the safety layer exactly as always (every condition, every event);
+* sends **no** fixture/compliance command (no ``servo_cf``/``servo_cv``: the wizard's
+  ``move_jp`` is the only motion), keeps ``hold`` true (no fixture acts) and does not pause
+  the robot; a robot the loop had paused is resumed;
+* **aborts** the mode at the first tick where anything is wrong — a condition present (e-stop,
+  invalid/stale/saturated force, invalid/stale pose, overruns, …), the safety state leaving
+  ``idle`` (a fault, or the operator pressing Enable: hands on the drill), the robot
+  DISABLED/FAULT or paused by someone else, or no usable pose/force sample — and then
+  pauses the robot in that same tick (the move is stopped at once), records a
+  ``calibration_motion`` event with the reason and leaves the reason in
+  :attr:`ControlLoop.calibration_motion_aborted` (the manager refuses the step with it);
+* ends on :meth:`ControlLoop.end_calibration_motion` (the step ended or was refused): normal
+  gating resumes, so an idle loop pauses the robot again.
+
+While in the mode the load compensation is not applied (nothing uses the hand force; a
+fitted gravity model refusing poses outside its range would otherwise abort a re-run sweep).
+
+Calibration swap: :meth:`ControlLoop.request_calibration` queues new ``T_image_robot`` /
+``p_ee_tip`` / gravity hook; the next tick installs all three together before it reads the
+robot and records a ``calibration_applied`` event (``loop.events``, so a recording has it).
 """
 
 from __future__ import annotations
@@ -40,7 +69,7 @@ from ..anatomy.sdf import SDFSet, query_point
 from ..robots.base import Backend, OperatingState, Steppable
 from .admittance import AdmittanceGains, cartesian_velocity
 from .params import ParamStore
-from .safety import SafetyConfig, SafetyInputs, SafetyMonitor
+from .safety import SafetyConfig, SafetyEvent, SafetyInputs, SafetyMonitor
 from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
 
 GravityHook = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (T_robot_ee, w_ee) -> w_ee
@@ -169,6 +198,13 @@ class ControlLoop:
         self.operator_estop = False
         self._ack_requested = False
         self._paused_by_loop = False
+        # Calibration motion (module docstring): requested by another thread, entered and
+        # aborted by the tick; the queued calibration swap (applied between ticks).
+        self._calib_request: bool | None = None
+        self.calibration_motion = False
+        self.calibration_motion_aborted: str | None = None
+        self._calib_lock = threading.Lock()
+        self._pending_calibration: tuple | None = None
         self.tick_index = 0
         self.snapshot: Snapshot | None = None
         # Called with the tick index before each tick (a scripted hand in trials).
@@ -194,6 +230,10 @@ class ControlLoop:
         if self.pre_tick is not None:
             self.pre_tick(self.tick_index)
         self._apply_params()
+        if self._pending_calibration is not None:
+            self._apply_calibration()
+        if self._calib_request is not None:
+            self._enter_calibration_motion()
         P = self._param_obj
         if self._steppable:
             self.backend.advance(self.dt)
@@ -206,7 +246,10 @@ class ControlLoop:
         self._compensated_ok = True
         w_comp = _NAN6
         removed = None
-        if usable:
+        if usable and self.calibration_motion:
+            w_ee = cf.wrench  # (calibration motion: no hand force is used; see the docstring)
+            w_comp = np.array(w_ee, dtype=np.float64)
+        elif usable:
             # Load compensation may refuse (a gravity model outside its fitted range answers
             # NaN): then the hand force is unknown — an invalid force sample, never a guess.
             w_ee = self.config.gravity(T, cf.wrench)
@@ -235,11 +278,22 @@ class ControlLoop:
                 buf[...] = np.nan
         self._plan_command(usable)
         decision = self._evaluate_safety(cp, cf, st, lateness_s, missed)
-        self._gate_robot(decision.hold, st.state)
-        # Also hold whenever this tick could not compute the fixture (belt and braces: the
-        # safety layer has latched a fault for every such input already).
-        self.hold = decision.hold or not usable or st.state is not OperatingState.ENABLED
-        self._command(self.hold, decision)
+        if self.calibration_motion:
+            why = self._calibration_motion_problem(decision, st.state, usable)
+            if why:
+                self._abort_calibration_motion(why, st.state)
+        if self.calibration_motion:
+            # The wizard's move_jp moves the robot: no command, no pause, no fixture.
+            if st.state is OperatingState.PAUSED and self._paused_by_loop:
+                self.backend.state_command("resume")
+                self._paused_by_loop = False
+            self.hold = True
+        else:
+            self._gate_robot(decision.hold, st.state)
+            # Also hold whenever this tick could not compute the fixture (belt and braces:
+            # the safety layer has latched a fault for every such input already).
+            self.hold = decision.hold or not usable or st.state is not OperatingState.ENABLED
+            self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and usable:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
             removed = counts.copy()  # the drill's buffer is overwritten next tick
@@ -282,6 +336,89 @@ class ControlLoop:
         elif not hold and state is OperatingState.PAUSED and self._paused_by_loop:
             self.backend.state_command("resume")
             self._paused_by_loop = False
+
+    # ------------------------------------------------------------------ calibration
+    def begin_calibration_motion(self) -> None:
+        """Ask for calibration motion from the next tick (module docstring). Entering is
+        checked by the tick like every other tick of the mode: anything wrong aborts it at
+        once (then :attr:`calibration_motion_aborted` says why)."""
+        self.calibration_motion_aborted = None
+        self._calib_request = True
+
+    def end_calibration_motion(self) -> None:
+        """Leave calibration motion at the next tick (normal gating: idle pauses the robot)."""
+        self._calib_request = False
+
+    def _enter_calibration_motion(self) -> None:
+        want, self._calib_request = self._calib_request, None
+        if bool(want) == self.calibration_motion:
+            return
+        self.calibration_motion = bool(want)
+        self._event("calibration_motion", not want, bool(want),
+                    "calibration motion: the wizard moves the robot (no fixture command)"
+                    if want else "calibration motion ended")
+
+    def _calibration_motion_problem(self, decision, state: OperatingState,
+                                    usable: bool) -> str:
+        """Why calibration motion must stop this tick ('' when nothing is wrong)."""
+        if decision.conditions:
+            return "safety condition: " + ", ".join(decision.conditions)
+        if decision.state != "idle":
+            return (f"safety state {decision.state}" + (" (operator enabled: hands on the "
+                                                        "drill)" if decision.state == "active"
+                                                        else ""))
+        if self.operator_enable:
+            return "operator enabled: hands on the drill"
+        if state in (OperatingState.DISABLED, OperatingState.FAULT):
+            return f"robot {state.value}"
+        if state is OperatingState.PAUSED and not self._paused_by_loop:
+            return "robot paused (not by the console)"
+        if not usable:
+            return "no usable pose/force sample"
+        return ""
+
+    def _abort_calibration_motion(self, why: str, state: OperatingState) -> None:
+        """Stop the sweep now: leave the mode, pause the robot (cancels its move), say why."""
+        self.calibration_motion = False
+        self._calib_request = None
+        self.calibration_motion_aborted = why
+        if state is OperatingState.ENABLED:
+            self.backend.state_command("pause")
+            self._paused_by_loop = True
+        self._event("calibration_motion", True, False, f"calibration motion aborted: {why}")
+
+    def request_calibration(self, T_image_robot, p_ee_tip, gravity: GravityHook,
+                            info: dict | None = None) -> None:
+        """Queue a calibration swap (installed atomically before the next tick reads the
+        robot; a ``calibration_applied`` event records it)."""
+        T = np.asarray(T_image_robot, dtype=np.float64).reshape(4, 4).copy()
+        p = np.asarray(p_ee_tip, dtype=np.float64).reshape(3).copy()
+        if not (np.isfinite(T).all() and np.isfinite(p).all()) or not callable(gravity):
+            raise ValueError("request_calibration: finite T_image_robot (4, 4), p_ee_tip (3,) "
+                             "and a callable gravity hook")
+        with self._calib_lock:
+            self._pending_calibration = (T, p, gravity, dict(info or {}))
+
+    def _apply_calibration(self) -> None:
+        with self._calib_lock:
+            pending, self._pending_calibration = self._pending_calibration, None
+        if pending is None:
+            return
+        T, p, gravity, info = pending
+        cfg = self.config
+        old = {"T_image_robot": cfg.T_image_robot.tolist(), "p_ee_tip_mm": cfg.p_ee_tip.tolist(),
+               "gravity": getattr(cfg.gravity, "__qualname__", str(cfg.gravity))}
+        cfg.T_image_robot = T
+        cfg.p_ee_tip = p
+        cfg.gravity = gravity
+        self._R_robot_image = T[:3, :3].T.copy()
+        new = {"T_image_robot": T.tolist(), "p_ee_tip_mm": p.tolist(),
+               "gravity": getattr(gravity, "__qualname__", str(gravity)), **info}
+        self._event("calibration_applied", old, new,
+                    "calibration applied: T_image_robot, p_ee_tip and load compensation")
+
+    def _event(self, kind: str, old, new, message: str) -> None:
+        self.events.append(SafetyEvent(self.clock(), kind, old, new, message))
 
     # ------------------------------------------------------------------ operator
     def acknowledge(self) -> None:

@@ -26,6 +26,7 @@ import viser
 from ..app import PARAM_BOUNDS, PRESETS, CommandError
 from ..control.virtual_fixture import MODES
 from . import scene as scene_mod
+from .calibration_tab import CalibrationTab
 from .session_tab import SessionTab
 
 #: The tabs, in order; :attr:`Panels.tabs` maps each to its handle.
@@ -134,9 +135,7 @@ class Panels:
         with self.tabs["Plots"]:
             self._build_plots()
         with self.tabs["Calibration"]:
-            self.calibration_note = gui.add_markdown(
-                "Calibration (pivot, hand-eye, registration, gravity) arrives with the "
-                "calibration issue.")
+            self.calibration_tab = CalibrationTab(server, console)
         with self.tabs["Session"]:
             self.session_tab = SessionTab(server, console)
         for key in self.inputs:
@@ -301,7 +300,9 @@ class Panels:
 
     # ------------------------------------------------------------------ 30 Hz
     def record(self, snap) -> None:
-        """Add one snapshot to the plots' ring buffer (invalid ticks are skipped)."""
+        """Add one snapshot to the plots' ring buffer (invalid ticks are skipped); step the
+        calibration wizard (≈30 Hz)."""
+        self.calibration_tab.tick()
         fh, fc, d = snap.f_hand, snap.f_c, snap.distances_mm
         if not (np.all(np.isfinite(fh)) and np.all(np.isfinite(d))):
             return
@@ -324,6 +325,8 @@ class Panels:
         self.trial_md.content = self._trial_md(self.console.trial())
         self.sync_inputs()
         self.session_tab.refresh()
+        self.calibration_tab.tick()
+        self.calibration_tab.refresh()
         self._update_plots()
         self.refreshes += 1
 
