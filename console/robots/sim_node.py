@@ -6,9 +6,15 @@ admittance law, as in-process); the node publishes ``measured_cp``/``measured_cf
 ``--rate``, ``measured_js``/``setpoint_cp``/tracker at ≤ 100 Hz, ``operating_state`` on
 every change and at 10 Hz; it follows ``compliance/servo_cf``, ``servo_cv``, ``move_cp``,
 ``state_command``
-(see ``console/robots/rems.py`` for types and units). Its tracker publishes
-``/atracsys/<drill>/measured_cp`` (``T_tracker_ee``) and ``/atracsys/<ref>/measured_cp``
-(a fixed reference marker) in the tracker's units.
+(see ``console/robots/rems.py`` for types and units). Its tracker (an ideal one: no noise,
+no dropouts) publishes geometry_msgs/PoseStamped at ≤ 100 Hz (``SLOW_HZ``), frame_id
+``tracker``, in ``--tracker-units`` (quaternion x, y, z, w), with the header stamp of the
+same tick's ``measured_cp``:
+``<prefix>/<drill>/measured_cp`` = ``T_TRACKER_ROBOT @ T_robot_ee @ T_EE_MARKER`` (the drill
+marker, rigidly on the flange) and ``<prefix>/<ref>/measured_cp`` =
+``T_TRACKER_ROBOT @ T_ROBOT_REF`` (the anatomy reference marker, fixed in the robot frame);
+``--tracker-prefix`` (default ``/atracsys``), ``--markers DRILL REF`` (default
+``drill ref``). The three transforms are this module's constants (the ground truth).
 
 Like the REMS, it enables only from "its GUI" unless ``--remote-enable``: the GUI is the
 ``<ns>/sim/control`` topic (std_msgs/String, JSON): ``{"gui": "enable"|"disable"}``,
@@ -34,6 +40,7 @@ import time
 
 import numpy as np
 
+from ..frames import axis_angle_to_matrix, make_transform
 from . import ros1
 from .base import OperatingState
 from .rems import (
@@ -58,6 +65,10 @@ T_TRACKER_ROBOT = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -200.0],
 #: The reference marker, fixed in the robot frame (mm).
 T_ROBOT_REF = np.array([[1.0, 0.0, 0.0, 80.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -600.0],
                         [0.0, 0.0, 0.0, 1.0]])
+#: The drill marker on the flange: T_ee_marker (mm), 40° about (1, 2, 3), offset from the
+#: flange like a real marker mount (what hand-eye calibration estimates).
+T_EE_MARKER = make_transform(axis_angle_to_matrix([1.0, 2.0, 3.0], np.deg2rad(40.0)),
+                             [55.0, 20.0, -90.0])
 
 
 def make_sim(seed: int = 0, rate_hz: float = PHYSICS_HZ) -> SimulatedREMS:
@@ -73,6 +84,8 @@ class SimNode:
                  tracker_units: str = "mm", markers: tuple[str, str] = ("drill", "ref")) -> None:
         if units not in UNITS or tracker_units not in UNITS:
             raise ValueError(f"units must be one of {', '.join(UNITS)}")
+        if len(markers) != 2 or markers[0] == markers[1]:
+            raise ValueError(f"markers {markers!r}: two distinct names (drill, ref)")
         self.r = r = ros1.ros()
         ros1.ensure_node("rems_sim")
         self.ns, self.rate_hz, self.scale = ns, float(rate_hz), UNITS[units]
@@ -212,8 +225,9 @@ class SimNode:
         js_msg.position = list(js.position * s)
         js_msg.velocity = list(js.velocity * s)
         self.pub_js.publish(js_msg)
-        T_trk_ee = T_TRACKER_ROBOT @ cp.T
-        for pub, T in zip(self.pub_trk, (T_trk_ee, T_TRACKER_ROBOT @ T_ROBOT_REF), strict=True):
+        T_trk_drill = T_TRACKER_ROBOT @ cp.T @ T_EE_MARKER
+        for pub, T in zip(self.pub_trk, (T_trk_drill, T_TRACKER_ROBOT @ T_ROBOT_REF),
+                          strict=True):
             m = self.r.geometry_msgs.PoseStamped()
             m.header.stamp = stamp
             m.header.frame_id = "tracker"
@@ -299,18 +313,24 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--remote-enable", action="store_true",
                    help="accept state_command enable (the REMS enables in its GUI only)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
-    p.add_argument("--tracker-units", choices=sorted(UNITS), default="mm")
+    p.add_argument("--tracker-units", choices=sorted(UNITS), default="mm",
+                   help="the tracker topics' length unit (default %(default)s)")
+    p.add_argument("--tracker-prefix", default="/atracsys",
+                   help="tracker topics: <prefix>/<marker>/measured_cp (default %(default)s)")
+    p.add_argument("--markers", nargs=2, default=("drill", "ref"), metavar=("DRILL", "REF"),
+                   help="the drill and reference marker names (default: drill ref)")
 
 
 def run_from_args(args) -> int:
     try:
         node = SimNode(ns=args.ns, rate_hz=args.rate, units=args.units,
                        remote_enable=args.remote_enable, seed=args.seed,
-                       tracker_units=args.tracker_units)
+                       tracker_units=args.tracker_units, tracker_prefix=args.tracker_prefix,
+                       markers=tuple(args.markers))
     except ros1.RosUnavailable as exc:
         print(f"vfconsole sim-node: {exc}", file=sys.stderr)
         return 2
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:
         print(f"vfconsole sim-node: {exc}", file=sys.stderr)
         return 2
     print(f"sim node on {args.ns} at {args.rate:g} Hz ({args.units}); "
