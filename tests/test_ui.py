@@ -344,3 +344,16 @@ def test_damage_shows_as_red_chunks(ui, console):
         assert h.name == f"/anatomy/damage/{key[0]}_{key[1]}_{key[2]}"
         assert h.color == scene_mod.DAMAGE_COLOR
         assert np.min(np.linalg.norm(h.vertices - p, axis=1)) < 1.5
+
+
+def test_robot_frame_follows_an_applied_calibration(ui, console):
+    """After a calibration changes T_image_robot, /robot and the arrows' rotation follow."""
+    from console.frames import axis_angle_to_matrix, make_transform
+
+    T = make_transform(axis_angle_to_matrix([0.0, 0.0, 1.0], 0.3),
+                       console.T_image_robot[:3, 3] + [1.0, 2.0, 3.0])
+    console.T_image_robot = T
+    console.loop.tick()
+    ui.update()
+    np.testing.assert_allclose(ui.scene.robot.position, T[:3, 3])
+    np.testing.assert_allclose(ui.scene._R_image_robot, T[:3, :3])

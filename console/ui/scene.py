@@ -135,6 +135,7 @@ class Scene:
         self._tau0 = self._tauf = None
         self._burr_r = float(console.params.current.burr_radius_mm)
         self._R_image_robot = np.array(console.T_image_robot[:3, :3], dtype=np.float64)
+        self._T_image_robot_shown = console.T_image_robot
         self._p_ee_tip = np.array(console.loop.config.p_ee_tip, dtype=np.float64)
         self._arrow_pts = {k: np.zeros((1, 2, 3), np.float32) for k, *_ in FORCES}
         self._label_text = ""
@@ -281,12 +282,24 @@ class Scene:
         self._last_tick = snap.tick
         self._sync_params()
         with self.server.atomic():
+            self._sync_robot_frame()
             self._update_ee(snap)
             self._update_forces(snap)
             self._update_proximity(snap)
             self._update_hand(snap)
         self.updates_sent += 1
         return True
+
+    def _sync_robot_frame(self) -> None:
+        """``/robot`` follows ``Console.T_image_robot`` (a calibration applied while running
+        re-places the robot in the image frame; the force arrows rotate with it)."""
+        T = self.console.T_image_robot
+        if T is self._T_image_robot_shown:
+            return
+        self._T_image_robot_shown = T
+        self._R_image_robot = np.array(T[:3, :3], dtype=np.float64)
+        q, t = _pose(T)
+        self.robot.wxyz, self.robot.position = q, t
 
     def _sync_params(self) -> None:
         """τ0/τf arrays and burr radius when the live parameters changed (rare)."""
