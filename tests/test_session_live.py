@@ -45,6 +45,7 @@ def test_record_note_and_stop_through_the_api(console):
     assert client.post("/api/session/stop").status_code == 422  # nothing to stop
     listed = client.get("/api/sessions").json()
     assert listed[0]["id"].endswith("bench-1") and listed[0]["complete"] is True
+    assert listed[0]["samples"] >= 340
     s = load_session(console.sessions.last_folder)
     assert s.complete and len(s.samples) >= 340  # every tick since the start (queued)
     assert np.all(np.diff(s.samples["tick"].to_numpy()) == 1)

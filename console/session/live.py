@@ -114,7 +114,8 @@ class LiveSessions:
                 continue
             out.append({"id": path.name, "readable": True,
                         "complete": bool(meta.get("complete")),
-                        "samples": meta.get("samples"), "name": meta.get("name"),
+                        "samples": (meta.get("counts") or {}).get("samples"),
+                        "name": meta.get("name"),
                         "start_time": meta.get("start_time")})
         return out
 
