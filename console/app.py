@@ -316,6 +316,7 @@ class Console:
             time.sleep(5 * self.loop.dt)  # a few ticks: the loop commands its hold itself
             self.thread.stop()
         self.sessions.close()  # after the last tick: the recording ends with the hold
+        self.calibration.close()  # the solver's worker process
         self.backend.servo_cf(np.zeros(6))
         self.backend.state_command("disable")
         if self.options.backend == "rems":

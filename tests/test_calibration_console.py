@@ -5,7 +5,8 @@ The loop is ticked by hand (no thread): each "UI tick" runs 33 loop ticks (33 ms
 time at 1 kHz) and then one ``Console.calibration.tick()``, as the console's UI thread does
 at ≈30 Hz. The hand-driven steps use the Simulate action (the simulated user's code path).
 The sweeps use faster motions than the console's defaults (speed 1, settle 50 ms) to keep
-the test short; the thresholds are the console's.
+the test short; the thresholds are the console's. The solves run in the console's solver
+process (its default): while a step solves, the UI ticks go on (the loop too) and poll it.
 """
 
 from __future__ import annotations
@@ -68,8 +69,10 @@ def current(client):
     return doc, step
 
 
-def run_step(c, client, max_ui=3000):
-    """UI ticks until the current step stops collecting; (its view, worst tick s)."""
+def run_step(c, client, max_ui=3000, seen=None):
+    """UI ticks until the current step stops collecting; (its view, worst tick s). While
+    it solves (in the solver process) the UI ticks go on at a UI thread's pace; ``seen``
+    collects the ``/api/calibration`` instruction then."""
     name = c.calibration.wizard.current.name
     worst = 0.0
     for _ in range(max_ui):
@@ -77,6 +80,12 @@ def run_step(c, client, max_ui=3000):
         step = c.calibration.wizard[name]
         if step.state.value != "collecting":
             return step, worst
+        if step.solving:
+            if seen is not None and not seen:
+                doc, view = current(client)
+                assert doc["solving"] and view["solving"]
+                seen.append(view["instruction"])
+            time.sleep(0.01)
     raise AssertionError(f"{name} still collecting: {step.instruction}")
 
 
@@ -90,7 +99,7 @@ def post(client, action, body=None, status=200):
 def full(phantom, tmp_path_factory):
     c = make_console(phantom, tmp_path_factory.mktemp("cal"))
     client = TestClient(make_api(c))
-    log = {"worst_tick_s": {}}
+    log = {"worst_tick_s": {}, "solving": {}}
     doc, step = current(client)
     assert doc["available"] and doc["simulated"] and not doc["fixture_allowed"]
     assert step["name"] == "gravity" and step["state"] == "idle"
@@ -102,7 +111,10 @@ def full(phantom, tmp_path_factory):
         ui_tick(c)
         assert c.loop.calibration_motion  # entered on the operator's Start
         assert c.loop.snapshot.hold  # no fixture acts during the sweep
-        s, worst = run_step(c, client)
+        seen = []
+        s, worst = run_step(c, client, seen=seen)
+        assert seen and "solving…" in seen[0], seen  # solved in the process, polled
+        log["solving"][name] = seen[0]
         log["worst_tick_s"][name] = worst
         assert s.state.value == "review", s.problems
         log[name] = dict(s.quality)
@@ -116,6 +128,11 @@ def full(phantom, tmp_path_factory):
     post(client, "simulate")
     ui_tick(c, 15)
     post(client, "finish")
+    for _ in range(3000):  # the solve runs in the solver process
+        if not c.calibration.wizard.current.solving:
+            break
+        ui_tick(c)
+        time.sleep(0.01)
     doc, step = current(client)
     assert step["state"] == "failed" and not step["quality"]["n_poses"]["ok"]
     r = client.post("/api/calibration/accept")

@@ -20,18 +20,27 @@ Recovered against the ground truth: tip ≤ 0.05 mm, hand-eye ≤ 0.2 mm / 0.1°
 TRE at the targets ≤ 0.3 mm (actual and predicted), gravity held-out and true-load residual
 ≤ 0.05 N. Refusals: too little pose diversity, an outlier-ridden and a noisy pivot, a wrong
 pin; none can be accepted and retry works; a failed verification keeps the fixture off.
+
+The process solver (``solver=``, :func:`console.calibration.solver.make_process_solver`, as the
+console runs it): the same full run, the test not advancing the simulator while a step is
+solving (so both runs see the same samples), gives the inline run's numbers to 1e-9; a
+solver refusal arrives as inline; refuse while solving drops the solve.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 import pytest
 
 from console.calibration.errors import CalibrationError
 from console.calibration.gravity import roll_tilt_from_pose
+from console.calibration.solver import make_process_solver, warm_up
 from console.calibration.store import CalibrationStore, Tool
 from console.calibration.wizard import (
     CalibrationWizard,
@@ -82,6 +91,7 @@ class World:
         self.store = store or CalibrationStore(tmp_path / "setup.json", TOOL, setup="bench")
         self.robot.state_command("enable")
         self.t = 0.0
+        self.solving_seen: list[str] = []  # instructions seen while a step was solving
 
     def wizard(self, **kw) -> CalibrationWizard:
         kw.setdefault("settings", SETTINGS)
@@ -97,6 +107,14 @@ class World:
         self.robot.advance(DT)
         self.t += DT
         wiz.step()
+        cur = wiz.current
+        if cur is not None and cur.solving:
+            # A solver process: step() returned at once; wait for the result without
+            # advancing the simulator (the run stays the inline run, sample for sample).
+            self.solving_seen.append(cur.instruction)
+            while cur.solving:
+                time.sleep(0.002)
+                wiz.step()
 
     def run(self, wiz, user=None, max_s=120.0):
         """Tick until the current step stops collecting; returns that step."""
@@ -145,10 +163,7 @@ def _err(T_est, T_true):
 # ---------------------------------------------------------------------------- end to end
 
 
-@pytest.fixture(scope="module")
-def full_run(tmp_path_factory):
-    w = World(tmp_path_factory.mktemp("wiz"))
-    wiz = w.wizard()
+def _full_run(w: World, wiz: CalibrationWizard):
     assert [s.name for s in wiz.steps] == ["gravity", "hand_eye", "pivot", "registration",
                                            "verification"]
     log = {}
@@ -190,6 +205,20 @@ def full_run(tmp_path_factory):
     assert not wiz.fixture_allowed  # passed, not yet accepted
     wiz.accept()
     return w, wiz, log
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    w = World(tmp_path_factory.mktemp("wiz"))
+    return _full_run(w, w.wizard())
+
+
+@pytest.fixture(scope="module")
+def process_solver():
+    ex = make_process_solver()
+    ex.submit(warm_up).result(timeout=60)  # the worker up, the solvers imported
+    yield ex
+    ex.shutdown(wait=True, cancel_futures=True)
 
 
 def test_full_run_recovers_ground_truth(full_run):
@@ -393,3 +422,98 @@ def test_robot_step_waits_while_disabled(tmp_path):
     for _ in range(5):
         w.tick(wiz)
     assert not w.robot.is_busy
+
+
+# ---------------------------------------------------------------------------- process solver
+
+
+def _assert_same(a, b, where="result"):
+    """Same values to 1e-9 (arrays, floats), recursively through dataclasses and objects."""
+    if dataclasses.is_dataclass(a):
+        assert type(a) is type(b), where
+        for f in dataclasses.fields(a):
+            _assert_same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert a.shape == b.shape, where
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-9, err_msg=where)
+    elif isinstance(a, float | np.floating):
+        assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-9, (where, a, b)
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _assert_same(a[k], b[k], f"{where}[{k!r}]")
+    elif hasattr(a, "__dict__") and not isinstance(a, type):
+        assert type(a) is type(b), where
+        _assert_same(vars(a), vars(b), where)
+    else:
+        assert a == b, (where, a, b)
+
+
+def test_process_solver_full_run_matches_inline(full_run, process_solver, tmp_path):
+    w_in, wiz_in, log_in = full_run
+    w = World(tmp_path)
+    w, wiz, log = _full_run(w, w.wizard(solver=process_solver))
+    assert wiz.complete and wiz.fixture_allowed
+    # Each solving step returned from step() before its result, and said so.
+    assert len(w.solving_seen) == 4, w.solving_seen
+    assert all("solving…" in m for m in w.solving_seen)
+    for name in ("gravity", "hand_eye", "pivot", "registration"):
+        assert wiz[name].result is not None
+        _assert_same(wiz_in[name].result, wiz[name].result, name)
+        _assert_same({k: c.value for k, c in log_in[name].items()},
+                     {k: c.value for k, c in log[name].items()}, f"{name}.quality")
+    a, b = wiz_in.calibration_set(), wiz.calibration_set()
+    np.testing.assert_allclose(b.T_image_robot(), a.T_image_robot(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(b.p_ee_tip, a.p_ee_tip, rtol=0, atol=1e-9)
+
+
+def _pivot_then_finish(w: World, wiz: CalibrationWizard):
+    wiz.start()
+    user = w.pivoting()
+    for _ in range(300):  # 0.6 s of pivoting: too few poses
+        user(w.t)
+        w.robot.advance(DT)
+        w.t += DT
+        wiz.step()
+    wiz.finish()
+    return wiz.current
+
+
+def test_process_solver_refusal_as_inline_and_refuse_while_solving(tmp_path, process_solver):
+    got = []
+    for solver in (None, process_solver):
+        w = World(tmp_path, seed=8)
+        wiz = w.wizard(steps=("pivot",), solver=solver)
+        step = _pivot_then_finish(w, wiz)
+        assert step.solving is (solver is not None)
+        while step.solving:
+            time.sleep(0.002)
+            wiz.step()
+        got.append((step.state, list(step.problems),
+                    {k: (c.value, c.threshold, c.ok) for k, c in step.quality.items()}))
+    assert got[0][0] is StepState.FAILED and not got[0][2]["n_poses"][2]
+    assert got[1] == got[0]
+    # Refuse while solving: the solve is dropped, its result never applied; retry works.
+    w = World(tmp_path, seed=8)
+    wiz = w.wizard(steps=("pivot",), solver=process_solver)
+    step = _pivot_then_finish(w, wiz)
+    assert step.state is StepState.COLLECTING and step.solving
+    assert "solving…" in step.instruction and step.as_dict()["solving"]
+    assert step.counts["solving"] is True
+    with pytest.raises(CalibrationError, match="while solving"):
+        wiz.finish()
+    fut = step._pending.future
+    wiz.refuse("changed my mind")
+    assert step.state is StepState.REFUSED and not step.solving
+    concurrent.futures.wait([fut], timeout=30)
+    for _ in range(3):
+        wiz.step()
+    assert step.state is StepState.REFUSED and step.result is None and not step.quality
+    with pytest.raises(CalibrationError):
+        wiz.accept()
+    wiz.retry()
+    assert step.state is StepState.COLLECTING and not step.solving

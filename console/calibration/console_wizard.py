@@ -19,8 +19,13 @@ Driving. :meth:`ConsoleCalibration.tick` calls ``wizard.step()``; the console's 
 calls it at ≈30 Hz (``Panels.record``, every scene update) and at the 5 Hz panel refresh.
 At 5 Hz alone settle detection works but is slow (the gravity sweep's ≥ 5 force samples per
 pose take 1 s, the hand-eye's ≥ 10 tracker samples 2 s, the pivot's 150 samples ≥ 30 s);
-at 30 Hz a pose takes ≈ 0.35 s of samples. The solves (hand-eye ≈ 1 s) run in that call on
-the UI thread; the loop thread keeps the GIL priority (``switch_interval_s``).
+at 30 Hz a pose takes ≈ 0.35 s of samples. The solves (hand-eye ≈ 1.6 s) run in a separate
+process (:func:`.solver.make_process_solver`: one ``spawn`` worker, owned here, started and
+warmed — the solver modules imported — at the first Start; the wizard's ``solver``): on the
+UI thread a solve held the GIL for its whole length and the 1 kHz loop thread in this
+process missed hundreds of ticks. ``tick`` only polls the solve's future; the step shows
+"solving…" meanwhile. ``solver=None`` solves inline (as the stepped tests of the wizard do).
+:meth:`close` shuts the worker down (also when this object is collected).
 
 Robot motion. Start of a robot-driven step (gravity, hand-eye) enters the loop's
 *calibration motion* mode (``console/control/loop.py``: no fixture command, no pause, every
@@ -44,6 +49,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +58,7 @@ from ..frames import apply as apply_T
 from ..robots import kinematics as kin
 from ..robots.base import OperatingState
 from .errors import CalibrationError
+from .solver import make_process_solver, warm_up
 from .store import CalibrationStore, Tool
 from .wizard import CalibrationWizard, StepState, WizardSettings
 
@@ -100,12 +107,18 @@ class ConsoleCalibration:
     ``console``: the :class:`~console.app.Console`. ``path``: the store file (default
     ``<sessions dir>/calibration-sim.json`` on the simulator). ``settings``/``thresholds``:
     the wizard's (tests use faster motions). ``tool``: the drill tool (default: named by
-    the console's burr radius).
+    the console's burr radius). ``solver``: ``"process"`` (default: the solves run in a
+    worker process owned here), None (inline, on the calling thread), or an executor (not
+    owned: never shut down here).
     """
 
     def __init__(self, console, path=None, *, settings: WizardSettings | None = None,
-                 thresholds=None, tool: Tool | None = None, tracker_seed: int = 0) -> None:
+                 thresholds=None, tool: Tool | None = None, tracker_seed: int = 0,
+                 solver="process") -> None:
         self.console = console
+        self.solver = None
+        self._solver_warm = False
+        self._close_solver = None
         self.simulated = console.options.backend == "sim"
         self._lock = threading.RLock()
         self.messages: list[str] = []
@@ -145,12 +158,39 @@ class ConsoleCalibration:
         self.tracker = SimTracker(console.backend, SimTrackerConfig(
             seed=tracker_seed, T_image_robot=np.array(console.T_image_robot)))
         self.store = CalibrationStore(self.path, self.tool, setup="simulator")
+        if solver == "process":
+            self.solver = make_process_solver()  # the worker starts at the first Start
+            self._close_solver = weakref.finalize(self, self.solver.shutdown, wait=False,
+                                                  cancel_futures=True)
+        elif solver is not None:
+            self.solver, self._solver_warm = solver, True
         pts = self.points
         self.wizard = CalibrationWizard(
             console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
             fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
             landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
-            settings=settings, thresholds=thresholds)
+            settings=settings, thresholds=thresholds, solver=self.solver)
+
+    def close(self) -> None:
+        """Shut the solver process down (a pending solve is dropped; idempotent). The wizard
+        then solves inline."""
+        with self._lock:
+            if self.wizard is not None:
+                for s in self.wizard.steps:
+                    s._drop_solve()
+                self.wizard.solver = None
+            if self._close_solver is not None:
+                self._close_solver()
+            self.solver = None
+
+    def _warm_solver(self) -> None:
+        """Start the worker and import the solvers in it while the step collects (once)."""
+        if self.solver is not None and not self._solver_warm:
+            self._solver_warm = True
+            try:
+                self.solver.submit(warm_up)
+            except RuntimeError as exc:  # shut down: the solve will say so
+                self.messages.append(f"solver process: {exc}")
 
     # ------------------------------------------------------------------ reads
     @property
@@ -187,6 +227,7 @@ class ConsoleCalibration:
                 "calibration_motion": bool(self.console.loop.calibration_motion),
                 "calibration_motion_aborted": self.console.loop.calibration_motion_aborted,
                 "simulating": self._sim_step,
+                "solving": bool(cur is not None and cur.solving),
                 "can_simulate": bool(self.simulated and cur is not None
                                      and cur.name in SIM_USER_STEPS
                                      and cur.state is StepState.COLLECTING),
@@ -215,6 +256,8 @@ class ConsoleCalibration:
             raise CalibrationError(f"unknown calibration action {name!r}; valid: "
                                    f"{', '.join(ACTIONS)}")
         with self._lock:
+            if name in ("start", "retry", "simulate"):
+                self._warm_solver()
             if name == "apply":
                 self.apply(source)
             elif name == "simulate":

@@ -29,7 +29,14 @@ The wizard walks the operator through the calibration chain, in order:
 No viser, no threads, no clock of its own: the console's UI thread (or a test) calls
 :meth:`CalibrationWizard.step` periodically (every robot sample in a test, ≈ 30–100 Hz in the
 console); time comes from the readings (``t_s``) and from ``step(now_s)``. Solving runs
-inside the ``step`` that completes a collection (hand-eye ≈ 1 s with its held-out refits).
+inside the ``step`` that completes a collection (hand-eye ≈ 1.6 s with its held-out refits)
+unless the wizard has a ``solver`` (a :class:`concurrent.futures.Executor`, e.g.
+:func:`.solver.make_process_solver`'s process pool): then that ``step`` submits the solve and
+returns at once, the step stays ``collecting`` with :attr:`WizardStep.solving` true (its
+instruction says "solving…"), and each later ``step`` polls the future; the result, or the
+solver's :class:`CalibrationError`, is judged exactly as inline. ``refuse``, ``retry`` and
+``restart_from`` while solving drop the solve (cancelled if not yet running; a running one's
+result is discarded). ``finish`` and ``undo`` are refused while solving.
 
 Each step (:class:`WizardStep`) has a ``state`` (:class:`StepState`), an ``instruction``
 (what to do now), ``progress`` (0..1) and ``counts``, ``quality`` (``{metric: Check(value,
@@ -51,11 +58,12 @@ and said so.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import enum
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -367,6 +375,7 @@ class WizardStep:
         self.problems: list[str] = []
         self.live: dict = {}
         self.result = None
+        self._pending: _PendingSolve | None = None
         self._reset()
 
     # ------------------------------------------------------------ for subclasses
@@ -396,10 +405,18 @@ class WizardStep:
 
     # ------------------------------------------------------------ the contract
     @property
+    def solving(self) -> bool:
+        """True while the step's solve runs in the wizard's ``solver`` (state collecting)."""
+        return self._pending is not None
+
+    @property
     def instruction(self) -> str:
         st = self.state
         if st is StepState.IDLE:
             return self._idle_instruction()
+        if st is StepState.COLLECTING and self._pending is not None:
+            return (f"{self.title}: solving… (collection done: {self._pending.what}; the "
+                    "result follows)")
         if st is StepState.COLLECTING:
             return self._collecting_instruction()
         if st is StepState.REVIEW:
@@ -420,7 +437,8 @@ class WizardStep:
 
     @property
     def counts(self) -> dict:
-        return self._progress()[1]
+        counts = self._progress()[1]
+        return {**counts, "solving": True} if self._pending is not None else counts
 
     @property
     def can_accept(self) -> bool:
@@ -434,13 +452,18 @@ class WizardStep:
         self._go(self.wizard._now())
 
     def _go(self, now: float) -> None:
+        self._drop_solve()
         self.quality, self.problems, self.live, self.result = {}, [], {}, None
         self._reset()
         self.state = StepState.COLLECTING
         self._begin(now)
 
     def update(self, now: float) -> None:
-        if self.state is StepState.COLLECTING:
+        if self.state is not StepState.COLLECTING:
+            return
+        if self._pending is not None:
+            self._poll_solve()
+        else:
             self._update(now)
 
     def accept(self) -> None:
@@ -468,6 +491,7 @@ class WizardStep:
             raise CalibrationError(f"{self.title}: already accepted; use restart_from()")
         if self.state is StepState.COLLECTING:
             self._stop()
+        self._drop_solve()
         self.problems.append("refused by the operator" + (f": {reason}" if reason else ""))
         self.state = StepState.REFUSED
 
@@ -489,9 +513,62 @@ class WizardStep:
         """Back to idle (restart_from)."""
         if self.state is StepState.COLLECTING:
             self._stop()
+        self._drop_solve()
         self.state = StepState.IDLE
         self.quality, self.problems, self.live, self.result = {}, [], {}, None
         self._reset()
+
+    # ------------------------------------------------------------ solving
+    def _run_solve(self, what: str, fn: Callable, args: tuple, kwargs: dict,
+                   done: Callable) -> None:
+        """Solve ``fn(*args, **kwargs)`` and call ``done(result, None)``, or ``done(None,
+        error)`` when the solver refuses (:class:`CalibrationError`). Without a ``solver``:
+        now, inline. With one: ``fn`` (a module-level function) and its arguments (picklable)
+        are submitted and the step polls the future on each ``update``. Any other error from
+        the solver fails the step (it can never be accepted) and is raised from that call."""
+        solver = self.wizard.solver
+        if solver is None:
+            self._finish_solve(done, lambda: fn(*args, **kwargs))
+            return
+        try:
+            fut = solver.submit(fn, *args, **kwargs)
+        except Exception as exc:  # a shut-down or broken pool
+            self._judge({}, [f"the solver could not start: {type(exc).__name__}: {exc}"])
+            return
+        self._pending = _PendingSolve(fut, done, what)
+
+    def _poll_solve(self) -> None:
+        p = self._pending
+        if not p.future.done():
+            return
+        self._pending = None
+        self._finish_solve(p.done, p.future.result)
+
+    def _finish_solve(self, done: Callable, get: Callable) -> None:
+        try:
+            res = get()
+        except CalibrationError as exc:
+            done(None, exc)
+            return
+        except concurrent.futures.CancelledError:
+            self._judge({}, ["the solve was cancelled"])
+            return
+        except Exception as exc:
+            self._judge({}, [f"the solver failed: {type(exc).__name__}: {exc}"])
+            raise
+        done(res, None)
+
+    def _drop_solve(self) -> None:
+        """Forget a pending solve (cancelled if it has not started; a running one's result
+        is never looked at)."""
+        p, self._pending = self._pending, None
+        if p is not None:
+            p.future.cancel()
+
+    def _refuse_while_solving(self, action: str) -> None:
+        if self._pending is not None:
+            raise CalibrationError(f"{self.title}: {action}() while solving: wait for the "
+                                   "result (or refuse)")
 
     def finish(self) -> None:
         raise CalibrationError(f"{self.title}: finish() is not available for this step")
@@ -517,7 +594,13 @@ class WizardStep:
                 "quality": {k: {"value": _num(c.value), "threshold": _num(c.threshold),
                                 "ok": bool(c.ok)} for k, c in self.quality.items()},
                 "problems": list(self.problems), "live": _num(self.live),
-                "can_accept": self.can_accept}
+                "can_accept": self.can_accept, "solving": self.solving}
+
+
+class _PendingSolve(NamedTuple):
+    future: concurrent.futures.Future
+    done: Callable
+    what: str
 
 
 def _fmt(v) -> str:
@@ -779,10 +862,14 @@ class GravityStep(_SweepStep):
         fit_th = dataclasses.replace(self.settings.fit, min_poses=min(
             self.settings.fit.min_poses, th.gravity_min_poses))
         quality = {"n_poses": Check(n, th.gravity_min_poses, n >= th.gravity_min_poses)}
-        try:
-            fit = fit_gravity(np.array(self._T).reshape(-1, 4, 4),
-                              np.array(self._W).reshape(-1, 6), fit_th)
-        except CalibrationError as exc:
+        self._run_solve(f"{n} poses", fit_gravity,
+                        (np.array(self._T).reshape(-1, 4, 4),
+                         np.array(self._W).reshape(-1, 6), fit_th), {},
+                        lambda fit, exc: self._solved(fit, exc, quality, problems))
+
+    def _solved(self, fit, exc, quality: dict, problems: list[str]) -> None:
+        th = self.wizard.thresholds
+        if exc is not None:
             self._judge(quality, problems + [str(exc)])
             return
         self.result = fit
@@ -861,9 +948,12 @@ class HandEyeStep(_SweepStep):
         if not all(c.ok for c in quality.values()):
             self._judge(quality, problems + (div.problems() if div else ["no poses"]))
             return
-        try:
-            res = calibrate_hand_eye(A, B, he_th)
-        except CalibrationError as exc:
+        self._run_solve(f"{len(A)} poses", calibrate_hand_eye, (A, B, he_th), {},
+                        lambda res, exc: self._solved(res, exc, quality, problems))
+
+    def _solved(self, res, exc, quality: dict, problems: list[str]) -> None:
+        th = self.wizard.thresholds
+        if exc is not None:
             self._judge(quality, problems + [str(exc)])
             return
         self.result = res
@@ -966,16 +1056,21 @@ class PivotStep(WizardStep):
         """Stop collecting now and solve with the samples so far."""
         if self.state is not StepState.COLLECTING:
             raise CalibrationError(f"{self.title}: finish() while collecting only")
+        self._refuse_while_solving("finish")
         self._solve()
 
     def _solve(self) -> None:
         th, s = self.wizard.thresholds, self.settings
         P = np.array(self._poses).reshape(-1, 4, 4)
         quality = {"n_poses": Check(len(P), th.pivot_min_poses, len(P) >= th.pivot_min_poses)}
-        try:
-            res = calibrate_pivot(P, s.method, min_spread_deg=th.pivot_min_spread_deg,
-                                  n_bootstrap=s.n_bootstrap, seed=s.seed)
-        except CalibrationError as exc:
+        self._run_solve(f"{len(P)} poses", calibrate_pivot, (P, s.method),
+                        dict(min_spread_deg=th.pivot_min_spread_deg,
+                             n_bootstrap=s.n_bootstrap, seed=s.seed),
+                        lambda res, exc: self._solved(res, exc, quality))
+
+    def _solved(self, res, exc, quality: dict) -> None:
+        th = self.wizard.thresholds
+        if exc is not None:
             self._judge(quality, [str(exc)])
             return
         self.result = res
@@ -1120,6 +1215,7 @@ class RegistrationStep(_TouchStep):
         """Drop the last recorded pin (touch it again)."""
         if self.state is not StepState.COLLECTING or not self._recorded:
             raise CalibrationError(f"{self.title}: nothing to undo")
+        self._refuse_while_solving("undo")
         self._recorded.pop()
         self._armed = False
         self._live()
@@ -1150,13 +1246,17 @@ class RegistrationStep(_TouchStep):
         self.live = live
 
     def _solve(self) -> None:
-        w, th, s = self.wizard, self.wizard.thresholds, self.settings
+        w, s = self.wizard, self.settings
         measured = np.array(self._recorded)
-        try:
-            res = register_points(w.fiducials_image_mm, measured,
-                                  labels=w.fiducial_labels, fle_mm=s.fle_mm,
-                                  targets=w.targets_image_mm, unordered=s.unordered)
-        except CalibrationError as exc:
+        self._run_solve(f"{len(measured)} pins", register_points,
+                        (w.fiducials_image_mm, measured),
+                        dict(labels=w.fiducial_labels, fle_mm=s.fle_mm,
+                             targets=w.targets_image_mm, unordered=s.unordered),
+                        lambda res, exc: self._solved(res, exc, measured))
+
+    def _solved(self, res, exc, measured: np.ndarray) -> None:
+        w, th, s = self.wizard, self.wizard.thresholds, self.settings
+        if exc is not None:
             quality, problems = {}, [str(exc)]
             if not s.unordered:  # still show the fit's residuals: they say which pin
                 try:
@@ -1274,7 +1374,11 @@ class CalibrationWizard:
     (the anatomy centroids); ``landmark_image_mm`` and ``landmark_name``: the verification
     landmark. ``steps``: which steps, in the canonical order (skipped ones use what the store
     has in force). ``geometry``: the REMS geometry for joint limits (default: the robot's
-    ``config.geometry``, else the default model).
+    ``config.geometry``, else the default model). ``solver``: a
+    :class:`concurrent.futures.Executor` the solves run in (the console: a one-worker spawn
+    process pool, :func:`.solver.make_process_solver`, so a solve never holds the loop's
+    interpreter); None (default): inline, inside the ``step`` that completes a collection.
+    The wizard does not own it (never shuts it down).
     """
 
     def __init__(self, robot, tracker, store: CalibrationStore, *,
@@ -1284,8 +1388,10 @@ class CalibrationWizard:
                  thresholds: WizardThresholds | None = None,
                  settings: WizardSettings | None = None,
                  steps: Sequence[str] = STEP_NAMES, drill_marker: str = "drill",
-                 geometry: kin.RemsGeometry | None = None) -> None:
+                 geometry: kin.RemsGeometry | None = None,
+                 solver: concurrent.futures.Executor | None = None) -> None:
         self.robot = robot
+        self.solver = solver
         self.tracker = tracker
         self.store = store
         self.drill_marker = drill_marker

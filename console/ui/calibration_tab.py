@@ -19,6 +19,8 @@ import math
 
 import viser
 
+from .notify import notify_refusal
+
 #: Labels of the tab's inputs (for browser tests).
 CALIBRATION_LABELS = {
     "start": "Start",
@@ -210,13 +212,7 @@ class CalibrationTab:
             self.messages.append("")
         except (CalibrationError, ValueError) as exc:
             self.messages.append(f"**Refused:** {exc}")
-            client = getattr(event, "client", None)
-            if client is not None:
-                try:
-                    client.add_notification("Calibration", str(exc), color="red",
-                                            auto_close_seconds=8.0)
-                except Exception:  # the tab closed meanwhile
-                    pass
+            notify_refusal(event, "Calibration", str(exc), seconds=8.0)
         self.refresh()
 
 

@@ -27,6 +27,7 @@ from ..app import PARAM_BOUNDS, PRESETS, CommandError
 from ..control.virtual_fixture import MODES
 from . import scene as scene_mod
 from .calibration_tab import CalibrationTab
+from .notify import notify_refusal
 from .session_tab import SessionTab
 
 #: The tabs, in order; :attr:`Panels.tabs` maps each to its handle.
@@ -156,13 +157,7 @@ class Panels:
             action()
         except CommandError as exc:
             self.refused.append(str(exc))
-            client = getattr(event, "client", None)
-            if client is not None:
-                try:
-                    client.add_notification("Refused", str(exc), color="red",
-                                            auto_close_seconds=6.0)
-                except Exception:  # the tab closed meanwhile
-                    pass
+            notify_refusal(event, "Refused", str(exc))
 
     def _build_live(self, doc: dict) -> None:
         gui, c = self.server.gui, self.console
@@ -282,12 +277,7 @@ class Panels:
         self.refused.append(message)
         self.inputs[key].value = self._accepted[key]  # client None: not re-submitted
         self.fixture_error.content = f"**Refused:** {message}"
-        if client is not None:
-            try:
-                client.add_notification("Change refused", message, color="red",
-                                        auto_close_seconds=6.0)
-            except Exception:  # a client gone meanwhile: the markdown line remains
-                pass
+        notify_refusal(client, "Change refused", message)  # the markdown line remains
 
     def _apply_preset(self) -> None:
         try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import viser
 
 from ..app import CommandError
+from .notify import notify_refusal
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")
 
@@ -131,10 +132,4 @@ class SessionTab:
             action()
         except (CommandError, SessionError, ValueError) as exc:
             self.messages.append(f"refused: {exc}")
-            client = getattr(event, "client", None)
-            if client is not None:
-                try:
-                    client.add_notification("Session", str(exc), color="red",
-                                            auto_close_seconds=6.0)
-                except Exception:  # the tab closed meanwhile
-                    pass
+            notify_refusal(event, "Session", str(exc))
