@@ -220,6 +220,11 @@ def cmd_run(args) -> int:
     _check_ports(serve)  # fail at once, before the slow steps
     if args.replay:
         return _serve_replay(args, serve, t_start)
+    from .warmup import start_if_cold
+
+    if start_if_cold() is not None:  # first start: compile kernels beside the field build
+        print("first start: compiling the compiled kernels (cached for later starts)",
+              flush=True)
     print(f"[1/4] loading anatomy {args.source} ...", flush=True)
     seg = _load(args)
     print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
@@ -240,15 +245,17 @@ def cmd_run(args) -> int:
               f"`vfconsole sim-node` on {options.ns}.", file=sys.stderr, flush=True)
     server = ConsoleServer(console, serve)
     print(f"[4/4] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    server.start()
-    print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
-          f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
-          "Ctrl-C stops (the robot is held first).", flush=True)
-    if args.open_browser or (args.open_browser is None and _has_display()):
-        import webbrowser
 
-        webbrowser.open(server.viewer_url)
-    return _serve_until_interrupted(server)
+    def ready() -> None:
+        print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
+              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+              "Ctrl-C stops (the robot is held first).", flush=True)
+        if args.open_browser or (args.open_browser is None and _has_display()):
+            import webbrowser
+
+            webbrowser.open(server.viewer_url)
+
+    return _serve_until_interrupted(server, ready)
 
 
 def _serve_replay(args, serve, t_start: float) -> int:
@@ -267,12 +274,14 @@ def _serve_replay(args, serve, t_start: float) -> int:
     console = ReplayConsole(session, _load(args))
     server = ConsoleServer(console, serve)
     print(f"[2/2] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    server.start()
-    print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s (REPLAY of {session.id}:"
-          " no robot)\n"
-          f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
-          "Ctrl-C stops.", flush=True)
-    return _serve_until_interrupted(server)
+
+    def ready() -> None:
+        print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s (REPLAY of "
+              f"{session.id}: no robot)\n"
+              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+              "Ctrl-C stops.", flush=True)
+
+    return _serve_until_interrupted(server, ready)
 
 
 def _check_rems(options) -> int:
@@ -307,8 +316,9 @@ def _check_ports(serve) -> None:
                                 f"pass {option} with a free port")
 
 
-def _serve_until_interrupted(server) -> int:
-    """Block until Ctrl-C or SIGTERM, then stop cleanly (robot held, servers closed)."""
+def _serve_until_interrupted(server, ready) -> int:
+    """Start ``server``, call ``ready()``, block until Ctrl-C or SIGTERM, then stop cleanly
+    (robot held, servers closed) — also when the signal comes during start-up."""
     import signal
 
     def terminate(signum, frame):
@@ -317,6 +327,8 @@ def _serve_until_interrupted(server) -> int:
     previous = signal.signal(signal.SIGTERM, terminate)
     code = 0
     try:
+        server.start()
+        ready()
         while True:
             time.sleep(0.2)
             loop_thread = server.console.thread

@@ -1,0 +1,81 @@
+"""Compile the console's numba kernels in a second process at a first start-up.
+
+Numba caches compiled kernels on disk (``cache=True``), so only the first start of a fresh
+install compiles them — serially, in the console process, about 15 s on 2 cores. ``vfconsole
+run`` starts :func:`main` in a child process beside its own start-up: the child runs the
+console's stages (simulator, loop tick, drilling, metrics, meshing) on a coarse phantom, so
+their kernels are compiled and cached while the parent builds the distance fields; the
+parent then loads them from the cache. A marker file in the cache folder says the kernels of
+this installation are warm, and later starts skip the child.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from . import __version__
+
+
+def marker_path() -> Path:
+    """``<cache>/warm-<version>``: written when the child finished compiling."""
+    from .anatomy.sdf import cache_dir
+
+    return cache_dir().parent / f"warm-{__version__}"
+
+
+def start_if_cold() -> subprocess.Popen | None:
+    """Start the compiling child unless this installation's kernels are marked warm."""
+    if marker_path().exists():
+        return None
+    return subprocess.Popen([sys.executable, "-m", "console.warmup"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def compile_kernels() -> None:
+    """Run every compiled stage of the console once on a coarse phantom (0.5 mm), the
+    stages the parent reaches last first (it builds the distance fields meanwhile)."""
+    import tempfile
+
+    import numpy as np
+
+    from .anatomy.meshes import BoneMesher, anatomy_meshes
+    from .anatomy.phantom import make_phantom
+    from .anatomy.sdf import build_sdf
+    from .app import Console
+    from .drilling.metrics import TrialMetrics
+    from .drilling.volume import DrillVolume
+    from .robots.sim import SimulatedREMS
+
+    seg = make_phantom(0.5)
+    sim = SimulatedREMS()
+    sim.state_command("enable")
+    for _ in range(5):
+        sim.advance(1e-3)
+    names = seg.critical_names()
+    drill = DrillVolume.from_segmentation(seg, critical=names)
+    counts = drill.remove_sphere_counts(np.zeros(3), 1.0)
+    TrialMetrics(names, 1.0, 4.0, seg.voxel_volume_mm3).update(1e-3, np.ones(len(names)),
+                                                               counts)
+    BoneMesher(drill).initial()
+    anatomy_meshes(seg, use_cache=False)
+    fields = build_sdf(seg, progress=False)
+    scratch = tempfile.mkdtemp(prefix="vfconsole-warmup-")  # no sessions in the user's cwd
+    console = Console(seg, fields, source="warmup", sessions_dir=scratch)
+    console.backend.state_command("enable")
+    console.params.request("warmup", drill_on=True)
+    for _ in range(20):
+        console.loop.tick()
+
+
+def main() -> int:
+    compile_kernels()
+    path = marker_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("numba kernels compiled\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
