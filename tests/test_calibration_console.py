@@ -327,3 +327,22 @@ def test_tab_builds_and_shows_the_step(phantom, tmp_path):
         ui.close()
     finally:
         srv.stop()
+
+
+def test_a_recording_carries_the_calibration_in_force(full, tmp_path):
+    """meta.json of a session started after Apply names each result in force with its
+    metrics, and the transforms the loop uses."""
+    from console.session import load_session
+    from console.session.live import LiveSessions
+
+    c, _, _, _ = full
+    live = LiveSessions(c, tmp_path / "sessions")
+    live.start("after-calibration")
+    for _ in range(5):
+        c.loop.tick()
+    live.stop()
+    cal = load_session(live.last_folder).meta["calibration"]
+    assert set(cal["in_force"]) == {"pivot", "hand_eye", "registration", "gravity"}
+    assert cal["in_force"]["pivot"]["metrics"]["rms_3d_mm"] >= 0.0
+    assert cal["applied"]["ids"]["pivot"] == cal["in_force"]["pivot"]["id"]
+    np.testing.assert_allclose(cal["T_image_robot"], c.loop.config.T_image_robot)

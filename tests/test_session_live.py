@@ -57,6 +57,9 @@ def test_record_note_and_stop_through_the_api(console):
     assert param["source"] == "api"
     assert s.meta["notes"] == "phantom, VF on" and s.meta["backend"] == "sim"
     assert s.meta["params"]["burr_radius_mm"] == 1.0
+    cal = s.meta["calibration"]
+    assert "in_force" in cal and cal["applied"] is None  # nothing calibrated in this console
+    assert len(cal["T_image_robot"]) == 4
 
 
 def test_report_from_the_console_is_served(console):

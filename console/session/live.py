@@ -18,6 +18,23 @@ from .reader import list_sessions, load_session, resolve
 from .recorder import Recorder, SessionError, session_meta, sessions_dir
 
 
+def calibration_in_force(console) -> dict:
+    """The calibration results in force with their metrics (the console's store), and the
+    one applied to the loop, for ``meta.json`` (empty when the console has none)."""
+    cal = getattr(console, "calibration", None)
+    store = getattr(cal, "store", None)
+    out: dict = {}
+    if cal is not None:
+        out["applied"] = getattr(cal, "applied", None)
+        out["store_path"] = str(getattr(cal, "path", "") or "") or None
+    if store is not None:
+        entries = {k: store.current(k) for k in ("pivot", "hand_eye", "registration",
+                                                  "gravity")}
+        out["in_force"] = {k: {"id": e.id, "time_utc": e.time_utc, "metrics": e.summary()}
+                           for k, e in entries.items() if e is not None}
+    return out
+
+
 class LiveSessions:
     """Session recording for one console.
 
@@ -51,6 +68,7 @@ class LiveSessions:
                 "T_image_robot": loop.config.T_image_robot,
                 "p_ee_tip_mm": loop.config.p_ee_tip,
                 "gravity": f"{gravity.__module__}.{gravity.__qualname__}",
+                **calibration_in_force(c),
             }
             meta = session_meta(
                 seg=c.seg, fields=c.fields, params=c.params.current, calibration=calibration,
