@@ -171,18 +171,9 @@ class WizardThresholds:
     @classmethod
     def from_store(cls, st: StoreThresholds, **overrides) -> WizardThresholds:
         """The store's limits where it has one (so review ⇒ the store accepts), else ours."""
-        base = dict(
-            gravity_max_heldout_rms_force_n=st.gravity_max_heldout_rms_force_n,
-            hand_eye_min_poses=st.hand_eye_min_poses,
-            hand_eye_min_rotation_spread_deg=st.hand_eye_min_rotation_spread_deg,
-            hand_eye_max_rms_mm=st.hand_eye_max_rms_mm,
-            hand_eye_max_rms_deg=st.hand_eye_max_rms_deg,
-            hand_eye_refuse_flagged=st.hand_eye_refuse_flagged,
-            pivot_max_rms_3d_mm=st.pivot_max_rms_3d_mm,
-            pivot_min_spread_deg=st.pivot_min_spread_deg,
-            registration_max_fre_mm=st.registration_max_fre_mm,
-            registration_max_tre_mm=st.registration_max_tre_mm,
-        )
+        shared = {f.name for f in dataclasses.fields(st)}
+        base = {f.name: getattr(st, f.name) for f in dataclasses.fields(cls)
+                if f.name in shared}
         base.update(overrides)
         return cls(**base)
 

@@ -76,6 +76,48 @@ class LoopStats:
     ticks: int
 
 
+class TickHistory:
+    """Ring buffers of the last ``history`` ticks' lateness (s) and wake-up time (s), and
+    their :class:`LoopStats` (shared by every loop timer; no allocation per tick)."""
+
+    def __init__(self, history: int = DEFAULT_HISTORY) -> None:
+        if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
+            raise ValueError(f"history must be an integer ≥ 1, got {history!r}")
+        self.size = int(history)
+        self._late = np.zeros(self.size)
+        self._time = np.zeros(self.size)
+        self.ticks = 0
+
+    def reset(self) -> None:
+        self.ticks = 0
+
+    def record(self, late_s: float, now_s: float) -> None:
+        """One tick: its lateness and wake-up time."""
+        i = self.ticks % self.size
+        self._late[i] = late_s
+        self._time[i] = now_s
+        self.ticks += 1
+
+    def stats(self, missed: int) -> LoopStats:
+        """:class:`LoopStats` of the last ``min(ticks, size)`` ticks (allocates: call it from
+        the UI at ≈30 Hz, not per tick); ``missed``: the timer's all-time count."""
+        m = min(self.ticks, self.size)
+        if m == 0:
+            nan = math.nan
+            return LoopStats(nan, nan, nan, nan, missed, 0)
+        late = self._late[:m] if m < self.size else self._late
+        p50, p99 = np.percentile(late, [50.0, 99.0])
+        rate = math.nan
+        if m >= 2:
+            first = self._time[(self.ticks - m) % self.size]
+            last = self._time[(self.ticks - 1) % self.size]
+            if last > first:
+                rate = (m - 1) / (last - first)
+        return LoopStats(rate_hz=float(rate), late_p50_ms=float(p50) * 1e3,
+                         late_p99_ms=float(p99) * 1e3, late_max_ms=float(np.max(late)) * 1e3,
+                         missed=missed, ticks=self.ticks)
+
+
 class LoopTimer:
     """Paces a loop on absolute deadlines ``t0 + k · period_s``; see the module docstring.
 
@@ -103,18 +145,13 @@ class LoopTimer:
     ) -> None:
         self._period = _positive(period_s, "period_s")
         self._spin = _positive(spin_s, "spin_s", allow_zero=True)
-        if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
-            raise ValueError(f"history must be an integer ≥ 1, got {history!r}")
         if not callable(clock) or not callable(sleep):
             raise ValueError("clock and sleep must be callables")
         self._clock = clock
         self._sleep = sleep
-        self._history = int(history)
-        self._late = np.zeros(self._history)  # lateness of each tick, s (ring buffer)
-        self._time = np.zeros(self._history)  # wake-up time of each tick, s (ring buffer)
+        self._hist = TickHistory(history)
         self._t0: float | None = None
         self._k = 1  # index of the next deadline
-        self._ticks = 0
         self._missed = 0
 
     # ------------------------------------------------------------------ state
@@ -137,7 +174,7 @@ class LoopTimer:
     @property
     def ticks(self) -> int:
         """Ticks served since start."""
-        return self._ticks
+        return self._hist.ticks
 
     @property
     def missed(self) -> int:
@@ -161,7 +198,7 @@ class LoopTimer:
             raise ValueError(f"t0 must be a finite time on the clock (s), got {t0!r}")
         self._t0 = float(t0)
         self._k = 1
-        self._ticks = 0
+        self._hist.reset()
         self._missed = 0
 
     # ------------------------------------------------------------------ the tick
@@ -200,10 +237,7 @@ class LoopTimer:
             self._missed += nxt - k - 1
         self._k = nxt
 
-        i = self._ticks % self._history
-        self._late[i] = late
-        self._time[i] = now
-        self._ticks += 1
+        self._hist.record(late, now)
         return k, late
 
     # ------------------------------------------------------------------ statistics
@@ -211,26 +245,7 @@ class LoopTimer:
     def stats(self) -> LoopStats:
         """:class:`LoopStats` of the last ``min(ticks, history)`` ticks (allocates: call it
         from the UI at ≈30 Hz, not per tick)."""
-        m = min(self._ticks, self._history)
-        if m == 0:
-            nan = math.nan
-            return LoopStats(nan, nan, nan, nan, self._missed, 0)
-        late = self._late[:m] if m < self._history else self._late
-        p50, p99 = np.percentile(late, [50.0, 99.0])
-        rate = math.nan
-        if m >= 2:
-            first = self._time[(self._ticks - m) % self._history]
-            last = self._time[(self._ticks - 1) % self._history]
-            if last > first:
-                rate = (m - 1) / (last - first)
-        return LoopStats(
-            rate_hz=float(rate),
-            late_p50_ms=float(p50) * 1e3,
-            late_p99_ms=float(p99) * 1e3,
-            late_max_ms=float(np.max(late)) * 1e3,
-            missed=self._missed,
-            ticks=self._ticks,
-        )
+        return self._hist.stats(self._missed)
 
 
 # --------------------------------------------------------------------------- interpreter

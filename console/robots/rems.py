@@ -61,6 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..control.timing import TickHistory
 from ..tracking.base import DEFAULT_STALE_AFTER_S, MarkerPose, invalid_pose, mark_stale
 from . import ros1
 from .base import (
@@ -740,16 +741,13 @@ class RobotPacedTimer:
         self.period_s = float(period_s)
         self.timeout_s = timeout_factor * self.period_s
         self._k = 0
-        self._ticks = 0
         self._missed = 0
         self._since = None
-        self._history = history
-        self._late = np.zeros(history)
-        self._time = np.zeros(history)
+        self._hist = TickHistory(history)
 
     @property
     def ticks(self) -> int:
-        return self._ticks
+        return self._hist.ticks
 
     @property
     def missed(self) -> int:
@@ -757,7 +755,7 @@ class RobotPacedTimer:
 
     def start(self, t0: float | None = None) -> None:
         self._k = 0
-        self._ticks = 0
+        self._hist.reset()
         self._missed = 0
         self._since = time.perf_counter() if t0 is None else t0
 
@@ -774,26 +772,12 @@ class RobotPacedTimer:
         now = time.perf_counter()
         self._since = now
         self._k += step
-        i = self._ticks % self._history
-        self._late[i] = late
-        self._time[i] = now
-        self._ticks += 1
+        self._hist.record(late, now)
         return self._k, late
 
     def stats(self):
-        from ..control.timing import LoopStats
-
-        m = min(self._ticks, self._history)
-        if m == 0:
-            nan = math.nan
-            return LoopStats(nan, nan, nan, nan, self._missed, 0)
-        late = self._late[:m] if m < self._history else self._late
-        p50, p99 = np.percentile(late, [50.0, 99.0])
-        first = self._time[(self._ticks - m) % self._history]
-        last = self._time[(self._ticks - 1) % self._history]
-        rate = (m - 1) / (last - first) if m >= 2 and last > first else math.nan
-        return LoopStats(float(rate), float(p50) * 1e3, float(p99) * 1e3,
-                         float(np.max(late)) * 1e3, self._missed, self._ticks)
+        """``LoopStats`` of the last ticks (the same computation as ``LoopTimer``'s)."""
+        return self._hist.stats(self._missed)
 
 
 def make_rems_backend(ns: str = "/REMS/Research", rate_hz: float = 200.0, units: str = "mm",
