@@ -259,11 +259,19 @@ def test_metrics_failing_thresholds(saved, results):
              thresholds=StoreThresholds(gravity_max_heldout_rms_force_n=1e-4))
     _refused(path, doc, r"hand_eye\[0\]\.metrics\.n_poses: 22 < 30",
              thresholds=StoreThresholds(hand_eye_min_poses=30))
+    _refused(path, doc, r"registration\[0\]\.samples\.image_points_mm: \(nearly\) planar "
+             r".* \(registration_min_mirror_fre_mm\)",
+             thresholds=StoreThresholds(registration_min_mirror_fre_mm=1e4))
     # Adding a failing result is refused too (a refused result cannot be applied).
     st = CalibrationStore(path, TOOL, thresholds=StoreThresholds(pivot_max_rms_3d_mm=0.01))
     with pytest.raises(CalibrationFileError, match="pivot_max_rms_3d_mm"):
         st.add_pivot(*results["pivot"])
     assert st.current("pivot") is None
+    reg = results["reg"]
+    planar = register_points(reg.image_points_mm[:3], reg.measured_points_mm[:3], fle_mm=0.1,
+                             min_mirror_fre_mm=0.0)
+    with pytest.raises(CalibrationFileError, match="planar fiducials"):
+        st.add_registration(planar, frame="robot")
 
 
 def test_malformed_entries(saved):

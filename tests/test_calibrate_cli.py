@@ -285,6 +285,23 @@ def test_register_errors_name_the_file(capsys, tmp_path):
     assert code == 2 and "--fle" in err
 
 
+def test_register_refuses_planar_pins_unless_told(capsys, tmp_path):
+    image, measured, _ = _write_fixture(tmp_path)
+    doc = json.loads(image.read_text())
+    doc["markups"][0]["controlPoints"] = doc["markups"][0]["controlPoints"][:3]
+    three = tmp_path / "three.mrk.json"
+    three.write_text(json.dumps(doc))
+    short = tmp_path / "three.csv"
+    short.write_text("\n".join(",".join(map(str, p)) for p in apply(invert(T_IM), IMAGE[:3])))
+    code, _, err = run_cli(capsys, "calibrate", "register", "--image-points", str(three),
+                           "--measured-points", str(short))
+    assert code == 2 and "three.mrk.json" in err and "planar" in err and "flipped axis" in err
+    code, out, _ = run_cli(capsys, "calibrate", "register", "--image-points", str(three),
+                           "--measured-points", str(short), "--min-mirror-fre", "0",
+                           "--json")
+    assert code == 0 and json.loads(out)["configuration"]["mirror_fre_mm"] < 1e-9
+
+
 def test_measured_points_from_markups(tmp_path):
     image, _, _ = _write_fixture(tmp_path)
     pts, labels = read_points_csv(image)

@@ -14,6 +14,8 @@ from console.calibration.registration import (
     RegistrationError,
     configuration_axes,
     match_unordered,
+    mirror_fre,
+    planar_refusal,
     predict_tre,
     register_points,
     rigid_fit,
@@ -158,7 +160,7 @@ def test_leave_one_out_points_at_the_displaced_fiducial():
     res = register_points(FIDUCIALS, m)
     assert int(np.nanargmax(res.loo_errors_mm)) == 3
     assert res.loo_errors_mm[3] > 1.5
-    three = register_points(FIDUCIALS[:3], measured_of(FIDUCIALS[:3]))
+    three = register_points(FIDUCIALS[:3], measured_of(FIDUCIALS[:3]), min_mirror_fre_mm=0.0)
     assert np.all(np.isnan(three.loo_errors_mm))
     assert three.as_dict()["fiducials"][0]["loo_error_mm"] is None
 
@@ -190,7 +192,72 @@ def test_unordered_matching_many_points_by_signatures():
 def test_symmetric_layout_is_ambiguous():
     square = np.array([[20.0, 20, 0], [-20, 20, 0], [-20, -20, 0], [20, -20, 0]])
     with pytest.raises(RegistrationError, match="ambiguous"):
-        register_points(square, measured_of(square)[[1, 2, 3, 0]], unordered=True)
+        register_points(square, measured_of(square)[[1, 2, 3, 0]], unordered=True,
+                        min_mirror_fre_mm=0.0)
+
+
+# --------------------------------------------------------------------------- planar sets
+
+PLANAR = np.array([[-40.0, 10.0, 3.0], [35.0, 15.0, 3.0], [0.0, -30.0, 3.0],
+                   [-10.0, 25.0, 3.0], [20.0, -10.0, 3.0]])
+
+
+def test_planar_pins_cannot_tell_a_mirrored_image_and_are_refused():
+    # The hazard: the image read with x flipped (RAS taken for LPS). For planar pins that
+    # mirrored set still registers with FRE ≈ 0, and an off-plane target lands on the wrong
+    # side of the pins' plane.
+    flipped = PLANAR * np.array([-1.0, 1.0, 1.0])
+    target = np.array([5.0, 0.0, 43.0])                      # 40 mm off the plane z = 3
+    bad = register_points(flipped, measured_of(PLANAR), min_mirror_fre_mm=0.0)
+    assert bad.fre_mm < 1e-9
+    true_flipped_target = target * [-1.0, 1.0, 1.0]          # where it is in that image
+    mapped = apply(bad.T_image_measured, measured_of(target[None])[0])
+    assert np.linalg.norm(mapped - true_flipped_target) > 70.0  # mirrored through the plane
+    assert mirror_fre(PLANAR) < 1e-9
+    with pytest.raises(RegistrationError, match="planar.*mirror.*flipped axis"):
+        register_points(PLANAR, measured_of(PLANAR))
+    with pytest.raises(RegistrationError, match="planar"):
+        register_points(FIDUCIALS[:3], measured_of(FIDUCIALS[:3]))   # 3 pins: always planar
+    # The skull-base layout is far from planar: a flipped image shows FRE ≥ its mirror FRE,
+    # which the FRE limit refuses.
+    ok = register_points(FIDUCIALS, measured_of(FIDUCIALS))
+    assert ok.mirror_fre_mm == pytest.approx(mirror_fre(FIDUCIALS)) and ok.mirror_fre_mm > 20
+    assert ok.as_dict()["configuration"]["mirror_fre_mm"] == pytest.approx(ok.mirror_fre_mm)
+    caught = register_points(FIDUCIALS * [-1.0, 1.0, 1.0], measured_of(FIDUCIALS), fle_mm=0.1)
+    assert caught.fre_mm >= ok.mirror_fre_mm - 1e-9
+
+
+def test_planar_refusal_says_how_far_off_the_plane_a_pin_must_go():
+    why = planar_refusal(PLANAR, 2.0)
+    assert why is not None and "min_mirror_fre_mm" in why
+    need = float(why.split("Add a fiducial ≥ ")[1].split(" mm")[0])
+    c = PLANAR.mean(axis=0)
+    assert mirror_fre(np.vstack([PLANAR, c + [0, 0, 1.02 * need]])) >= 2.0
+    assert mirror_fre(np.vstack([PLANAR, c + [0, 0, 0.9 * need]])) < 2.0
+    assert planar_refusal(FIDUCIALS, 2.0) is None
+    with pytest.raises(RegistrationError, match="min_mirror_fre_mm must be"):
+        register_points(FIDUCIALS, measured_of(FIDUCIALS), min_mirror_fre_mm=float("nan"))
+
+
+@settings(max_examples=40)
+@given(points=st.lists(point, min_size=4, max_size=10), q=st.tuples(*[st.floats(-1.0, 1.0)] * 4),
+       t=point, planar=st.booleans())
+def test_mirror_fre_is_rigid_invariant_zero_when_planar_and_bounded_by_the_plane_distance(
+        points, q, t, planar):
+    y = np.array(points)
+    if planar:
+        y[:, 2] = -3.0
+    _, _, s, _ = configuration_axes(y)
+    assume(s[1] > 1.0)
+    assume(np.linalg.norm(q) > 0.1)
+    m = mirror_fre(y)
+    scale = 1e-9 * (1.0 + np.abs(y).max() + np.abs(t).max())
+    moved = apply(make_transform(quat_to_matrix(q), t), y)
+    assert mirror_fre(moved) == pytest.approx(m, abs=1e3 * scale)
+    # Mirroring through the best-fit plane moves each point by twice its distance to it.
+    assert m <= 2.0 * s[2] + 1e3 * scale
+    if planar:
+        assert m <= 1e3 * scale
 
 
 # --------------------------------------------------------------------------- refusals
@@ -205,9 +272,12 @@ def test_refusals():
     with pytest.raises(RegistrationError, match="collinear"):
         predict_tre(line, [0, 0, 0], 1.0)
     thin = line + np.array([[0.0, 0.5, -0.5], [0, -0.5, 0.5], [0, 0.5, 0], [0, 0, 0.5]])
+    with pytest.raises(RegistrationError, match="planar.*Spread the fiducials out of line"):
+        register_points(thin, measured_of(thin), fle_mm=0.01)
     with pytest.raises(RegistrationError, match="near-degenerate"):
-        register_points(thin, measured_of(thin), fle_mm=0.5)
-    ok = register_points(thin, measured_of(thin), fle_mm=0.01)   # small against the layout
+        register_points(thin, measured_of(thin), fle_mm=0.5, min_mirror_fre_mm=0.0)
+    ok = register_points(thin, measured_of(thin), fle_mm=0.01,   # small against the layout
+                         min_mirror_fre_mm=0.0)
     assert ok.fre_mm < 1e-9
     with pytest.raises(RegistrationError, match="pair one to one"):
         register_points(FIDUCIALS, measured_of(FIDUCIALS)[:5])

@@ -386,6 +386,22 @@ def test_wrong_pin_is_refused_retry_works_and_failed_verification_blocks_fixture
     assert not wiz.fixture_allowed
 
 
+def test_planar_pins_are_refused_with_the_reason(calibrated):
+    w = calibrated
+    # Four pins in one plane through the divot (robot frame), so in the image too.
+    w.pins_robot = w.p0 + np.array([[30, 0, -10], [-25, 20, -10], [0, -30, -10.0],
+                                    [10, 25, -10]])
+    w.pins_image = apply(w.tracker.T_image_robot, w.pins_robot)
+    wiz = w.wizard(steps=("registration",))
+    wiz.start()
+    step = w.touch(wiz, w.pins_robot)
+    assert step.state is StepState.FAILED
+    assert not step.quality["mirror_fre_mm"].ok and step.quality["fre_mm"].ok
+    assert any("planar" in p and "mirror" in p for p in step.problems), step.problems
+    with pytest.raises(CalibrationError):
+        wiz.accept()
+
+
 def test_unordered_pins_and_tracker_frame(calibrated):
     w = calibrated
     wiz = w.wizard(steps=("registration",), settings=WizardSettings(

@@ -35,7 +35,7 @@ from .errors import CalibrationError
 from .markups import read_markups
 from .pivot import METHODS, calibrate_pivot
 from .pose_files import PoseFileError, read_numeric_csv, read_poses, read_text, units_warnings
-from .registration import register_points, tre_map
+from .registration import MIN_MIRROR_FRE_MM, register_points, tre_map
 
 __all__ = [
     "PoseFileError",
@@ -142,7 +142,8 @@ def cmd_calibrate_register(args) -> int:
             "use --unordered to match them by geometry)")
     try:
         res = register_points(image.positions_lps, measured, labels=image.labels,
-                              fle_mm=args.fle, targets=targets, unordered=args.unordered)
+                              fle_mm=args.fle, targets=targets, unordered=args.unordered,
+                              min_mirror_fre_mm=args.min_mirror_fre)
     except CalibrationError as exc:
         raise CalibrationError(f"{args.image_points} / {args.measured_points}: {exc}") from None
     doc = {"image_points": str(args.image_points), "image_source_space": image.source_space,
@@ -266,6 +267,11 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     reg.add_argument("--unordered", action="store_true",
                      help="the measured points are in any order: match them to the fiducials "
                           "by their geometry (refused when ambiguous)")
+    reg.add_argument("--min-mirror-fre", type=float, metavar="MM", default=MIN_MIRROR_FRE_MM,
+                     help="refuse (nearly) planar fiducials: those whose mirror image fits "
+                          "them with an FRE below this, so that an image with a flipped axis "
+                          f"would register as well (default {MIN_MIRROR_FRE_MM:g} mm; 0 "
+                          "accepts planar sets)")
     reg.add_argument("--json", action="store_true", help="one JSON document")
     reg.set_defaults(func=cmd_calibrate_register)
     return cal

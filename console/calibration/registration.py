@@ -39,9 +39,20 @@ Validity of the predicted TRE (and refusals, :class:`RegistrationError`): fewer 
 mismatched counts, collinear fiducials (``sqrt(λ_2) ≤ 1e-6 · sqrt(λ_1)``: the rotation about
 the line is undetermined), and near-degenerate configurations for the prediction: the formula
 is first order in ``FLE / f_k`` (isotropic, independent, identically distributed FLE), so it
-is refused when ``min_k f_k < min_extent_to_fle · FLE`` (default 10). A planar (but not
-collinear) set is a valid registration and the formula holds for it (``f_k > 0`` for every
-axis); its larger TRE off the plane is what the prediction shows.
+is refused when ``min_k f_k < min_extent_to_fle · FLE`` (default 10).
+
+Planar and near-planar sets are refused too (``min_mirror_fre_mm``, default
+:data:`MIN_MIRROR_FRE_MM`), not because their fit is undetermined (it is unique for any
+non-collinear set, and the TRE formula holds with every ``f_k > 0``) but because they cannot
+detect a **mirrored image**: the mirror image of a planar set is a proper rotation of it, so
+image fiducials read with one axis flipped (RAS taken for LPS, a mirrored CT) register with
+the same small FRE, and every target off the fiducials' plane lands on the wrong side of it —
+a silent wrong geometry. :func:`mirror_fre` is the FRE of the best proper rigid fit of the
+fiducials onto their own mirror image (≈ twice their RMS distance from the best-fit plane; 0
+for any 3 pins): the FRE a flipped image would show. Below ``min_mirror_fre_mm`` (2 mm, twice
+the wizard's default FRE limit) a flipped image could pass the FRE check, so the set is
+refused and the message says how far off the plane a pin must go. ``min_mirror_fre_mm=0``
+accepts planar sets (a user who knows the image's handedness is right).
 
 Unordered matching (``match_unordered``): for ≤ 8 fiducials, every permutation is scored by
 how well it preserves the pairwise distances (rigid motions preserve them), the 64 best are
@@ -55,6 +66,7 @@ best FRE + 1e-9 mm) — e.g. symmetric fiducial layouts.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,11 +76,14 @@ from .errors import CalibrationError
 
 __all__ = [
     "MIN_EXTENT_TO_FLE",
+    "MIN_MIRROR_FRE_MM",
     "RegistrationError",
     "RegistrationResult",
     "TREMap",
     "configuration_axes",
     "match_unordered",
+    "mirror_fre",
+    "planar_refusal",
     "predict_tre",
     "register_points",
     "rigid_fit",
@@ -79,6 +94,9 @@ __all__ = [
 #: Refuse a TRE prediction when the smallest RMS fiducial distance from a principal axis is
 #: below this many FLEs (the formula is first order in FLE / f_k).
 MIN_EXTENT_TO_FLE = 10.0
+#: Refuse a fiducial set whose own mirror image fits it with an FRE below this (mm): a
+#: mirrored (axis-flipped) image would register nearly as well (module docstring).
+MIN_MIRROR_FRE_MM = 2.0
 _COLLINEAR_RTOL = 1e-6
 _EXHAUSTIVE_MAX = 8
 _EXHAUSTIVE_REFINE = 64
@@ -99,7 +117,8 @@ class RegistrationResult:
     per fiducial in input (image) order: ``residuals_mm`` (N, 3) = ``T m_i − y_i``,
     ``residual_norms_mm`` (N,), ``loo_errors_mm`` (N,) with NaN where undefined (shown as
     ``None`` in :meth:`as_dict`). ``principal_rms_mm`` (3,) = sqrt(λ_k), ``axis_rms_mm`` (3,)
-    = f_k, ``axes`` (3, 3) rows e_k. ``tre_mm`` maps target name → predicted RMS TRE (mm).
+    = f_k, ``axes`` (3, 3) rows e_k, ``mirror_fre_mm`` :func:`mirror_fre`. ``tre_mm``
+    maps target name → predicted RMS TRE (mm).
     """
 
     T_image_measured: np.ndarray
@@ -118,6 +137,7 @@ class RegistrationResult:
     principal_rms_mm: np.ndarray
     axis_rms_mm: np.ndarray
     rotation_deg: float
+    mirror_fre_mm: float = float("nan")
     tre_mm: dict[str, float] = field(default_factory=dict)
     targets_mm: dict[str, list[float]] = field(default_factory=dict)
     matching: dict | None = None
@@ -157,6 +177,7 @@ class RegistrationResult:
                 "principal_axes": self.axes.tolist(),
                 "principal_rms_mm": [float(v) for v in self.principal_rms_mm],
                 "axis_rms_mm": [float(v) for v in self.axis_rms_mm],
+                "mirror_fre_mm": self.mirror_fre_mm,
             },
             "matching": self.matching,
         }
@@ -254,6 +275,58 @@ def _check_configuration(image: np.ndarray, name: str) -> None:
             f"{name}: the fiducials are collinear (principal RMS extents "
             f"{s[0]:.3g}, {s[1]:.3g}, {s[2]:.3g} mm); the rotation about their line is "
             "undetermined")
+
+
+def mirror_fre(image_points) -> float:
+    """FRE (mm) of the best proper rigid fit of a fiducial set (N, 3) onto its mirror image.
+
+    What a registration to a mirrored (one axis flipped) image of these fiducials would show
+    as FRE at best: 0 for a planar set, about twice the RMS distance from the best-fit plane
+    otherwise. Every mirror is the same up to a rigid motion, so mirroring x is enough.
+    """
+    y = np.asarray(image_points, dtype=np.float64)
+    flipped = y * np.array([-1.0, 1.0, 1.0])
+    T = rigid_fit_batch(y, flipped)
+    r = apply(T, y) - flipped
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+
+def planar_refusal(image_points, min_mirror_fre_mm: float = MIN_MIRROR_FRE_MM) -> str | None:
+    """Why a fiducial set (N, 3) is refused as (nearly) planar, or None when it is not
+    (its :func:`mirror_fre` ≥ ``min_mirror_fre_mm``; module docstring)."""
+    image = np.asarray(image_points, dtype=np.float64)
+    mfre = mirror_fre(image)
+    if mfre >= min_mirror_fre_mm:
+        return None
+    c, axes, s, _ = configuration_axes(image)
+    off = np.abs((image - c) @ axes[2])
+    need = _off_plane_needed_mm(image, min_mirror_fre_mm)
+    fix = (f"Add a fiducial ≥ {need:.2g} mm off the plane of the others" if need is not None
+           else "Spread the fiducials out of line and off one plane")
+    return (f"the {len(image)} fiducials are (nearly) planar: they lie within "
+            f"{off.max():.3g} mm of one plane (RMS {s[2]:.3g} mm), so their mirror image fits "
+            f"them with FRE {mfre:.3g} mm < {min_mirror_fre_mm:g} mm (min_mirror_fre_mm). An "
+            "image with a flipped axis (RAS read as LPS, a mirrored CT) would register as "
+            f"well and put every target off that plane on its mirror side. {fix}, or set "
+            "min_mirror_fre_mm to 0 to accept a planar set knowing the image's handedness is "
+            "right")
+
+
+def _off_plane_needed_mm(image: np.ndarray, min_mirror_fre_mm: float) -> float | None:
+    """Height (mm) above the centroid, along the set's plane normal, at which one added
+    fiducial brings :func:`mirror_fre` of the set to ``min_mirror_fre_mm`` (bisection);
+    None when no single added fiducial can (a nearly collinear set stays planar with one)."""
+    c, axes, s, _ = configuration_axes(image)
+    lo, hi = 0.0, 10.0 * (min_mirror_fre_mm + s[0]) * math.sqrt(len(image) + 1)
+    if mirror_fre(np.vstack([image, c + hi * axes[2]])) < min_mirror_fre_mm:
+        return None
+    for _ in range(50):
+        z = 0.5 * (lo + hi)
+        if mirror_fre(np.vstack([image, c + z * axes[2]])) < min_mirror_fre_mm:
+            lo = z
+        else:
+            hi = z
+    return hi
 
 
 def rigid_fit(measured_points, image_points) -> np.ndarray:
@@ -409,13 +482,16 @@ def match_unordered(image_points, measured_points, ambiguity_ratio: float = 3.0
 
 def register_points(image_points, measured_points, *, labels=None, fle_mm: float | None = None,
                     targets: dict | None = None, unordered: bool = False,
-                    min_extent_to_fle: float = MIN_EXTENT_TO_FLE) -> RegistrationResult:
+                    min_extent_to_fle: float = MIN_EXTENT_TO_FLE,
+                    min_mirror_fre_mm: float = MIN_MIRROR_FRE_MM) -> RegistrationResult:
     """Register measured fiducials (N, 3) onto image fiducials (N, 3), both mm.
 
     ``labels``: one name per image fiducial (default ``F1..FN``). ``fle_mm``: RMS 3-D FLE;
     ``None`` estimates it from the FRE (``fle_source`` says which). ``targets``: name →
     image-frame point (3,) at which to predict TRE. ``unordered``: pair the measured points by
-    :func:`match_unordered` first. Raises RegistrationError (module docstring: refusals).
+    :func:`match_unordered` first. ``min_mirror_fre_mm``: refuse (near-)planar sets whose
+    mirror image fits them better than this (0 accepts them). Raises RegistrationError
+    (module docstring: refusals).
     """
     y = _as_point_set(image_points, "image points")
     m = _as_point_set(measured_points, "measured points")
@@ -426,6 +502,12 @@ def register_points(image_points, measured_points, *, labels=None, fle_mm: float
     if len(labels) != n:
         raise RegistrationError(f"{len(labels)} labels for {n} image fiducials")
     _check_configuration(y, "image points")
+    if not (np.isfinite(min_mirror_fre_mm) and min_mirror_fre_mm >= 0.0):
+        raise RegistrationError(f"min_mirror_fre_mm must be a finite value ≥ 0 mm, got "
+                                f"{min_mirror_fre_mm!r}")
+    why = planar_refusal(y, float(min_mirror_fre_mm))
+    if why is not None:
+        raise RegistrationError(why)
     matching = None
     if unordered:
         order, matching = match_unordered(y, m)
@@ -468,4 +550,5 @@ def register_points(image_points, measured_points, *, labels=None, fle_mm: float
         residual_norms_mm=norms, loo_errors_mm=_leave_one_out(m, y), fle_mm=float(fle),
         fle_source=fle_source, n_fiducials=n, labels=labels, image_points_mm=y,
         measured_points_mm=m, centroid_mm=c, axes=axes, principal_rms_mm=s, axis_rms_mm=f,
-        rotation_deg=angle, tre_mm=tre, targets_mm=tpos, matching=matching)
+        rotation_deg=angle, mirror_fre_mm=mirror_fre(y), tre_mm=tre, targets_mm=tpos,
+        matching=matching)

@@ -68,7 +68,7 @@ from .errors import CalibrationError
 from .gravity import GravityFit, GravityModel
 from .handeye import HandEyeResult, hand_eye_residuals
 from .pivot import PivotResult, pivot_residuals
-from .registration import RegistrationResult
+from .registration import RegistrationResult, mirror_fre
 
 __all__ = [
     "KINDS",
@@ -149,6 +149,7 @@ class StoreThresholds:
     hand_eye_refuse_flagged: bool = True
     registration_max_fre_mm: float = 1.0
     registration_max_tre_mm: float = 1.0
+    registration_min_mirror_fre_mm: float = 2.0
     gravity_max_heldout_rms_force_n: float = 0.1
     rigid_tol: float = 1e-6
 
@@ -399,6 +400,12 @@ def _check_registration(m: dict, s: dict, w: _Where, th: StoreThresholds, full: 
     if fre > th.registration_max_fre_mm:
         raise (wm / "fre_mm").error(
             f"{fre:.4g} mm > {th.registration_max_fre_mm:g} mm (registration_max_fre_mm)")
+    mfre = mirror_fre(y)
+    if mfre < th.registration_min_mirror_fre_mm:
+        raise (ws / "image_points_mm").error(
+            f"(nearly) planar fiducials: their mirror image fits them with FRE {mfre:.3g} mm "
+            f"< {th.registration_min_mirror_fre_mm:g} mm (registration_min_mirror_fre_mm), so "
+            "this registration could not have detected a mirrored image")
     for k, v in tre.items():
         if v > th.registration_max_tre_mm:
             raise (wm / "tre_mm" / k).error(

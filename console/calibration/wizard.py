@@ -76,7 +76,7 @@ from .errors import CalibrationError
 from .gravity import GravityThresholds, fit_gravity, plan_sweep
 from .handeye import HandEyeThresholds, calibrate_hand_eye, check_pose_diversity
 from .pivot import calibrate_pivot, pivot_aos, pivot_residuals
-from .registration import register_points, rigid_fit
+from .registration import planar_refusal, register_points, rigid_fit
 from .store import CalibrationSet, CalibrationStore, StoreThresholds
 
 __all__ = [
@@ -139,6 +139,9 @@ class WizardThresholds:
     ``pivot_max_outlier_fraction``: the share of poses whose 3-D residual exceeds 3 × the RMS
     (the AOS outlier rule) above which the pivot is refused (the burr left the divot);
     ``registration_max_residual_mm``: largest single-fiducial residual (a wrong pin);
+    ``registration_min_mirror_fre_mm``: (nearly) planar pins are refused, since a mirrored
+    image would register onto them as well (:func:`.registration.planar_refusal`; 0 accepts
+    them);
     ``verification_max_error_mm``: landmark distance in the image.
     """
 
@@ -158,6 +161,7 @@ class WizardThresholds:
     registration_max_fre_mm: float = 1.0
     registration_max_residual_mm: float = 1.0
     registration_max_tre_mm: float = 1.0
+    registration_min_mirror_fre_mm: float = 2.0
     verification_max_error_mm: float = 1.0
 
     def __post_init__(self) -> None:
@@ -1228,8 +1232,10 @@ class RegistrationStep(_TouchStep):
                 "residuals_mm": None}
         if k >= 3 and not self.settings.unordered:
             try:
+                # Live residuals only (3 pins are always planar): the solve judges the set.
                 r = register_points(w.fiducials_image_mm[:k], np.array(self._recorded),
-                                    labels=w.fiducial_labels[:k], fle_mm=self.settings.fle_mm)
+                                    labels=w.fiducial_labels[:k], fle_mm=self.settings.fle_mm,
+                                    min_mirror_fre_mm=0.0)
                 live.update(fre_mm=r.fre_mm, residuals_mm=dict(zip(
                     r.labels, (float(v) for v in r.residual_norms_mm), strict=True)))
             except CalibrationError as exc:
@@ -1242,7 +1248,8 @@ class RegistrationStep(_TouchStep):
         self._run_solve(f"{len(measured)} pins", register_points,
                         (w.fiducials_image_mm, measured),
                         dict(labels=w.fiducial_labels, fle_mm=s.fle_mm,
-                             targets=w.targets_image_mm, unordered=s.unordered),
+                             targets=w.targets_image_mm, unordered=s.unordered,
+                             min_mirror_fre_mm=0.0),  # judged below, with the result shown
                         lambda res, exc: self._solved(res, exc, measured))
 
     def _solved(self, res, exc, measured: np.ndarray) -> None:
@@ -1265,6 +1272,10 @@ class RegistrationStep(_TouchStep):
                                                   res.labels)
         for name, v in res.tre_mm.items():
             quality[f"tre_mm[{name}]"] = _le(v, th.registration_max_tre_mm)
+        quality["mirror_fre_mm"] = _ge(res.mirror_fre_mm, th.registration_min_mirror_fre_mm)
+        if not quality["mirror_fre_mm"].ok:
+            problems.append(planar_refusal(res.image_points_mm,
+                                           th.registration_min_mirror_fre_mm))
         self.live = {**self.live, "fre_mm": res.fre_mm, "fle_mm": res.fle_mm,
                      "fle_source": res.fle_source, "tre_mm": dict(res.tre_mm),
                      "residuals_mm": dict(zip(res.labels, (float(v) for v in
