@@ -38,6 +38,10 @@ BACKENDS = ("sim", "rems")
 #: Shown in the status and the UI banner while the REMS backend runs on the simulator's model.
 SIM_GROUND_TRUTH_WARNING = "SIM GROUND TRUTH — not for a real robot"
 
+#: Shown while ``--calibrate`` runs without an applied calibration.
+UNCALIBRATED_WARNING = ("UNCALIBRATED — no fixture: calibrate in the Calibration tab and "
+                        "apply the result")
+
 #: Why ``--backend rems`` without a calibration does not start.
 NEEDS_CALIBRATION = (
     "--backend rems needs the geometry from a calibration: T_image_robot (registration), "
@@ -99,20 +103,39 @@ class ConsoleOptions:
     units: str = "mm"
     calibration: str | None = None
     sim_ground_truth: bool = False
+    # ``--calibrate`` (rems): start with the calibration file absent or incomplete and make
+    # it in the console's wizard (live tracker topics, the pins and landmark from 3D Slicer
+    # markups); until a complete calibration is applied the loop knows no geometry (no
+    # fixture, no drilling: the robot's own compliance only).
+    calibrate: bool = False
+    fiducials: str | None = None
+    landmark: str | None = None
+    tracker_prefix: str = "/atracsys"
+    tracker_markers: tuple[str, str] = ("drill", "ref")
+    tracker_units: str = "mm"
     warmup_ticks: int = 5  # ticks before the loop thread starts (loads compiled kernels)
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r}: valid {', '.join(BACKENDS)}")
         preset(self.preset)  # ValueError listing the presets
-        if self.backend != "rems" and (self.sim_ground_truth or self.calibration):
-            raise ValueError("--sim-ground-truth and --calibration apply to --backend rems "
-                             "(the sim backend is its own ground truth)")
+        if self.backend != "rems" and (self.sim_ground_truth or self.calibration
+                                       or self.calibrate):
+            raise ValueError("--sim-ground-truth, --calibration and --calibrate apply to "
+                             "--backend rems (the sim backend is its own ground truth)")
         if self.backend == "rems":
             if self.sim_ground_truth and self.calibration:
                 raise ValueError("--sim-ground-truth and --calibration exclude each other")
             if not self.sim_ground_truth and not self.calibration:
                 raise ValueError(NEEDS_CALIBRATION)
+            if self.calibrate and not (self.calibration and self.fiducials and self.landmark):
+                raise ValueError("--calibrate needs --calibration FILE (the file the wizard "
+                                 "writes; absent or incomplete is fine), --fiducials MARKUPS "
+                                 "(the pins in the image) and --landmark MARKUPS (the "
+                                 "verification landmark)")
+        elif self.fiducials or self.landmark:
+            raise ValueError("--fiducials and --landmark apply to --backend rems --calibrate "
+                             "(the simulator places its own pins)")
 
 
 class Console:
@@ -183,7 +206,7 @@ class Console:
         T_ee_tip, load, bias; the anatomy placed as ``sim_rig`` places it), otherwise the
         calibration file (:func:`load_rig_calibration`).
         """
-        from .control.loop import ControlLoop, LoopConfig
+        from .control.loop import ControlLoop, LoopConfig, no_compensation
         from .control.params import ParamStore
         from .drilling.metrics import TrialMetrics
         from .drilling.volume import DrillVolume
@@ -191,17 +214,22 @@ class Console:
 
         opt = self.options
         geometry = None if opt.sim_ground_truth else \
-            load_rig_calibration(opt.calibration, opt.burr_radius_mm)
+            rig_calibration_or_none(opt.calibration, opt.burr_radius_mm, opt.calibrate)
         backend = make_rems_backend(opt.ns, opt.rate_hz, opt.units)
         try:
             if opt.sim_ground_truth:
                 T_robot_image, p_ee_tip, compensate = self._sim_ground_truth(start)
                 self._sim_control = self._connect_sim_control(backend)
                 source = "sim-ground-truth"
+            elif isinstance(geometry, str):  # --calibrate, nothing usable yet
+                T_robot_image, p_ee_tip, compensate = np.eye(4), np.zeros(3), None
+                source = geometry
+                params = dataclasses.replace(params, vf_on=False)
             else:
                 T_robot_image, p_ee_tip, compensate, source = geometry
             config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=p_ee_tip,
-                                gravity=compensate, rate_hz=opt.rate_hz)
+                                gravity=compensate or no_compensation, rate_hz=opt.rate_hz,
+                                geometry_known=compensate is not None)
             drill = DrillVolume.from_segmentation(self.seg, critical=list(self.fields.names))
             ref = params.fixture[0]
             metrics = TrialMetrics(self.fields.names, ref.tau0_mm, ref.tauf_mm,
@@ -279,8 +307,14 @@ class Console:
         compensation come from, and the warning the UI shows (None when none)."""
         if self.options.backend == "sim":
             return {"source": "simulator", "warning": None}
+        if not self.loop.config.geometry_known:
+            return {"source": self.rig.geometry_source, "known": False,
+                    "warning": UNCALIBRATED_WARNING}
         src = self.rig.geometry_source
-        return {"source": src,
+        applied = self.calibration.applied if hasattr(self, "calibration") else None
+        if applied is not None:
+            src = f"calibration applied in the console ({self.calibration.path})"
+        return {"source": src, "known": True,
                 "warning": SIM_GROUND_TRUTH_WARNING if src == "sim-ground-truth" else None}
 
     # ------------------------------------------------------------------ lifecycle
@@ -454,6 +488,10 @@ class Console:
         for key in ("vf_on", "drill_on"):
             if key in doc:
                 changes[key] = _bool(doc[key], key)
+        if changes.get("vf_on") and not self.loop.config.geometry_known:
+            raise CommandError("vf_on: no calibration is applied yet (--calibrate), so where "
+                               "the burr is in the image is unknown; finish the calibration "
+                               "and apply it first")
         if "mode" in doc:
             if doc["mode"] not in MODES:
                 raise CommandError(f"mode {doc['mode']!r}: valid {', '.join(MODES)}")
@@ -629,6 +667,25 @@ class RemsRig:
     metrics: object
     T_robot_image: np.ndarray
     geometry_source: str
+
+
+def rig_calibration_or_none(path: str, burr_radius_mm: float, calibrate: bool):
+    """:func:`load_rig_calibration`'s answer, or with ``calibrate`` (``--calibrate``) the
+    reason the loop starts without geometry (a string) when the file is absent or not yet
+    complete. A file that exists but is broken (bad JSON, another tool, edited results) is
+    refused either way: the wizard would otherwise write over it."""
+    from pathlib import Path
+
+    if not calibrate:
+        return load_rig_calibration(path, burr_radius_mm)
+    if not Path(path).exists():
+        return f"uncalibrated: {path} does not exist yet (the wizard writes it)"
+    try:
+        return load_rig_calibration(path, burr_radius_mm)
+    except ValueError as exc:
+        if "incomplete for the loop" in str(exc) or "reference marker" in str(exc):
+            return f"uncalibrated: {exc}"
+        raise
 
 
 def load_rig_calibration(path: str, burr_radius_mm: float):

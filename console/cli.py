@@ -212,7 +212,11 @@ def cmd_run(args) -> int:
                              burr_radius_mm=args.burr_radius, rate_hz=rate, seed=args.seed,
                              ns=args.ns,
                              units=args.units, calibration=args.calibration,
-                             sim_ground_truth=args.sim_ground_truth)
+                             sim_ground_truth=args.sim_ground_truth, calibrate=args.calibrate,
+                             fiducials=args.fiducials, landmark=args.landmark,
+                             tracker_prefix=args.tracker_prefix,
+                             tracker_markers=tuple(args.tracker_markers),
+                             tracker_units=args.tracker_units)
     if args.backend == "rems":
         code = _check_rems(options)  # calibration and ROS, before the slow steps
         if code:
@@ -287,12 +291,18 @@ def _serve_replay(args, serve, t_start: float) -> int:
 def _check_rems(options) -> int:
     """``run --backend rems``'s early checks: the calibration loads, ROS 1 imports (the
     install hint otherwise). 0 when fine, else the exit status (message printed)."""
-    from .app import load_rig_calibration
+    from .app import rig_calibration_or_none
     from .robots import ros1
 
     if options.calibration:
         # ValueError (CalibrationError): exit 2 with the message, before the slow steps
-        load_rig_calibration(options.calibration, options.burr_radius_mm)
+        rig_calibration_or_none(options.calibration, options.burr_radius_mm,
+                                options.calibrate)
+    if options.calibrate:
+        from .calibration.markups import read_markups
+
+        read_markups(options.fiducials)  # a bad file: exit 2 naming it, before the slow steps
+        read_markups(options.landmark)
     ok, why = ros1.available()
     if not ok:
         print(f"vfconsole: error: --backend rems: {why}", file=sys.stderr)
@@ -472,6 +482,26 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calibration", metavar="FILE",
                      help="rems: the calibration (registration, pivot/hand-eye, load model); "
                           "required with a real robot")
+    run.add_argument("--calibrate", action="store_true",
+                     help="rems: calibrate in the console's wizard (Calibration tab): "
+                          "--calibration FILE may be absent or incomplete (the wizard writes "
+                          "it); until a complete calibration is applied there is no fixture "
+                          "and no drilling (the robot's own compliance only)")
+    run.add_argument("--fiducials", metavar="MARKUPS",
+                     help="rems --calibrate: 3D Slicer markups (.mrk.json/.fcsv) of the pins "
+                          "in the image, touched in this order (≥ 4, not in one plane)")
+    run.add_argument("--landmark", metavar="MARKUPS",
+                     help="rems --calibrate: markups whose first point is the verification "
+                          "landmark (image)")
+    run.add_argument("--tracker-prefix", default="/atracsys",
+                     help="rems --calibrate: the tracker's CRTK topics "
+                          "<prefix>/<marker>/measured_cp (default %(default)s)")
+    run.add_argument("--tracker-markers", nargs=2, default=["drill", "ref"],
+                     metavar=("DRILL", "REF"),
+                     help="rems --calibrate: the drill and reference marker names "
+                          "(default: drill ref)")
+    run.add_argument("--tracker-units", choices=["mm", "m"], default="mm",
+                     help="rems --calibrate: the tracker topics' length unit")
     run.add_argument("--sim-ground-truth", action="store_true",
                      help="rems against `vfconsole sim-node` only: take the geometry and "
                           "load model from the simulator (never for a real robot)")

@@ -14,6 +14,7 @@ run everywhere.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -171,7 +172,7 @@ def test_console_over_ros_end_to_end(rosmaster):
                          10, "topics at the robot's rate")
         assert s["backend"] == "rems" and s["running"]
         assert s["geometry"] == {"source": "sim-ground-truth",
-                                 "warning": SIM_GROUND_TRUTH_WARNING}
+                                 "known": True, "warning": SIM_GROUND_TRUTH_WARNING}
         bt = s["backend_topics"]
         assert bt["connected"] and bt["ns"] == ns and bt["units"] == "mm"
         for topic in ("measured_cp", "measured_cf"):
@@ -285,7 +286,7 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
         assert r.status_code == 422 and "no virtual hand" in r.json()["detail"]
         assert client.post("/api/hand/reset").status_code == 200
         s = client.get("/api/status").json()
-        assert s["geometry"] == {"source": "calibration setup.json", "warning": None}
+        assert s["geometry"] == {"source": "calibration setup.json", "known": True, "warning": None}
         assert s["backend_topics"]["connected"]
         server = open_server("127.0.0.1", 0)
         try:
@@ -305,3 +306,112 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
         if console is not None:
             console.stop()
         node.close()
+
+
+def _markups(path, points, labels) -> str:
+    doc = {"@schema": "markups-schema-v1.0.3.json#", "markups": [{
+        "type": "Fiducial", "coordinateSystem": "LPS", "controlPoints": [
+            {"id": str(i), "label": lab, "position": [float(v) for v in p],
+             "positionStatus": "defined"}
+            for i, (p, lab) in enumerate(zip(points, labels, strict=True))]}]}
+    path.write_text(json.dumps(doc))
+    return str(path)
+
+
+def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
+    """``--backend rems --calibrate`` against the sim node over a real rosmaster: the console
+    starts without a calibration file (UNCALIBRATED: no distances, the fixture refused), the
+    wizard runs on the robot's CRTK topics and the tracker's (``/atracsys/<marker>/
+    measured_cp``): the gravity sweep and the hand-eye pose plan move the robot by
+    ``move_jp`` over ROS, and the hand-eye recovers the sim node's ground truth; an
+    incomplete set cannot be applied."""
+    from console.app import UNCALIBRATED_WARNING, CommandError, Console, ConsoleOptions
+    from console.calibration.console_wizard import default_points
+    from console.calibration.errors import CalibrationError
+    from console.calibration.wizard import (
+        GravitySweepSettings,
+        HandEyePlanSettings,
+        MotionSettings,
+        WizardSettings,
+    )
+    from console.robots import sim_node
+
+    seg, fields = phantom
+    stats = {s.name: s for s in seg.stats()}
+    pts = default_points(stats, fields.names)
+    fid = _markups(tmp_path / "pins.mrk.json", pts["pins"], pts["labels"])
+    mark = _markups(tmp_path / "landmark.mrk.json", [pts["landmark"]], ["L1"])
+    store = tmp_path / "setup.json"
+    fast = WizardSettings(
+        gravity=GravitySweepSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
+                                                           average_s=0.06)),
+        hand_eye=HandEyePlanSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
+                                                           average_s=0.1)))
+    ns = "/REMS/Calibrate"
+    node = Node(rosmaster, ns)
+    console = None
+    try:
+        console = Console(seg, fields, ConsoleOptions(
+            backend="rems", ns=ns, rate_hz=RATE_HZ, calibration=str(store), calibrate=True,
+            fiducials=fid, landmark=mark), sessions_dir=tmp_path, calibration_settings=fast)
+        console.start()
+        node.control(gui="enable", hand_target=None)  # hands off for the sweeps
+        deadline = time.monotonic() + 10
+        # Enabled in its GUI, then paused by the holding loop (no operator Enable).
+        while console.loop.snapshot is None or console.loop.snapshot.state not in (
+                "ENABLED", "PAUSED"):
+            assert time.monotonic() < deadline, "the robot never read ENABLED"
+            time.sleep(0.02)
+        s = console.status()
+        assert s["geometry"]["known"] is False
+        assert s["geometry"]["warning"] == UNCALIBRATED_WARNING
+        assert not console.params.current.vf_on
+        with pytest.raises(CommandError, match="no calibration is applied"):
+            console.update_params({"vf_on": True}, "test")
+        snap = console.loop.snapshot
+        assert np.all(np.isnan(snap.distances_mm)) and np.all(snap.f_c == 0.0)
+        cal = console.calibration
+        doc = cal.snapshot()
+        assert doc["available"] and not doc["simulated"] and not doc["can_simulate"]
+        assert doc["points"]["labels"] == pts["labels"]
+
+        def run(step: str) -> None:
+            cal.action("start", "test")
+            deadline = time.monotonic() + 180
+            while cal.wizard[step].state.value in ("collecting", "idle") or \
+                    cal.wizard[step].solving:
+                assert time.monotonic() < deadline, cal.wizard[step].instruction
+                cal.tick()
+                time.sleep(1 / 30)
+            st = cal.wizard[step]
+            assert st.state.value == "review", (st.state, st.problems, st.quality)
+            cal.action("accept", "test")
+
+        run("gravity")
+        run("hand_eye")
+        he = cal.store.current("hand_eye").metrics
+        X = np.array(he["T_ee_marker"])
+        assert np.linalg.norm(X[:3, 3] - sim_node.T_EE_MARKER[:3, 3]) < 0.2
+        Y = np.array(he["T_robot_tracker"])
+        np.testing.assert_allclose(Y, np.linalg.inv(sim_node.T_TRACKER_ROBOT), atol=0.2)
+        assert store.exists()
+        with pytest.raises(CalibrationError, match="cannot apply"):
+            cal.action("apply", "test")
+        assert not console.loop.config.geometry_known
+    finally:
+        if console is not None:
+            console.stop()
+        node.close()
+
+
+def test_calibrate_option_checks(capsys, tmp_path):
+    assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
+                          "--calibrate")) == 2
+    assert "--fiducials MARKUPS" in capsys.readouterr().err
+    assert main(_run_args("--fiducials", "pins.mrk.json")) == 2
+    assert "--backend rems --calibrate" in capsys.readouterr().err
+    bad = tmp_path / "pins.mrk.json"
+    bad.write_text("{")
+    assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
+                          "--calibrate", "--fiducials", str(bad), "--landmark", str(bad))) == 2
+    assert "pins.mrk.json" in capsys.readouterr().err

@@ -101,6 +101,24 @@ def default_points(stats: dict, critical) -> dict:
             "targets": targets, "landmark": landmark, "landmark_name": "stone top (L1)"}
 
 
+def rems_points(fiducials: str, landmark: str, stats: dict, critical) -> dict:
+    """Pins and landmark (image LPS mm) from 3D Slicer markups (``--fiducials``: every
+    defined point a pin, its label kept; ``--landmark``: its first point), the targets at
+    each critical anatomy's box centre (:func:`default_points`). CalibrationError naming the
+    file for a bad or empty one."""
+    from .markups import read_markups
+
+    pins = read_markups(fiducials)
+    mark = read_markups(landmark)
+    if len(pins.positions_lps) < 3:
+        raise CalibrationError(f"--fiducials {fiducials}: {len(pins.positions_lps)} pins; the "
+                               "registration needs ≥ 3 (≥ 4 off one plane)")
+    return {"pins": np.asarray(pins.positions_lps, dtype=float),
+            "labels": list(pins.labels), "targets": default_points(stats, critical)["targets"],
+            "landmark": np.asarray(mark.positions_lps[0], dtype=float),
+            "landmark_name": f"{mark.labels[0]} ({Path(landmark).name})"}
+
+
 class ConsoleCalibration:
     """The console's calibration manager (module docstring).
 
@@ -142,34 +160,61 @@ class ConsoleCalibration:
                 path = Path(console.options.calibration)
         self.path = Path(path)
         if not self.simulated:
-            # The REMS: the wizard needs a live tracker, not wired into this console yet;
-            # the tab shows the steps' instructions and the calibration file in force.
-            self.unavailable = ("the calibration wizard needs a live optical tracker (IGTL "
-                                "or ROS tracker topics), not wired into the console for "
-                                "--backend rems yet: calibrate with `vfconsole calibrate` "
-                                "and start with --calibration FILE")
-            try:
-                self.store = CalibrationStore.open(self.path, self.tool)
-            except CalibrationError as exc:
-                self.messages.append(f"calibration file: {exc}")
+            self._init_rems(console, settings, thresholds, solver)
             return
         from ..tracking.sim_tracker import SimTracker, SimTrackerConfig
 
         self.tracker = SimTracker(console.backend, SimTrackerConfig(
             seed=tracker_seed, T_image_robot=np.array(console.T_image_robot)))
         self.store = CalibrationStore(self.path, self.tool, setup="simulator")
-        if solver == "process":
-            self.solver = make_process_solver()  # the worker starts at the first Start
-            self._close_solver = weakref.finalize(self, self.solver.shutdown, wait=False,
-                                                  cancel_futures=True)
-        elif solver is not None:
-            self.solver, self._solver_warm = solver, True
+        self._make_solver(solver)
         pts = self.points
         self.wizard = CalibrationWizard(
             console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
             fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
             landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
             settings=settings, thresholds=thresholds, solver=self.solver)
+
+    def _init_rems(self, console, settings, thresholds, solver) -> None:
+        """The REMS (or the sim node): the store file given with ``--calibration``; with
+        ``--calibrate`` the wizard over the robot's CRTK topics and the tracker's
+        (:class:`~console.robots.rems.TrackerTopics`), pins and landmark from the
+        ``--fiducials`` / ``--landmark`` markups; without it the tab shows the file in force."""
+        opt = console.options
+        try:
+            self.store = CalibrationStore.open(self.path, self.tool)
+        except CalibrationError as exc:
+            self.messages.append(f"calibration file: {exc}")
+            self.unavailable = f"the calibration file cannot be used: {exc}"
+            return
+        if not opt.calibrate:
+            self.unavailable = ("this console runs on the calibration file as it is; start "
+                                "with --calibrate (plus --fiducials and --landmark markups) to "
+                                "calibrate in the wizard")
+            return
+        from ..robots.rems import TrackerConfig, TrackerTopics
+
+        self.points = rems_points(opt.fiducials, opt.landmark, console.stats,
+                                  console.fields.names)
+        self.tracker = TrackerTopics(TrackerConfig(
+            markers=tuple(opt.tracker_markers), prefix=opt.tracker_prefix,
+            units=opt.tracker_units))
+        self._make_solver(solver)
+        pts = self.points
+        self.wizard = CalibrationWizard(
+            console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
+            fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
+            landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
+            settings=settings, thresholds=thresholds, solver=self.solver,
+            drill_marker=opt.tracker_markers[0])
+
+    def _make_solver(self, solver) -> None:
+        if solver == "process":
+            self.solver = make_process_solver()  # the worker starts at the first Start
+            self._close_solver = weakref.finalize(self, self.solver.shutdown, wait=False,
+                                                  cancel_futures=True)
+        elif solver is not None:
+            self.solver, self._solver_warm = solver, True
 
     def close(self) -> None:
         """Shut the solver process down (a pending solve is dropped; idempotent). The wizard
@@ -182,6 +227,8 @@ class ConsoleCalibration:
             if self._close_solver is not None:
                 self._close_solver()
             self.solver = None
+            if self.tracker is not None and hasattr(self.tracker, "close"):
+                self.tracker.close()
 
     def _warm_solver(self) -> None:
         """Start the worker and import the solvers in it while the step collects (once)."""

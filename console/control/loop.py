@@ -75,6 +75,11 @@ from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
 GravityHook = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (T_robot_ee, w_ee) -> w_ee
 
 
+#: How long after the loop's own ``resume`` a robot may still report PAUSED (s): a robot
+#: over ROS publishes its new operating state some ticks later.
+RESUME_GRACE_S = 0.5
+
+
 def no_compensation(T_robot_ee: np.ndarray, w_ee: np.ndarray) -> np.ndarray:
     """The default gravity hook: the raw sensor wrench (until calibration lands)."""
     return w_ee
@@ -139,6 +144,11 @@ class LoopConfig:
     gains: AdmittanceGains = field(default_factory=AdmittanceGains)  # velocity path only
     rate_hz: float = 1000.0
     force_stale_s: float = 0.1
+    #: False until a calibration is applied (``vfconsole run --backend rems --calibrate``):
+    #: where the burr is in the image is then unknown, so the loop computes no distance, no
+    #: fixture and no drilling (F_C = 0: the robot's own compliance only);
+    #: :meth:`ControlLoop.request_calibration` sets it.
+    geometry_known: bool = True
 
     def __post_init__(self) -> None:
         self.T_image_robot = np.asarray(self.T_image_robot, dtype=np.float64)
@@ -198,6 +208,9 @@ class ControlLoop:
         self.operator_estop = False
         self._ack_requested = False
         self._paused_by_loop = False
+        # Until when a PAUSED reading is the loop's own resume still on its way (a robot over
+        # ROS reports the new state some ticks later): not "paused by someone else".
+        self._resume_pending_until = -math.inf
         # Calibration motion (module docstring): requested by another thread, entered and
         # aborted by the tick; the queued calibration swap (applied between ticks).
         self._calib_request: bool | None = None
@@ -256,7 +269,14 @@ class ControlLoop:
             w_comp = np.array(w_ee, dtype=np.float64)  # (a hook may reuse its buffer)
             if not _finite6(w_ee):
                 self._compensated_ok = usable = False
-        if usable:
+        located = usable and self.config.geometry_known
+        if usable and not located:
+            # No calibration yet: no burr position in the image, so no distance, no fixture.
+            self._f_hand[:] = T[:3, :3] @ w_ee[:3]
+            self._f_c[:] = 0.0
+            for buf in (self._f_sdf, self._dist, self._dirs_image, self._p_image):
+                buf[...] = np.nan
+        elif located:
             R = T[:3, :3]
             self._f_hand[:] = R @ w_ee[:3]
             p_robot_tip = T[:3, :3] @ self.config.p_ee_tip + T[:3, 3]
@@ -287,6 +307,9 @@ class ControlLoop:
             if st.state is OperatingState.PAUSED and self._paused_by_loop:
                 self.backend.state_command("resume")
                 self._paused_by_loop = False
+                self._resume_pending_until = self.clock() + RESUME_GRACE_S
+            elif st.state is not OperatingState.PAUSED:
+                self._resume_pending_until = -math.inf
             self.hold = True
         else:
             self._gate_robot(decision.hold, st.state)
@@ -294,12 +317,12 @@ class ControlLoop:
             # the safety layer has latched a fault for every such input already).
             self.hold = decision.hold or not usable or st.state is not OperatingState.ENABLED
             self._command(self.hold, decision)
-        if self.drill is not None and P.drill_on and usable:
+        if self.drill is not None and P.drill_on and located:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
             removed = counts.copy()  # the drill's buffer is overwritten next tick
             if self.metrics is not None:
                 self.metrics.update(self.dt, self._dist, counts)
-        elif self.metrics is not None and usable:
+        elif self.metrics is not None and located:
             self.metrics.update(self.dt, self._dist, None)
         self.tick_index += 1
         faults = (decision.fault.message,) if decision.fault is not None else ()
@@ -372,6 +395,10 @@ class ControlLoop:
         if state in (OperatingState.DISABLED, OperatingState.FAULT):
             return f"robot {state.value}"
         if state is OperatingState.PAUSED and not self._paused_by_loop:
+            if self.clock() <= self._resume_pending_until:
+                return ""  # our resume is on its way
+            if self._resume_pending_until > -math.inf:
+                return f"robot still paused {RESUME_GRACE_S:g} s after the console's resume"
             return "robot paused (not by the console)"
         if not usable:
             return "no usable pose/force sample"
@@ -411,6 +438,7 @@ class ControlLoop:
         cfg.T_image_robot = T
         cfg.p_ee_tip = p
         cfg.gravity = gravity
+        cfg.geometry_known = True
         self._R_robot_image = T[:3, :3].T.copy()
         new = {"T_image_robot": T.tolist(), "p_ee_tip_mm": p.tolist(),
                "gravity": getattr(gravity, "__qualname__", str(gravity)), **info}

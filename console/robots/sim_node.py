@@ -5,6 +5,8 @@
 admittance law, as in-process); the node publishes ``measured_cp``/``measured_cf`` at
 ``--rate``, ``measured_js``/``setpoint_cp``/tracker at ≤ 100 Hz, ``operating_state`` on
 every change and at 10 Hz; it follows ``compliance/servo_cf``, ``servo_cv``, ``move_cp``,
+``move_jp`` (sensor_msgs/JointState positions; CRTK's move_jp carries no speed, so the node
+moves at ``MOVE_JP_SPEED`` of each joint's velocity limit, as the calibration sweeps ask),
 ``state_command``
 (see ``console/robots/rems.py`` for types and units). Its tracker (an ideal one: no noise,
 no dropouts) publishes geometry_msgs/PoseStamped at ≤ 100 Hz (``SLOW_HZ``), frame_id
@@ -55,6 +57,8 @@ from .sim import SimConfig, SimulatedREMS
 from .sim_physics import ForceSensor
 
 PHYSICS_HZ = 1000.0
+#: move_jp speed (fraction of each joint's velocity limit): the wizard's sweep speed.
+MOVE_JP_SPEED = 0.3
 WATCHDOG_S = 0.05
 #: measured_js, setpoint_cp and the tracker publish at most this often (Python publishing
 #: every topic at 500 Hz saturates 2 cores; the loop needs only measured_cp/measured_cf).
@@ -119,6 +123,7 @@ class SimNode:
             rospy.Subscriber(t("compliance/servo_cf"), gm.WrenchStamped, self._on_servo_cf, **kw),
             rospy.Subscriber(t("servo_cv"), gm.TwistStamped, self._on_servo_cv, **kw),
             rospy.Subscriber(t("move_cp"), gm.PoseStamped, self._on_move_cp, queue_size=1),
+            rospy.Subscriber(t("move_jp"), sm.JointState, self._on_move_jp, queue_size=1),
             rospy.Subscriber(t("state_command"), crtk.StringStamped, self._on_state_command,
                              queue_size=10),
             rospy.Subscriber(t("sim/control"), std.String, self._on_control, queue_size=50),
@@ -156,6 +161,21 @@ class SimNode:
                 self.sim.move_cp(pose_from_msg(msg, self.scale))
             except ValueError as exc:
                 self.r.rospy.logwarn(f"move_cp refused: {exc}")
+
+    def _on_move_jp(self, msg) -> None:
+        with self._lock:
+            if not self._enabled():
+                self._not_enabled_cmds += 1
+                return
+            q = np.asarray(msg.position, dtype=np.float64)
+            if q.shape != (5,):
+                self.r.rospy.logwarn(f"move_jp refused: {q.size} positions, the REMS has 5")
+                return
+            try:
+                self.sim.move_jp(q * np.array([self.scale] * 3 + [1.0, 1.0]),
+                                 speed=MOVE_JP_SPEED)
+            except ValueError as exc:
+                self.r.rospy.logwarn(f"move_jp refused: {exc}")
 
     def _on_state_command(self, msg) -> None:
         cmd = msg.string.strip().lower()
