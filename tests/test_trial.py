@@ -402,3 +402,31 @@ def test_refused_load_compensation_is_an_invalid_force_sample(phantom, vf_on):
     assert snap.hold and snap.safety == "fault"
     assert loop.decision.fault.code == "force_invalid"
     assert np.all(np.isnan(snap.f_hand)) and np.all(snap.f_c == 0.0)
+
+
+def test_loop_without_geometry_computes_nothing_until_a_calibration_is_applied(phantom):
+    """``LoopConfig.geometry_known=False`` (``--calibrate`` on the REMS): the hand force is
+    measured, but no distance, fixture or drilling until ``request_calibration``."""
+    from console.drilling.volume import DrillVolume
+
+    seg, fields = phantom
+    sim = SimulatedREMS()
+    drill = DrillVolume.from_segmentation(seg, critical=list(fields.names))
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(geometry_known=False), drill)
+    sim.state_command("enable")
+    loop.params.request("test", drill_on=True)
+    press_enable(loop, ticks=2)
+    sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -3.0])  # a real push
+    removed = 0
+    for _ in range(200):
+        snap = loop.tick()
+        removed += 0 if snap.removed is None else int(np.sum(snap.removed))
+    assert not snap.hold and np.linalg.norm(snap.f_hand) > 0.5   # the hand force is live
+    assert np.all(np.isnan(snap.distances_mm)) and np.all(np.isnan(snap.p_image_tip))
+    assert np.all(snap.f_c == 0.0) and snap.nearest is None and removed == 0
+    loop.request_calibration(np.eye(4), sim.T_ee_tip[:3, 3], lambda T, w: w)
+    snap = loop.tick()
+    assert loop.config.geometry_known and np.all(np.isfinite(snap.distances_mm))
+    assert snap.nearest is not None
+    assert any(getattr(e, "kind", None) == "calibration_applied" for e in loop.events)
