@@ -45,6 +45,9 @@ class TrialSpec:
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
     command: str = "compliance"  # or "velocity": the console runs the admittance law
+    #: SCHED_FIFO priority for the loop thread of a real-time trial (None: normal
+    #: scheduling; the console asks for 10), where the OS permits it.
+    realtime_priority: int | None = None
     #: Record the trial as a session (``console.session``) in ``sessions_dir`` (None: the
     #: default, ``$VFCONSOLE_SESSIONS`` or ``./sessions``) named ``session_name``.
     record: bool = False
@@ -207,7 +210,7 @@ def _run_ticks(spec: TrialSpec, rig: SimRig, hand, n_ticks: int) -> dict:
             loop.tick()
     else:
         loop.pre_tick = hand
-        thread = LoopThread(loop)
+        thread = LoopThread(loop, realtime_priority=spec.realtime_priority)
         # 0.1 ms: a busy thread gives the GIL back within 0.1 ms (bench/loop.py: p99
         # lateness 0.53 ms at 0.2 ms, 0.42 ms at 0.1 ms with a CPU-busy thread beside it).
         previous = configure_realtime(switch_interval_s=1e-4)
@@ -221,6 +224,7 @@ def _run_ticks(spec: TrialSpec, rig: SimRig, hand, n_ticks: int) -> dict:
         if thread.error is not None:
             raise thread.error
         loop_stats = dataclasses.asdict(thread.timer.stats())
+        loop_stats["scheduling"] = thread.scheduling
     sim.state_command("disable")
     out = metrics.summary()
     out["loop"] = loop_stats or {"rate_hz": None, "note": "fast mode: stepped, not timed"}
