@@ -395,6 +395,8 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
         Y = np.array(he["T_robot_tracker"])
         np.testing.assert_allclose(Y, np.linalg.inv(sim_node.T_TRACKER_ROBOT), atol=0.2)
         assert store.exists()
+        assert cal.wizard.current.name == "pivot"   # by hand: Enable moves the robot
+        assert "Press Enable" in cal.snapshot()["hand_hint"]
         with pytest.raises(CalibrationError, match="cannot apply"):
             cal.action("apply", "test")
         assert not console.loop.config.geometry_known

@@ -274,6 +274,7 @@ class ConsoleCalibration:
                 "calibration_motion": bool(self.console.loop.calibration_motion),
                 "calibration_motion_aborted": self.console.loop.calibration_motion_aborted,
                 "simulating": self._sim_step,
+                "hand_hint": self._hand_hint(cur),
                 "solving": bool(cur is not None and cur.solving),
                 "can_simulate": bool(self.simulated and cur is not None
                                      and cur.name in SIM_USER_STEPS
@@ -286,6 +287,18 @@ class ConsoleCalibration:
                            "landmark_mm": self.points["landmark"].tolist()},
             }
         return _finite_or_none(doc)
+
+    def _hand_hint(self, cur) -> str | None:
+        """On a real robot, a hand-driven step while Enable is off: the loop keeps the robot
+        paused then, so the hand cannot move it (the fixture itself stays off until a
+        calibration is applied)."""
+        if self.simulated or cur is None or cur.name not in SIM_USER_STEPS:
+            return None
+        if self.console.loop.operator_enable:
+            return None
+        return ("Press Enable to move the drill by hand: the robot stays paused while Enable "
+                "is off" + (" (no fixture acts until a calibration is applied)"
+                            if not self.console.loop.config.geometry_known else "") + ".")
 
     def status(self) -> dict:
         """The ``calibration`` section of the console status."""

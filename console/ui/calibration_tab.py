@@ -134,7 +134,8 @@ class CalibrationTab:
                 else ""
             self.header_md.content = (f"**Step {k}/{len(wiz['steps'])}: {cur['title']}** "
                                       f"({cur['state']}){motion}{sim}")
-            self.instruction_md.content = cur["instruction"]
+            self.instruction_md.content = cur["instruction"] + (
+                f"\n\n**{doc['hand_hint']}**" if doc.get("hand_hint") else "")
         step = cur or {}
         self.progress.value = 100.0 * float(step.get("progress") or (1.0 if wiz and
                                                                      wiz["complete"] else 0))
