@@ -32,10 +32,10 @@ from console.robots import kinematics as kin
 from console.robots.base import OperatingState
 
 FAST = WizardSettings(
-    gravity=GravitySweepSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
-                                                       average_s=0.06)),
-    hand_eye=HandEyePlanSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
-                                                       average_s=0.1)))
+    gravity=GravitySweepSettings(motion=MotionSettings(
+        speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.06)),
+    hand_eye=HandEyePlanSettings(motion=MotionSettings(
+        speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.1)))
 LOOP_TICKS_PER_UI = 33
 LAB = "Bony Labyrinth"
 

@@ -343,12 +343,12 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
     mark = _markups(tmp_path / "landmark.mrk.json", [pts["landmark"]], ["L1"])
     store = tmp_path / "setup.json"
     fast = WizardSettings(
-        gravity=GravitySweepSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
-                                                           average_s=0.06)),
-        hand_eye=HandEyePlanSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
-                                                           average_s=0.1)))
+        gravity=GravitySweepSettings(motion=MotionSettings(
+            speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.06)),
+        hand_eye=HandEyePlanSettings(motion=MotionSettings(
+            speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.1)))
     ns = "/REMS/Calibrate"
-    node = Node(rosmaster, ns)
+    node = Node(rosmaster, ns, "--move-speed", "500")
     console = None
     try:
         console = Console(seg, fields, ConsoleOptions(

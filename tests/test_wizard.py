@@ -60,11 +60,11 @@ from console.tracking.sim_tracker import SimTracker, SimTrackerConfig
 TOOL = Tool("4 mm diamond burr", 2.0)
 DT = 0.002  # s per tick
 T_IMAGE_ROBOT = make_transform(axis_angle_to_matrix([0.2, 1.0, 0.1], 0.8), [30.0, 5.0, 700.0])
-FAST = MotionSettings(speed=1.0, settle_s=0.05, average_s=0.06)
+FAST = MotionSettings(speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.06)
 SETTINGS = WizardSettings(
     gravity=GravitySweepSettings(motion=FAST),
-    hand_eye=HandEyePlanSettings(motion=MotionSettings(speed=1.0, settle_s=0.05,
-                                                       average_s=0.1)),
+    hand_eye=HandEyePlanSettings(motion=MotionSettings(
+        speed=1.0, speed_mm_s=500.0, settle_s=0.05, average_s=0.1)),
 )
 PIN_OFFSETS = np.array([[30, 0, -10], [-25, 20, -5], [0, -30, 0], [10, 25, -25],
                         [-15, -20, -20], [20, 10, 15.0]])
@@ -283,6 +283,26 @@ def test_full_run_quality_and_store(full_run):
 
 
 # ---------------------------------------------------------------------------- refusals
+
+
+def test_sweep_by_move_jp_gives_the_same_gravity_fit_as_by_move_cp(tmp_path):
+    """Both commands reach the same planned poses: the fits agree (the sensor noise is the
+    same seeded stream only in distribution, so to its level)."""
+    fits = {}
+    for command in ("move_cp", "move_jp"):
+        w = World(tmp_path / command, seed=2)
+        motion = dataclasses.replace(FAST, command=command)
+        wiz = w.wizard(steps=("gravity",), settings=WizardSettings(
+            gravity=GravitySweepSettings(motion=motion)))
+        wiz.start()
+        step = w.run(wiz)
+        assert step.state is StepState.REVIEW, (command, step.problems)
+        fits[command] = step.result
+    a, b = fits["move_cp"], fits["move_jp"]
+    assert a.n_poses == b.n_poses
+    assert abs(a.mass_kg - b.mass_kg) < 0.01
+    with pytest.raises(CalibrationError, match="move_cp or move_jp"):
+        MotionSettings(command="servo_cp")
 
 
 def test_hand_eye_with_too_little_diversity_is_refused_then_retried(tmp_path):

@@ -2,7 +2,8 @@
 
 The wizard walks the operator through the calibration chain, in order:
 
-1. ``gravity`` — a hands-off sweep: the robot moves (``move_jp``) through a grid of
+1. ``gravity`` — a hands-off sweep: the robot moves (``move_cp`` to the flange pose of each
+   planned joint pose, or ``move_jp``: :class:`MotionSettings`) through a grid of
    orientations (:func:`.gravity.plan_sweep`), waits at each until it has *settled* (not busy,
    measured pose still for ``settle_s``), averages the force sensor for ``average_s`` and fits
    :func:`.gravity.fit_gravity`.
@@ -50,10 +51,9 @@ never be applied. An accepted result goes into the :class:`~.store.CalibrationSt
 
 Safety: a robot-driven step moves the robot only after ``start()`` (an operator action), only
 while the robot is ENABLED (it waits otherwise and re-issues the interrupted move once
-enabled again), and ``refuse()`` during a sweep stops it (``move_jp`` to the measured joint
-position). Invalid samples (tracker ``ok`` false, wrench invalid or saturated) are dropped,
-never averaged; a pose that yields too few valid samples within ``pose_timeout_s`` is skipped
-and said so.
+enabled again), and ``refuse()`` during a sweep stops it (a move to the measured pose).
+Invalid samples (tracker ``ok`` false, wrench invalid or saturated) are dropped, never averaged;
+a pose that yields too few valid samples within ``pose_timeout_s`` is skipped and said so.
 """
 
 from __future__ import annotations
@@ -186,7 +186,13 @@ class WizardThresholds:
 class MotionSettings:
     """How a robot-driven step moves and settles.
 
-    ``speed``: ``move_jp`` speed (fraction of each joint's velocity limit). Settled: not busy
+    ``command``: how each planned pose is commanded: ``"move_cp"`` (default: the flange pose
+    of the planned joints by forward kinematics; the REMS exposes ``move_cp``, and its own
+    inverse kinematics and speed apply) or ``"move_jp"`` (the planned joints). Arrival is
+    checked on the measured flange pose for ``move_cp`` (``at_target_tol_mm`` and
+    ``at_target_tol_rad`` as an angle), on the joints for ``move_jp``.
+    ``speed``: ``move_jp`` speed (fraction of each joint's velocity limit); ``speed_mm_s``:
+    ``move_cp``'s tip speed (a robot may impose its own). Settled: not busy
     and the measured pose within ``settle_tol_mm``/``settle_tol_deg`` of its mean for
     ``settle_s``. Then samples are averaged for ``average_s`` (the pose must stay still).
     ``pose_timeout_s``: give up on a pose (skip it, say so) after this long at it.
@@ -195,7 +201,9 @@ class MotionSettings:
     back to where the step started when done.
     """
 
+    command: str = "move_cp"
     speed: float = 0.3
+    speed_mm_s: float = 20.0
     settle_s: float = 0.2
     settle_tol_mm: float = 0.01
     settle_tol_deg: float = 0.01
@@ -205,6 +213,13 @@ class MotionSettings:
     at_target_tol_rad: float = 1e-3
     max_reissue: int = 3
     return_to_start: bool = True
+
+    def __post_init__(self) -> None:
+        if self.command not in ("move_cp", "move_jp"):
+            raise CalibrationError(f"MotionSettings.command {self.command!r}: move_cp or "
+                                   "move_jp")
+        if not (math.isfinite(self.speed_mm_s) and self.speed_mm_s > 0):
+            raise CalibrationError(f"MotionSettings.speed_mm_s {self.speed_mm_s!r}: > 0")
 
 
 @dataclass(frozen=True)
@@ -668,12 +683,33 @@ class _SweepStep(WizardStep):
         robot = self.wizard.robot
         try:
             if robot.operating_state().is_busy:
-                robot.move_jp(np.array(robot.measured_js().position), speed=1.0)
+                if self.motion.command == "move_cp":
+                    robot.move_cp(np.array(robot.measured_cp().T), self.motion.speed_mm_s)
+                else:
+                    robot.move_jp(np.array(robot.measured_js().position), speed=1.0)
         except ValueError:
             pass
 
     def _move(self, q: np.ndarray) -> None:
-        self.wizard.robot.move_jp(q, speed=self.motion.speed)
+        if self.motion.command == "move_cp":
+            self.wizard.robot.move_cp(kin.forward(q, self.wizard.geometry),
+                                      self.motion.speed_mm_s)
+        else:
+            self.wizard.robot.move_jp(q, speed=self.motion.speed)
+
+    def _arrival_error(self, goal_q: np.ndarray) -> tuple[bool, str]:
+        """Whether the robot reached the planned pose ``goal_q``, and the error in words."""
+        m, robot = self.motion, self.wizard.robot
+        if m.command == "move_cp":
+            T = np.asarray(robot.measured_cp().T)
+            G = kin.forward(goal_q, self.wizard.geometry)
+            d = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
+            a = math.radians(_angle_deg(T[:3, :3], G[:3, :3]))
+            return (d <= m.at_target_tol_mm and a <= m.at_target_tol_rad,
+                    f"pose error {d:.3g} mm / {math.degrees(a):.3g}°")
+        dq = np.abs(np.asarray(robot.measured_js().position) - goal_q)
+        return (dq[:3].max() <= m.at_target_tol_mm and dq[3:].max() <= m.at_target_tol_rad,
+                f"joint error {dq.max():.3g}")
 
     def _update(self, now: float) -> None:
         robot = self.wizard.robot
@@ -694,13 +730,11 @@ class _SweepStep(WizardStep):
         if self._phase == "moving":
             if rep.is_busy:
                 return
-            q = np.asarray(robot.measured_js().position)
             goal = self._plan_q[self._i]
-            dq = np.abs(q - goal)
-            if dq[:3].max() > m.at_target_tol_mm or dq[3:].max() > m.at_target_tol_rad:
+            arrived, error = self._arrival_error(goal)
+            if not arrived:
                 if self._reissued >= m.max_reissue:
-                    self._skip(f"pose {self._i + 1} not reached (joint error {dq.max():.3g})",
-                               now)
+                    self._skip(f"pose {self._i + 1} not reached ({error})", now)
                     return
                 self._reissued += 1
                 self._move(goal)

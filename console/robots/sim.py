@@ -285,12 +285,15 @@ class SimulatedREMS:
 
     def move_cp(self, T_robot_ee: np.ndarray, speed_mm_s: float = 5.0) -> None:
         """Move the flange to ``T_robot_ee`` (reachable by roll/tilt; ValueError otherwise)
-        along a joint-space straight line whose tip travels at about ``speed_mm_s``."""
+        along a joint-space straight line whose tip travels at about ``speed_mm_s``, no joint
+        faster than its velocity limit (a wrist turn about a still tip takes its time)."""
         q = kin.inverse(np.asarray(T_robot_ee, dtype=np.float64), self.config.geometry)
         with self._lock:
             p_now = self._T_tip[:3, 3].copy()
+            q_now = self._q.copy()
         p_goal = kin.forward_tip(q, self.config.geometry)[:3, 3]
-        duration = float(np.linalg.norm(p_goal - p_now)) / max(float(speed_mm_s), 1e-6)
+        duration = max(float(np.linalg.norm(p_goal - p_now)) / max(float(speed_mm_s), 1e-6),
+                       float(np.max(np.abs(q - q_now) / self._qdot_max)))
         self._start_move(q, duration)
 
     def move_jp(self, q: np.ndarray, speed: float = 0.1) -> None:

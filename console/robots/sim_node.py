@@ -59,6 +59,8 @@ from .sim_physics import ForceSensor
 PHYSICS_HZ = 1000.0
 #: move_jp speed (fraction of each joint's velocity limit): the wizard's sweep speed.
 MOVE_JP_SPEED = 0.3
+#: move_cp tip speed, mm/s (CRTK's move_cp carries none: the robot's own; ``--move-speed``).
+MOVE_CP_SPEED_MM_S = 20.0
 WATCHDOG_S = 0.05
 #: measured_js, setpoint_cp and the tracker publish at most this often (Python publishing
 #: every topic at 500 Hz saturates 2 cores; the loop needs only measured_cp/measured_cf).
@@ -85,7 +87,11 @@ class SimNode:
 
     def __init__(self, ns: str = "/REMS/Research", rate_hz: float = 200.0, units: str = "mm",
                  remote_enable: bool = False, seed: int = 0, tracker_prefix: str = "/atracsys",
-                 tracker_units: str = "mm", markers: tuple[str, str] = ("drill", "ref")) -> None:
+                 tracker_units: str = "mm", markers: tuple[str, str] = ("drill", "ref"),
+                 move_speed_mm_s: float = MOVE_CP_SPEED_MM_S) -> None:
+        if not (np.isfinite(move_speed_mm_s) and move_speed_mm_s > 0):
+            raise ValueError(f"move speed {move_speed_mm_s!r} mm/s: must be > 0")
+        self.move_speed_mm_s = float(move_speed_mm_s)
         if units not in UNITS or tracker_units not in UNITS:
             raise ValueError(f"units must be one of {', '.join(UNITS)}")
         if len(markers) != 2 or markers[0] == markers[1]:
@@ -158,7 +164,7 @@ class SimNode:
                 self._not_enabled_cmds += 1
                 return
             try:
-                self.sim.move_cp(pose_from_msg(msg, self.scale))
+                self.sim.move_cp(pose_from_msg(msg, self.scale), self.move_speed_mm_s)
             except ValueError as exc:
                 self.r.rospy.logwarn(f"move_cp refused: {exc}")
 
@@ -339,6 +345,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
                    help="tracker topics: <prefix>/<marker>/measured_cp (default %(default)s)")
     p.add_argument("--markers", nargs=2, default=("drill", "ref"), metavar=("DRILL", "REF"),
                    help="the drill and reference marker names (default: drill ref)")
+    p.add_argument("--move-speed", type=float, default=MOVE_CP_SPEED_MM_S, metavar="MM_S",
+                   help="move_cp tip speed, mm/s (the robot's own: CRTK move_cp has no "
+                        "speed; default %(default)s)")
 
 
 def run_from_args(args) -> int:
@@ -346,7 +355,7 @@ def run_from_args(args) -> int:
         node = SimNode(ns=args.ns, rate_hz=args.rate, units=args.units,
                        remote_enable=args.remote_enable, seed=args.seed,
                        tracker_units=args.tracker_units, tracker_prefix=args.tracker_prefix,
-                       markers=tuple(args.markers))
+                       markers=tuple(args.markers), move_speed_mm_s=args.move_speed)
     except ros1.RosUnavailable as exc:
         print(f"vfconsole sim-node: {exc}", file=sys.stderr)
         return 2
