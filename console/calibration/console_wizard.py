@@ -167,13 +167,7 @@ class ConsoleCalibration:
         self.tracker = SimTracker(console.backend, SimTrackerConfig(
             seed=tracker_seed, T_image_robot=np.array(console.T_image_robot)))
         self.store = CalibrationStore(self.path, self.tool, setup="simulator")
-        self._make_solver(solver)
-        pts = self.points
-        self.wizard = CalibrationWizard(
-            console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
-            fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
-            landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
-            settings=settings, thresholds=thresholds, solver=self.solver)
+        self._make_wizard(solver, settings, thresholds)
 
     def _init_rems(self, console, settings, thresholds, solver) -> None:
         """The REMS (or the sim node): the store file given with ``--calibration``; with
@@ -199,22 +193,24 @@ class ConsoleCalibration:
         self.tracker = TrackerTopics(TrackerConfig(
             markers=tuple(opt.tracker_markers), prefix=opt.tracker_prefix,
             units=opt.tracker_units))
-        self._make_solver(solver)
-        pts = self.points
-        self.wizard = CalibrationWizard(
-            console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
-            fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
-            landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
-            settings=settings, thresholds=thresholds, solver=self.solver,
-            drill_marker=opt.tracker_markers[0])
+        self._make_wizard(solver, settings, thresholds, drill_marker=opt.tracker_markers[0])
 
-    def _make_solver(self, solver) -> None:
+    def _make_wizard(self, solver, settings, thresholds, drill_marker: str = "drill") -> None:
+        """The solver (``"process"``: a worker owned here; None: inline; an executor) and
+        the wizard over ``self.tracker``, ``self.store`` and ``self.points``."""
         if solver == "process":
             self.solver = make_process_solver()  # the worker starts at the first Start
             self._close_solver = weakref.finalize(self, self.solver.shutdown, wait=False,
                                                   cancel_futures=True)
         elif solver is not None:
             self.solver, self._solver_warm = solver, True
+        pts = self.points
+        self.wizard = CalibrationWizard(
+            self.console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
+            fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
+            landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
+            settings=settings, thresholds=thresholds, solver=self.solver,
+            drill_marker=drill_marker)
 
     def close(self) -> None:
         """Shut the solver process down (a pending solve is dropped; idempotent). The wizard
