@@ -113,9 +113,15 @@ class ConsoleOptions:
     tracker_prefix: str = "/atracsys"
     tracker_markers: tuple[str, str] = ("drill", "ref")
     tracker_units: str = "mm"
+    #: The wizard's registration frame: robot (the paper's chain: T_image_robot fixed),
+    #: tracker, or ref (the anatomy's reference marker, followed live by the loop).
+    registration_frame: str = "robot"
     warmup_ticks: int = 5  # ticks before the loop thread starts (loads compiled kernels)
 
     def __post_init__(self) -> None:
+        if self.registration_frame not in ("robot", "tracker", "ref"):
+            raise ValueError(f"--registration-frame {self.registration_frame!r}: robot, "
+                             "tracker or ref")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r}: valid {', '.join(BACKENDS)}")
         preset(self.preset)  # ValueError listing the presets
@@ -697,8 +703,9 @@ def load_rig_calibration(path: str, burr_radius_mm: float):
     registration (not stale) and gravity — so that ``T_image_robot`` (registration),
     ``p_ee_tip`` (hand-eye ∘ pivot, mm) and the load compensation (the gravity model) all
     come from it; otherwise ValueError (CalibrationError) saying what is wrong: geometry is
-    never filled in with a default. A registration to the reference marker (it needs the
-    live tracker pose every tick) is refused until the tracker is wired into the loop.
+    never filled in with a default. A registration to the reference marker (the loop then
+    follows the marker's live pose) is refused here: only the console's wizard
+    (``--calibrate``) applies one, after a verification touch in that session.
     """
     try:
         from .calibration.store import CalibrationStore, Tool
@@ -724,8 +731,9 @@ def load_rig_calibration(path: str, burr_radius_mm: float):
                          "--backend rems needs pivot, hand-eye, registration and gravity")
     if cs.needs_reference_marker:
         raise ValueError(f"--calibration {path}: the registration is to the reference marker, "
-                         "which needs the live tracker pose in the loop (not wired yet); "
-                         "register in the robot or tracker frame")
+                         "which the loop follows live only in a console that verified it: "
+                         "start with --calibrate (the wizard; redo the verification, then "
+                         "Apply), or register in the robot or tracker frame")
     T = np.asarray(cs.T_image_robot(), dtype=float)
     p = np.asarray(cs.p_ee_tip, dtype=float).reshape(3)
     return invert(T), p, cs.compensate, f"calibration {path}"

@@ -216,7 +216,8 @@ def cmd_run(args) -> int:
                              fiducials=args.fiducials, landmark=args.landmark,
                              tracker_prefix=args.tracker_prefix,
                              tracker_markers=tuple(args.tracker_markers),
-                             tracker_units=args.tracker_units)
+                             tracker_units=args.tracker_units,
+                             registration_frame=args.registration_frame)
     if args.backend == "rems":
         code = _check_rems(options)  # calibration and ROS, before the slow steps
         if code:
@@ -502,6 +503,12 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: drill ref)")
     run.add_argument("--tracker-units", choices=["mm", "m"], default="mm",
                      help="rems --calibrate: the tracker topics' length unit")
+    run.add_argument("--registration-frame", choices=["robot", "tracker", "ref"],
+                     default="robot",
+                     help="the wizard's pin registration: robot (T_image_robot fixed, the "
+                          "paper's chain; default), tracker, or ref (to the anatomy's "
+                          "reference marker: the loop follows it live and holds, latching a "
+                          "fault, when it is missing or stale > 100 ms)")
     run.add_argument("--sim-ground-truth", action="store_true",
                      help="rems against `vfconsole sim-node` only: take the geometry and "
                           "load model from the simulator (never for a real robot)")

@@ -346,3 +346,61 @@ def test_a_recording_carries_the_calibration_in_force(full, tmp_path):
     assert cal["in_force"]["pivot"]["metrics"]["rms_3d_mm"] >= 0.0
     assert cal["applied"]["ids"]["pivot"] == cal["in_force"]["pivot"]["id"]
     np.testing.assert_allclose(cal["T_image_robot"], c.loop.config.T_image_robot)
+
+
+def test_registration_to_the_reference_marker_is_followed_live(full):
+    """(Last in this module: it re-registers the shared console.) Registration redone in the
+    anatomy's reference-marker frame and applied: the loop follows the marker every tick —
+    the burr's image position stays right when the anatomy holder moves 5 mm against the
+    robot (patient motion) — and a frozen tracker makes it hold and latch
+    ``tracker_invalid`` within the 0.1 s staleness limit plus two ticks (DESIGN §9)."""
+    import dataclasses
+
+    c, client, _, _ = full
+    cal = c.calibration
+    wiz = cal.wizard
+    cal.action("restart", "test", step="registration")
+    reg = wiz["registration"]
+    reg.settings = dataclasses.replace(reg.settings, frame="ref")  # --registration-frame ref
+    for _step in ("registration", "verification"):
+        post(client, "simulate")
+        s, _ = run_step(c, client)
+        assert s.state.value == "review", s.problems
+        post(client, "accept")
+    assert cal.store.current("registration").info["frame"] == "ref"
+    post(client, "apply")
+    c.loop.tick()
+    assert c.loop.config.reference is not None and c.loop.config.reference.marker == "ref"
+    tr = cal.tracker
+
+    def image_error() -> float:
+        for _ in range(40):  # a few tracker frames
+            snap = c.loop.tick()
+        truth = apply(tr.T_image_robot, c.backend.tip_robot())
+        return float(np.linalg.norm(snap.p_image_tip - truth))
+
+    assert image_error() <= 0.3
+    before = c.loop.snapshot.p_image_tip.copy()
+    moved = tr.T_robot_ref
+    moved[:3, 3] += [5.0, 0.0, 0.0]
+    tr.move_reference(moved)
+    assert image_error() <= 0.3  # the fixture moved with the anatomy
+    assert np.linalg.norm(c.loop.snapshot.p_image_tip - before) > 4.0
+    # The tracker stops delivering while the operator is enabled: hold and latch.
+    c.reset_hand()
+    c.loop.tick()
+    c.enable()
+    for _ in range(10):  # the loop resumes the robot it had paused
+        c.loop.tick()
+    assert not c.loop.tick().hold, c.loop.snapshot.conditions
+    tr.set_frozen(True)
+    n = 0
+    while not c.loop.snapshot.hold:
+        c.loop.tick()
+        n += 1
+        assert n < 200
+    assert n * c.loop.dt <= tr.stale_after_s + 0.002 + 2 * c.loop.dt + 1 / 60
+    assert c.loop.decision.fault.code == "tracker_invalid"
+    assert "reference marker" in c.loop.decision.fault.message
+    tr.set_frozen(False)
+    c.disable()

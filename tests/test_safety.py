@@ -70,6 +70,7 @@ TRIGGERS = [
     ({"pose_valid": False}, "pose_invalid"),
     ({"pose_age_s": 0.1001}, "pose_invalid"),
     ({"pose_age_s": math.inf}, "pose_invalid"),
+    ({"tracker_ok": False, "tracker_problem": "STALE"}, "tracker_invalid"),
     ({"loop_late_s": 0.15}, "overrun_stall"),
     ({"loop_late_s": math.nan}, "overrun_stall"),
     ({"cmd_linear_speed": math.nan}, "command_invalid"),

@@ -430,3 +430,44 @@ def test_loop_without_geometry_computes_nothing_until_a_calibration_is_applied(p
     assert loop.config.geometry_known and np.all(np.isfinite(snap.distances_mm))
     assert snap.nearest is not None
     assert any(getattr(e, "kind", None) == "calibration_applied" for e in loop.events)
+
+
+def test_reference_tracking_known_answer_and_staleness():
+    """``T_image_robot = T_image_ref @ inv(T_tracker_ref) @ T_tracker_robot`` from the latest
+    pose; a pose that is not ok, or older than ``stale_s``, gives None and the reason."""
+    from console.control.loop import ReferenceTracking
+    from console.frames import axis_angle_to_matrix, invert, make_transform
+    from console.tracking.base import MarkerPose, invalid_pose
+
+    class FakeTracker:
+        stale_after_s = 0.1
+
+        def __init__(self):
+            self.now, self.latest = 10.0, None
+
+        def now_s(self):
+            return self.now
+
+        def pose(self, name):
+            return self.latest
+
+    T_image_ref = make_transform(axis_angle_to_matrix([0.3, 0.1, 1.0], 0.7), [5.0, -2.0, 30.0])
+    T_tracker_robot = make_transform(axis_angle_to_matrix([1.0, 0.0, 0.2], -1.1),
+                                     [100.0, 20.0, -900.0])
+    T_tracker_ref = make_transform(axis_angle_to_matrix([0.0, 1.0, 0.3], 2.0),
+                                   [-40.0, 10.0, -850.0])
+    trk = FakeTracker()
+    ref = ReferenceTracking(trk, "ref", T_image_ref, T_tracker_robot)
+    trk.latest = MarkerPose("ref", 9.95, T_tracker_ref)
+    T, why = ref.T_image_robot()
+    np.testing.assert_allclose(T, T_image_ref @ invert(T_tracker_ref) @ T_tracker_robot,
+                               atol=1e-9)
+    assert why == ""
+    trk.now = 10.051                      # 101 ms old
+    T, why = ref.T_image_robot()
+    assert T is None and "stale" in why
+    trk.latest = invalid_pose("ref", "OUT_OF_VIEW", 10.05)
+    T, why = ref.T_image_robot()
+    assert T is None and "OUT_OF_VIEW" in why
+    with pytest.raises(ValueError, match="finite"):
+        ReferenceTracking(trk, "ref", np.full((4, 4), np.nan), T_tracker_robot)

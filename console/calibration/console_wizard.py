@@ -47,6 +47,7 @@ not be enabled then. Thread-safe: one lock around every action and the tick.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import weakref
@@ -193,9 +194,11 @@ class ConsoleCalibration:
         self.tracker = TrackerTopics(TrackerConfig(
             markers=tuple(opt.tracker_markers), prefix=opt.tracker_prefix,
             units=opt.tracker_units))
-        self._make_wizard(solver, settings, thresholds, drill_marker=opt.tracker_markers[0])
+        self._make_wizard(solver, settings, thresholds, drill_marker=opt.tracker_markers[0],
+                          ref_marker=opt.tracker_markers[1])
 
-    def _make_wizard(self, solver, settings, thresholds, drill_marker: str = "drill") -> None:
+    def _make_wizard(self, solver, settings, thresholds, drill_marker: str = "drill",
+                     ref_marker: str = "ref") -> None:
         """The solver (``"process"``: a worker owned here; None: inline; an executor) and
         the wizard over ``self.tracker``, ``self.store`` and ``self.points``."""
         if solver == "process":
@@ -204,13 +207,18 @@ class ConsoleCalibration:
                                                   cancel_futures=True)
         elif solver is not None:
             self.solver, self._solver_warm = solver, True
+        frame = self.console.options.registration_frame
+        if frame != "robot":  # --registration-frame
+            settings = settings or WizardSettings()
+            settings = dataclasses.replace(settings, registration=dataclasses.replace(
+                settings.registration, frame=frame))
         pts = self.points
         self.wizard = CalibrationWizard(
             self.console.backend, self.tracker, self.store, fiducials_image_mm=pts["pins"],
             fiducial_labels=pts["labels"], targets_image_mm=pts["targets"],
             landmark_image_mm=pts["landmark"], landmark_name=pts["landmark_name"],
             settings=settings, thresholds=thresholds, solver=self.solver,
-            drill_marker=drill_marker)
+            drill_marker=drill_marker, ref_marker=ref_marker)
 
     def close(self) -> None:
         """Shut the solver process down (a pending solve is dropped; idempotent). The wizard
@@ -425,16 +433,37 @@ class ConsoleCalibration:
             if hook is None or not cs.complete:
                 raise CalibrationError("cannot apply the calibration: incomplete set "
                                        f"(missing {cs.missing()}, {cs.warnings})")
-            T = np.asarray(cs.T_image_robot(), dtype=float)
+            reference = None
+            if cs.needs_reference_marker:
+                reference = self._reference_tracking(cs)
+                T = reference.T_image_robot()[0]
+            else:
+                T = np.asarray(cs.T_image_robot(), dtype=float)
             p = np.asarray(cs.p_ee_tip, dtype=float)
             ids = {k: getattr(cs, k).id for k in ("pivot", "hand_eye", "registration",
                                                   "gravity")}
             self.console.loop.request_calibration(
-                T, p, hook, {"source": source, "store": str(self.path), "ids": ids})
+                T, p, hook, {"source": source, "store": str(self.path), "ids": ids},
+                reference=reference)
             self.console.T_image_robot = T.copy()
             self.applied = {"T_image_robot": T.tolist(), "p_ee_tip_mm": p.tolist(),
                             "ids": ids, "source": source}
             return self.applied
+
+    def _reference_tracking(self, cs):
+        """The loop's live following of the reference marker for a registration in frame
+        ``ref`` (CalibrationError when the marker is not seen now)."""
+        from ..control.loop import ReferenceTracking
+
+        marker = self.wizard.ref_marker
+        ref = ReferenceTracking(self.tracker, marker,
+                                np.array(cs.registration.metrics["T_image_measured"]),
+                                cs.T_tracker_robot, stale_s=self.tracker.stale_after_s)
+        T, why = ref.T_image_robot()
+        if T is None:
+            raise CalibrationError(f"cannot apply the calibration: the registration follows "
+                                   f"the reference marker, which is not usable now ({why})")
+        return ref
 
     # ------------------------------------------------------------------ simulated user
     def simulate(self) -> None:

@@ -69,7 +69,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..frames import apply
+from ..frames import apply, invert_rigid
 from ..robots import kinematics as kin
 from ..robots.base import OperatingState
 from .errors import CalibrationError
@@ -277,10 +277,12 @@ class TouchSettings:
     """Touch recording: the burr centre is recorded when the robot's flange has stayed within
     ``still_tol_mm`` / ``still_tol_deg`` for ``still_s`` (the mean burr centre over that time
     is the point), after the burr has moved ≥ ``rearm_mm`` from where it was at the start and
-    from every point already recorded. ``frame``: ``robot`` (FK ∘ hand-eye ∘ pivot)
-    or ``tracker`` (marker pose ∘ pivot). ``unordered``: touch the pins in any order and pair
-    them by :func:`.registration.match_unordered`. ``fle_mm``: FLE for the predicted TRE
-    (``None``: estimated from the FRE, and said so)."""
+    from every point already recorded. ``frame``: ``robot`` (FK ∘ hand-eye ∘ pivot),
+    ``tracker`` (marker pose ∘ pivot) or ``ref`` (the anatomy's reference marker:
+    ``inv(T_tracker_ref) ∘ T_tracker_marker ∘ pivot``; the loop then follows that
+    marker live, so the fixture moves with the anatomy). ``unordered``: touch the pins in
+    any order and pair them by :func:`.registration.match_unordered`. ``fle_mm``: FLE for
+    the predicted TRE (``None``: estimated from the FRE, and said so)."""
 
     still_s: float = 0.3
     still_tol_mm: float = 0.05
@@ -1138,8 +1140,8 @@ class _TouchStep(WizardStep):
 
     def _begin(self, now: float) -> None:
         s = self.settings
-        if s.frame not in ("robot", "tracker"):
-            self._judge({}, [f"touch frame {s.frame!r}: robot or tracker"])
+        if s.frame not in ("robot", "tracker", "ref"):
+            self._judge({}, [f"touch frame {s.frame!r}: robot, tracker or ref"])
             return
         cs = self.wizard.store.calibration_set()
         try:
@@ -1162,7 +1164,13 @@ class _TouchStep(WizardStep):
         if not p.ok or p.t_s <= self._last_tr_t:
             return cp.t_s, T, None
         self._last_tr_t = p.t_s
-        return cp.t_s, T, apply(np.array(p.T_tracker_marker), self._p_tip)
+        p_tracker = apply(np.array(p.T_tracker_marker), self._p_tip)
+        if self.settings.frame == "tracker":
+            return cp.t_s, T, p_tracker
+        ref = w.tracker.pose(w.ref_marker)
+        if not ref.ok:
+            return cp.t_s, T, None
+        return cp.t_s, T, apply(invert_rigid(np.array(ref.T_tracker_marker)), p_tracker)
 
     def _touch(self) -> np.ndarray | None:
         """The burr centre (touch frame) when a new touch is complete, else None.
@@ -1354,7 +1362,15 @@ class VerificationStep(_TouchStep):
         if self.state is not StepState.COLLECTING:
             return
         try:
-            self._T_image_robot = self.wizard.store.calibration_set().T_image_robot()
+            cs = self.wizard.store.calibration_set()
+            ref = None
+            if cs.needs_reference_marker:
+                pose = self.wizard.tracker.pose(self.wizard.ref_marker)
+                if not pose.ok:
+                    raise CalibrationError(f"the reference marker {self.wizard.ref_marker!r} "
+                                           f"is not seen ({pose.status})")
+                ref = np.array(pose.T_tracker_marker)
+            self._T_image_robot = cs.T_image_robot(ref)
         except CalibrationError as exc:
             self._judge({}, [f"no registration to verify: {exc}"])
 
@@ -1404,7 +1420,8 @@ class CalibrationWizard:
 
     ``robot``: a backend (``measured_js/cp/cf``, ``operating_state``, ``move_jp``);
     ``tracker``: a :class:`~console.tracking.base.Tracker` with the drill marker
-    ``drill_marker``; ``store``: the :class:`CalibrationStore` accepted results go into.
+    ``drill_marker`` (and ``ref_marker``, the anatomy's reference marker, for touches in
+    frame ``ref``); ``store``: the :class:`CalibrationStore` accepted results go into.
     ``fiducials_image_mm`` (N, 3) and ``fiducial_labels``: the pins in the image (LPS mm,
     e.g. from Slicer markups); ``targets_image_mm``: name → image point for predicted TRE
     (the anatomy centroids); ``landmark_image_mm`` and ``landmark_name``: the verification
@@ -1424,6 +1441,7 @@ class CalibrationWizard:
                  thresholds: WizardThresholds | None = None,
                  settings: WizardSettings | None = None,
                  steps: Sequence[str] = STEP_NAMES, drill_marker: str = "drill",
+                 ref_marker: str = "ref",
                  geometry: kin.RemsGeometry | None = None,
                  solver: concurrent.futures.Executor | None = None) -> None:
         self.robot = robot
@@ -1431,6 +1449,7 @@ class CalibrationWizard:
         self.tracker = tracker
         self.store = store
         self.drill_marker = drill_marker
+        self.ref_marker = ref_marker
         self.thresholds = thresholds or WizardThresholds.from_store(store.thresholds)
         self.settings = settings or WizardSettings()
         cfg = getattr(robot, "config", None)

@@ -133,6 +133,45 @@ class Snapshot:
     params: object = None
 
 
+class ReferenceTracking:
+    """A registration to the anatomy's reference marker (frame ``ref``), followed live.
+
+    Each tick ``T_image_robot = T_image_ref @ inv(T_tracker_ref) @ T_tracker_robot`` with the
+    marker's latest pose from ``tracker`` (a :class:`~console.tracking.base.Tracker`), so the
+    fixture follows the anatomy when it moves against the robot. ``T_image_ref`` (4, 4):
+    the registration (image ← reference marker); ``T_tracker_robot`` (4, 4): the hand-eye's
+    robot-world part; mm. A pose that is not ok or older than ``stale_s`` (DESIGN §9: 0.1 s)
+    makes the loop compute nothing and hold (safety condition ``tracker_invalid``).
+    """
+
+    def __init__(self, tracker, marker: str, T_image_ref, T_tracker_robot,
+                 stale_s: float = 0.1) -> None:
+        self.tracker = tracker
+        self.marker = str(marker)
+        self.T_image_ref = np.asarray(T_image_ref, dtype=np.float64).reshape(4, 4).copy()
+        self.T_tracker_robot = np.asarray(T_tracker_robot, dtype=np.float64).reshape(4, 4).copy()
+        if not (np.isfinite(self.T_image_ref).all() and np.isfinite(self.T_tracker_robot).all()):
+            raise ValueError("ReferenceTracking: finite T_image_ref and T_tracker_robot")
+        if not (math.isfinite(stale_s) and stale_s > 0):
+            raise ValueError(f"ReferenceTracking.stale_s {stale_s!r}: > 0")
+        self.stale_s = float(stale_s)
+
+    def T_image_robot(self) -> tuple[np.ndarray | None, str]:
+        """``(T_image_robot, "")`` from the marker's latest pose, or ``(None, why)``."""
+        p = self.tracker.pose(self.marker)
+        if not p.ok:
+            return None, f"{self.marker!r} {p.status}"
+        age = self.tracker.now_s() - p.t_s
+        if not age <= self.stale_s:
+            return None, f"{self.marker!r} stale ({age * 1e3:.0f} ms)"
+        T = p.T_tracker_marker
+        R_t = T[:3, :3].T
+        T_ref_tracker = np.eye(4)
+        T_ref_tracker[:3, :3] = R_t
+        T_ref_tracker[:3, 3] = -R_t @ T[:3, 3]
+        return self.T_image_ref @ T_ref_tracker @ self.T_tracker_robot, ""
+
+
 @dataclass
 class LoopConfig:
     """Loop wiring: calibration transforms, load compensation, command path, rate."""
@@ -149,6 +188,9 @@ class LoopConfig:
     #: fixture and no drilling (F_C = 0: the robot's own compliance only);
     #: :meth:`ControlLoop.request_calibration` sets it.
     geometry_known: bool = True
+    #: A registration to the reference marker, followed live (None: ``T_image_robot`` is
+    #: fixed).
+    reference: ReferenceTracking | None = None
 
     def __post_init__(self) -> None:
         self.T_image_robot = np.asarray(self.T_image_robot, dtype=np.float64)
@@ -211,6 +253,7 @@ class ControlLoop:
         # Until when a PAUSED reading is the loop's own resume still on its way (a robot over
         # ROS reports the new state some ticks later): not "paused by someone else".
         self._resume_pending_until = -math.inf
+        self._tracker_problem = ""  # this tick's reference-marker problem ("" when none)
         # Calibration motion (module docstring): requested by another thread, entered and
         # aborted by the tick; the queued calibration swap (applied between ticks).
         self._calib_request: bool | None = None
@@ -270,6 +313,9 @@ class ControlLoop:
             if not _finite6(w_ee):
                 self._compensated_ok = usable = False
         located = usable and self.config.geometry_known
+        self._tracker_problem = ""
+        if located and self.config.reference is not None:
+            located = self._follow_reference()
         if usable and not located:
             # No calibration yet: no burr position in the image, so no distance, no fixture.
             self._f_hand[:] = T[:3, :3] @ w_ee[:3]
@@ -315,7 +361,8 @@ class ControlLoop:
             self._gate_robot(decision.hold, st.state)
             # Also hold whenever this tick could not compute the fixture (belt and braces:
             # the safety layer has latched a fault for every such input already).
-            self.hold = decision.hold or not usable or st.state is not OperatingState.ENABLED
+            self.hold = (decision.hold or not usable or bool(self._tracker_problem)
+                         or st.state is not OperatingState.ENABLED)
             self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and located:
             counts = self.drill.remove_sphere_counts(self._p_image, P.burr_radius_mm)
@@ -347,6 +394,17 @@ class ControlLoop:
             except Exception:  # the record must never stop the loop
                 self.sink_errors += 1
         return snap
+
+    def _follow_reference(self) -> bool:
+        """This tick's ``T_image_robot`` from the live reference marker; False (and the
+        reason in ``_tracker_problem``) when its pose is not usable."""
+        T, why = self.config.reference.T_image_robot()
+        if T is None:
+            self._tracker_problem = why
+            return False
+        self.config.T_image_robot = T
+        self._R_robot_image[:] = T[:3, :3].T
+        return True
 
     def _gate_robot(self, hold: bool, state: OperatingState) -> None:
         """Stop the robot itself on hold: on the compliance path a zero wrench is not zero
@@ -415,33 +473,39 @@ class ControlLoop:
         self._event("calibration_motion", True, False, f"calibration motion aborted: {why}")
 
     def request_calibration(self, T_image_robot, p_ee_tip, gravity: GravityHook,
-                            info: dict | None = None) -> None:
+                            info: dict | None = None,
+                            reference: ReferenceTracking | None = None) -> None:
         """Queue a calibration swap (installed atomically before the next tick reads the
-        robot; a ``calibration_applied`` event records it)."""
+        robot; a ``calibration_applied`` event records it). ``reference``: follow the
+        anatomy's reference marker live from then on (``T_image_robot`` is then its value
+        at the request, replaced every tick); None: a fixed ``T_image_robot``."""
         T = np.asarray(T_image_robot, dtype=np.float64).reshape(4, 4).copy()
         p = np.asarray(p_ee_tip, dtype=np.float64).reshape(3).copy()
         if not (np.isfinite(T).all() and np.isfinite(p).all()) or not callable(gravity):
             raise ValueError("request_calibration: finite T_image_robot (4, 4), p_ee_tip (3,) "
                              "and a callable gravity hook")
         with self._calib_lock:
-            self._pending_calibration = (T, p, gravity, dict(info or {}))
+            self._pending_calibration = (T, p, gravity, dict(info or {}), reference)
 
     def _apply_calibration(self) -> None:
         with self._calib_lock:
             pending, self._pending_calibration = self._pending_calibration, None
         if pending is None:
             return
-        T, p, gravity, info = pending
+        T, p, gravity, info, reference = pending
         cfg = self.config
         old = {"T_image_robot": cfg.T_image_robot.tolist(), "p_ee_tip_mm": cfg.p_ee_tip.tolist(),
-               "gravity": getattr(cfg.gravity, "__qualname__", str(cfg.gravity))}
+               "gravity": getattr(cfg.gravity, "__qualname__", str(cfg.gravity)),
+               "reference_marker": cfg.reference.marker if cfg.reference else None}
         cfg.T_image_robot = T
         cfg.p_ee_tip = p
         cfg.gravity = gravity
+        cfg.reference = reference
         cfg.geometry_known = True
         self._R_robot_image = T[:3, :3].T.copy()
         new = {"T_image_robot": T.tolist(), "p_ee_tip_mm": p.tolist(),
-               "gravity": getattr(gravity, "__qualname__", str(gravity)), **info}
+               "gravity": getattr(gravity, "__qualname__", str(gravity)),
+               "reference_marker": reference.marker if reference else None, **info}
         self._event("calibration_applied", old, new,
                     "calibration applied: T_image_robot, p_ee_tip and load compensation")
 
@@ -473,7 +537,8 @@ class ControlLoop:
             pose_valid=cp.ok,
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
             cmd_linear_speed=self._cmd_speed[0], cmd_angular_speed=self._cmd_speed[1],
-            cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack)
+            cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack,
+            tracker_ok=not self._tracker_problem, tracker_problem=self._tracker_problem)
         decision = self.safety.evaluate(self.clock(), inputs)
         if decision.fault is not None and (self.decision is None
                                            or self.decision.fault is not decision.fault):

@@ -44,6 +44,9 @@ Conditions (checked every tick, in every state; priority order)
                        measures the hand).
 ``pose_invalid``       tracker/pose missing or older than ``stale_s`` (the fixture would be
                        computed at a wrong place: "fixture off is unsafe").
+``tracker_invalid``    the live reference-marker pose the loop follows (a registration to
+                       the anatomy's marker) is missing, invalid or stale (DESIGN §9: the
+                       anatomy's place is unknown, so the fixture is too).
 ``overrun_stall``      this tick is later than ``overrun_stall_s``: the previous command ran
                        unsupervised for longer than data may be stale.
 ``overrun_sustained``  ``overrun_consecutive`` overrun ticks in a row (a tick is an overrun
@@ -100,6 +103,7 @@ CONDITIONS = (
     "force_invalid",
     "force_saturated",
     "pose_invalid",
+    "tracker_invalid",
     "overrun_stall",
     "overrun_sustained",
     "command_invalid",
@@ -187,6 +191,8 @@ class SafetyInputs:
     missed just before this tick. ``cmd_linear_speed`` (mm/s), ``cmd_angular_speed``
     (rad/s), ``cmd_force`` (N): magnitudes of the command the loop is about to send.
     ``acknowledge``: the operator acknowledges the latched fault this tick.
+    ``tracker_ok``: the reference-marker pose the loop follows is usable (True when it
+    follows none); ``tracker_problem``: why not (status, age), for the message.
 
     Not validated (per tick): a value that cannot be trusted (NaN age, negative age, wrong
     length) is a condition, never an exception.
@@ -205,6 +211,8 @@ class SafetyInputs:
     cmd_angular_speed: float = 0.0
     cmd_force: float = 0.0
     acknowledge: bool = False
+    tracker_ok: bool = True
+    tracker_problem: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -375,6 +383,10 @@ class SafetyMonitor:
             conds["pose_invalid"] = f"pose age unusable ({x.pose_age_s!r})"
         elif x.pose_age_s > c.stale_s:
             conds["pose_invalid"] = f"pose stale ({x.pose_age_s * 1e3:.1f} ms)"
+
+        if not x.tracker_ok:
+            conds["tracker_invalid"] = ("reference marker pose "
+                                        f"{x.tracker_problem or 'unusable'}")
 
         late_ok = _finite_nonneg(x.loop_late_s)
         missed = x.loop_missed if isinstance(x.loop_missed, numbers.Integral) else 1

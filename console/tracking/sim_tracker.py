@@ -43,6 +43,7 @@ snapshot).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -207,6 +208,7 @@ class SimTracker:
                                        invalid_pose(cfg.ref_name, "NEVER_SEEN")),
         }
         self._frozen = False
+        self._frame_lock = threading.Lock()
         self._last_frame_s: float | None = None
         self._next_frame_s = -math.inf
         self.frames = 0
@@ -269,8 +271,18 @@ class SimTracker:
 
     @property
     def T_tracker_ref(self) -> np.ndarray:
-        """True pose of the reference marker in the tracker frame (it does not move)."""
+        """True pose of the reference marker in the tracker frame (moves only by
+        :meth:`move_reference`)."""
         return self._T_tracker_ref.copy()
+
+    def move_reference(self, T_robot_ref: np.ndarray) -> None:
+        """The anatomy holder (reference marker and the anatomy on it) moved to
+        ``T_robot_ref`` (4, 4, mm, robot frame): patient motion. ``T_ref_image`` is kept, so
+        the true ``T_image_robot`` changes with it."""
+        T = np.asarray(T_robot_ref, dtype=np.float64).reshape(4, 4)
+        invert_rigid(T)  # raises ValueError if not rigid
+        self._T_robot_ref = T.copy()
+        self._T_tracker_ref = self._T_tracker_robot @ self._T_robot_ref
 
     @property
     def T_ref_image(self) -> np.ndarray:
@@ -348,17 +360,21 @@ class SimTracker:
                            f"{', '.join(self._markers)}") from None
 
     def _tick(self) -> float:
-        now = self.now_s()
-        if not self._frozen and now >= self._next_frame_s:
-            self._capture_at(now)
+        # The loop thread (a followed reference marker) and the UI thread (the wizard) both
+        # read: one frame per period, taken by whichever comes first.
+        with self._frame_lock:
+            now = self.now_s()
+            if not self._frozen and now >= self._next_frame_s:
+                self._capture_at(now)
         return now
 
     def capture(self) -> dict[str, MarkerPose]:
         """Take one frame now (even if none is due, unless frozen) and return its poses."""
-        now = self.now_s()
-        if not self._frozen:
-            self._capture_at(now)
-        return {n: s.latest for n, s in self._markers.items()}
+        with self._frame_lock:
+            now = self.now_s()
+            if not self._frozen:
+                self._capture_at(now)
+            return {n: s.latest for n, s in self._markers.items()}
 
     def _capture_at(self, now: float) -> None:
         cfg = self.config
