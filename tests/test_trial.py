@@ -471,3 +471,10 @@ def test_reference_tracking_known_answer_and_staleness():
     assert T is None and "OUT_OF_VIEW" in why
     with pytest.raises(ValueError, match="finite"):
         ReferenceTracking(trk, "ref", np.full((4, 4), np.nan), T_tracker_robot)
+
+    class Broken(FakeTracker):
+        def pose(self, name):
+            raise KeyError(name)
+
+    T, why = ReferenceTracking(Broken(), "ref", T_image_ref, T_tracker_robot).T_image_robot()
+    assert T is None and "tracker error" in why  # a hold, not a dead loop thread

@@ -157,11 +157,16 @@ class ReferenceTracking:
         self.stale_s = float(stale_s)
 
     def T_image_robot(self) -> tuple[np.ndarray | None, str]:
-        """``(T_image_robot, "")`` from the marker's latest pose, or ``(None, why)``."""
-        p = self.tracker.pose(self.marker)
+        """``(T_image_robot, "")`` from the marker's latest pose, or ``(None, why)`` — also
+        when the tracker raises (the loop must not stop; the hold is the answer)."""
+        try:
+            p = self.tracker.pose(self.marker)
+            now = self.tracker.now_s()
+        except Exception as exc:  # a tracker that fails is a missing pose, never a crash
+            return None, f"{self.marker!r}: tracker error {exc!r}"
         if not p.ok:
             return None, f"{self.marker!r} {p.status}"
-        age = self.tracker.now_s() - p.t_s
+        age = now - p.t_s
         if not age <= self.stale_s:
             return None, f"{self.marker!r} stale ({age * 1e3:.0f} ms)"
         T = p.T_tracker_marker
