@@ -321,3 +321,14 @@ def test_tool_validation():
         Tool("x", 0.0)
     with pytest.raises(CalibrationError, match="name"):
         Tool("", 1.0)
+
+
+def test_thresholds_are_validated_and_the_planar_guard_must_bite():
+    from console.calibration.wizard import WizardThresholds
+
+    with pytest.raises(CalibrationError, match="StoreThresholds.pivot_max_rms_3d_mm"):
+        StoreThresholds(pivot_max_rms_3d_mm=float("nan"))  # NaN would disable the check
+    for cls in (StoreThresholds, WizardThresholds):
+        with pytest.raises(CalibrationError, match="must be 0.*above registration_max_fre"):
+            cls(registration_min_mirror_fre_mm=0.5)          # a flipped image would pass
+        assert cls(registration_min_mirror_fre_mm=0.0).registration_min_mirror_fre_mm == 0.0

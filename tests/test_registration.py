@@ -203,7 +203,7 @@ PLANAR = np.array([[-40.0, 10.0, 3.0], [35.0, 15.0, 3.0], [0.0, -30.0, 3.0],
 
 
 def test_planar_pins_cannot_tell_a_mirrored_image_and_are_refused():
-    # The hazard: the image read with x flipped (RAS taken for LPS). For planar pins that
+    # The hazard: the image read with x flipped (a mirrored image). For planar pins that
     # mirrored set still registers with FRE ≈ 0, and an off-plane target lands on the wrong
     # side of the pins' plane.
     flipped = PLANAR * np.array([-1.0, 1.0, 1.0])
@@ -214,7 +214,7 @@ def test_planar_pins_cannot_tell_a_mirrored_image_and_are_refused():
     mapped = apply(bad.T_image_measured, measured_of(target[None])[0])
     assert np.linalg.norm(mapped - true_flipped_target) > 70.0  # mirrored through the plane
     assert mirror_fre(PLANAR) < 1e-9
-    with pytest.raises(RegistrationError, match="planar.*mirror.*flipped axis"):
+    with pytest.raises(RegistrationError, match="planar.*mirror.*one flipped axis"):
         register_points(PLANAR, measured_of(PLANAR))
     with pytest.raises(RegistrationError, match="planar"):
         register_points(FIDUCIALS[:3], measured_of(FIDUCIALS[:3]))   # 3 pins: always planar

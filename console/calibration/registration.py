@@ -45,9 +45,11 @@ Planar and near-planar sets are refused too (``min_mirror_fre_mm``, default
 :data:`MIN_MIRROR_FRE_MM`), not because their fit is undetermined (it is unique for any
 non-collinear set, and the TRE formula holds with every ``f_k > 0``) but because they cannot
 detect a **mirrored image**: the mirror image of a planar set is a proper rotation of it, so
-image fiducials read with one axis flipped (RAS taken for LPS, a mirrored CT) register with
-the same small FRE, and every target off the fiducials' plane lands on the wrong side of it —
-a silent wrong geometry. :func:`mirror_fre` is the FRE of the best proper rigid fit of the
+image fiducials read with one axis flipped (a mirrored image: left and right swapped, one
+direction's sign lost; not RAS↔LPS, which is a rotation about the S axis that no fiducial
+set can detect, handled by the files' coordinate system) register with the same small FRE,
+and every target off the fiducials' plane lands on the wrong side of it — a silent wrong
+geometry. :func:`mirror_fre` is the FRE of the best proper rigid fit of the
 fiducials onto their own mirror image (≈ twice their RMS distance from the best-fit plane; 0
 for any 3 pins): the FRE a flipped image would show. Below ``min_mirror_fre_mm`` (2 mm, twice
 the wizard's default FRE limit) a flipped image could pass the FRE check, so the set is
@@ -82,6 +84,7 @@ __all__ = [
     "TREMap",
     "configuration_axes",
     "match_unordered",
+    "check_mirror_threshold",
     "mirror_fre",
     "planar_refusal",
     "predict_tre",
@@ -306,10 +309,22 @@ def planar_refusal(image_points, min_mirror_fre_mm: float = MIN_MIRROR_FRE_MM) -
     return (f"the {len(image)} fiducials are (nearly) planar: they lie within "
             f"{off.max():.3g} mm of one plane (RMS {s[2]:.3g} mm), so their mirror image fits "
             f"them with FRE {mfre:.3g} mm < {min_mirror_fre_mm:g} mm (min_mirror_fre_mm). An "
-            "image with a flipped axis (RAS read as LPS, a mirrored CT) would register as "
-            f"well and put every target off that plane on its mirror side. {fix}, or set "
+            "image with one flipped axis (a mirrored image, left and right swapped) would "
+            "register as well and put every target off that plane on its mirror side. "
+            f"{fix}, or set "
             "min_mirror_fre_mm to 0 to accept a planar set knowing the image's handedness is "
             "right")
+
+
+def check_mirror_threshold(min_mirror_fre_mm: float, max_fre_mm: float, where: str) -> None:
+    """The planar guard protects only if a flipped image fails the FRE limit: refuse a
+    ``min_mirror_fre_mm`` that is neither 0 (planar sets knowingly accepted) nor above
+    ``max_fre_mm`` (CalibrationError naming ``where``)."""
+    if min_mirror_fre_mm != 0.0 and not min_mirror_fre_mm > max_fre_mm:
+        raise RegistrationError(
+            f"{where}.registration_min_mirror_fre_mm {min_mirror_fre_mm:g} mm must be 0 "
+            f"(planar sets accepted) or above registration_max_fre_mm ({max_fre_mm:g} mm): "
+            "a mirrored image must fail the FRE limit")
 
 
 def _off_plane_needed_mm(image: np.ndarray, min_mirror_fre_mm: float) -> float | None:

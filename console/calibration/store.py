@@ -50,6 +50,7 @@ Pure module: no threads.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import hashlib
 import json
@@ -68,7 +69,7 @@ from .errors import CalibrationError
 from .gravity import GravityFit, GravityModel
 from .handeye import HandEyeResult, hand_eye_residuals
 from .pivot import PivotResult, pivot_residuals
-from .registration import RegistrationResult, mirror_fre
+from .registration import RegistrationResult, check_mirror_threshold, mirror_fre
 
 __all__ = [
     "KINDS",
@@ -152,6 +153,16 @@ class StoreThresholds:
     registration_min_mirror_fre_mm: float = 2.0
     gravity_max_heldout_rms_force_n: float = 0.1
     rigid_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool):
+                continue
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise CalibrationError(f"StoreThresholds.{f.name} {v!r}: finite and ≥ 0")
+        check_mirror_threshold(self.registration_min_mirror_fre_mm,
+                               self.registration_max_fre_mm, "StoreThresholds")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -76,7 +76,7 @@ from .errors import CalibrationError
 from .gravity import GravityThresholds, fit_gravity, plan_sweep
 from .handeye import HandEyeThresholds, calibrate_hand_eye, check_pose_diversity
 from .pivot import calibrate_pivot, pivot_aos, pivot_residuals
-from .registration import planar_refusal, register_points, rigid_fit
+from .registration import check_mirror_threshold, planar_refusal, register_points, rigid_fit
 from .store import CalibrationSet, CalibrationStore, StoreThresholds
 
 __all__ = [
@@ -171,6 +171,8 @@ class WizardThresholds:
                 continue
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise CalibrationError(f"WizardThresholds.{f.name} {v!r}: finite and ≥ 0")
+        check_mirror_threshold(self.registration_min_mirror_fre_mm,
+                               self.registration_max_fre_mm, "WizardThresholds")
 
     @classmethod
     def from_store(cls, st: StoreThresholds, **overrides) -> WizardThresholds:
