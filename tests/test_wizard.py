@@ -305,6 +305,20 @@ def test_sweep_by_move_jp_gives_the_same_gravity_fit_as_by_move_cp(tmp_path):
         MotionSettings(command="servo_cp")
 
 
+def test_sweep_refuses_a_kinematic_model_that_does_not_match_the_robot(tmp_path):
+    """move_cp goals come from the model: a model whose flange is 10 mm off the measured
+    pose (a wrong arm length) is refused before anything moves."""
+    w = World(tmp_path)
+    wrong = dataclasses.replace(w.geom, arm_length=w.geom.arm_length + 10.0)
+    wiz = w.wizard(steps=("gravity",), geometry=wrong)
+    q0 = np.array(w.robot.measured_js().position)
+    wiz.start()
+    step = w.run(wiz)
+    assert step.state is StepState.FAILED
+    assert any("kinematic model" in p for p in step.problems), step.problems
+    np.testing.assert_allclose(w.robot.measured_js().position, q0)  # nothing moved
+
+
 def test_hand_eye_with_too_little_diversity_is_refused_then_retried(tmp_path):
     w = World(tmp_path, seed=4)
     small = HandEyePlanSettings(roll_deg=10.0, tilt_deg=10.0, n_roll=3, n_tilt=3,

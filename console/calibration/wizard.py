@@ -188,10 +188,14 @@ class WizardThresholds:
 class MotionSettings:
     """How a robot-driven step moves and settles.
 
-    ``command``: how each planned pose is commanded: ``"move_cp"`` (default: the flange pose
-    of the planned joints by forward kinematics; the REMS exposes ``move_cp``, and its own
-    inverse kinematics and speed apply) or ``"move_jp"`` (the planned joints). Arrival is
-    checked on the measured flange pose for ``move_cp`` (``at_target_tol_mm`` and
+    ``command``: how each planned pose is commanded: ``"move_cp"`` (default; the REMS exposes
+    ``move_cp``, and its own inverse kinematics and speed apply) or ``"move_jp"`` (the
+    planned joints). A ``move_cp`` goal is the planned pose *relative to where the robot
+    measures itself at the start*, ``measured_cp_start @ inv(FK(q_start)) @ FK(q_i)``, so an
+    approximate kinematic model only shapes the small relative motions, and the start is
+    refused when the model's flange pose for the measured joints is further than
+    ``model_tol_mm`` / ``model_tol_deg`` from ``measured_cp`` (a wrong model or unit). Arrival
+    is checked on the measured flange pose for ``move_cp`` (``at_target_tol_mm`` and
     ``at_target_tol_rad`` as an angle), on the joints for ``move_jp``.
     ``speed``: ``move_jp`` speed (fraction of each joint's velocity limit); ``speed_mm_s``:
     ``move_cp``'s tip speed (a robot may impose its own). Settled: not busy
@@ -206,6 +210,8 @@ class MotionSettings:
     command: str = "move_cp"
     speed: float = 0.3
     speed_mm_s: float = 20.0
+    model_tol_mm: float = 5.0
+    model_tol_deg: float = 3.0
     settle_s: float = 0.2
     settle_tol_mm: float = 0.01
     settle_tol_deg: float = 0.01
@@ -647,6 +653,7 @@ class _SweepStep(WizardStep):
         self._window: deque = deque()
         self._ref_T: np.ndarray | None = None
         self._q_start: np.ndarray | None = None
+        self._T_correction = np.eye(4)  # measured_cp_start @ inv(FK(q_start)) (move_cp)
         self._skipped: list[str] = []
         self._waiting_enable = False
         self._last_cp_t = -math.inf
@@ -664,13 +671,32 @@ class _SweepStep(WizardStep):
 
     def _plan_from_here(self) -> bool:
         """Plan about where the robot is now (it has stopped); False if it cannot."""
-        js = self.wizard.robot.measured_js()
+        robot = self.wizard.robot
+        js = robot.measured_js()
         self._q_start = np.array(js.position, dtype=np.float64)
         try:
             self._plan_q = self._make_plan(self._q_start)
         except (CalibrationError, ValueError) as exc:
             self._judge({}, [f"cannot plan the poses: {exc}"])
             return False
+        if self.motion.command == "move_cp":
+            cp = robot.measured_cp()
+            if not cp.ok or not np.isfinite(self._q_start).all():
+                self._judge({}, ["no valid measured pose and joints to plan from"])
+                return False
+            T_model = kin.forward(self._q_start, self.wizard.geometry)
+            T_meas = np.array(cp.T)
+            d = float(np.linalg.norm(T_model[:3, 3] - T_meas[:3, 3]))
+            a = _angle_deg(T_model[:3, :3], T_meas[:3, :3])
+            if d > self.motion.model_tol_mm or a > self.motion.model_tol_deg:
+                self._judge({}, [
+                    f"the kinematic model puts the flange {d:.2f} mm / {a:.2f}° from where the "
+                    f"robot measures it (limit {self.motion.model_tol_mm:g} mm / "
+                    f"{self.motion.model_tol_deg:g}°): its poses cannot be trusted; check the "
+                    "robot geometry and units"])
+                return False
+            # Goals relative to the measured start: T_goal = T_meas @ inv(T_model) @ FK(q).
+            self._T_correction = T_meas @ invert_rigid(T_model)
         if not len(self._plan_q):
             self._judge({}, ["the pose plan is empty"])
             return False
@@ -694,10 +720,13 @@ class _SweepStep(WizardStep):
         except ValueError:
             pass
 
+    def _goal_T(self, q: np.ndarray) -> np.ndarray:
+        """The ``move_cp`` goal (flange, robot frame) of planned joints ``q``."""
+        return self._T_correction @ kin.forward(q, self.wizard.geometry)
+
     def _move(self, q: np.ndarray) -> None:
         if self.motion.command == "move_cp":
-            self.wizard.robot.move_cp(kin.forward(q, self.wizard.geometry),
-                                      self.motion.speed_mm_s)
+            self.wizard.robot.move_cp(self._goal_T(q), self.motion.speed_mm_s)
         else:
             self.wizard.robot.move_jp(q, speed=self.motion.speed)
 
@@ -706,7 +735,7 @@ class _SweepStep(WizardStep):
         m, robot = self.motion, self.wizard.robot
         if m.command == "move_cp":
             T = np.asarray(robot.measured_cp().T)
-            G = kin.forward(goal_q, self.wizard.geometry)
+            G = self._goal_T(goal_q)
             d = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
             a = math.radians(_angle_deg(T[:3, :3], G[:3, :3]))
             return (d <= m.at_target_tol_mm and a <= m.at_target_tol_rad,
