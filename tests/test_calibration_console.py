@@ -381,11 +381,23 @@ def test_registration_to_the_reference_marker_is_followed_live(full):
 
     assert image_error() <= 0.3
     before = c.loop.snapshot.p_image_tip.copy()
-    moved = tr.T_robot_ref
-    moved[:3, 3] += [5.0, 0.0, 0.0]
-    tr.move_reference(moved)
-    assert image_error() <= 0.3  # the fixture moved with the anatomy
-    assert np.linalg.norm(c.loop.snapshot.p_image_tip - before) > 4.0
+    home = tr.T_robot_ref
+    for k in range(1, 16):  # the holder creeps 1.5 mm (0.1 mm per tracker frame or so)
+        moved = home.copy()
+        moved[:3, 3] += [0.1 * k, 0.0, 0.0]
+        tr.move_reference(moved)
+        assert image_error() <= 0.3  # the fixture moves with the anatomy
+    assert 1.2 < np.linalg.norm(c.loop.snapshot.p_image_tip - before) < 1.8
+    # A 3 mm jump cannot be the anatomy: not followed, the loop holds (idle: not ready).
+    jump = moved.copy()
+    jump[:3, 3] += [3.0, 0.0, 0.0]
+    tr.move_reference(jump)
+    for _ in range(40):
+        snap = c.loop.tick()
+    assert snap.hold and "tracker_invalid" in snap.conditions
+    assert np.all(np.isnan(snap.p_image_tip))
+    tr.move_reference(moved)  # back where it was: followed again
+    assert image_error() <= 0.3
     # The tracker stops delivering while the operator is enabled: hold and latch.
     c.reset_hand()
     c.loop.tick()

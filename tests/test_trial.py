@@ -472,6 +472,34 @@ def test_reference_tracking_known_answer_and_staleness():
     with pytest.raises(ValueError, match="finite"):
         ReferenceTracking(trk, "ref", np.full((4, 4), np.nan), T_tracker_robot)
 
+    # Motion the anatomy cannot make: a jump in one frame, a drift beyond the verified place,
+    # a bad device fit. Each is refused with the reason; small steps are followed.
+    trk.now = 10.0
+    ref = ReferenceTracking(trk, "ref", T_image_ref, T_tracker_robot)
+    for k in range(5):                                   # 5 × 0.3 mm: followed
+        moved = T_tracker_ref.copy()
+        moved[:3, 3] += [0.3 * k, 0.0, 0.0]
+        trk.latest = MarkerPose("ref", 9.99, moved)
+        assert ref.T_image_robot()[0] is not None
+    jump = moved.copy()
+    jump[:3, 3] += [1.0, 0.0, 0.0]
+    trk.latest = MarkerPose("ref", 9.99, jump)
+    T, why = ref.T_image_robot()
+    assert T is None and "jumped" in why
+    far = moved.copy()
+    far[:3, 3] += [0.45, 0.0, 0.0]                        # 1.65 mm: still within 2 mm
+    trk.latest = MarkerPose("ref", 9.99, far)
+    assert ref.T_image_robot()[0] is not None
+    far[:3, 3] += [0.45, 0.0, 0.0]                        # 2.1 mm from where it was applied
+    trk.latest = MarkerPose("ref", 9.99, far)
+    T, why = ref.T_image_robot()
+    assert T is None and "since the registration was applied" in why
+    trk.latest = MarkerPose("ref", 9.99, T_tracker_ref, fit_error_mm=0.8)
+    T, why = ref.T_image_robot()
+    assert T is None and "fit error" in why
+    with pytest.raises(ValueError, match="max_step_mm"):
+        ReferenceTracking(trk, "ref", T_image_ref, T_tracker_robot, max_step_mm=0.0)
+
     class Broken(FakeTracker):
         def pose(self, name):
             raise KeyError(name)
