@@ -620,12 +620,13 @@ class Console:
         snap = self.snapshot
         if snap is not None and np.all(np.isfinite(snap.p_image_tip)):
             return snap.p_image_tip.copy()
+        T_image_robot = self.loop.config.T_image_robot  # (what the loop uses now)
         if self.options.backend == "sim":
-            return apply(self.T_image_robot, self.backend.tip_robot())
+            return apply(T_image_robot, self.backend.tip_robot())
         cp = self.backend.measured_cp()
-        if not cp.ok:
+        if not cp.ok or not self.loop.config.geometry_known:
             return self._start_image.copy()  # (where the geometry puts the burr's home)
-        return apply(self.T_image_robot, apply(cp.T, self.loop.config.p_ee_tip))
+        return apply(T_image_robot, apply(cp.T, self.loop.config.p_ee_tip))
 
 
 def _hex(rgb) -> str:

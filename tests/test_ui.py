@@ -350,10 +350,34 @@ def test_robot_frame_follows_an_applied_calibration(ui, console):
     """After a calibration changes T_image_robot, /robot and the arrows' rotation follow."""
     from console.frames import axis_angle_to_matrix, make_transform
 
+    cfg = console.loop.config
+    before = cfg.T_image_robot.copy()
     T = make_transform(axis_angle_to_matrix([0.0, 0.0, 1.0], 0.3),
-                       console.T_image_robot[:3, 3] + [1.0, 2.0, 3.0])
-    console.T_image_robot = T
+                       before[:3, 3] + [1.0, 2.0, 3.0])
+    try:
+        console.loop.request_calibration(T, cfg.p_ee_tip, cfg.gravity)  # as Apply does
+        console.loop.tick()
+        ui.update()
+        np.testing.assert_allclose(ui.scene.robot.position, T[:3, 3])
+        np.testing.assert_allclose(ui.scene._R_image_robot, T[:3, :3])
+    finally:
+        console.loop.request_calibration(before, cfg.p_ee_tip, cfg.gravity)
+        console.loop.tick()
+
+
+def test_drill_hidden_where_the_loop_cannot_place_it(ui, console):
+    """No burr position in the image (no calibration, a lost reference marker): no drill."""
+    cfg = console.loop.config
     console.loop.tick()
     ui.update()
-    np.testing.assert_allclose(ui.scene.robot.position, T[:3, 3])
-    np.testing.assert_allclose(ui.scene._R_image_robot, T[:3, :3])
+    assert ui.scene.ee.visible
+    cfg.geometry_known = False
+    try:
+        console.loop.tick()
+        ui.update()
+        assert not ui.scene.ee.visible
+    finally:
+        cfg.geometry_known = True
+    console.loop.tick()
+    ui.update()
+    assert ui.scene.ee.visible

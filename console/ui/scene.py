@@ -7,7 +7,8 @@ mirrors the frame tree (DESIGN §11):
   ``/anatomy/bone/<chunk>`` the remaining drillable material (semi-transparent, one mesh
   per display chunk, re-meshed where drilled) and ``/anatomy/damage/<chunk>`` damaged
   critical voxels (red);
-- ``/robot`` at ``Console.T_image_robot``; ``/robot/ee`` at the snapshot's ``T_robot_ee``;
+- ``/robot`` at the loop's ``T_image_robot``; ``/robot/ee`` at the snapshot's ``T_robot_ee``
+  (hidden where the loop could not place the burr in the image);
   ``/robot/ee/drill`` with its ``shaft`` and ``burr`` (burr centre at the loop's
   ``p_ee_tip`` in the ee frame, live burr radius);
 - ``/forces/{hand,fixture,compliance}``: ``F_H``, ``F_SDF``, ``F_C`` from the burr centre,
@@ -134,8 +135,8 @@ class Scene:
         self._params = None
         self._tau0 = self._tauf = None
         self._burr_r = float(console.params.current.burr_radius_mm)
-        self._R_image_robot = np.array(console.T_image_robot[:3, :3], dtype=np.float64)
-        self._T_image_robot_shown = console.T_image_robot
+        self._T_image_robot_shown = self._loop_T_image_robot()
+        self._R_image_robot = np.array(self._T_image_robot_shown[:3, :3], dtype=np.float64)
         self._p_ee_tip = np.array(console.loop.config.p_ee_tip, dtype=np.float64)
         self._arrow_pts = {k: np.zeros((1, 2, 3), np.float32) for k, *_ in FORCES}
         self._label_text = ""
@@ -194,7 +195,7 @@ class Scene:
     def _add_robot(self) -> None:
         """``/robot`` (image ← robot), ``/robot/ee`` (robot ← ee), ``/robot/ee/drill``."""
         scene = self.server.scene
-        q, t = _pose(self.console.T_image_robot)
+        q, t = _pose(self._loop_T_image_robot())
         self.robot = scene.add_frame("/robot", axes_length=10.0, axes_radius=0.5, wxyz=q,
                                      position=t)
         self.ee = scene.add_frame("/robot/ee", axes_length=8.0, axes_radius=0.4)
@@ -291,9 +292,10 @@ class Scene:
         return True
 
     def _sync_robot_frame(self) -> None:
-        """``/robot`` follows ``Console.T_image_robot`` (a calibration applied while running
-        re-places the robot in the image frame; the force arrows rotate with it)."""
-        T = self.console.T_image_robot
+        """``/robot`` follows the ``T_image_robot`` the loop uses (a calibration applied
+        while running re-places the robot in the image frame; a followed reference marker
+        moves it every tick; the force arrows rotate with it)."""
+        T = self._loop_T_image_robot()
         if T is self._T_image_robot_shown:
             return
         self._T_image_robot_shown = T
@@ -313,7 +315,15 @@ class Scene:
             self._burr_r = float(p.burr_radius_mm)
             self.burr.radius = self._burr_r
 
+    def _loop_T_image_robot(self) -> np.ndarray:
+        loop = getattr(self.console, "loop", None)
+        cfg = getattr(loop, "config", None)
+        return cfg.T_image_robot if cfg is not None else self.console.T_image_robot
+
     def _update_ee(self, snap) -> None:
+        # Where the loop could not place the burr in the image (no calibration yet, the
+        # reference marker lost) the drill is not drawn: a drill at the last place would lie.
+        self.ee.visible = bool(np.all(np.isfinite(snap.p_image_tip)))
         T = snap.T_robot_ee
         if not np.all(np.isfinite(T)):
             return  # an invalid pose: leave the drill where it was last seen
