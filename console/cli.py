@@ -300,10 +300,11 @@ def _check_rems(options) -> int:
         rig_calibration_or_none(options.calibration, options.burr_radius_mm,
                                 options.calibrate)
     if options.calibrate:
-        from .calibration.markups import read_markups
+        from .calibration.console_wizard import read_rems_points
 
-        read_markups(options.fiducials)  # a bad file: exit 2 naming it, before the slow steps
-        read_markups(options.landmark)
+        # A bad, short or planar pin file: exit 2 naming it, before the slow steps.
+        for w in read_rems_points(options.fiducials, options.landmark)["warnings"]:
+            print(f"vfconsole: warning: {w}", file=sys.stderr)
     ok, why = ros1.available()
     if not ok:
         print(f"vfconsole: error: --backend rems: {why}", file=sys.stderr)

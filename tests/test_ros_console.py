@@ -417,3 +417,14 @@ def test_calibrate_option_checks(capsys, tmp_path):
     assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
                           "--calibrate", "--fiducials", str(bad), "--landmark", str(bad))) == 2
     assert "pins.mrk.json" in capsys.readouterr().err
+    mark = _markups(tmp_path / "l.mrk.json", [[0.0, 0.0, 0.0]], ["L1"])
+    square = [[0, 0, 5.0], [40, 0, 5.0], [40, 30, 5.0], [0, 30, 5.0], [20, 10, 5.0]]
+    planar = _markups(tmp_path / "planar.mrk.json", square, list("ABCDE"))
+    assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
+                          "--calibrate", "--fiducials", planar, "--landmark", mark)) == 2
+    err = capsys.readouterr().err
+    assert "planar.mrk.json" in err and "planar" in err and "off the plane" in err
+    three = _markups(tmp_path / "three.mrk.json", square[:3], list("ABC"))
+    assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
+                          "--calibrate", "--fiducials", three, "--landmark", mark)) == 2
+    assert "needs ≥ 4" in capsys.readouterr().err

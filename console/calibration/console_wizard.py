@@ -102,22 +102,43 @@ def default_points(stats: dict, critical) -> dict:
             "targets": targets, "landmark": landmark, "landmark_name": "stone top (L1)"}
 
 
-def rems_points(fiducials: str, landmark: str, stats: dict, critical) -> dict:
-    """Pins and landmark (image LPS mm) from 3D Slicer markups (``--fiducials``: every
-    defined point a pin, its label kept; ``--landmark``: its first point), the targets at
-    each critical anatomy's box centre (:func:`default_points`). CalibrationError naming the
-    file for a bad or empty one."""
+def read_rems_points(fiducials: str, landmark: str,
+                     min_mirror_fre_mm: float | None = None) -> dict:
+    """Pins and landmark (image LPS mm) from 3D Slicer markups: ``--fiducials`` (every
+    defined point a pin, its label kept; ≥ 4, not (nearly) in one plane:
+    :func:`.registration.planar_refusal` at the store's default limit unless given) and
+    ``--landmark`` (its first point), with the files' warnings (e.g. a coordinate system
+    assumed). CalibrationError naming the file — at start-up, not after three steps."""
     from .markups import read_markups
+    from .registration import planar_refusal
+    from .store import StoreThresholds
 
     pins = read_markups(fiducials)
     mark = read_markups(landmark)
-    if len(pins.positions_lps) < 3:
-        raise CalibrationError(f"--fiducials {fiducials}: {len(pins.positions_lps)} pins; the "
-                               "registration needs ≥ 3 (≥ 4 off one plane)")
-    return {"pins": np.asarray(pins.positions_lps, dtype=float),
-            "labels": list(pins.labels), "targets": default_points(stats, critical)["targets"],
+    y = np.asarray(pins.positions_lps, dtype=float)
+    if len(y) < 4:
+        raise CalibrationError(f"--fiducials {fiducials}: {len(y)} pins; the registration "
+                               "needs ≥ 4, not all in one plane")
+    limit = (StoreThresholds().registration_min_mirror_fre_mm if min_mirror_fre_mm is None
+             else min_mirror_fre_mm)
+    why = planar_refusal(y, limit)
+    if why is not None:
+        raise CalibrationError(f"--fiducials {fiducials}: {why}")
+    warnings = [f"{fiducials}: {w}" for w in pins.warnings] + \
+        [f"{landmark}: {w}" for w in mark.warnings]
+    return {"pins": y, "labels": list(pins.labels),
             "landmark": np.asarray(mark.positions_lps[0], dtype=float),
-            "landmark_name": f"{mark.labels[0]} ({Path(landmark).name})"}
+            "landmark_name": f"{mark.labels[0]} ({Path(landmark).name})",
+            "warnings": warnings}
+
+
+def rems_points(fiducials: str, landmark: str, stats: dict, critical,
+                min_mirror_fre_mm: float | None = None) -> dict:
+    """:func:`read_rems_points` plus the targets at each critical anatomy's box centre
+    (:func:`default_points`)."""
+    pts = read_rems_points(fiducials, landmark, min_mirror_fre_mm)
+    pts["targets"] = default_points(stats, critical)["targets"]
+    return pts
 
 
 class ConsoleCalibration:
@@ -190,7 +211,9 @@ class ConsoleCalibration:
         from ..robots.rems import TrackerConfig, TrackerTopics
 
         self.points = rems_points(opt.fiducials, opt.landmark, console.stats,
-                                  console.fields.names)
+                                  console.fields.names,
+                                  self.store.thresholds.registration_min_mirror_fre_mm)
+        self.messages += self.points["warnings"]
         self.tracker = TrackerTopics(TrackerConfig(
             markers=tuple(opt.tracker_markers), prefix=opt.tracker_prefix,
             units=opt.tracker_units))
