@@ -142,6 +142,20 @@ class ConsoleOptions:
         elif self.fiducials or self.landmark:
             raise ValueError("--fiducials and --landmark apply to --backend rems --calibrate "
                              "(the simulator places its own pins)")
+        tracker_given = (self.tracker_prefix != "/atracsys" or self.tracker_units != "mm"
+                         or tuple(self.tracker_markers) != ("drill", "ref"))
+        wizard_here = self.backend == "sim" or self.calibrate
+        if tracker_given and not (self.backend == "rems" and self.calibrate):
+            raise ValueError("--tracker-prefix, --tracker-markers and --tracker-units apply to "
+                             "--backend rems --calibrate (the simulator has its own tracker)")
+        if self.registration_frame != "robot" and not wizard_here:
+            raise ValueError("--registration-frame applies where the console's wizard runs: "
+                             "the simulator, or --backend rems --calibrate")
+        markers = tuple(self.tracker_markers)
+        if len(markers) != 2 or len(set(markers)) != 2 or not all(
+                isinstance(m, str) and m.strip("/") for m in markers):
+            raise ValueError(f"--tracker-markers {list(markers)}: two distinct names (the "
+                             "drill's and the reference's)")
 
 
 class Console:

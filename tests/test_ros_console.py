@@ -428,3 +428,17 @@ def test_calibrate_option_checks(capsys, tmp_path):
     assert main(_run_args("--backend", "rems", "--calibration", str(tmp_path / "x.json"),
                           "--calibrate", "--fiducials", three, "--landmark", mark)) == 2
     assert "needs ≥ 4" in capsys.readouterr().err
+
+
+def test_options_that_would_be_ignored_are_refused():
+    from console.app import ConsoleOptions
+
+    with pytest.raises(ValueError, match="--tracker-prefix.*--backend rems --calibrate"):
+        ConsoleOptions(tracker_prefix="/ndi")
+    with pytest.raises(ValueError, match="--registration-frame applies"):
+        ConsoleOptions(backend="rems", calibration="setup.json", registration_frame="ref")
+    with pytest.raises(ValueError, match="two distinct names"):
+        ConsoleOptions(backend="rems", calibration="setup.json", calibrate=True,
+                       fiducials="p.mrk.json", landmark="l.mrk.json",
+                       tracker_markers=("drill", "drill"))
+    assert ConsoleOptions(registration_frame="ref").registration_frame == "ref"  # simulator
