@@ -506,3 +506,57 @@ def test_reference_tracking_known_answer_and_staleness():
 
     T, why = ReferenceTracking(Broken(), "ref", T_image_ref, T_tracker_robot).T_image_robot()
     assert T is None and "tracker error" in why  # a hold, not a dead loop thread
+
+
+class _LaggyState(SimulatedREMS):
+    """A robot whose operating_state reports a resume ``lag`` reads late (a robot over ROS)."""
+
+    def __init__(self, lag: int):
+        super().__init__()
+        self.lag, self._stale_reads = lag, 0
+
+    def state_command(self, command):
+        super().state_command(command)
+        if command == "resume":
+            self._stale_reads = self.lag
+
+    def operating_state(self):
+        rep = super().operating_state()
+        if self._stale_reads > 0:
+            self._stale_reads -= 1
+            return type(rep)(OperatingState.PAUSED, rep.is_homed, rep.is_busy, rep.t_s)
+        return rep
+
+
+@pytest.mark.parametrize("lag, aborts", [(20, False), (10**9, True)])
+def test_calibration_motion_waits_for_its_own_resume_to_show(phantom, lag, aborts):
+    """Entering calibration motion resumes the robot the loop had paused; a robot that still
+    reads PAUSED for a while after (its state message on the way) is not "paused by someone
+    else" for RESUME_GRACE_S; one still paused after that aborts the mode with that reason."""
+    from console.control.loop import RESUME_GRACE_S
+
+    seg, fields = phantom
+    sim = _LaggyState(lag)
+    now = [0.0]
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3]), clock=lambda: now[0])
+    sim.state_command("enable")
+
+    def tick():
+        now[0] += loop.dt
+        return loop.tick()
+
+    for _ in range(5):
+        tick()  # idle: the loop pauses the robot
+    assert sim.operating_state().state is OperatingState.PAUSED
+    loop.begin_calibration_motion()
+    for _ in range(int(1.5 * RESUME_GRACE_S / loop.dt)):
+        tick()
+        if not loop.calibration_motion:
+            break
+    if aborts:
+        assert not loop.calibration_motion
+        assert "still paused" in loop.calibration_motion_aborted
+    else:
+        assert loop.calibration_motion and loop.calibration_motion_aborted is None
+        assert sim.operating_state().state is OperatingState.ENABLED

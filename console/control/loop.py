@@ -475,6 +475,7 @@ class ControlLoop:
         if bool(want) == self.calibration_motion:
             return
         self.calibration_motion = bool(want)
+        self._resume_pending_until = -math.inf  # a grace belongs to one mode's own resume
         self._event("calibration_motion", not want, bool(want),
                     "calibration motion: the wizard moves the robot (no fixture command)"
                     if want else "calibration motion ended")
@@ -506,6 +507,7 @@ class ControlLoop:
         """Stop the sweep now: leave the mode, pause the robot (cancels its move), say why."""
         self.calibration_motion = False
         self._calib_request = None
+        self._resume_pending_until = -math.inf
         self.calibration_motion_aborted = why
         if state is OperatingState.ENABLED:
             self.backend.state_command("pause")
