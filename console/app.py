@@ -408,6 +408,9 @@ class Console:
             "backend": self.options.backend,
             "source": self.source,
             "running": self.running,
+            # The loop thread died (robot paused, nothing commanded): shown as the fault.
+            "loop_error": (None if self.thread is None or self.thread.error is None
+                           else f"control loop stopped: {self.thread.error!r}"),
             "uptime_s": time.monotonic() - self._t_start,
             "robot_state": snap.state if snap else None,
             "safety": snap.safety if snap else None,

@@ -560,3 +560,30 @@ def test_calibration_motion_waits_for_its_own_resume_to_show(phantom, lag, abort
     else:
         assert loop.calibration_motion and loop.calibration_motion_aborted is None
         assert sim.operating_state().state is OperatingState.ENABLED
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dying_loop_thread_pauses_the_robot(phantom):
+    """An exception in a tick stops the loop thread: a zero wrench is not zero motion on the
+    compliance path, so the robot is paused too, and the error is kept for the console."""
+    from console.control.loop import LoopThread
+
+    seg, fields = phantom
+    sim, loop = sim_loop(fields)
+    sent = []
+    real = sim.state_command
+    sim.state_command = lambda c: (sent.append(c), real(c))[1]
+
+    def boom(k):
+        if k == 20:
+            raise RuntimeError("kernel bug")
+
+    loop.pre_tick = boom
+    thread = LoopThread(loop)
+    thread.start()
+    deadline = time.monotonic() + 5
+    while thread.error is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert isinstance(thread.error, RuntimeError) and loop.hold
+    assert sent[-1] == "pause"
+    thread.stop()

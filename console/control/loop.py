@@ -698,7 +698,13 @@ class LoopThread:
                 last = k
         except BaseException as exc:  # surfaced to the owner; the robot is left held
             self.error = exc
-            try:
-                self.loop.backend.servo_cf(np.zeros(6))
-            finally:
-                raise
+            self.loop.hold = True
+            # On the compliance path a zero wrench is not zero motion (the robot's own
+            # admittance follows the hand): pause it as well, whatever else fails.
+            for stop in (lambda: self.loop.backend.servo_cf(np.zeros(6)),
+                         lambda: self.loop.backend.state_command("pause")):
+                try:
+                    stop()
+                except Exception:
+                    pass
+            raise

@@ -363,6 +363,8 @@ class Panels:
         if replay:
             bg, text = "#5b2a86", (f"REPLAY — {replay['session']} — no robot "
                                    f"({replay['t_s']:.1f} / {replay['duration_s']:.1f} s)")
+        elif status.get("loop_error"):
+            bg, text = "#c00000", f"{status['loop_error']} — robot paused; restart the console"
         elif status.get("estop"):
             bg, text = "#c00000", "E-STOP ENGAGED — robot held"
         elif status.get("fault"):
