@@ -131,6 +131,11 @@ class Check(NamedTuple):
 # --------------------------------------------------------------------------- settings
 
 
+#: Touches in frame ``ref``: the drill and reference marker poses must be this close in time
+#: (s; one frame of a 60–335 Hz tracker, with margin).
+REF_PAIR_MAX_DT_S = 0.02
+
+
 @dataclass(frozen=True)
 class WizardThresholds:
     """Acceptance thresholds of the wizard (defaults: DESIGN §8 and :class:`StoreThresholds`).
@@ -1199,7 +1204,8 @@ class _TouchStep(WizardStep):
         if self.settings.frame == "tracker":
             return cp.t_s, T, p_tracker
         ref = w.tracker.pose(w.ref_marker)
-        if not ref.ok:
+        # Both markers from (nearly) the same frame: the anatomy may move between frames.
+        if not ref.ok or abs(ref.t_s - p.t_s) > REF_PAIR_MAX_DT_S:
             return cp.t_s, T, None
         return cp.t_s, T, apply(invert_rigid(np.array(ref.T_tracker_marker)), p_tracker)
 
