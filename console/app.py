@@ -334,8 +334,14 @@ class Console:
         applied = self.calibration.applied if hasattr(self, "calibration") else None
         if applied is not None:
             src = f"calibration applied in the console ({self.calibration.path})"
-        return {"source": src, "known": True,
-                "warning": SIM_GROUND_TRUTH_WARNING if src == "sim-ground-truth" else None}
+        doc = {"source": src, "known": True,
+               "warning": SIM_GROUND_TRUTH_WARNING if src == "sim-ground-truth" else None}
+        ref = self.loop.config.reference
+        if ref is not None:  # followed live: known only while the marker is usable
+            problem = self.loop._tracker_problem
+            doc.update(known=not problem, reference_marker=ref.marker,
+                       reference_problem=problem or None)
+        return doc
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:

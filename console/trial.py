@@ -48,6 +48,12 @@ class TrialSpec:
     #: SCHED_FIFO priority for the loop thread of a real-time trial (None: normal
     #: scheduling; the console asks for 10), where the OS permits it.
     realtime_priority: int | None = None
+
+    def __post_init__(self) -> None:
+        p = self.realtime_priority
+        if p is not None and (isinstance(p, bool) or not isinstance(p, int)
+                              or not 1 <= p <= 99):
+            raise ValueError(f"TrialSpec.realtime_priority {p!r}: None or an integer 1..99")
     #: Record the trial as a session (``console.session``) in ``sessions_dir`` (None: the
     #: default, ``$VFCONSOLE_SESSIONS`` or ``./sessions``) named ``session_name``.
     record: bool = False

@@ -396,6 +396,8 @@ def test_registration_to_the_reference_marker_is_followed_live(full):
         snap = c.loop.tick()
     assert snap.hold and "tracker_invalid" in snap.conditions
     assert np.all(np.isnan(snap.p_image_tip))
+    geo = c.status()["geometry"]
+    assert geo["known"] is False and "jumped" in geo["reference_problem"]
     tr.move_reference(moved)  # back where it was: followed again
     assert image_error() <= 0.3
     # The tracker stops delivering while the operator is enabled: hold and latch.

@@ -323,7 +323,7 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
     starts without a calibration file (UNCALIBRATED: no distances, the fixture refused), the
     wizard runs on the robot's CRTK topics and the tracker's (``/atracsys/<marker>/
     measured_cp``): the gravity sweep and the hand-eye pose plan move the robot by
-    ``move_jp`` over ROS, and the hand-eye recovers the sim node's ground truth; an
+    ``move_cp`` over ROS, and the hand-eye recovers the sim node's ground truth; an
     incomplete set cannot be applied."""
     from console.app import UNCALIBRATED_WARNING, CommandError, Console, ConsoleOptions
     from console.calibration.console_wizard import default_points

@@ -432,6 +432,13 @@ def test_loop_without_geometry_computes_nothing_until_a_calibration_is_applied(p
     assert any(getattr(e, "kind", None) == "calibration_applied" for e in loop.events)
 
 
+def test_trial_spec_refuses_a_bad_realtime_priority():
+    for bad in (0, 100, 5.5, True):
+        with pytest.raises(ValueError, match="realtime_priority"):
+            TrialSpec(realtime_priority=bad)
+    assert TrialSpec(realtime_priority=10).realtime_priority == 10
+
+
 def test_reference_tracking_known_answer_and_staleness():
     """``T_image_robot = T_image_ref @ inv(T_tracker_ref) @ T_tracker_robot`` from the latest
     pose; a pose that is not ok, or older than ``stale_s``, gives None and the reason."""
