@@ -325,12 +325,11 @@ class Console:
     def _geometry_status(self) -> dict:
         """The ``geometry`` status section: where T_image_robot, p_ee_tip and the load
         compensation come from, and the warning the UI shows (None when none)."""
-        if self.options.backend == "sim":
-            return {"source": "simulator", "warning": None}
-        if not self.loop.config.geometry_known:
+        sim = self.options.backend == "sim"
+        if not sim and not self.loop.config.geometry_known:
             return {"source": self.rig.geometry_source, "known": False,
                     "warning": UNCALIBRATED_WARNING}
-        src = self.rig.geometry_source
+        src = "simulator" if sim else self.rig.geometry_source
         applied = self.calibration.applied if hasattr(self, "calibration") else None
         if applied is not None:
             src = f"calibration applied in the console ({self.calibration.path})"
