@@ -3,6 +3,14 @@
 1. All critical anatomies of ``stacks/ear3_512`` (512×512×505, 0.096 mm): wall time of the
    build (loading the PNG stack is timed apart), peak memory, stored bytes.
    Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored.
+   Accuracy of the stored two-level field (``--no-accuracy`` skips it): at every voxel centre
+   of every anatomy's crop, against the exact full-resolution field of the same mask (the
+   one-level kernel, :func:`console.anatomy.edt.signed_distance`): the largest error where the
+   fine level is alone (should be the int16 half step, 0.5 µm), the distance up to which every
+   voxel is exact, and over the fixture-relevant rest (exact SDF < τf max + burr max = 10 mm)
+   the largest over- and underestimate and the p99 |error|; per anatomy and the worst. The
+   same for RT143_256 (stride 2). Voxel centres suffice: between them both fields are
+   trilinear in each fine cell, and the blend only weights the coarse error down.
 2. One label of a 256³ volume (``stacks/RT143_256``, Facial Nerve by default): the signed
    distance by ``scipy.ndimage.distance_transform_edt`` (outside − inside, the same half-voxel
    convention) on the whole volume, against ours on the same label, both on the whole volume
@@ -43,10 +51,13 @@ def _warm_up() -> None:
     from console.anatomy.sdf import build_sdf
     from console.anatomy.segmentation import Segment, Segmentation
 
-    lab = np.zeros((12, 12, 12), np.uint8)
-    lab[5:7, 5:7, 5:7] = 1
-    seg = Segmentation([lab, lab.copy()], [Segment("x", 1, (0, 1), (1, 1, 1))], np.eye(4))
-    build_sdf(seg, margin_mm=2.0, progress=False)
+    lab = np.zeros((24, 24, 24), np.uint8)
+    lab[9:14, 9:14, 9:14] = 1
+    for spacing in (1.0, 0.1):  # one exact level, and two levels (stride 4)
+        T = np.diag([spacing] * 3 + [1.0])
+        seg = Segmentation([lab, lab.copy()], [Segment("x", 1, (0, 1), (1, 1, 1))], T)
+        fields = build_sdf(seg, margin_mm=2.0 * spacing, progress=False)
+        fields.query_batch(np.zeros((2, 3)))
     signed_distance(lab == 1, (1.0, 1.0, 1.0))
 
 
@@ -62,6 +73,11 @@ def _child(task: str, data: str, label: str, margin: float, out):
         _warm_up()
 
     labels = read_label_table(Path(data) / "anatomy/labels.csv")
+    if task == "accuracy":
+        ear = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
+        rt = read_png_stack(Path(data) / "anatomy/stacks/RT143_256", labels, 0.192198)
+        out.put({"ear3_512": _accuracy(ear, margin), "RT143_256": _accuracy(rt, margin)})
+        return
     if task == "ear3_512":
         t = time.perf_counter()
         seg = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
@@ -93,6 +109,38 @@ def _child(task: str, data: str, label: str, margin: float, out):
              "shape": list(mask.shape)})
 
 
+def _accuracy(seg, margin) -> dict:
+    """Errors of the stored two-level field against the exact field, per anatomy (see above)."""
+    import numpy as np
+
+    from console.anatomy.edt import signed_distance
+    from console.anatomy.sdf import _crop_mask, build_sdf, reconstruct_levels
+
+    fields = build_sdf(seg, margin_mm=margin, progress=False)
+    rows = {}
+    for name in fields.names:
+        lv = fields.levels(name)
+        start = fields.imeta[fields.index(name), 4:7]
+        mask = _crop_mask(seg, name, start, start + np.asarray(lv["crop_shape"]))
+        ref = signed_distance(mask, seg.spacing_mm)
+        values, _, weight = reconstruct_levels(fields, name)
+        fine = weight >= 1.0
+        rest = ~fine & (ref < 10.0)
+        err = (values - ref)[rest]
+        rows[name] = {
+            "fine_max_um": float(np.abs(values[fine] - ref[fine]).max() * 1e3) if fine.any()
+            else 0.0,
+            "exact_below_mm": float(ref[~fine].min()) if (~fine).any() else float("inf"),
+            "inside_all_exact": bool(fine[ref < 0].all()),
+            "over_mm": float(err.max()) if err.size else 0.0,
+            "under_mm": float(-err.min()) if err.size else 0.0,
+            "p99_mm": float(np.percentile(np.abs(err), 99)) if err.size else 0.0,
+            "stride": lv["coarse_stride"],
+        }
+        del ref, values, weight, mask
+    return rows
+
+
 def measure(task, data, label, margin, repeat):
     ctx = mp.get_context("spawn")
     runs = []
@@ -118,6 +166,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--scipy-repeat", type=int, default=1)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-accuracy", action="store_true",
+                    help="skip the accuracy check against the exact field (≈1 min, 4 GB)")
     args = ap.parse_args()
 
     # Warm numba's on-disk cache so that no child pays for compilation.
@@ -127,10 +177,12 @@ def main() -> int:
     scipy_res = measure("scipy", args.data, args.label, args.margin, args.scipy_repeat)
     full = measure("ours_full", args.data, args.label, args.margin, args.repeat)
     crop = measure("ours_cropped", args.data, args.label, args.margin, args.repeat)
+    acc = None if args.no_accuracy else measure("accuracy", args.data, args.label, args.margin,
+                                                 1)
     doc = {"ear3_512": ear, "scipy_256": scipy_res, "ours_full_256": full,
            "ours_cropped_256": crop, "cpus": os.cpu_count(),
            "ratio_full": scipy_res["wall_s"] / full["wall_s"],
-           "ratio_cropped": scipy_res["wall_s"] / crop["wall_s"]}
+           "ratio_cropped": scipy_res["wall_s"] / crop["wall_s"], "accuracy": acc}
     if args.json:
         print(json.dumps(doc, indent=1))
         return 0
@@ -147,6 +199,24 @@ def main() -> int:
     print(f"  ours, as built (cropped, int16)         {crop['wall_s']:.3f} s, "
           f"peak +{crop['peak_extra_mb']:.0f} MB   ratio {doc['ratio_cropped']:.0f}x "
           "(target >= 100x)")
+    if acc:
+        for source in ("ear3_512", "RT143_256"):
+            rows = acc[source]
+            print(f"{source} accuracy of the stored field vs the exact field (voxel centres; "
+                  f"coarse stride {next(iter(rows.values()))['stride']}):")
+            for name, r in rows.items():
+                inside = "" if r["inside_all_exact"] else " (NOT every inside voxel)"
+                print(f"  {name:<27} fine level max {r['fine_max_um']:.2f} um, exact below "
+                      f"{r['exact_below_mm']:.3f} mm{inside};"
+                      f" beyond, SDF < 10 mm: over {r['over_mm']:.4f}, under "
+                      f"{r['under_mm']:.4f}, p99 |err| {r['p99_mm']:.4f} mm")
+            worst = {key: max(r[key] for r in rows.values())
+                     for key in ("fine_max_um", "over_mm", "under_mm", "p99_mm")}
+            print(f"  worst: fine level {worst['fine_max_um']:.2f} um; exact below "
+                  f"{min(r['exact_below_mm'] for r in rows.values()):.3f} mm; over "
+                  f"{worst['over_mm']:.4f} mm (unsafe side; h/2 = "
+                  f"{'0.048' if source == 'ear3_512' else '0.096'} mm), under "
+                  f"{worst['under_mm']:.4f} mm, p99 |err| {worst['p99_mm']:.4f} mm")
     return 0
 
 

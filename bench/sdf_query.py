@@ -1,15 +1,16 @@
 """Benchmark: per-tick distance query of all anatomies from Python, against scipy.
 
-Ours: one call of the compiled ``query_point`` (every anatomy: trilinear distance, central-
-difference direction where d < τf max, far flag, nearest) with preallocated outputs, as the
-1 kHz loop calls it; also with central differences at every distance. Baseline, on the same
-fields: ``scipy.ndimage.map_coordinates`` (order 1) of each anatomy's crop at the point and at
-the six central-difference points (the same work).
+Ours: one call of the compiled ``query_point`` (every anatomy: the two-level field — fine
+bricks near the surface blended into the coarse level beyond — central-difference direction
+where d < τf max, far flag, nearest) with preallocated outputs, as the 1 kHz loop calls it;
+also with central differences at every distance. Baseline, on the same fields reconstructed
+at full resolution: ``scipy.ndimage.map_coordinates`` (order 1) of each anatomy's crop at the
+point and at the six central-difference points (the same work on one level).
 Both are timed per call at points scattered near the anatomies (cold caches: each call lands
 somewhere else), median and p99 in µs and the ratio; ours also along a drill path (1 kHz
 ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs.
 
-    python bench/sdf_query.py [--source phantom|rt143] [--data DIR] [--n 20000]
+    python bench/sdf_query.py [--source phantom|rt143|ear3] [--data DIR] [--n 20000]
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def load_fields(args):
 
     if args.source == "phantom":
         seg = load_source("phantom")
+    elif args.source == "ear3":
+        data = Path(args.data)
+        seg = load_source(data / "anatomy/stacks/ear3_512", data / "anatomy/labels.csv")
     else:
         data = Path(args.data)
         seg = load_source(data / "anatomy/stacks/RT143_256", data / "anatomy/labels.csv",
@@ -71,7 +75,7 @@ def timed(fn, points, repeat_warm=200):
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", default="phantom", choices=["phantom", "rt143"])
+    ap.add_argument("--source", default="phantom", choices=["phantom", "rt143", "ear3"])
     default_data = os.environ.get("VFCONSOLE_DATA") or str(HERE.parent.parent / "shared/data")
     ap.add_argument("--data", default=default_data)
     ap.add_argument("--n", type=int, default=20000)
@@ -102,21 +106,22 @@ def main() -> int:
     path = np.ascontiguousarray(path)
 
     dist, dirs, far = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
-    geom, data, imeta, fmeta = fields._geom, fields.data, fields.imeta, fields.fmeta
+    kernel = fields.kernel_args  # (geom, data, bricks, imeta, fmeta)
     r = args.burr_radius
 
     cutoff = TAU_F_MAX_MM  # continuous directions wherever the fixture can use them
 
     def ours(p):
-        return query_point(p, r, geom, data, imeta, fmeta, dist, dirs, far, cutoff)
+        return query_point(p, r, *kernel, dist, dirs, far, cutoff)
 
     def ours_all_smooth(p):
-        return query_point(p, r, geom, data, imeta, fmeta, dist, dirs, far, np.inf)
+        return query_point(p, r, *kernel, dist, dirs, far, np.inf)
 
     crops = []
     for a, name in enumerate(fields.names):
         vals, _ = fields.field(name)
-        crops.append((vals.astype(np.float64), fields.imeta[a, 1:4].astype(np.float64)))
+        start = fields.imeta[a, 4:7]  # the crop's start ijk
+        crops.append((vals.astype(np.float64), start.astype(np.float64)))
 
     def baseline(p):
         return scipy_query(fields, crops, p, r)

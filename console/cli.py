@@ -115,15 +115,21 @@ def _build(args, seg):
 
 
 def _fields_json(fields, from_cache: bool, out: str | None) -> dict:
+    anatomies = []
+    for n, lab in zip(fields.names, fields.labels, strict=True):
+        lv = fields.levels(n)
+        anatomies.append({
+            "name": n, "label": int(lab), "crop_shape": lv["crop_shape"],
+            "step_mm": fields.steps_mm[n], "coarse_stride": lv["coarse_stride"],
+            "coarse_shape": lv["coarse_shape"], "fine_bricks": lv["fine_bricks"],
+            "fine_voxels": lv["fine_voxels"],
+            "build_s": fields.info.get("per_anatomy_s", {}).get(n),
+        })
     return {
         "out": out, "from_cache": from_cache, "margin_mm": fields.margin_mm,
+        "band_mm": fields.info.get("band_mm"), "blend_mm": fields.info.get("blend_mm"),
         "stored_bytes": fields.stored_bytes, "build_s": fields.info.get("build_s"),
-        "anatomies": [
-            {"name": n, "label": int(lab), "crop_shape": [int(v) for v in fields.imeta[a, 4:7]],
-             "step_mm": float(fields.fmeta[a, 0]),
-             "build_s": fields.info.get("per_anatomy_s", {}).get(n)}
-            for a, (n, lab) in enumerate(zip(fields.names, fields.labels, strict=True))
-        ],
+        "anatomies": anatomies,
     }
 
 
@@ -142,10 +148,16 @@ def cmd_sdf_build(args) -> int:
     where = f"written to {args.out}" if args.out else ("loaded from cache" if cached else "cached")
     print(f"{len(fields.names)} distance fields, margin {fields.margin_mm} mm, "
           f"{fields.stored_bytes / 1e6:.1f} MB stored, {elapsed:.2f} s ({where})")
+    if doc["band_mm"] is not None:
+        print(f"  exact within {doc['band_mm']} mm of each surface and inside (fine bricks), "
+              f"blended over {doc['blend_mm']} mm to the coarse level beyond")
     for a in doc["anatomies"]:
         t_a = f"{a['build_s']:.2f} s" if a["build_s"] is not None else ""
+        fine = (f"coarse 1/{a['coarse_stride']} {' x '.join(map(str, a['coarse_shape']))}, "
+                f"{a['fine_voxels'] / 1e6:.2f} M fine voxels" if a["coarse_stride"] > 1
+                else "exact at every voxel")
         print(f"  {a['name']:<28} crop {' x '.join(map(str, a['crop_shape'])):<16} "
-              f"step {a['step_mm'] * 1000:.2g} um  {t_a}")
+              f"{fine:<40} step {a['step_mm'] * 1000:.2g} um  {t_a}")
     return 0
 
 
@@ -553,9 +565,10 @@ def build_parser() -> argparse.ArgumentParser:
     sdf = sub.add_parser("sdf", help="signed distance fields").add_subparsers(
         dest="sdf_command", required=True, metavar="ACTION")
     build = sdf.add_parser("build", help="build the distance fields of SOURCE",
-                           description="Exact signed distance per critical anatomy, cropped to "
-                                       "its bounding box + margin, int16 at 1 um. Without "
-                                       "--out the fields go to the cache.")
+                           description="Signed distance per critical anatomy over its "
+                                       "bounding box + margin: exact (int16 at 1 um) inside "
+                                       "and near the surface, a coarse exact-sample level "
+                                       "beyond. Without --out the fields go to the cache.")
     _source_args(build)
     build.add_argument("--out", metavar="DIR", help="write the fields to DIR")
     build.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",

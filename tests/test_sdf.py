@@ -23,12 +23,17 @@ from scipy import ndimage
 
 from console.anatomy.edt import signed_distance, squared_edt
 from console.anatomy.sdf import (
+    BLEND_MM,
+    COARSE_OVER_MM,
+    COARSE_UNDER_MM,
+    DEFAULT_BAND_MM,
     SDFError,
     SDFSet,
     _crop_mask,
     build_sdf,
     load_or_build,
     plane_spacing,
+    reconstruct_levels,
 )
 from console.anatomy.segmentation import Segment, Segmentation
 from console.frames import axis_angle_to_matrix
@@ -237,7 +242,7 @@ def test_edt_matches_scipy(mask, spacing):
 
 def test_storage_is_int16_micrometres(sphere_fields):
     fields, _, _ = sphere_fields
-    assert fields.data.dtype == np.int16
+    assert fields.data.dtype == np.int16 and fields.bricks.dtype == np.int32
     assert all(step == pytest.approx(1e-3) for step in fields.steps_mm.values())
 
 
@@ -366,19 +371,43 @@ def test_real_slicer_fields_agree_with_masks_in_image_mm(shared_data, rel):
         assert np.all(d[~expect_inside & near, a] > 0), name
 
 
+def _field_mask(seg, fields, name):
+    """The mask of ``name`` on its field's crop."""
+    a = fields.index(name)
+    lv = fields.levels(name)
+    start = fields.imeta[a, 4:7]
+    return _crop_mask(seg, name, start, start + np.asarray(lv["crop_shape"]))
+
+
+def _scipy_signed(mask, h):
+    raw = (ndimage.distance_transform_edt(~mask, sampling=h)
+           - ndimage.distance_transform_edt(mask, sampling=h))
+    return np.sign(raw) * (np.abs(raw) - h.min() / 2)
+
+
 def test_real_label_matches_scipy_exact_edt(rt143):
-    """RT143 facial nerve: our stored field equals scipy's exact EDT (same convention)."""
+    """RT143 facial nerve and chorda: where the stored field is the fine level (inside, and up
+    to ≈0.75 mm out) it equals scipy's exact EDT (same convention) to the int16 step; beyond,
+    the coarse level overestimates by at most COARSE_OVER_MM and underestimates by at most
+    COARSE_UNDER_MM. Built with one exact level (stride 1) it equals scipy everywhere.
+
+    (Changed with the two-level storage: the whole crop was exact before.)"""
     fields = build_sdf(rt143, ["Facial Nerve", "Chorda Tympani"], margin_mm=4.0, progress=False)
+    single = build_sdf(rt143, ["Facial Nerve"], margin_mm=4.0, progress=False, stride=1)
+    assert fields.info["coarse_stride"] == 2 and single.info["coarse_stride"] == 1
+    h = rt143.spacing_mm
     for name in fields.names:
-        values, _ = fields.field(name)
-        a = fields.index(name)
-        start, shape = fields.imeta[a, 1:4], fields.imeta[a, 4:7]
-        mask = _crop_mask(rt143, name, start, start + shape)
-        h = rt143.spacing_mm
-        raw = (ndimage.distance_transform_edt(~mask, sampling=h)
-               - ndimage.distance_transform_edt(mask, sampling=h))
-        ref = np.sign(raw) * (np.abs(raw) - h.min() / 2)
-        np.testing.assert_allclose(values, ref, atol=1e-3 / 2 + 1e-5)  # int16 at 1 µm
+        values, coarse, weight = reconstruct_levels(fields, name)
+        ref = _scipy_signed(_field_mask(rt143, fields, name), h)
+        fine = weight >= 1.0
+        assert fine[ref < 0].all()  # every inside voxel is exact
+        np.testing.assert_allclose(values[fine], ref[fine], atol=1e-3 / 2 + 1e-5)
+        assert ref[~fine].min() > 0.6
+        err = values[~fine] - ref[~fine]
+        assert err.max() <= COARSE_OVER_MM and -err.min() <= COARSE_UNDER_MM
+    values, _ = single.field("Facial Nerve")
+    ref = _scipy_signed(_field_mask(rt143, single, "Facial Nerve"), h)
+    np.testing.assert_allclose(values, ref, atol=1e-3 / 2 + 1e-5)  # int16 at 1 µm
 
 
 def test_chorda_branches_from_facial_nerve(rt143):
@@ -405,3 +434,201 @@ def test_oblique_real_label_map_fields(jhu):
         truth = mask[tuple(ijk.T)]
         assert not far[:, a].any() and 0 < (~truth).sum()
         np.testing.assert_array_equal(d[:, a] < 0, truth)
+
+
+# ---------------------------------------------------------------------------- two levels
+# Fine grids (0.1 mm: stride 4; 0.2 mm: stride 2) so that both levels and the blend between
+# them are exercised; the error bounds add the coarse level's to the mask's.
+FINE = np.array([0.1, 0.1, 0.1])
+FINE_ANISO = np.array([0.09, 0.1, 0.08])
+
+
+def _two_level(shape, spacing, inside_fn, R=None, margin=2.5, stride=None):
+    T = grid(shape, spacing=spacing, R=R)
+    seg = analytic_seg(shape, T, inside_fn)
+    return seg, build_sdf(seg, margin_mm=margin, progress=False, stride=stride)
+
+
+def _mask_bound(spacing):
+    """The binary mask's limit, half a voxel diagonal (as on oblique grids above): on these
+    fine grids a thin tube's trilinear cusp on its axis reaches past h_max − h_min/2."""
+    return float(np.linalg.norm(spacing)) / 2 + 0.01
+
+
+SHAPES_2L = {
+    "sphere": (lambda p: np.linalg.norm(p, axis=1) <= 2.5,
+               lambda p: np.linalg.norm(p, axis=1) - 2.5),
+    "box": (lambda p: np.all(np.abs(p) <= [2.0, 1.5, 1.0], axis=1),
+            lambda p: box_sdf(p, np.array([2.0, 1.5, 1.0]))),
+    "tube": (lambda p: tube_sdf(p, 0.5)[0] <= 0, lambda p: tube_sdf(p, 0.5)[0]),
+}
+
+
+@pytest.mark.parametrize("geometry", list(GEOMETRIES))
+@pytest.mark.parametrize("shape_name", list(SHAPES_2L))
+@pytest.mark.parametrize("spacing", [FINE, FINE_ANISO, np.array([0.2, 0.2, 0.18])],
+                         ids=["iso", "aniso", "stride2"])
+def test_two_level_known_answers(shape_name, geometry, spacing):
+    """Analytic shapes in both levels and across the blend, against the analytic distance and
+    against the one-level exact field of the same mask (stride 1): identical where the fine
+    level is alone; beyond, off it by at most the coarse level's bounds."""
+    inside_fn, true_fn = SHAPES_2L[shape_name]
+    shape = tuple(int(v) for v in np.ceil(11.0 / spacing))
+    seg, fields = _two_level(shape, spacing, inside_fn, R=GEOMETRIES[geometry])
+    exact = build_sdf(seg, margin_mm=2.5, progress=False, stride=1)
+    assert fields.info["coarse_stride"] == (2 if spacing[0] > 0.15 else 4)
+    rng = np.random.default_rng(11)
+    p = rng.uniform(-4.5, 4.5, (30000, 3))
+    if shape_name == "tube":
+        p[:, 0] = rng.uniform(-2.5, 2.5, len(p))  # away from the grid's ends along the tube
+    d, _, far, _ = fields.query_batch(p)
+    d1, _, far1, _ = exact.query_batch(p)
+    np.testing.assert_array_equal(far, far1)
+    ok = ~far[:, 0]
+    truth = true_fn(p[ok])
+    d, d1 = d[ok, 0], d1[ok, 0]
+    # Every region is sampled: inside, exact zone, blend zone, coarse zone.
+    band, edge = DEFAULT_BAND_MM, DEFAULT_BAND_MM + BLEND_MM
+    for lo, hi in [(-9, 0), (0, band - 0.2), (band, edge), (edge + 0.3, 9)]:
+        assert ((truth > lo) & (truth < hi)).sum() > 200
+    near = truth < band - 0.25  # the fine level alone there (inside and near the surface)
+    np.testing.assert_allclose(d[near], d1[near], atol=1e-3)
+    diff = d - d1
+    assert diff.max() <= COARSE_OVER_MM and -diff.min() <= COARSE_UNDER_MM
+    # The binary mask's own limit (half a voxel diagonal; up to a voxel diagonal at box
+    # corners on an oblique grid and where trilinear interpolation cuts the cusp of the field
+    # on a medial axis inside), and the coarse level on top of it.
+    h = float(np.linalg.norm(spacing))
+    assert np.abs(d1 - truth).max() <= h + 0.01
+    assert np.abs(d[truth > 0] - truth[truth > 0]).max() <= h + 0.01 + COARSE_UNDER_MM
+    far_out = truth > edge + 0.2
+    assert (d - truth)[far_out].max() <= h / 2 + 0.01 + COARSE_OVER_MM
+
+
+@pytest.mark.parametrize("geometry", list(GEOMETRIES))
+@pytest.mark.parametrize("spacing", [FINE_ANISO, np.array([0.2, 0.2, 0.18])],
+                         ids=["stride4", "stride2"])
+def test_fine_level_is_the_exact_field(geometry, spacing):
+    """Where the stored field is the fine level alone it equals the exact full-resolution
+    kernel (:func:`signed_distance` of the crop) to the int16 step; inside voxels all are;
+    beyond, the stored field at voxel centres stays within the coarse bounds of it."""
+    shape = tuple(int(v) for v in np.ceil(10.0 / spacing))
+    for inside_fn, _ in SHAPES_2L.values():
+        seg, fields = _two_level(shape, spacing, inside_fn, R=GEOMETRIES[geometry])
+        values, coarse, weight = reconstruct_levels(fields, "shape")
+        ref = signed_distance(_field_mask(seg, fields, "shape"), seg.spacing_mm)
+        fine = weight >= 1.0
+        assert fine[ref < 0].all()
+        assert ref[~fine].min() > DEFAULT_BAND_MM - 0.3
+        np.testing.assert_allclose(values[fine], ref[fine], atol=1e-3 / 2 + 1e-5)
+        err = values[~fine] - ref[~fine]
+        assert err.max() <= COARSE_OVER_MM and -err.min() <= COARSE_UNDER_MM
+        # The coarse level alone holds the exact samples at its nodes.
+        k = fields.info["coarse_stride"]
+        np.testing.assert_allclose(coarse[::k, ::k, ::k], ref[::k, ::k, ::k], atol=1e-3 / 2 + 1e-5)
+
+
+def test_stride_one_is_the_old_exact_field():
+    """One level (stride 1, the default for voxels over 0.2 mm): the exact field everywhere."""
+    shape = (70, 60, 50)
+    T = grid(shape)
+    seg = analytic_seg(shape, T, lambda p: np.linalg.norm(p, axis=1) <= 3.0)
+    fields = build_sdf(seg, margin_mm=2.0, progress=False)
+    assert fields.info["coarse_stride"] == 1 and fields.levels("shape")["fine_bricks"] == 0
+    values, _ = fields.field("shape")
+    ref = signed_distance(_field_mask(seg, fields, "shape"), SPACING)
+    np.testing.assert_allclose(values, ref, atol=1e-3 / 2 + 1e-5)
+
+
+@pytest.fixture(scope="module", params=list(GEOMETRIES))
+def fine_sphere(request):
+    shape = (100, 100, 100)
+    T = grid(shape, spacing=FINE, R=GEOMETRIES[request.param])
+    seg = analytic_seg(shape, T, lambda p: np.linalg.norm(p, axis=1) <= 2.0)
+    return build_sdf(seg, margin_mm=2.5, progress=False)
+
+
+def test_two_level_direction_and_distance_are_continuous(fine_sphere):
+    """Across the fine → coarse blend (and everywhere else in the crop): a step of 0.02 mm
+    turns the direction by ≤ 3° (p99) and changes the distance by ≤ the step (1-Lipschitz)
+    up to the interpolants' slope; the direction stays near the true normal."""
+    fields = fine_sphere
+    rng = np.random.default_rng(12)
+    u = rng.normal(size=(20000, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    # Radii concentrated on the exact zone, the blend zone and just beyond.
+    r = 2.0 + rng.uniform(0.3, DEFAULT_BAND_MM + BLEND_MM + 0.5, len(u))
+    p = u * r[:, None]
+    step = rng.normal(size=p.shape)
+    step /= np.linalg.norm(step, axis=1)[:, None]
+    d1, v1, far1, _ = fields.query_batch(p)
+    d2, v2, far2, _ = fields.query_batch(p + 0.02 * step)
+    assert not far1.any() and not far2.any()
+    assert np.percentile(angles_deg(v1[:, 0], v2[:, 0]), 99) <= 3.0
+    # (trilinear cells and the blend weight let the slope exceed 1 a little; a jump would not
+    # be a little)
+    assert np.abs(d2[:, 0] - d1[:, 0]).max() <= 0.02 * 1.25
+    ang = angles_deg(v1[:, 0], u)
+    assert np.median(ang) <= 3.0 and np.percentile(ang, 99) <= 10.0
+    # Points exactly on the blend edges and on coarse-cell faces are no special case.
+    edge = 2.0 + DEFAULT_BAND_MM + BLEND_MM
+    for radius in (2.0 + DEFAULT_BAND_MM, edge):
+        q = u[:2000] * radius
+        a, _, _, _ = fields.query_batch(q)
+        b, _, _, _ = fields.query_batch(q * (1 + 1e-7))
+        assert np.abs(a - b).max() < 1e-4
+
+
+def test_fine_sphere_save_load_validate(fine_sphere, tmp_path):
+    fields = fine_sphere
+    assert fields.validate() is None
+    folder = fields.save(tmp_path / "f")
+    back = SDFSet.load(folder)
+    p = np.random.default_rng(13).uniform(-4, 4, (500, 3))
+    for a, b in zip(fields.query_batch(p), back.query_batch(p), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # A brick the blend needs, removed from the table: refused on load, not read.
+    bricks = np.load(folder / "bricks.npy")
+    bricks[np.flatnonzero(bricks >= 0)[len(bricks[bricks >= 0]) // 2]] = -1
+    np.save(folder / "bricks.npy", bricks)
+    with pytest.raises(SDFError, match="missing"):
+        SDFSet.load(folder)
+    bricks[bricks >= 0] = 10 ** 6
+    np.save(folder / "bricks.npy", bricks)
+    with pytest.raises(SDFError, match="outside its pool"):
+        SDFSet.load(folder)
+
+
+def test_band_must_exceed_the_coarse_cell():
+    seg = analytic_seg((60, 60, 60), grid((60, 60, 60), spacing=FINE),
+                       lambda p: np.linalg.norm(p, axis=1) <= 1.0)
+    with pytest.raises(SDFError, match="diagonal"):
+        build_sdf(seg, margin_mm=2.0, progress=False, band_mm=0.5)
+    with pytest.raises(SDFError, match="stride"):
+        build_sdf(seg, margin_mm=2.0, progress=False, stride=3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), stride=st.sampled_from([2, 4]),
+       spacing=st.tuples(*[st.floats(0.05, 0.1)] * 3))
+def test_fine_level_exact_on_random_masks(seed, stride, spacing):
+    """Random blobs on random anisotropic grids: the fine level equals the exact kernel, every
+    inside voxel is fine, the layout validates, the far bound holds."""
+    rng = np.random.default_rng(seed)
+    shape = (40, 36, 44)
+    lab = np.zeros(shape, np.uint8)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    for _ in range(rng.integers(1, 4)):
+        c = rng.uniform(8, np.array(shape) - 8)
+        r = rng.uniform(1.5, 7.0)
+        lab[np.linalg.norm((ijk - c) * rng.uniform(0.6, 1.4, 3), axis=-1) <= r] = 1
+    lab[tuple(rng.integers(0, shape))] = 1  # and a lone voxel
+    T = np.diag([*spacing, 1.0])
+    seg = Segmentation([lab], [Segment("blob", 1, (0,), (1.0, 0.0, 0.0))], T)
+    fields = build_sdf(seg, margin_mm=1.5, progress=False, stride=stride)
+    assert fields.validate() is None
+    values, _, weight = reconstruct_levels(fields, "blob")
+    ref = signed_distance(_field_mask(seg, fields, "blob"), seg.spacing_mm)
+    fine = weight >= 1.0
+    assert fine[ref < 0].all()
+    np.testing.assert_allclose(values[fine], ref[fine], atol=1e-3 / 2 + 1e-5)

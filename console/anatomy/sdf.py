@@ -7,23 +7,69 @@ mask limits the accuracy to about ±h/2 (h the voxel size); on an anisotropic gr
 ``h_max − h_min/2`` (the mask's h/2 along the coarse axis plus the correction's mismatch
 there), 0.2 mm at 0.2/0.25/0.3 mm spacing. Nothing here hides that.
 
-Storage: each anatomy's field is cropped to its bounding box plus a margin ``M`` (default
-10 mm ≥ the largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``), clipped to
-one voxel beyond the scanned grid (outside the CT the field is not stored: a point there gets
-the far lower bound, which only errs towards more fixture force), and stored as
-int16 in steps of 1 µm (±32.767 mm), or a coarser step only for an anatomy whose cropped field
-spans more than that (reported in ``steps_mm``). All fields sit in one flat array so one
+Crop: each anatomy's field covers its bounding box plus a margin ``M`` (default 10 mm ≥ the
+largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``), clipped to one voxel
+beyond the scanned grid (outside the CT the field is not stored: a point there gets the far
+lower bound, which only errs towards more fixture force).
+
+Storage: two levels per anatomy (why: the exact field over a 10 mm margin is ~555 M voxels for
+ear3_512's 15 anatomies, 1.1 GB and 10 s to build, although the fixture needs exactness only
+near the surface; the transform is compute-bound, so only doing less work helps):
+
+1. **Coarse level** over the whole crop: the exact fine-grid signed distance sampled at every
+   k-th voxel (``k`` = ``coarse_stride``: the largest of 4, 2, 1 with ``k·h_max ≤ 0.4 mm``,
+   so the coarse spacing is ≤ 0.4 mm whatever the scan; k = 1 means one exact level), computed
+   by :func:`~console.anatomy.sparse_edt.coarse_squared_edt` (each pass evaluated only where
+   the next needs it). Between the samples it is trilinear.
+2. **Fine level**: the exact full-resolution field in bricks of 8³ voxels wherever the coarse
+   interpolant ``c`` is below ``band_mm + BLEND_MM`` somewhere in a coarse cell (that includes
+   every anatomy's whole interior, see below), computed by
+   :func:`~console.anatomy.sparse_edt.band_signed_distance_into`, whose windows come from the
+   coarse level (a voxel's nearest feature is within its distance, which the coarse samples
+   bound by Lipschitz continuity). Stored as a brick index table over the crop's brick grid
+   (int32, −1 = none) and a pool of int16 bricks.
+
+The field at a point is ``c`` where ``c ≥ band_mm + BLEND_MM``, the fine trilinear value ``F``
+where ``c ≤ band_mm``, and ``c + w·(F − c)``, ``w = (band_mm + BLEND_MM − c)/BLEND_MM``,
+between: ``c`` is continuous in position, so the blend weight, the field and its central
+differences (the direction) are continuous across the transition. Every point with
+``c < band_mm + BLEND_MM`` lies in a coarse cell whose fine bricks are stored (checked at
+build and load).
+
+Accuracy (asserted in tests/test_sdf.py, measured by bench/sdf_build.py):
+
+* Where ``c ≤ band_mm`` (default 1 mm) the values are those of the exact full-resolution field
+  (the same kernel arithmetic; int16 at 1 µm). Every point inside an anatomy is there: ``c`` at
+  an inside point is below the coarse cell diagonal ``D = k·|h|`` (≤ 0.69 mm < band_mm, by
+  the field's 1-Lipschitz continuity between voxel centres), so interiors, where trilinear
+  interpolation would cut the cusp on the medial axis (overestimate the SDF by up to ≈0.23 mm
+  at k = 4: unsafe), are always exact. Points with exact SDF ≤ band_mm − D are exact too
+  (in practice up to band_mm − 0.23 mm: the coarse error near the surface).
+* Elsewhere (outside, ≥ ≈0.8 mm from the surface) the coarse interpolant of the exact samples
+  *overestimates* the exact field only through the convexity of each nearest-feature cone,
+  ``≤ Σ_a (k·h_a)²/8 · 2/ρ ≈ (k·h)²/(4ρ)`` at distance ρ from the feature; the kinks of a
+  distance field outside an anatomy (medial axes, concave parts) are minima of cones, where
+  interpolation only underestimates (more force: safe). Measured on ear3_512 (k = 4, all 15
+  anatomies) and RT143_256 (k = 2, all anatomies) with the defaults: the stored field
+  overestimates by ≤ 0.031 mm (< h/2 = 0.048 mm; the coarse level alone by ≤ 0.046 mm, in
+  the blend zone where it is weighted down) and underestimates by ≤ 0.20 mm (at ridges of the
+  field), p99 |error| ≤ 0.05 mm; every anatomy is exact up to ≥ 0.75 mm from its surface.
+  ``COARSE_OVER_MM`` and ``COARSE_UNDER_MM`` state the asserted bounds.
+
+Quantisation: int16 steps of 1 µm (±32.767 mm) per level, or a coarser step only for a level
+whose values span more than that (``steps_mm`` reports the coarser of an anatomy's two).
+All anatomies' levels sit in one flat int16 array and one flat int32 brick table, so one
 compiled function queries every anatomy.
 
 Query (``query_point`` / ``SDFSet.query``): at a point in the image frame (LPS mm) — not index
 space, so oblique grids work — per anatomy the distance from the burr surface
-``d = SDF(p) − r_burr`` (trilinear), the unit direction *away* from the anatomy (the gradient
-of the field by central differences of the trilinear interpolant, one voxel either side,
-which is continuous in position unlike the raw cell gradient), and a *far* flag. The
-direction inherits the binary mask's faceting: on a 0.2–0.3 mm sphere it is within ≈3° (median)
-of the true normal a few mm out, but up to ≈25° within a voxel of the surface. Outside an
-anatomy's crop the field is unknown but the anatomy is at least the distance to its bounding
-box away (≥ M): that lower bound is returned with ``far = True``, never a wrong small number.
+``d = SDF(p) − r_burr``, the unit direction *away* from the anatomy (the gradient of the field
+by central differences, one voxel either side, which is continuous in position unlike the raw
+cell gradient), and a *far* flag. The direction inherits the binary mask's faceting: on a
+0.2–0.3 mm sphere it is within ≈3° (median) of the true normal a few mm out, but up to ≈25°
+within a voxel of the surface. Outside an anatomy's crop the field is unknown but the anatomy
+is at least the distance to its bounding box away (≥ M): that lower bound is returned with
+``far = True``, never a wrong small number.
 """
 
 from __future__ import annotations
@@ -41,17 +87,34 @@ import numpy as np
 from numba import njit, prange
 
 from .. import __version__
-from .edt import signed_distance_int16
+from .edt import squared_edt
 from .segmentation import Segmentation
+from .sparse_edt import BRICK, Scratch, band_signed_distance_into, coarse_squared_edt
+
+assert BRICK == 8  # _fine_corner indexes bricks with shifts by 3
 
 DEFAULT_MARGIN_MM = 10.0  # >= TAU_F_MAX_MM (8) + BURR_RADIUS_MAX_MM (2)
 BURR_RADIUS_MAX_MM = 2.0
 STEP_MM = 1e-3  # int16 quantisation step: 1 µm
-FORMAT_VERSION = 1  # bump when the stored layout or the build algorithm changes
+FORMAT_VERSION = 2  # bump when the stored layout or the build algorithm changes
+DEFAULT_BAND_MM = 0.8  # exact (fine level only) where the coarse interpolant is below this
+BLEND_MM = 0.4  # width of the fine → coarse blend beyond the band
+MAX_COARSE_SPACING_MM = 0.4  # coarse stride k: the largest of 4, 2, 1 with k·h_max ≤ this
+COARSE_OVER_MM = 0.045  # asserted bound on the stored field's overestimate (see above)
+COARSE_UNDER_MM = 0.25  # asserted bound on its underestimate (ridges of the field; safe side)
+_NO_FINE = -1.0e30  # blend edge of an anatomy without a fine level (k = 1): never below it
 
 _EDGE = 1e-6  # index units
 DELTA = 1.0  # central-difference half-width, voxels (±1 voxel: smoother than ±0.5)
 _GEOM_ROWS = 10  # packed geometry: see _pack_geometry
+
+# imeta columns (int64), one row per anatomy.
+_I_COFF, _I_POFF, _I_TOFF, _I_NPOOL = 0, 1, 2, 3  # data offsets of coarse level and pool,
+_I_START, _I_N, _I_M, _I_NB, _I_K = 4, 7, 10, 13, 16  # table offset, pool bricks; then 3-vecs
+_IMETA_COLS = 17
+# fmeta columns (float64).
+_F_STEPC, _F_STEPF, _F_BLEND, _F_INVW, _F_LO, _F_HI = 0, 1, 2, 3, 4, 7
+_FMETA_COLS = 10
 
 
 class SDFError(ValueError):
@@ -91,16 +154,24 @@ class SDFQuery:
 
 @dataclass
 class SDFSet:
-    """The stored fields of all critical anatomies of one segmentation.
+    """The stored two-level fields of all critical anatomies of one segmentation.
 
     Attributes:
         names, labels, colors: per anatomy (A entries).
         T_image_ijk: 4×4 voxel index → image (LPS mm) of the source grid.
-        data: flat int16 array of every crop, C order.
-        imeta: (A, 7) int64: offset into ``data``, crop start ijk (3), crop shape (3).
-        fmeta: (A, 7) float64: quantisation step (mm), bbox face box lo ijk (3), hi ijk (3).
+        data: flat int16 array: per anatomy its coarse level (m0, m1, m2) C order, then its
+            pool of fine bricks (count, 8, 8, 8).
+        bricks: flat int32 array: per anatomy its brick table (nb0, nb1, nb2), −1 = no brick.
+        imeta: (A, 17) int64: data offset of the coarse level, of the pool, table offset, pool
+            bricks, crop start ijk (3), crop shape n (3), coarse shape m (3), brick grid nb (3),
+            coarse stride k.
+        fmeta: (A, 10) float64: coarse step, fine step (mm), blend edge (mm; coarse only at
+            and beyond), 1/blend width (1/mm), bbox face box lo ijk (3), hi ijk (3).
         margin_mm: the crop margin M the fields were built with.
         info: build parameters, hashes, timings (JSON-serialisable).
+
+    ``kernel_args`` is the tuple ``(geom, data, bricks, imeta, fmeta)`` that
+    :func:`query_point` takes after the point and burr radius.
     """
 
     names: tuple[str, ...]
@@ -108,6 +179,7 @@ class SDFSet:
     colors: tuple[tuple[float, float, float], ...]
     T_image_ijk: np.ndarray
     data: np.ndarray
+    bricks: np.ndarray
     imeta: np.ndarray
     fmeta: np.ndarray
     margin_mm: float
@@ -116,15 +188,41 @@ class SDFSet:
     def __post_init__(self) -> None:
         self.T_image_ijk = np.asarray(self.T_image_ijk, np.float64)
         self._geom = _pack_geometry(self.T_image_ijk)
+        self.kernel_args = (self._geom, self.data, self.bricks, self.imeta, self.fmeta)
 
     # ------------------------------------------------------------------ queries
     @property
     def stored_bytes(self) -> int:
-        return int(self.data.nbytes + self.imeta.nbytes + self.fmeta.nbytes)
+        return int(self.data.nbytes + self.bricks.nbytes + self.imeta.nbytes
+                   + self.fmeta.nbytes)
 
     @property
     def steps_mm(self) -> dict[str, float]:
-        return {n: float(s) for n, s in zip(self.names, self.fmeta[:, 0], strict=True)}
+        """Per anatomy the coarser of its two quantisation steps, mm."""
+        out = {}
+        for a, n in enumerate(self.names):
+            step = self.fmeta[a, _F_STEPC]
+            if self.imeta[a, _I_NPOOL] > 0:
+                step = max(step, self.fmeta[a, _F_STEPF])
+            out[n] = float(step)
+        return out
+
+    def levels(self, name: str) -> dict:
+        """Storage of one anatomy: coarse stride and shape, fine bricks, blend edges (mm)."""
+        a = self.index(name)
+        im, fm = self.imeta[a], self.fmeta[a]
+        fine = int(im[_I_NPOOL]) > 0
+        return {
+            "crop_shape": [int(v) for v in im[_I_N:_I_N + 3]],
+            "coarse_stride": int(im[_I_K]),
+            "coarse_shape": [int(v) for v in im[_I_M:_I_M + 3]],
+            "fine_bricks": int(im[_I_NPOOL]),
+            "fine_voxels": int(im[_I_NPOOL]) * BRICK ** 3,
+            "band_mm": float(fm[_F_BLEND] - 1.0 / fm[_F_INVW]) if fine else None,
+            "blend_edge_mm": float(fm[_F_BLEND]) if fine else None,
+            "step_coarse_mm": float(fm[_F_STEPC]),
+            "step_fine_mm": float(fm[_F_STEPF]) if fine else None,
+        }
 
     def index(self, name: str) -> int:
         try:
@@ -142,8 +240,7 @@ class SDFSet:
         r = _burr(burr_radius_mm)
         A = len(self.names)
         dist, dirs, far = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
-        k = query_point(p, r, self._geom, self.data, self.imeta, self.fmeta, dist, dirs, far,
-                        float(smooth_below_mm))
+        k = query_point(p, r, *self.kernel_args, dist, dirs, far, float(smooth_below_mm))
         return SDFQuery(self.names, dist, dirs, far, self.names[k] if k >= 0 else None)
 
     def query_batch(self, points_image, burr_radius_mm: float = 0.0,
@@ -160,8 +257,8 @@ class SDFSet:
         N, A = len(pts), len(self.names)
         dist, dirs = np.empty((N, A)), np.empty((N, A, 3))
         far, nearest = np.empty((N, A), np.bool_), np.empty(N, np.int64)
-        _query_many(pts, r, self._geom, self.data, self.imeta, self.fmeta, dist, dirs, far,
-                    nearest, float(smooth_below_mm))
+        _query_many(pts, r, *self.kernel_args, dist, dirs, far, nearest,
+                    float(smooth_below_mm))
         return dist, dirs, far, nearest
 
     def check_covers(self, tau_f_mm: float, burr_radius_mm: float) -> None:
@@ -175,14 +272,18 @@ class SDFSet:
 
     # ------------------------------------------------------------------ fields
     def field(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(float32 SDF of the crop in mm, shape (I, J, K); 4×4 T_image_ijk of the crop)."""
+        """(float32 SDF of the crop in mm, shape (I, J, K); 4×4 T_image_ijk of the crop).
+
+        Full resolution, reconstructed from the two levels: at every voxel centre the value the
+        query returns there.
+        """
         a = self.index(name)
-        off, start, shape = self.imeta[a, 0], self.imeta[a, 1:4], self.imeta[a, 4:7]
-        n = int(np.prod(shape))
-        values = self.data[off:off + n].reshape(tuple(int(s) for s in shape))
+        start, shape = self.imeta[a, _I_START:_I_START + 3], self.imeta[a, _I_N:_I_N + 3]
+        values = np.empty(tuple(int(s) for s in shape), np.float32)
+        _reconstruct(self.data, self.bricks, self.imeta, self.fmeta, a, values)
         T = self.T_image_ijk.copy()
         T[:3, 3] = self.T_image_ijk[:3, :3] @ start + self.T_image_ijk[:3, 3]
-        return values.astype(np.float32) * np.float32(self.fmeta[a, 0]), T
+        return values, T
 
     def export_nrrd(self, name: str, path: str | Path) -> Path:
         """Write one field as a float32 NRRD in the image frame (LPS), to open over the CT."""
@@ -204,12 +305,13 @@ class SDFSet:
 
     # ------------------------------------------------------------------ storage
     def save(self, folder: str | Path) -> Path:
-        """Write ``sdf.json`` + ``data.npy`` into ``folder`` (created)."""
+        """Write ``sdf.json`` + ``data.npy`` + ``bricks.npy`` into ``folder`` (created)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        np.save(folder / "data.npy", self.data)
+        np.save(folder / "data.npy", np.asarray(self.data))
+        np.save(folder / "bricks.npy", np.asarray(self.bricks))
         meta = {
-            "format_version": FORMAT_VERSION,
+            "format_version": FORMAT_VERSION, "brick": BRICK,
             "names": list(self.names), "labels": list(self.labels),
             "colors": [list(c) for c in self.colors],
             "T_image_ijk": self.T_image_ijk.tolist(),
@@ -223,7 +325,11 @@ class SDFSet:
 
     @classmethod
     def load(cls, folder: str | Path) -> SDFSet:
-        """Read a folder written by :meth:`save`; clear errors for missing/mismatched files."""
+        """Read a folder written by :meth:`save`; clear errors for missing/mismatched files.
+
+        Every offset and brick index is checked before the compiled query may read through
+        them (a damaged file must not make it read outside the arrays).
+        """
         folder = Path(folder)
         meta_path = folder / "sdf.json"
         if not meta_path.is_file():
@@ -232,23 +338,78 @@ class SDFSet:
         try:
             meta = json.loads(meta_path.read_text())
             data = np.load(folder / "data.npy", mmap_mode="r")
+            bricks = np.load(folder / "bricks.npy", mmap_mode="r")
         except (OSError, ValueError) as exc:
             raise SDFError(f"{folder}: unreadable distance fields ({exc})") from exc
-        if meta.get("format_version") != FORMAT_VERSION:
+        if meta.get("format_version") != FORMAT_VERSION or meta.get("brick") != BRICK:
             raise SDFError(f"{meta_path}: format version {meta.get('format_version')}, this "
                            f"vfconsole reads {FORMAT_VERSION}; rebuild the fields")
-        imeta = np.asarray(meta["imeta"], np.int64).reshape(-1, 7)
-        need = int((imeta[:, 4:7].prod(axis=1)).sum()) if len(imeta) else 0
-        if data.dtype != np.int16 or data.ndim != 1 or data.size != need:
-            raise SDFError(f"{folder}/data.npy: expected {need} int16 values, found "
+        try:
+            imeta = np.asarray(meta["imeta"], np.int64).reshape(-1, _IMETA_COLS)
+            fmeta = np.asarray(meta["fmeta"], np.float64).reshape(-1, _FMETA_COLS)
+        except (KeyError, ValueError) as exc:
+            raise SDFError(f"{meta_path}: malformed field table ({exc}); rebuild") from exc
+        need_d, need_b = _layout_sizes(imeta)
+        if data.dtype != np.int16 or data.ndim != 1 or data.size != need_d:
+            raise SDFError(f"{folder}/data.npy: expected {need_d} int16 values, found "
                            f"{data.size} {data.dtype}: the folder is truncated or mixed")
-        return cls(
+        if bricks.dtype != np.int32 or bricks.ndim != 1 or bricks.size != need_b:
+            raise SDFError(f"{folder}/bricks.npy: expected {need_b} int32 values, found "
+                           f"{bricks.size} {bricks.dtype}: the folder is truncated or mixed")
+        fields = cls(
             names=tuple(meta["names"]), labels=tuple(meta["labels"]),
             colors=tuple(tuple(c) for c in meta["colors"]),
-            T_image_ijk=np.asarray(meta["T_image_ijk"]), data=data, imeta=imeta,
-            fmeta=np.asarray(meta["fmeta"], np.float64).reshape(-1, 7),
-            margin_mm=float(meta["margin_mm"]), info=meta.get("info", {}),
+            T_image_ijk=np.asarray(meta["T_image_ijk"]), data=data, bricks=bricks,
+            imeta=imeta, fmeta=fmeta, margin_mm=float(meta["margin_mm"]),
+            info=meta.get("info", {}),
         )
+        problem = fields.validate()
+        if problem:
+            raise SDFError(f"{folder}: {problem}; rebuild the fields")
+        return fields
+
+    def validate(self) -> str | None:
+        """None if the layout is consistent and every point the query may blend has its fine
+        bricks; else what is wrong."""
+        need_d, need_b = _layout_sizes(self.imeta)
+        if need_d != self.data.size or need_b != self.bricks.size:
+            return "array sizes do not match the field table"
+        for a, name in enumerate(self.names):
+            im = self.imeta[a]
+            n, m, nb, k = im[_I_N:_I_N + 3], im[_I_M:_I_M + 3], im[_I_NB:_I_NB + 3], im[_I_K]
+            if np.any(n < 2) or k < 1 or np.any(m != (n - 2) // k + 2):
+                return f"{name!r}: bad crop or coarse shape"
+            if np.any(nb != (n + BRICK - 1) // BRICK) and im[_I_NPOOL] > 0:
+                return f"{name!r}: bad brick grid"
+            if im[_I_NPOOL] == 0:
+                continue
+            t0, t1 = int(im[_I_TOFF]), int(im[_I_TOFF] + np.prod(nb))
+            table = np.asarray(self.bricks[t0:t1])
+            if table.min() < -1 or table.max() >= im[_I_NPOOL]:
+                return f"{name!r}: brick table points outside its pool"
+            coarse = np.asarray(self.data[im[_I_COFF]:im[_I_COFF] + np.prod(m)]).reshape(
+                tuple(int(v) for v in m))
+            need = np.zeros(tuple(int(v) for v in nb), np.uint8)
+            _needed_bricks(coarse, self.fmeta[a, _F_STEPC], self.fmeta[a, _F_BLEND], int(k),
+                           int(n[0]), int(n[1]), int(n[2]), need)
+            if np.any(table.reshape(need.shape)[need.astype(bool)] < 0):
+                return f"{name!r}: a fine brick the blend needs is missing"
+        return None
+
+
+def _layout_sizes(imeta: np.ndarray) -> tuple[int, int]:
+    """(int16 values, int32 table entries) the field table describes; checks its offsets."""
+    off_d = off_b = 0
+    for im in imeta:
+        m, nb = im[_I_M:_I_M + 3], im[_I_NB:_I_NB + 3]
+        if im[_I_COFF] != off_d or im[_I_TOFF] != off_b or im[_I_NPOOL] < 0:
+            return -1, -1
+        off_d += int(np.prod(m))
+        if im[_I_POFF] != off_d:
+            return -1, -1
+        off_d += int(im[_I_NPOOL]) * BRICK ** 3
+        off_b += int(np.prod(nb)) if im[_I_NPOOL] > 0 else 0
+    return off_d, off_b
 
 
 # ====================================================================== build
@@ -262,16 +423,28 @@ def plane_spacing(T_image_ijk: np.ndarray) -> np.ndarray:
     return 1.0 / np.linalg.norm(Minv, axis=1)
 
 
-def build_params_hash(seg_hash: str, names: list[str], margin_mm: float) -> str:
-    """Cache key of a build: segmentation content, chosen anatomies, margin, format."""
-    key = json.dumps([seg_hash, names, round(float(margin_mm), 6), FORMAT_VERSION])
+def coarse_stride(spacing_mm) -> int:
+    """The coarse level's stride k for a grid: the largest of 4, 2, 1 with k·h_max ≤ 0.4 mm."""
+    h = float(np.max(spacing_mm))
+    for k in (4, 2):
+        if k * h <= MAX_COARSE_SPACING_MM + 1e-9:
+            return k
+    return 1
+
+
+def build_params_hash(seg_hash: str, names: list[str], margin_mm: float,
+                      band_mm: float = DEFAULT_BAND_MM, stride: int | None = None) -> str:
+    """Cache key of a build: segmentation content, chosen anatomies, margin, band, format."""
+    key = json.dumps([seg_hash, names, round(float(margin_mm), 6), round(float(band_mm), 6),
+                      stride, FORMAT_VERSION])
     return hashlib.blake2b(key.encode(), digest_size=16).hexdigest()
 
 
 def build_sdf(seg: Segmentation, critical: list[str] | None = None,
               margin_mm: float = DEFAULT_MARGIN_MM, progress: bool | None = None,
-              seg_hash: str | None = None) -> SDFSet:
-    """Build the signed distance field of each critical anatomy of ``seg``.
+              seg_hash: str | None = None, band_mm: float = DEFAULT_BAND_MM,
+              stride: int | None = None) -> SDFSet:
+    """Build the two-level signed distance field of each critical anatomy of ``seg``.
 
     Args:
         seg: the segmentation.
@@ -280,6 +453,11 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
             radius; points farther out get the far lower bound).
         progress: show a progress bar (default: when stderr is a terminal).
         seg_hash: ``seg.content_hash()`` when the caller has it already (recorded in ``info``).
+        band_mm: the field is exact (fine level only) where the coarse interpolant is below
+            this, blended to the coarse level over the next ``BLEND_MM``; must exceed the coarse
+            cell diagonal (which keeps every anatomy's interior exact).
+        stride: coarse stride k (1, 2 or 4; default :func:`coarse_stride` of the spacing);
+            1 stores the exact field at every voxel (one level).
     """
     if not (math.isfinite(margin_mm) and margin_mm > 0):
         raise SDFError(f"margin {margin_mm!r} mm: must be a positive number")
@@ -288,8 +466,15 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         seg.segment(n)  # KeyError with the list of names
     if not names:
         raise SDFError(f"{seg.source}: no critical anatomies to build fields for")
-    stats = {s.name: s for s in seg.stats()}
     spacing = seg.spacing_mm
+    k = coarse_stride(spacing) if stride is None else int(stride)
+    if k not in (1, 2, 4):
+        raise SDFError(f"coarse stride {stride!r}: must be 1, 2 or 4")
+    diag = k * float(np.linalg.norm(spacing))
+    if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
+        raise SDFError(f"band {band_mm!r} mm: must exceed the coarse cell diagonal "
+                       f"{diag:.3f} mm (stride {k}), or interiors would not be exact")
+    stats = {s.name: s for s in seg.stats()}
     gaps = plane_spacing(seg.T_image_ijk)
     pad = np.ceil(margin_mm / gaps).astype(np.int64) + 1
     t0 = time.perf_counter()
@@ -304,27 +489,31 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         start = np.maximum(lo - pad, -1)
         stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
         boxes[name] = (lo, hi, start, stop)
-    sizes = [int(np.prod(b[3] - b[2])) for b in boxes.values()]
-    # One output array and one work buffer for all anatomies: no concatenation copy, and
-    # fresh pages (whose first touch costs as much as a pass) are faulted in once.
-    data = np.empty(sum(sizes), np.int16)
-    work = np.empty(max(sizes), np.float32)
-    imeta, fmeta, timings = [], [], {}
-    offset = 0
-    for name, n in zip(_progress(names, progress), sizes, strict=True):
+    scratch = Scratch()
+    parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
+    tables = []
+    off_d = off_b = 0
+    for name in _progress(names, progress):
         t = time.perf_counter()
         lo, hi, start, stop = boxes[name]
-        shape = tuple(int(v) for v in stop - start)
-        mask = _crop_mask(seg, name, start, stop)
-        inner = tuple(slice(int(a), int(b)) for a, b in zip(lo - start - 1, hi - start + 2,
-                                                            strict=True))
-        step = signed_distance_int16(mask, spacing, inner, STEP_MM,
-                                     data[offset:offset + n].reshape(shape),
-                                     work[:n].reshape(shape))
-        imeta.append([offset, *start.tolist(), *shape])
-        fmeta.append([step, *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
-        offset += n
+        one = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch)
+        coarse, pool, table = one["coarse"], one["pool"], one["table"]
+        npool = 0 if pool is None else len(pool)
+        imeta.append([off_d, off_d + coarse.size, off_b, npool, *start.tolist(),
+                      *(stop - start).tolist(), *coarse.shape, *one["nb"], k])
+        fmeta.append([one["step_c"], one["step_f"], one["blend_edge"], 1.0 / BLEND_MM,
+                      *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
+        parts.append(coarse.reshape(-1))
+        off_d += coarse.size
+        if npool:
+            parts.append(pool.reshape(-1))
+            tables.append(table.reshape(-1))
+            off_d += pool.size
+            off_b += table.size
         timings[name] = round(time.perf_counter() - t, 4)
+        levels[name] = one["work"]
+    data = np.concatenate(parts) if parts else np.zeros(0, np.int16)
+    bricks = np.concatenate(tables) if tables else np.zeros(0, np.int32)
     build_s = round(time.perf_counter() - t0, 4)
     by_name = {s.name: s for s in seg.segments}
     info = {
@@ -332,16 +521,266 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         "source_space": seg.source_space,
         "segmentation_hash": seg_hash or seg.content_hash(),
         "margin_mm": margin_mm, "spacing_mm": spacing.tolist(),
-        "build_s": build_s, "per_anatomy_s": timings,
+        "coarse_stride": k, "band_mm": band_mm if k > 1 else None, "blend_mm": BLEND_MM,
+        "build_s": build_s, "per_anatomy_s": timings, "work": levels,
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    return SDFSet(
+    fields = SDFSet(
         names=tuple(names), labels=tuple(by_name[n].label for n in names),
         colors=tuple(by_name[n].color for n in names), T_image_ijk=seg.T_image_ijk,
-        data=data, imeta=np.asarray(imeta, np.int64).reshape(-1, 7),
-        fmeta=np.asarray(fmeta, np.float64).reshape(-1, 7), margin_mm=float(margin_mm),
-        info=info,
+        data=data, bricks=bricks, imeta=np.asarray(imeta, np.int64).reshape(-1, _IMETA_COLS),
+        fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
+        margin_mm=float(margin_mm), info=info,
     )
+    return fields
+
+
+def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> dict:
+    """Both levels of one anatomy on the crop [start, stop) (see the module docstring)."""
+    n = stop - start
+    half = 0.5 * float(min(spacing))
+    # The box holding every inside voxel plus one outside layer: the outside transform's
+    # features all lie in it, and so do the inside transform's nearest features of every
+    # inside voxel (everything outside it is a feature of that transform).
+    box_lo = lo - 1 - start
+    mask = np.ascontiguousarray(_crop_mask(seg, name, lo - 1, hi + 2))
+    m = (n - 2) // k + 2  # coarse nodes at 0, k, .., (m−1)k ≥ n−1: the last cell covers the end
+    d2o = coarse_squared_edt(mask, box_lo, k, m, spacing)
+    hd = 0.5 * k * float(np.linalg.norm(spacing))  # voxel → nearest coarse node, mm
+    # Inside nodes: an upper bound on their depth for now (the coarse cell of the nearest node
+    # whose ±k/2 block holds an outside voxel, + that block's half diagonal); their exact value
+    # is taken from the fine level below, which covers every inside voxel.
+    if k > 1:
+        witness = np.zeros(tuple(int(v) for v in m), np.bool_)
+        _outside_blocks(mask, box_lo.astype(np.int64), n.astype(np.int64), k, d2o, witness)
+        depth_ub = np.sqrt(squared_edt(witness, k * np.asarray(spacing))) + hd
+    else:
+        depth_ub = np.zeros((1, 1, 1), np.float32)
+    values = np.empty(tuple(int(v) for v in m), np.float32)
+    d_out = np.empty_like(values)
+    d_in = np.empty_like(values)
+    exact_inside = k == 1
+    if exact_inside:  # one level: the inside transform on the box, at every voxel
+        d2i = squared_edt(~mask, spacing)
+    else:
+        d2i = depth_ub
+    _coarse_signed(d2o, d2i, box_lo.astype(np.int64), half, exact_inside, values, d_out, d_in)
+    del d2o, d2i
+    step_c = max(STEP_MM, float(np.abs(values).max()) / 32000.0)
+    coarse = np.empty(values.shape, np.int16)
+    _quantise(values, 1.0 / step_c, coarse)
+    nb = (n + BRICK - 1) // BRICK
+    out = {"coarse": coarse, "step_c": step_c, "step_f": STEP_MM, "blend_edge": _NO_FINE,
+           "pool": None, "table": None, "nb": [0, 0, 0],
+           "work": {"coarse_nodes": int(coarse.size)}}
+    if k == 1:
+        return out
+    blend_edge = float(band_mm) + BLEND_MM
+    need = np.zeros(tuple(int(v) for v in nb), np.uint8)
+    _needed_bricks(coarse, step_c, blend_edge, k, int(n[0]), int(n[1]), int(n[2]), need)
+    has_in = np.zeros(need.shape, np.uint8)
+    has_out = np.zeros(need.shape, np.uint8)
+    _brick_classes(mask, box_lo.astype(np.int64), n.astype(np.int64), need, has_in, has_out)
+    R_out = np.full(need.shape, -1.0)
+    R_in = np.full(need.shape, -1.0)
+    _brick_radii(d_out, d_in, k, hd + 1e-4, need, has_in, has_out, R_out, R_in)
+    idxF = np.full(need.shape, -1, np.int32)
+    count = int(need.sum())
+    idxF[need.astype(bool)] = np.arange(count, dtype=np.int32)
+    if count == 0:  # no coarse cell comes near the blend edge: the coarse level is all there is
+        return out
+    span = max(float(R_out.max()), float(R_in.max()), 0.0)
+    step_f = max(STEP_MM, span / 32000.0)
+    pool = np.zeros((count, BRICK, BRICK, BRICK), np.int16)
+    work = dict(out["work"], fine_bricks=count)
+    for label, R, invert in (("out", R_out, False), ("in", R_in, True)):
+        if np.any(R >= 0):
+            w = band_signed_distance_into(mask, box_lo, invert, n, spacing, R, half, step_f,
+                                          idxF, pool, scratch)
+            work.update({f"{label}_{key}": v for key, v in w.items()})
+    missing = _exact_inside_nodes(d_out, k, step_f / step_c, idxF, pool, coarse)
+    if missing:  # cannot happen: every inside voxel is a corner of an active coarse cell
+        raise SDFError(f"{name!r}: {missing} inside coarse nodes without a fine brick")
+    out.update(pool=pool, table=idxF, step_f=step_f, blend_edge=blend_edge,
+               nb=[int(v) for v in nb], work=work)
+    return out
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _outside_blocks(mask, off, n, k, d2o, witness):
+    """witness[v] = True where the voxels within ±k/2 (per axis) of inside node v (inside: d2o
+    is 0) include an outside voxel of the crop; other nodes are left False.
+
+    Every voxel lies in the ±k/2 block of its nearest node, so the nearest outside voxel of an
+    inside node v is within (distance from v to the nearest witness) + k/2·|h| of it.
+    """
+    m0, m1, m2 = witness.shape
+    s0, s1, s2 = mask.shape
+    r = k // 2
+    for a in prange(m0):
+        for b in range(m1):
+            for c in range(m2):
+                if d2o[a, b, c] > 0.0:
+                    continue
+                hit = False
+                for i in range(max(a * k - r, 0), min(a * k + r, n[0] - 1) + 1):
+                    for j in range(max(b * k - r, 0), min(b * k + r, n[1] - 1) + 1):
+                        for l_ in range(max(c * k - r, 0), min(c * k + r, n[2] - 1) + 1):
+                            x, y, z = i - off[0], j - off[1], l_ - off[2]
+                            if not (0 <= x < s0 and 0 <= y < s1 and 0 <= z < s2
+                                    and mask[x, y, z]):
+                                hit = True
+                                break
+                        if hit:
+                            break
+                    if hit:
+                        break
+                witness[a, b, c] = hit
+    # Outside nodes are witnesses too (their own voxel is outside).
+    for a in prange(m0):
+        for b in range(m1):
+            for c in range(m2):
+                if d2o[a, b, c] > 0.0 and a * k < n[0] and b * k < n[1] and c * k < n[2]:
+                    witness[a, b, c] = True
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _exact_inside_nodes(d_out, k, ratio, idxF, pool, coarse):
+    """Replace the inside coarse nodes' provisional values with the exact fine values (pool
+    steps × ratio = coarse steps). Returns how many inside nodes had no fine brick (0)."""
+    m0, m1, m2 = coarse.shape
+    missing = 0
+    for a in prange(m0):
+        for b in range(m1):
+            for c in range(m2):
+                if d_out[a, b, c] > 0.0:
+                    continue
+                i, j, l_ = a * k, b * k, c * k
+                p = idxF[i >> 3, j >> 3, l_ >> 3]
+                if p < 0:
+                    missing += 1
+                    continue
+                v = pool[p, i & 7, j & 7, l_ & 7]
+                coarse[a, b, c] = np.int16(np.rint(v * ratio))
+    return missing
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _coarse_signed(d2o, d2i, off, half, exact_inside, values, d_out, d_in):
+    """Signed distance (mm) at the coarse nodes, and the unsigned distances to the nearest
+    inside voxel (``d_out``, 0 at inside nodes) and outside voxel (``d_in``, 0 outside).
+
+    ``exact_inside``: ``d2i`` is the inside transform over the mask's box (at ``off``, stride
+    1); else ``d2i`` is the provisional upper bound of each node's depth (mm, node grid).
+    """
+    m0, m1, m2 = values.shape
+    for a in prange(m0):
+        for b in range(m1):
+            for c in range(m2):
+                q = d2o[a, b, c]
+                if q > 0.0:
+                    r = np.sqrt(q)
+                    values[a, b, c] = r - half
+                    d_out[a, b, c] = r
+                    d_in[a, b, c] = 0.0
+                else:
+                    if exact_inside:
+                        r = np.sqrt(d2i[a - off[0], b - off[1], c - off[2]])
+                    else:
+                        r = d2i[a, b, c]
+                    values[a, b, c] = half - r
+                    d_out[a, b, c] = 0.0
+                    d_in[a, b, c] = r
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _quantise(values, inv_step, out):
+    m0, m1, m2 = values.shape
+    for a in prange(m0):
+        for b in range(m1):
+            for c in range(m2):
+                out[a, b, c] = np.int16(np.rint(values[a, b, c] * inv_step))
+
+
+@njit(cache=True, nogil=True)
+def _needed_bricks(coarse, step_c, blend_edge, k, n0, n1, n2, need):
+    """Mark the bricks holding the fine-cell corners of every coarse cell where the coarse
+    interpolant goes below ``blend_edge`` (its minimum over a cell is the minimum corner)."""
+    m0, m1, m2 = coarse.shape
+    limit = blend_edge / step_c + 1e-6 / step_c  # in stored units, with a hair of slack
+    for a in range(m0 - 1):
+        if a * k > n0 - 2:
+            break
+        for b in range(m1 - 1):
+            if b * k > n1 - 2:
+                break
+            for c in range(m2 - 1):
+                if c * k > n2 - 2:
+                    break
+                lo = coarse[a, b, c]
+                for da in range(2):
+                    for db in range(2):
+                        for dc in range(2):
+                            lo = min(lo, coarse[a + da, b + db, c + dc])
+                if lo >= limit:
+                    continue
+                i1, j1, l1 = (min((a + 1) * k, n0 - 1), min((b + 1) * k, n1 - 1),
+                              min((c + 1) * k, n2 - 1))
+                for bi in range((a * k) // BRICK, i1 // BRICK + 1):
+                    for bj in range((b * k) // BRICK, j1 // BRICK + 1):
+                        for bk in range((c * k) // BRICK, l1 // BRICK + 1):
+                            need[bi, bj, bk] = 1
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _brick_classes(mask, off, n, need, has_in, has_out):
+    """Per needed brick: does it hold inside voxels, outside voxels (within the crop)?"""
+    nb0, nb1, nb2 = need.shape
+    s0, s1, s2 = mask.shape
+    for a in prange(nb0):
+        for b in range(nb1):
+            for c in range(nb2):
+                if not need[a, b, c]:
+                    continue
+                n_in = 0
+                total = 0
+                for i in range(a * BRICK, min(a * BRICK + BRICK, n[0])):
+                    for j in range(b * BRICK, min(b * BRICK + BRICK, n[1])):
+                        for l_ in range(c * BRICK, min(c * BRICK + BRICK, n[2])):
+                            total += 1
+                            x, y, z = i - off[0], j - off[1], l_ - off[2]
+                            if 0 <= x < s0 and 0 <= y < s1 and 0 <= z < s2 and mask[x, y, z]:
+                                n_in += 1
+                has_in[a, b, c] = n_in > 0
+                has_out[a, b, c] = n_in < total
+
+
+@njit(cache=True, nogil=True)
+def _brick_radii(d_out, d_in, k, slack, need, has_in, has_out, R_out, R_in):
+    """Upper bounds (mm) on each needed brick's distances to the nearest inside / outside voxel.
+
+    Every voxel of a brick is within ``slack`` (half a coarse cell diagonal) of one of the
+    coarse nodes k·[b·BRICK/k, b·BRICK/k + BRICK/k], and distance to a set is 1-Lipschitz.
+    """
+    nb0, nb1, nb2 = need.shape
+    m0, m1, m2 = d_out.shape
+    s = BRICK // k
+    for a in range(nb0):
+        for b in range(nb1):
+            for c in range(nb2):
+                if not need[a, b, c]:
+                    continue
+                ro = 0.0
+                ri = 0.0
+                for x in range(a * s, min(a * s + s, m0 - 1) + 1):
+                    for y in range(b * s, min(b * s + s, m1 - 1) + 1):
+                        for z in range(c * s, min(c * s + s, m2 - 1) + 1):
+                            ro = max(ro, d_out[x, y, z])
+                            ri = max(ri, d_in[x, y, z])
+                if has_out[a, b, c]:
+                    R_out[a, b, c] = ro + slack
+                if has_in[a, b, c]:
+                    R_in[a, b, c] = ri + slack
 
 
 def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
@@ -395,7 +834,8 @@ def cache_dir() -> Path:
 
 def load_or_build(seg: Segmentation, critical: list[str] | None = None,
                   margin_mm: float = DEFAULT_MARGIN_MM, progress: bool | None = None,
-                  cache: Path | None = None) -> tuple[SDFSet, bool]:
+                  cache: Path | None = None, band_mm: float = DEFAULT_BAND_MM,
+                  stride: int | None = None) -> tuple[SDFSet, bool]:
     """Fields for ``seg`` from the cache, or built and cached. Returns (fields, from_cache).
 
     The key hashes the segmentation's voxels, segment table and geometry together with the
@@ -403,14 +843,14 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
     """
     names = seg.critical_names() if critical is None else list(critical)
     seg_hash = seg.content_hash()
-    key = build_params_hash(seg_hash, names, margin_mm)
+    key = build_params_hash(seg_hash, names, margin_mm, band_mm, stride)
     folder = (cache or cache_dir()) / key
     if (folder / "sdf.json").is_file():
         try:
             return SDFSet.load(folder), True
         except SDFError:
             pass  # a damaged cache entry is rebuilt below
-    fields = build_sdf(seg, names, margin_mm, progress, seg_hash)
+    fields = build_sdf(seg, names, margin_mm, progress, seg_hash, band_mm, stride)
     fields.info["cache_key"] = key
     tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
     fields.save(tmp)
@@ -439,31 +879,42 @@ def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sample_grad(data, off, n0, n1, n2, x, y, z):
-    """Trilinear value of a crop and its cell gradient (index coords, clamped to the crop).
+def _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l):
+    """Stored fine value of voxel (i, j, l) of the crop (its brick must exist)."""
+    b = bricks[toff + ((i >> 3) * nb1 + (j >> 3)) * nb2 + (l >> 3)]
+    return data[poff + b * 512 + ((i & 7) << 6) + ((j & 7) << 3) + (l & 7)]
 
-    Returns (value, d/dx, d/dy, d/dz) in stored units per index step. The cell gradient is
-    discontinuous across cell faces; it is only used where its direction does not matter.
+
+@njit(cache=True, nogil=True, inline="always")
+def _sample(data, bricks, imeta, fmeta, a, x, y, z):
+    """The two-level field of anatomy ``a`` at crop index coords (x, y, z) (clamped to the crop).
+
+    Returns (value mm, coarse cell gradient (3, mm per voxel), coarse_only). The cell gradient
+    is discontinuous across coarse cells; it is only used where its direction does not matter
+    and only where the value is the coarse level alone.
     """
+    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+    m1, m2 = imeta[a, _I_M + 1], imeta[a, _I_M + 2]
+    k = imeta[a, _I_K]
     x = min(max(x, 0.0), n0 - 1.0)
     y = min(max(y, 0.0), n1 - 1.0)
     z = min(max(z, 0.0), n2 - 1.0)
-    i = min(int(x), n0 - 2) if n0 > 1 else 0
-    j = min(int(y), n1 - 2) if n1 > 1 else 0
-    k = min(int(z), n2 - 2) if n2 > 1 else 0
-    fx, fy, fz = x - i, y - j, z - k
-    i1 = i + 1 if n0 > 1 else i
-    j1 = j + 1 if n1 > 1 else j
-    k1 = k + 1 if n2 > 1 else k
-    s1, s0 = n2, n1 * n2
-    c000 = data[off + i * s0 + j * s1 + k]
-    c001 = data[off + i * s0 + j * s1 + k1]
-    c010 = data[off + i * s0 + j1 * s1 + k]
-    c011 = data[off + i * s0 + j1 * s1 + k1]
-    c100 = data[off + i1 * s0 + j * s1 + k]
-    c101 = data[off + i1 * s0 + j * s1 + k1]
-    c110 = data[off + i1 * s0 + j1 * s1 + k]
-    c111 = data[off + i1 * s0 + j1 * s1 + k1]
+    # The fine cell, and the coarse cell that contains it (so the two always agree).
+    i = min(int(x), n0 - 2)
+    j = min(int(y), n1 - 2)
+    l = min(int(z), n2 - 2)
+    ci, cj, cl = i // k, j // k, l // k
+    fx, fy, fz = (x - ci * k) / k, (y - cj * k) / k, (z - cl * k) / k
+    s1, s0 = m2, m1 * m2
+    base = imeta[a, _I_COFF] + ci * s0 + cj * s1 + cl
+    c000 = data[base]
+    c001 = data[base + 1]
+    c010 = data[base + s1]
+    c011 = data[base + s1 + 1]
+    c100 = data[base + s0]
+    c101 = data[base + s0 + 1]
+    c110 = data[base + s0 + s1]
+    c111 = data[base + s0 + s1 + 1]
     c00 = c000 + (c001 - c000) * fz
     c01 = c010 + (c011 - c010) * fz
     c10 = c100 + (c101 - c100) * fz
@@ -473,28 +924,56 @@ def _sample_grad(data, off, n0, n1, n2, x, y, z):
     gz0 = (c001 - c000) + ((c011 - c010) - (c001 - c000)) * fy
     gz1 = (c101 - c100) + ((c111 - c110) - (c101 - c100)) * fy
     gy = (c01 - c00) + ((c11 - c10) - (c01 - c00)) * fx
-    return c0 + (c1 - c0) * fx, c1 - c0, gy, gz0 + (gz1 - gz0) * fx
+    sc = fmeta[a, _F_STEPC]
+    g = sc / k
+    c = (c0 + (c1 - c0) * fx) * sc
+    blend_edge = fmeta[a, _F_BLEND]
+    gx, gy, gz = (c1 - c0) * g, gy * g, (gz0 + (gz1 - gz0) * fx) * g
+    if c >= blend_edge:
+        return c, gx, gy, gz, True
+    poff, toff = imeta[a, _I_POFF], imeta[a, _I_TOFF]
+    nb1, nb2 = imeta[a, _I_NB + 1], imeta[a, _I_NB + 2]
+    fx, fy, fz = x - i, y - j, z - l
+    f000 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l)
+    f001 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l + 1)
+    f010 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l)
+    f011 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l + 1)
+    f100 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l)
+    f101 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l + 1)
+    f110 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l)
+    f111 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l + 1)
+    f00 = f000 + (f001 - f000) * fz
+    f01 = f010 + (f011 - f010) * fz
+    f10 = f100 + (f101 - f100) * fz
+    f11 = f110 + (f111 - f110) * fz
+    f0 = f00 + (f01 - f00) * fy
+    f1 = f10 + (f11 - f10) * fy
+    fine = (f0 + (f1 - f0) * fx) * fmeta[a, _F_STEPF]
+    w = (blend_edge - c) * fmeta[a, _F_INVW]
+    if w >= 1.0:
+        return fine, gx, gy, gz, False
+    return c + w * (fine - c), gx, gy, gz, False
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sample(data, off, n0, n1, n2, x, y, z):
-    """Trilinear value of a crop (index coords, clamped to the crop) in stored units."""
-    return _sample_grad(data, off, n0, n1, n2, x, y, z)[0]
+def _value(data, bricks, imeta, fmeta, a, x, y, z):
+    return _sample(data, bricks, imeta, fmeta, a, x, y, z)[0]
 
 
 @njit(cache=True)  # holds the GIL: see DESIGN §6 note in console/control/loop.py
-def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far,
+def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, out_far,
                 smooth_below_mm=np.inf):
     """Query every anatomy at image point ``p`` (3,) mm; fills the outputs, allocates nothing.
 
     Args:
         p: (3,) float64 point, image frame (LPS) mm.
         burr_r: burr radius, mm (subtracted from the SDF).
+        geom, data, bricks, imeta, fmeta: ``SDFSet.kernel_args``.
         smooth_below_mm: where the burr-surface distance is below this, the direction is the
-            continuous central-difference gradient; beyond it, the cheaper trilinear cell
-            gradient (discontinuous between cells). The loop passes the largest τf: the
-            fixture ignores directions at d ≥ τf, and the query is then ≈4× cheaper.
-        geom, data, imeta, fmeta: the packed fields of an :class:`SDFSet`.
+            continuous central-difference gradient; beyond it (and only where the value is the
+            coarse level alone), the cheaper trilinear cell gradient (discontinuous between
+            cells). The loop passes the largest τf: the fixture ignores directions at d ≥ τf,
+            and the query is then ≈4× cheaper.
         out_dist: (A,) distance from the burr surface, mm (a lower bound where far).
         out_dir: (A, 3) unit direction away from each anatomy, image frame.
         out_far: (A,) True outside an anatomy's crop.
@@ -508,42 +987,39 @@ def query_point(p, burr_r, geom, data, imeta, fmeta, out_dist, out_dir, out_far,
     best = -1
     best_d = np.inf
     for a in range(imeta.shape[0]):
-        off = imeta[a, 0]
-        n0, n1, n2 = imeta[a, 4], imeta[a, 5], imeta[a, 6]
-        x, y, z = u0 - imeta[a, 1], u1 - imeta[a, 2], u2 - imeta[a, 3]
+        n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+        x = u0 - imeta[a, _I_START]
+        y = u1 - imeta[a, _I_START + 1]
+        z = u2 - imeta[a, _I_START + 2]
         # A hair of slack so that points computed onto the crop's edge voxels count as inside.
         inside = ((-_EDGE <= x <= n0 - 1.0 + _EDGE) and (-_EDGE <= y <= n1 - 1.0 + _EDGE)
                   and (-_EDGE <= z <= n2 - 1.0 + _EDGE))
         if inside:
-            step = fmeta[a, 0]
-            v, g0, g1, g2 = _sample_grad(data, off, n0, n1, n2, x, y, z)
-            d = v * step
-            if d - burr_r < smooth_below_mm:
-                # Central differences of the trilinear field, ±DELTA voxels: continuous in p.
-                g0 = (_sample(data, off, n0, n1, n2, x + DELTA, y, z)
-                      - _sample(data, off, n0, n1, n2, x - DELTA, y, z))
-                g1 = (_sample(data, off, n0, n1, n2, x, y + DELTA, z)
-                      - _sample(data, off, n0, n1, n2, x, y - DELTA, z))
-                g2 = (_sample(data, off, n0, n1, n2, x, y, z + DELTA)
-                      - _sample(data, off, n0, n1, n2, x, y, z - DELTA))
+            d, g0, g1, g2, coarse_only = _sample(data, bricks, imeta, fmeta, a, x, y, z)
+            if d - burr_r < smooth_below_mm or not coarse_only:
+                # Central differences of the (continuous) field, ±DELTA voxels: continuous in p.
+                g0 = (_value(data, bricks, imeta, fmeta, a, x + DELTA, y, z)
+                      - _value(data, bricks, imeta, fmeta, a, x - DELTA, y, z))
+                g1 = (_value(data, bricks, imeta, fmeta, a, x, y + DELTA, z)
+                      - _value(data, bricks, imeta, fmeta, a, x, y - DELTA, z))
+                g2 = (_value(data, bricks, imeta, fmeta, a, x, y, z + DELTA)
+                      - _value(data, bricks, imeta, fmeta, a, x, y, z - DELTA))
             out_far[a] = False
+            # Index-space gradient → image frame: grad_image = M^-T grad_ijk.
+            v0 = geom[3, 0] * g0 + geom[3, 1] * g1 + geom[3, 2] * g2
+            v1 = geom[4, 0] * g0 + geom[4, 1] * g1 + geom[4, 2] * g2
+            v2 = geom[5, 0] * g0 + geom[5, 1] * g1 + geom[5, 2] * g2
         else:
             # Lower bound: distance to the anatomy's bounding box (voxel faces), in mm.
-            e0 = _excess(u0, fmeta[a, 1], fmeta[a, 4])
-            e1 = _excess(u1, fmeta[a, 2], fmeta[a, 5])
-            e2 = _excess(u2, fmeta[a, 3], fmeta[a, 6])
+            e0 = _excess(u0, fmeta[a, _F_LO], fmeta[a, _F_HI])
+            e1 = _excess(u1, fmeta[a, _F_LO + 1], fmeta[a, _F_HI + 1])
+            e2 = _excess(u2, fmeta[a, _F_LO + 2], fmeta[a, _F_HI + 2])
             h0, h1, h2 = geom[6, 0] * e0, geom[6, 1] * e1, geom[6, 2] * e2
             if geom[6, 3] > 0.5:
                 d = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
             else:
                 d = max(abs(h0), abs(h1), abs(h2))
             out_far[a] = True
-        if inside:
-            # Index-space gradient → image frame: grad_image = M^-T grad_ijk.
-            v0 = geom[3, 0] * g0 + geom[3, 1] * g1 + geom[3, 2] * g2
-            v1 = geom[4, 0] * g0 + geom[4, 1] * g1 + geom[4, 2] * g2
-            v2 = geom[5, 0] * g0 + geom[5, 1] * g1 + geom[5, 2] * g2
-        else:
             # Away from the box: its nearest point → p, an index displacement mapped by M.
             v0 = geom[7, 0] * e0 + geom[7, 1] * e1 + geom[7, 2] * e2
             v1 = geom[8, 0] * e0 + geom[8, 1] * e1 + geom[8, 2] * e2
@@ -574,11 +1050,73 @@ def _excess(u, lo, hi):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _query_many(pts, burr_r, geom, data, imeta, fmeta, dist, dirs, far, nearest,
+def _query_many(pts, burr_r, geom, data, bricks, imeta, fmeta, dist, dirs, far, nearest,
                 smooth_below_mm):
     for n in prange(pts.shape[0]):
-        nearest[n] = query_point(pts[n], burr_r, geom, data, imeta, fmeta, dist[n], dirs[n],
-                                 far[n], smooth_below_mm)
+        nearest[n] = query_point(pts[n], burr_r, geom, data, bricks, imeta, fmeta, dist[n],
+                                 dirs[n], far[n], smooth_below_mm)
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _reconstruct(data, bricks, imeta, fmeta, a, out):
+    """The field of anatomy ``a`` at every voxel centre of its crop (what the query returns)."""
+    n0, n1, n2 = out.shape
+    for i in prange(n0):
+        for j in range(n1):
+            for l in range(n2):
+                out[i, j, l] = _value(data, bricks, imeta, fmeta, a, float(i), float(j),
+                                      float(l))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _reconstruct_levels(data, bricks, imeta, fmeta, a, coarse, weight):
+    """The coarse interpolant alone and the fine level's blend weight at every voxel centre."""
+    n0, n1, n2 = coarse.shape
+    edge, invw = fmeta[a, _F_BLEND], fmeta[a, _F_INVW]
+    for i in prange(n0):
+        for j in range(n1):
+            for l in range(n2):
+                coarse[i, j, l] = _coarse_only(data, imeta, fmeta, a, float(i), float(j),
+                                               float(l))
+                w = (edge - coarse[i, j, l]) * invw
+                weight[i, j, l] = min(max(w, 0.0), 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _coarse_only(data, imeta, fmeta, a, x, y, z):
+    """The coarse level's trilinear value (mm) at crop index coords (as :func:`_sample`)."""
+    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+    m1, m2 = imeta[a, _I_M + 1], imeta[a, _I_M + 2]
+    k = imeta[a, _I_K]
+    i = min(int(x), n0 - 2)
+    j = min(int(y), n1 - 2)
+    l = min(int(z), n2 - 2)
+    ci, cj, cl = i // k, j // k, l // k
+    fx, fy, fz = (x - ci * k) / k, (y - cj * k) / k, (z - cl * k) / k
+    s1, s0 = m2, m1 * m2
+    base = imeta[a, _I_COFF] + ci * s0 + cj * s1 + cl
+    c00 = data[base] + (data[base + 1] - data[base]) * fz
+    c01 = data[base + s1] + (data[base + s1 + 1] - data[base + s1]) * fz
+    c10 = data[base + s0] + (data[base + s0 + 1] - data[base + s0]) * fz
+    c11 = data[base + s0 + s1] + (data[base + s0 + s1 + 1] - data[base + s0 + s1]) * fz
+    c0 = c00 + (c01 - c00) * fy
+    c1 = c10 + (c11 - c10) * fy
+    return (c0 + (c1 - c0) * fx) * fmeta[a, _F_STEPC]
+
+
+def reconstruct_levels(fields: SDFSet, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stored field, coarse level alone, fine blend weight) at every voxel centre of a crop.
+
+    float32 arrays of the crop's shape; the weight is 1 where the field is the fine level
+    alone and 0 where it is the coarse level alone. For accuracy checks (tests, bench).
+    """
+    a = fields.index(name)
+    shape = tuple(int(s) for s in fields.imeta[a, _I_N:_I_N + 3])
+    values, coarse, weight = (np.empty(shape, np.float32) for _ in range(3))
+    _reconstruct(fields.data, fields.bricks, fields.imeta, fields.fmeta, a, values)
+    _reconstruct_levels(fields.data, fields.bricks, fields.imeta, fields.fmeta, a, coarse,
+                        weight)
+    return values, coarse, weight
 
 
 def _point(p) -> np.ndarray:
@@ -596,4 +1134,4 @@ def _burr(r) -> float:
 
 
 __all__ = ["SDFSet", "SDFQuery", "SDFError", "build_sdf", "load_or_build", "query_point",
-           "DEFAULT_MARGIN_MM"]
+           "coarse_stride", "reconstruct_levels", "DEFAULT_MARGIN_MM", "DEFAULT_BAND_MM"]

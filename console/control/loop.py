@@ -262,8 +262,7 @@ class ControlLoop:
             p_robot_tip = T[:3, :3] @ self.config.p_ee_tip + T[:3, 3]
             Ti = self.config.T_image_robot
             self._p_image[:] = Ti[:3, :3] @ p_robot_tip + Ti[:3, 3]
-            nearest = query_point(self._p_image, P.burr_radius_mm, self.fields._geom,
-                                  self.fields.data, self.fields.imeta, self.fields.fmeta,
+            nearest = query_point(self._p_image, P.burr_radius_mm, *self.fields.kernel_args,
                                   self._dist, self._dirs_image, self._far, TAU_F_MAX_MM)
             np.matmul(self._dirs_image, self._R_robot_image.T, out=self._dirs_robot)
             tau0, tauf, lam = self._arrays

@@ -1,0 +1,505 @@
+"""Exact Euclidean distance transforms evaluated only where the two-level field needs them.
+
+Both transforms below are the separable algorithm of :mod:`console.anatomy.edt` (1-D
+nearest-feature distance along i, then the Felzenszwalb–Huttenlocher lower envelope of
+parabolas along j, then along k, each line's envelope in float64, float32 between passes), in
+the same pass order and arithmetic, so that wherever they produce a value it is the value the
+full kernel produces (the same winning parabola, or one of equal value). They differ only in
+*where* they evaluate:
+
+* :func:`coarse_squared_edt` — the squared distance at every ``stride``-th voxel along each
+  axis (a sub-lattice). Pass 1 sweeps the lines along i through the mask's box (no other line
+  holds a feature) but writes only the sub-sampled i-planes; the envelope along j runs only on
+  those planes, over the box's j-range, and is sampled only at the sub-sampled j; the envelope
+  along k runs only on the remaining (i, j) lines, over the box's k-range. The envelope work is
+  about 1/stride of a full transform (pass 2) plus 1/stride² (pass 3).
+* :func:`band_signed_distance_into` — the exact signed distance on a sparse set of bricks
+  (``BRICK``³ voxels each), each with a radius ``R`` (mm) bounding the distance of its voxels
+  to their nearest feature. A voxel's nearest feature lies within its distance, so each pass
+  only needs a window of its input around the voxels it serves: along k a window of
+  ``ceil(R / h_k)`` voxels each side; the values at a window position k' only have to be exact
+  for features within ``sqrt(R² − (gap·h_k)²)`` along the remaining axes (``gap`` the voxel
+  gap between the two bricks), and so on back to pass 1. Values outside those windows are
+  minima over fewer features (never smaller than the truth), so the minimum at every served
+  voxel is exact. The bricks each pass needs (and their radii) are planned backwards from the
+  output bricks (:func:`_plan_axis`); the work is proportional to the band, not to the crop.
+
+Units: spacing in mm per index step along (i, j, k); squared distances in mm².
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+BRICK = 8  # voxels per brick edge (a power of two: the query indexes bricks with shifts)
+_SHIFT = 3  # log2(BRICK)
+_MASK = BRICK - 1
+_INF = np.inf
+_BLOCK = 32  # lines gathered together along j so that reads use whole cache lines
+_NONE = -(1 << 40)  # "no feature seen yet" (a position far outside any grid)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
+    """Lower envelope of parabolas ``h²(x − q)² + f[q]`` (q = 0..n−1), sampled at
+    ``x = x0 + stride·t`` for t = 0..cnt−1 into ``out[t]``.
+
+    The construction is :func:`console.anatomy.edt._envelope_line`'s, with its intersection
+    ``s = ((f_q + h²q²) − (f_p + h²p²)) / (2h²(q − p))`` taken as a product with the
+    precomputed ``inv[q − p] = 1/(2h²(q − p))`` (the division dominated the loop) and
+    ``f_p + h²p²`` kept per vertex in ``g``; the sampled value is the same
+    ``h²(x − v)² + f[v]``. +inf entries take no part; if all are, ``out`` is +inf. ``v``
+    (int, n), ``z`` (float, n+1) and ``g`` (float, n) are scratch.
+    """
+    h2 = h * h
+    k = -1
+    for q in range(n):
+        fq = f[q]
+        if fq == _INF:
+            continue
+        gq = fq + h2 * q * q
+        if k < 0:
+            k = 0
+            v[0] = q
+            g[0] = gq
+            z[0] = -_INF
+            z[1] = _INF
+            continue
+        s = (gq - g[k]) * inv[q - v[k]]
+        while s <= z[k]:
+            k -= 1
+            s = (gq - g[k]) * inv[q - v[k]]
+        k += 1
+        v[k] = q
+        g[k] = gq
+        z[k] = s
+        z[k + 1] = _INF
+    if k < 0:
+        for t in range(cnt):
+            out[t] = _INF
+        return
+    j = 0
+    for t in range(cnt):
+        x = x0 + stride * t
+        while z[j + 1] < x:
+            j += 1
+        d = x - v[j]
+        out[t] = h2 * d * d + f[v[j]]
+
+
+def _reciprocals(h: float, n: int) -> np.ndarray:
+    """``inv[d] = 1/(2h²d)`` for d = 1..n (inv[0] unused) for :func:`_envelope_at`."""
+    d = np.arange(max(int(n), 1) + 1, dtype=np.float64)
+    d[0] = 1.0
+    return 1.0 / (2.0 * float(h) ** 2 * d)
+
+
+# ====================================================================== coarse lattice
+@njit(cache=True, nogil=True, parallel=True)
+def _c_pass1(mask, o0, k, h0, out):
+    """Squared 1-D distance along i to the nearest True voxel of ``mask``, on the i-planes
+    k·t (t < out.shape[0]) of a domain where ``mask`` sits at i-offset ``o0``.
+
+    ``out`` (m0, B1, B2) covers the box's (j, k) footprint only (other lines hold no feature).
+    Every mask voxel is read twice (forward, backward) with branch-free updates; planes outside
+    the box take the distance to the line's first or last feature.
+    """
+    m0 = out.shape[0]
+    b0, b1, b2 = mask.shape
+    for j in prange(b1):
+        last = np.full(b2, _NONE, np.int64)
+        for i in range(b0):
+            row = mask[i, j]
+            for l in range(b2):
+                last[l] = max(last[l], np.int64(row[l]) * (i - _NONE) + _NONE)
+            ia = i + o0
+            if ia % k == 0 and ia // k < m0:
+                t = ia // k
+                for l in range(b2):
+                    out[t, j, l] = (i - last[l]) if last[l] != _NONE else _INF
+        nxt = np.full(b2, -_NONE, np.int64)
+        for i in range(b0 - 1, -1, -1):
+            row = mask[i, j]
+            for l in range(b2):
+                nxt[l] = min(nxt[l], np.int64(row[l]) * (i + _NONE) - _NONE)
+            ia = i + o0
+            if ia % k == 0 and ia // k < m0:
+                t = ia // k
+                for l in range(b2):
+                    c = out[t, j, l]
+                    if nxt[l] != -_NONE and nxt[l] - i < c:
+                        c = nxt[l] - i
+                    c = c * h0
+                    out[t, j, l] = c * c
+        # Planes before the box see the first feature (nxt), planes after it the last.
+        for t in range(m0):
+            ia = t * k
+            if o0 <= ia < o0 + b0:
+                continue
+            for l in range(b2):
+                if last[l] == _NONE:
+                    out[t, j, l] = _INF
+                else:
+                    c = (nxt[l] + o0 - ia) if ia < o0 else (ia - o0 - last[l])
+                    c = c * h0
+                    out[t, j, l] = c * c
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _c_pass2(g, o1, k, h1, inv, out):
+    """Envelope along j of g (m0, B1, B2) (the box's j-range at offset o1), sampled at the
+    domain's j = k·t into out (m0, m1, B2)."""
+    m0, b1, b2 = g.shape
+    m1 = out.shape[1]
+    for t0 in prange(m0):
+        f = np.empty((_BLOCK, b1))
+        o = np.empty((_BLOCK, m1))
+        v = np.empty(b1, np.int64)
+        z = np.empty(b1 + 1)
+        gs = np.empty(b1)
+        for l0 in range(0, b2, _BLOCK):
+            width = min(_BLOCK, b2 - l0)
+            for j in range(b1):
+                for b in range(width):
+                    f[b, j] = g[t0, j, l0 + b]
+            for b in range(width):
+                _envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
+            for t1 in range(m1):
+                for b in range(width):
+                    out[t0, t1, l0 + b] = o[b, t1]
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _c_pass3(g, o2, k, h2, inv, out):
+    """Envelope along k of g (m0, m1, B2) (the box's k-range at offset o2), sampled at the
+    domain's k = k·t into out (m0, m1, m2)."""
+    m0, m1, b2 = g.shape
+    m2 = out.shape[2]
+    for t0 in prange(m0):
+        f = np.empty(b2)
+        o = np.empty(m2)
+        v = np.empty(b2, np.int64)
+        z = np.empty(b2 + 1)
+        gs = np.empty(b2)
+        for t1 in range(m1):
+            for l in range(b2):
+                f[l] = g[t0, t1, l]
+            _envelope_at(f, b2, h2, v, z, gs, inv, o, -o2, k, m2)
+            for t2 in range(m2):
+                out[t0, t1, t2] = o[t2]
+
+
+def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) -> np.ndarray:
+    """Squared distance (mm²) from the sub-lattice voxels ``stride·t`` of a domain to the
+    nearest True voxel of ``mask``.
+
+    Args:
+        mask: C-contiguous bool box (B0, B1, B2) holding every feature voxel (none outside).
+        offset: the box's position in the domain (3 ints ≥ 0).
+        stride: k; the sampled voxels are k·(t0, t1, t2), t < shape.
+        shape: the sub-lattice's shape (m0, m1, m2).
+        spacing: voxel size along i, j, k, mm.
+    Returns:
+        float32 (m0, m1, m2): the exact squared distance from each sampled voxel centre to the
+        nearest feature voxel centre (+inf if there is none): the values of
+        :func:`console.anatomy.edt.squared_edt` at those voxels, whatever the domain's extent.
+    """
+    o = [int(x) for x in offset]
+    m = [int(x) for x in shape]
+    k = int(stride)
+    h = [float(s) for s in spacing]
+    b = mask.shape
+    g1 = np.empty((m[0], b[1], b[2]), np.float32)
+    _c_pass1(mask, o[0], k, h[0], g1)
+    g2 = np.empty((m[0], m[1], b[2]), np.float32)
+    _c_pass2(g1, o[1], k, h[1], _reciprocals(h[1], b[1]), g2)
+    del g1
+    g3 = np.empty((m[0], m[1], m[2]), np.float32)
+    _c_pass3(g2, o[2], k, h[2], _reciprocals(h[2], b[2]), g3)
+    return g3
+
+
+# ====================================================================== band bricks
+@njit(cache=True, nogil=True, inline="always")
+def _window(R, s, e, n, h):
+    """Voxel window [lo, hi] along a row that serves the run of bricks s..e of radii R[s..e]."""
+    lo = 1 << 62
+    hi = -1
+    for b in range(s, e + 1):
+        r = int(math.ceil(R[b] / h))
+        lo = min(lo, b * BRICK - r)
+        hi = max(hi, b * BRICK + BRICK - 1 + r)
+    return max(lo, 0), min(hi, n - 1)
+
+
+@njit(cache=True, nogil=True)
+def _plan_axis(Rin, n, h, Rout):
+    """Radii the previous pass must serve, from this pass's bricks (last axis = pass axis).
+
+    A brick of radius R reads positions up to ceil(R/h) voxels either side along the axis;
+    a position in a brick ``gap`` voxels away needs exactness over the other axes only within
+    sqrt(R² − (gap·h)²). ``Rout`` (−1: not needed) takes the maximum over readers.
+    """
+    A, B, nb = Rin.shape
+    for a in range(A):
+        for b in range(B):
+            for c in range(nb):
+                R = Rin[a, b, c]
+                if R < 0.0:
+                    continue
+                r = int(math.ceil(R / h))
+                lo = max(c * BRICK - r, 0) >> _SHIFT
+                hi = min(c * BRICK + BRICK - 1 + r, n - 1) >> _SHIFT
+                for c2 in range(lo, hi + 1):
+                    gap = max(0, abs(c2 - c) * BRICK - (BRICK - 1))
+                    q = R * R - (gap * h) ** 2
+                    q = math.sqrt(q) if q > 0.0 else 0.0
+                    if q > Rout[a, b, c2]:
+                        Rout[a, b, c2] = q
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _is_feature(mask, o0, o1, o2, invert, i, j, l):
+    b0, b1, b2 = mask.shape
+    if o0 <= i < o0 + b0 and o1 <= j < o1 + b1 and o2 <= l < o2 + b2:
+        return mask[i - o0, j - o1, l - o2] != invert
+    return invert
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _b_pass1(mask, o0, o1, o2, invert, n0, n1, n2, h0, R1, idx1, P1):
+    """Windowed 1-D squared distance along i on the bricks of R1 (into pool P1)."""
+    nb0, nb1, nb2 = R1.shape
+    bm0, bm1, bm2 = mask.shape
+    const = 0.0 if invert else _INF
+    flip = np.uint8(1 if invert else 0)
+    for q in prange(nb1 * nb2):
+        b1 = q // nb2
+        b2 = q % nb2
+        j_lo, j_hi = b1 * BRICK, min(b1 * BRICK + BRICK, n1)
+        l_lo, l_hi = b2 * BRICK, min(b2 * BRICK + BRICK, n2)
+        # The lines of this brick column that cross the mask's box; the others hold no
+        # feature (outside transform) or nothing but features (inside transform).
+        jb_lo, jb_hi = max(j_lo, o1), min(j_hi, o1 + bm1)
+        lb_lo, lb_hi = max(l_lo, o2), min(l_hi, o2 + bm2)
+        last = np.empty((BRICK, BRICK), np.int64)
+        nxt = np.empty((BRICK, BRICK), np.int64)
+        b = 0
+        while b < nb0:
+            if R1[b, b1, b2] < 0.0:
+                b += 1
+                continue
+            s = b
+            while b < nb0 and R1[b, b1, b2] >= 0.0:
+                b += 1
+            e = b - 1
+            w_lo, w_hi = _window(R1[:, b1, b2], s, e, n0, h0)
+            o_lo = s * BRICK
+            o_hi = min(e * BRICK + BRICK, n0) - 1
+            for i in range(o_lo, o_hi + 1):
+                p = idx1[i >> _SHIFT, b1, b2]
+                for jj in range(BRICK):
+                    for ll in range(BRICK):
+                        P1[p, i & _MASK, jj, ll] = const
+            if jb_lo >= jb_hi or lb_lo >= lb_hi:
+                continue
+            for jj in range(BRICK):
+                for ll in range(BRICK):
+                    last[jj, ll] = _NONE
+                    nxt[jj, ll] = -_NONE
+            # Forward: the last feature at or before i (branch-free update).
+            for i in range(w_lo, o_hi + 1):
+                if o0 <= i < o0 + bm0:
+                    for j in range(jb_lo, jb_hi):
+                        row = mask[i - o0, j - o1]
+                        for l_ in range(lb_lo, lb_hi):
+                            f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
+                            last[j - j_lo, l_ - l_lo] = max(last[j - j_lo, l_ - l_lo],
+                                                             f * (i - _NONE) + _NONE)
+                elif invert:
+                    for j in range(jb_lo, jb_hi):
+                        for l_ in range(lb_lo, lb_hi):
+                            last[j - j_lo, l_ - l_lo] = i
+                if i >= o_lo:
+                    p = idx1[i >> _SHIFT, b1, b2]
+                    ii = i & _MASK
+                    for j in range(jb_lo, jb_hi):
+                        for l_ in range(lb_lo, lb_hi):
+                            lf = last[j - j_lo, l_ - l_lo]
+                            P1[p, ii, j - j_lo, l_ - l_lo] = (i - lf) if lf != _NONE else _INF
+            # Backward: the next feature at or after i; keep the nearer, square.
+            for i in range(w_hi, o_lo - 1, -1):
+                if o0 <= i < o0 + bm0:
+                    for j in range(jb_lo, jb_hi):
+                        row = mask[i - o0, j - o1]
+                        for l_ in range(lb_lo, lb_hi):
+                            f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
+                            nxt[j - j_lo, l_ - l_lo] = min(nxt[j - j_lo, l_ - l_lo],
+                                                            f * (i + _NONE) - _NONE)
+                elif invert:
+                    for j in range(jb_lo, jb_hi):
+                        for l_ in range(lb_lo, lb_hi):
+                            nxt[j - j_lo, l_ - l_lo] = i
+                if i <= o_hi:
+                    p = idx1[i >> _SHIFT, b1, b2]
+                    ii = i & _MASK
+                    for j in range(jb_lo, jb_hi):
+                        for l_ in range(lb_lo, lb_hi):
+                            c = P1[p, ii, j - j_lo, l_ - l_lo]
+                            nf = nxt[j - j_lo, l_ - l_lo]
+                            if nf != -_NONE and nf - i < c:
+                                c = nf - i
+                            c = c * h0
+                            P1[p, ii, j - j_lo, l_ - l_lo] = c * c
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _b_pass2(n0, n1, n2, h1, inv, R2, idx1, P1, idx2, P2):
+    """Windowed envelope along j from pool P1 into the bricks of R2 (pool P2)."""
+    nb0, nb1, nb2 = R2.shape
+    for q in prange(nb0 * nb2):
+        b0 = q // nb2
+        b2 = q % nb2
+        f = np.empty((BRICK, n1))
+        o = np.empty((BRICK, n1))
+        v = np.empty(n1, np.int64)
+        z = np.empty(n1 + 1)
+        gs = np.empty(n1)
+        lw = min(BRICK, n2 - b2 * BRICK)
+        b = 0
+        while b < nb1:
+            if R2[b0, b, b2] < 0.0:
+                b += 1
+                continue
+            s = b
+            while b < nb1 and R2[b0, b, b2] >= 0.0:
+                b += 1
+            e = b - 1
+            w_lo, w_hi = _window(R2[b0, :, b2], s, e, n1, h1)
+            L = w_hi - w_lo + 1
+            o_lo = s * BRICK
+            cnt = min(e * BRICK + BRICK, n1) - o_lo
+            for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
+                ii = i & _MASK
+                for j in range(w_lo, w_hi + 1):
+                    p = idx1[b0, j >> _SHIFT, b2]
+                    jj = j & _MASK
+                    for ll in range(lw):
+                        f[ll, j - w_lo] = P1[p, ii, jj, ll]
+                for ll in range(lw):
+                    _envelope_at(f[ll], L, h1, v, z, gs, inv, o[ll], o_lo - w_lo, 1, cnt)
+                for t in range(cnt):
+                    j = o_lo + t
+                    p = idx2[b0, j >> _SHIFT, b2]
+                    jj = j & _MASK
+                    for ll in range(lw):
+                        P2[p, ii, jj, ll] = o[ll, t]
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _b_pass3(n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0, o1, o2, invert, half, inv_step,
+             idxF, pool):
+    """Windowed envelope along k from pool P2; the signed distance of the voxels that are not
+    features (outside voxels of the outside transform, inside voxels of the inside one),
+    quantised into ``pool`` (int16 bricks, ``idxF``)."""
+    nb0, nb1, nb2 = R3.shape
+    sign = -1.0 if invert else 1.0
+    for q in prange(nb0 * nb1):
+        b0 = q // nb1
+        b1 = q % nb1
+        f = np.empty(n2)
+        o = np.empty(n2)
+        v = np.empty(n2, np.int64)
+        z = np.empty(n2 + 1)
+        gs = np.empty(n2)
+        b = 0
+        while b < nb2:
+            if R3[b0, b1, b] < 0.0:
+                b += 1
+                continue
+            s = b
+            while b < nb2 and R3[b0, b1, b] >= 0.0:
+                b += 1
+            e = b - 1
+            w_lo, w_hi = _window(R3[b0, b1, :], s, e, n2, h2)
+            L = w_hi - w_lo + 1
+            o_lo = s * BRICK
+            cnt = min(e * BRICK + BRICK, n2) - o_lo
+            for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
+                ii = i & _MASK
+                for j in range(b1 * BRICK, min(b1 * BRICK + BRICK, n1)):
+                    jj = j & _MASK
+                    for l_ in range(w_lo, w_hi + 1):
+                        f[l_ - w_lo] = P2[idx2[b0, b1, l_ >> _SHIFT], ii, jj, l_ & _MASK]
+                    _envelope_at(f, L, h2, v, z, gs, inv, o, o_lo - w_lo, 1, cnt)
+                    for t in range(cnt):
+                        l_ = o_lo + t
+                        if _is_feature(mask, o0, o1, o2, invert, i, j, l_):
+                            continue
+                        val = sign * (math.sqrt(o[t]) - half)
+                        pool[idxF[b0, b1, l_ >> _SHIFT], ii, jj, l_ & _MASK] = np.int16(
+                            np.rint(val * inv_step))
+
+
+def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
+    """(int32 index of each needed brick into a pool, −1 elsewhere; number of bricks)."""
+    need = R >= 0.0
+    idx = np.full(R.shape, -1, np.int32)
+    count = int(need.sum())
+    idx[need] = np.arange(count, dtype=np.int32)
+    return idx, count
+
+
+class Scratch:
+    """Grow-only float32 buffers reused across anatomies (fresh pages cost a pass to fault in)."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def pool(self, name: str, count: int) -> np.ndarray:
+        size = max(count, 1) * BRICK ** 3
+        buf = self._bufs.get(name)
+        if buf is None or buf.size < size:
+            buf = self._bufs[name] = np.empty(size, np.float32)
+        return buf[:size].reshape(max(count, 1), BRICK, BRICK, BRICK)
+
+
+def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, spacing,
+                              R3: np.ndarray, half: float, step: float, idxF: np.ndarray,
+                              pool: np.ndarray, scratch: Scratch | None = None) -> dict:
+    """Exact signed distance of one class of voxels in a set of bricks, quantised into ``pool``.
+
+    Args:
+        mask: C-contiguous bool box holding every inside voxel, at ``offset`` in the domain.
+        invert: False: the outside transform (features: inside voxels; writes the outside
+            voxels of the bricks, ``sqrt(d²) − half``); True: the inside transform (features:
+            outside voxels, including everything outside the box; writes the inside voxels,
+            ``half − sqrt(d²)``).
+        domain: the crop's shape (n0, n1, n2); the brick grid is ``ceil(n / BRICK)``.
+        R3: float64 (nb0, nb1, nb2): per brick an upper bound (mm) on the distance of its voxels
+            of this class to their nearest feature; −1 for bricks not to compute.
+        half: h_min/2 (DESIGN §5); step: quantisation step (mm); idxF, pool: the output bricks
+            (int32 index over the brick grid, int16 (count, BRICK, BRICK, BRICK)).
+    Returns:
+        Work counts (bricks per pass), for the build report.
+    """
+    scratch = scratch or Scratch()
+    n = [int(x) for x in domain]
+    h = [float(s) for s in spacing]
+    o = [int(x) for x in offset]
+    R2 = np.full(R3.shape, -1.0)
+    _plan_axis(R3, n[2], h[2], R2)
+    R1 = np.full(R3.shape, -1.0)
+    _plan_axis(R2.transpose(0, 2, 1), n[1], h[1], R1.transpose(0, 2, 1))
+    idx1, c1 = _pool_index(R1)
+    idx2, c2 = _pool_index(R2)
+    P1 = scratch.pool("P1", c1)
+    P2 = scratch.pool("P2", c2)
+    _b_pass1(mask, o[0], o[1], o[2], invert, n[0], n[1], n[2], h[0], R1, idx1, P1)
+    _b_pass2(n[0], n[1], n[2], h[1], _reciprocals(h[1], n[1]), R2, idx1, P1, idx2, P2)
+    _b_pass3(n[0], n[1], n[2], h[2], _reciprocals(h[2], n[2]), R3, idx2, P2, mask, o[0], o[1],
+             o[2], invert, float(half), 1.0 / float(step), idxF, pool)
+    return {"pass1_bricks": c1, "pass2_bricks": c2, "pass3_bricks": int((R3 >= 0).sum())}
