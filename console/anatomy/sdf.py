@@ -489,6 +489,43 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         start = np.maximum(lo - pad, -1)
         stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
         boxes[name] = (lo, hi, start, stop)
+    hasher = hash_future = None
+    if seg_hash is None:
+        # Hashing the voxels (recorded in info) releases the GIL: do it beside the build.
+        from concurrent.futures import ThreadPoolExecutor
+
+        hasher = ThreadPoolExecutor(1)
+        hash_future = hasher.submit(seg.content_hash)
+    try:
+        data, bricks, imeta, fmeta, timings, levels = _build_all(
+            seg, names, boxes, spacing, k, band_mm, progress)
+        if hash_future is not None:
+            seg_hash = hash_future.result()
+    finally:
+        if hasher is not None:
+            hasher.shutdown()
+    build_s = round(time.perf_counter() - t0, 4)
+    by_name = {s.name: s for s in seg.segments}
+    info = {
+        "vfconsole_version": __version__, "source": seg.source,
+        "source_space": seg.source_space,
+        "segmentation_hash": seg_hash,
+        "margin_mm": margin_mm, "spacing_mm": spacing.tolist(),
+        "coarse_stride": k, "band_mm": band_mm if k > 1 else None, "blend_mm": BLEND_MM,
+        "build_s": build_s, "per_anatomy_s": timings, "work": levels,
+        "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    return SDFSet(
+        names=tuple(names), labels=tuple(by_name[n].label for n in names),
+        colors=tuple(by_name[n].color for n in names), T_image_ijk=seg.T_image_ijk,
+        data=data, bricks=bricks, imeta=np.asarray(imeta, np.int64).reshape(-1, _IMETA_COLS),
+        fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
+        margin_mm=float(margin_mm), info=info,
+    )
+
+
+def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
+    """Every anatomy's two levels, laid out in the flat arrays (see :class:`SDFSet`)."""
     scratch = Scratch()
     parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
     tables = []
@@ -514,25 +551,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         levels[name] = one["work"]
     data = np.concatenate(parts) if parts else np.zeros(0, np.int16)
     bricks = np.concatenate(tables) if tables else np.zeros(0, np.int32)
-    build_s = round(time.perf_counter() - t0, 4)
-    by_name = {s.name: s for s in seg.segments}
-    info = {
-        "vfconsole_version": __version__, "source": seg.source,
-        "source_space": seg.source_space,
-        "segmentation_hash": seg_hash or seg.content_hash(),
-        "margin_mm": margin_mm, "spacing_mm": spacing.tolist(),
-        "coarse_stride": k, "band_mm": band_mm if k > 1 else None, "blend_mm": BLEND_MM,
-        "build_s": build_s, "per_anatomy_s": timings, "work": levels,
-        "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
-    fields = SDFSet(
-        names=tuple(names), labels=tuple(by_name[n].label for n in names),
-        colors=tuple(by_name[n].color for n in names), T_image_ijk=seg.T_image_ijk,
-        data=data, bricks=bricks, imeta=np.asarray(imeta, np.int64).reshape(-1, _IMETA_COLS),
-        fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
-        margin_mm=float(margin_mm), info=info,
-    )
-    return fields
+    return data, bricks, imeta, fmeta, timings, levels
 
 
 def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> dict:
@@ -542,7 +561,7 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     # The box holding every inside voxel plus one outside layer: the outside transform's
     # features all lie in it, and so do the inside transform's nearest features of every
     # inside voxel (everything outside it is a feature of that transform).
-    box_lo = lo - 1 - start
+    box_lo, box_hi = lo - 1 - start, hi + 2 - start
     mask = np.ascontiguousarray(_crop_mask(seg, name, lo - 1, hi + 2))
     m = (n - 2) // k + 2  # coarse nodes at 0, k, .., (m−1)k ≥ n−1: the last cell covers the end
     d2o = coarse_squared_edt(mask, box_lo, k, m, spacing)
@@ -551,21 +570,25 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     # whose ±k/2 block holds an outside voxel, + that block's half diagonal); their exact value
     # is taken from the fine level below, which covers every inside voxel.
     if k > 1:
-        witness = np.zeros(tuple(int(v) for v in m), np.bool_)
-        _outside_blocks(mask, box_lo.astype(np.int64), n.astype(np.int64), k, d2o, witness)
-        depth_ub = np.sqrt(squared_edt(witness, k * np.asarray(spacing))) + hd
-    else:
-        depth_ub = np.zeros((1, 1, 1), np.float32)
+        # Only the nodes of the box (and a ring around it) can be inside or hold the witnesses
+        # nearest to inside nodes (the box's border layer is all outside); fewer witnesses
+        # could only loosen the bound, never break it.
+        n_lo = np.maximum(box_lo // k - 1, 0)
+        n_hi = np.minimum(-(-(box_hi - 1) // k) + 2, m)
+        witness = np.zeros(tuple(int(v) for v in n_hi - n_lo), np.bool_)
+        _outside_blocks(mask, box_lo.astype(np.int64), n.astype(np.int64), k,
+                        n_lo.astype(np.int64), d2o, witness)
+        inside_src = np.sqrt(squared_edt(witness, k * np.asarray(spacing))) + hd
+        src_off, squared = n_lo, False
+    else:  # one level: the exact inside transform on the box, at every voxel
+        inside_src = squared_edt(~mask, spacing)
+        src_off, squared = box_lo, True
     values = np.empty(tuple(int(v) for v in m), np.float32)
     d_out = np.empty_like(values)
     d_in = np.empty_like(values)
-    exact_inside = k == 1
-    if exact_inside:  # one level: the inside transform on the box, at every voxel
-        d2i = squared_edt(~mask, spacing)
-    else:
-        d2i = depth_ub
-    _coarse_signed(d2o, d2i, box_lo.astype(np.int64), half, exact_inside, values, d_out, d_in)
-    del d2o, d2i
+    _coarse_signed(d2o, inside_src, src_off.astype(np.int64), squared, half, values, d_out,
+                   d_in)
+    del d2o, inside_src
     step_c = max(STEP_MM, float(np.abs(values).max()) / 32000.0)
     coarse = np.empty(values.shape, np.int16)
     _quantise(values, 1.0 / step_c, coarse)
@@ -607,20 +630,24 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _outside_blocks(mask, off, n, k, d2o, witness):
-    """witness[v] = True where the voxels within ±k/2 (per axis) of inside node v (inside: d2o
-    is 0) include an outside voxel of the crop; other nodes are left False.
+def _outside_blocks(mask, off, n, k, node_off, d2o, witness):
+    """witness[v − node_off] = True where coarse node v is outside (d2o > 0, within the crop),
+    or inside with an outside voxel of the crop within ±k/2 of it along each axis.
 
     Every voxel lies in the ±k/2 block of its nearest node, so the nearest outside voxel of an
     inside node v is within (distance from v to the nearest witness) + k/2·|h| of it.
     """
-    m0, m1, m2 = witness.shape
+    w0, w1, w2 = witness.shape
     s0, s1, s2 = mask.shape
     r = k // 2
-    for a in prange(m0):
-        for b in range(m1):
-            for c in range(m2):
+    for a0 in prange(w0):
+        a = a0 + node_off[0]
+        for b0 in range(w1):
+            b = b0 + node_off[1]
+            for c0 in range(w2):
+                c = c0 + node_off[2]
                 if d2o[a, b, c] > 0.0:
+                    witness[a0, b0, c0] = a * k < n[0] and b * k < n[1] and c * k < n[2]
                     continue
                 hit = False
                 for i in range(max(a * k - r, 0), min(a * k + r, n[0] - 1) + 1):
@@ -635,13 +662,7 @@ def _outside_blocks(mask, off, n, k, d2o, witness):
                             break
                     if hit:
                         break
-                witness[a, b, c] = hit
-    # Outside nodes are witnesses too (their own voxel is outside).
-    for a in prange(m0):
-        for b in range(m1):
-            for c in range(m2):
-                if d2o[a, b, c] > 0.0 and a * k < n[0] and b * k < n[1] and c * k < n[2]:
-                    witness[a, b, c] = True
+                witness[a0, b0, c0] = hit
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -666,12 +687,12 @@ def _exact_inside_nodes(d_out, k, ratio, idxF, pool, coarse):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _coarse_signed(d2o, d2i, off, half, exact_inside, values, d_out, d_in):
+def _coarse_signed(d2o, src, off, squared, half, values, d_out, d_in):
     """Signed distance (mm) at the coarse nodes, and the unsigned distances to the nearest
     inside voxel (``d_out``, 0 at inside nodes) and outside voxel (``d_in``, 0 outside).
 
-    ``exact_inside``: ``d2i`` is the inside transform over the mask's box (at ``off``, stride
-    1); else ``d2i`` is the provisional upper bound of each node's depth (mm, node grid).
+    Inside nodes take their depth from ``src`` at node − ``off``: the exact squared inside
+    transform (``squared``; one level), or a provisional upper bound of the depth (mm).
     """
     m0, m1, m2 = values.shape
     for a in prange(m0):
@@ -684,10 +705,9 @@ def _coarse_signed(d2o, d2i, off, half, exact_inside, values, d_out, d_in):
                     d_out[a, b, c] = r
                     d_in[a, b, c] = 0.0
                 else:
-                    if exact_inside:
-                        r = np.sqrt(d2i[a - off[0], b - off[1], c - off[2]])
-                    else:
-                        r = d2i[a, b, c]
+                    r = src[a - off[0], b - off[1], c - off[2]]
+                    if squared:
+                        r = np.sqrt(r)
                     values[a, b, c] = half - r
                     d_out[a, b, c] = 0.0
                     d_in[a, b, c] = r

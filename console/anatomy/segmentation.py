@@ -28,7 +28,7 @@ import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 # Segment names treated as the drillable target (not a critical structure) by default.
 DRILLABLE_NAMES = frozenset({"bone", "temporal bone", "dental stone", "phantom block"})
@@ -250,32 +250,47 @@ def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _label_stats_kernel(layer, top):
-    """Counts (top+1,) and inclusive index boxes lo/hi (top+1, 3) of labels 0..top, one pass."""
+    """Counts (top+1,) and inclusive index boxes lo/hi (top+1, 3) of labels 0..top, one pass.
+
+    Slabs of i-planes are counted in parallel, each into its own tables, merged at the end.
+    """
+    ni, nj, nk = layer.shape
+    slabs = max(min(ni, 16), 1)
+    counts_s = np.zeros((slabs, top + 1), np.int64)
+    lo_s = np.full((slabs, top + 1, 3), np.iinfo(np.int64).max, np.int64)
+    hi_s = np.full((slabs, top + 1, 3), -1, np.int64)
+    for s in prange(slabs):
+        counts, lo, hi = counts_s[s], lo_s[s], hi_s[s]
+        for i in range(s * ni // slabs, (s + 1) * ni // slabs):
+            for j in range(nj):
+                for k in range(nk):
+                    v = layer[i, j, k]
+                    if v == 0 or v > top:
+                        continue
+                    counts[v] += 1
+                    if i < lo[v, 0]:
+                        lo[v, 0] = i
+                    if i > hi[v, 0]:
+                        hi[v, 0] = i
+                    if j < lo[v, 1]:
+                        lo[v, 1] = j
+                    if j > hi[v, 1]:
+                        hi[v, 1] = j
+                    if k < lo[v, 2]:
+                        lo[v, 2] = k
+                    if k > hi[v, 2]:
+                        hi[v, 2] = k
     counts = np.zeros(top + 1, np.int64)
     lo = np.full((top + 1, 3), np.iinfo(np.int64).max, np.int64)
     hi = np.full((top + 1, 3), -1, np.int64)
-    ni, nj, nk = layer.shape
-    for i in range(ni):
-        for j in range(nj):
-            for k in range(nk):
-                v = layer[i, j, k]
-                if v == 0 or v > top:
-                    continue
-                counts[v] += 1
-                if i < lo[v, 0]:
-                    lo[v, 0] = i
-                if i > hi[v, 0]:
-                    hi[v, 0] = i
-                if j < lo[v, 1]:
-                    lo[v, 1] = j
-                if j > hi[v, 1]:
-                    hi[v, 1] = j
-                if k < lo[v, 2]:
-                    lo[v, 2] = k
-                if k > hi[v, 2]:
-                    hi[v, 2] = k
+    for s in range(slabs):
+        for v in range(top + 1):
+            counts[v] += counts_s[s, v]
+            for a in range(3):
+                lo[v, a] = min(lo[v, a], lo_s[s, v, a])
+                hi[v, a] = max(hi[v, a], hi_s[s, v, a])
     return counts, lo, hi
 
 
