@@ -76,7 +76,9 @@ def _child(task: str, data: str, label: str, margin: float, out):
     if task == "accuracy":
         ear = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
         rt = read_png_stack(Path(data) / "anatomy/stacks/RT143_256", labels, 0.192198)
-        out.put({"ear3_512": _accuracy(ear, margin), "RT143_256": _accuracy(rt, margin)})
+        t = time.perf_counter()
+        rows = {"ear3_512": _accuracy(ear, margin), "RT143_256": _accuracy(rt, margin)}
+        out.put({"wall_s": time.perf_counter() - t, **rows})
         return
     if task == "ear3_512":
         t = time.perf_counter()
