@@ -31,6 +31,7 @@ from console.anatomy.sdf import (
     SDFSet,
     _crop_mask,
     build_sdf,
+    coarse_stride,
     load_or_build,
     plane_spacing,
     reconstruct_levels,
@@ -392,7 +393,8 @@ def test_real_label_matches_scipy_exact_edt(rt143):
     COARSE_UNDER_MM. Built with one exact level (stride 1) it equals scipy everywhere.
 
     (Changed with the two-level storage: the whole crop was exact before.)"""
-    fields = build_sdf(rt143, ["Facial Nerve", "Chorda Tympani"], margin_mm=4.0, progress=False)
+    fields = build_sdf(rt143, ["Facial Nerve", "Chorda Tympani"], margin_mm=4.0, progress=False,
+                       stride=coarse_stride(rt143.spacing_mm))
     single = build_sdf(rt143, ["Facial Nerve"], margin_mm=4.0, progress=False, stride=1)
     assert fields.info["coarse_stride"] == 2 and single.info["coarse_stride"] == 1
     h = rt143.spacing_mm
@@ -446,7 +448,9 @@ FINE_ANISO = np.array([0.09, 0.1, 0.08])
 def _two_level(shape, spacing, inside_fn, R=None, margin=2.5, stride=None):
     T = grid(shape, spacing=spacing, R=R)
     seg = analytic_seg(shape, T, inside_fn)
-    return seg, build_sdf(seg, margin_mm=margin, progress=False, stride=stride)
+    # (These volumes are small: the default would be one exact level; ask for two.)
+    k = coarse_stride(spacing) if stride is None else stride
+    return seg, build_sdf(seg, margin_mm=margin, progress=False, stride=k)
 
 
 def _mask_bound(spacing):
@@ -528,6 +532,27 @@ def test_fine_level_is_the_exact_field(geometry, spacing):
         np.testing.assert_allclose(coarse[::k, ::k, ::k], ref[::k, ::k, ::k], atol=1e-3 / 2 + 1e-5)
 
 
+def test_small_volumes_default_to_one_exact_level_large_ones_to_two():
+    """The default stride: one level while all crops hold ≤ ONE_LEVEL_MAX_VOXELS (the
+    phantom), else the spacing's stride."""
+    from console.anatomy import sdf as sdf_mod
+    from console.anatomy.phantom import make_phantom
+
+    seg = make_phantom()
+    small = build_sdf(seg, progress=False)
+    assert small.info["coarse_stride"] == 1
+    old = sdf_mod.ONE_LEVEL_MAX_VOXELS
+    try:
+        sdf_mod.ONE_LEVEL_MAX_VOXELS = 1000
+        big = build_sdf(seg, progress=False)
+    finally:
+        sdf_mod.ONE_LEVEL_MAX_VOXELS = old
+    assert big.info["coarse_stride"] == coarse_stride(seg.spacing_mm) == 2
+    p = np.array(small.T_image_ijk[:3, 3]) + 5.0
+    np.testing.assert_allclose(big.query(p).distance_mm, small.query(p).distance_mm,
+                               atol=0.05)
+
+
 def test_stride_one_is_the_old_exact_field():
     """One level (stride 1, the default for voxels over 0.2 mm): the exact field everywhere."""
     shape = (70, 60, 50)
@@ -545,7 +570,7 @@ def fine_sphere(request):
     shape = (100, 100, 100)
     T = grid(shape, spacing=FINE, R=GEOMETRIES[request.param])
     seg = analytic_seg(shape, T, lambda p: np.linalg.norm(p, axis=1) <= 2.0)
-    return build_sdf(seg, margin_mm=2.5, progress=False)
+    return build_sdf(seg, margin_mm=2.5, progress=False, stride=coarse_stride(FINE))
 
 
 def test_two_level_direction_and_distance_are_continuous(fine_sphere):
@@ -603,7 +628,7 @@ def test_band_must_exceed_the_coarse_cell():
     seg = analytic_seg((60, 60, 60), grid((60, 60, 60), spacing=FINE),
                        lambda p: np.linalg.norm(p, axis=1) <= 1.0)
     with pytest.raises(SDFError, match="diagonal"):
-        build_sdf(seg, margin_mm=2.0, progress=False, band_mm=0.5)
+        build_sdf(seg, margin_mm=2.0, progress=False, band_mm=0.5, stride=4)
     with pytest.raises(SDFError, match="stride"):
         build_sdf(seg, margin_mm=2.0, progress=False, stride=3)
 
