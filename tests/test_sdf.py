@@ -533,7 +533,7 @@ def test_fine_level_is_the_exact_field(geometry, spacing):
 
 
 def test_small_volumes_default_to_one_exact_level_large_ones_to_two():
-    """The default stride: one level while all crops hold ≤ ONE_LEVEL_MAX_VOXELS (the
+    """The default stride: one level for a grid of ≤ ONE_LEVEL_MAX_VOXELS voxels (the
     phantom), else the spacing's stride."""
     from console.anatomy import sdf as sdf_mod
     from console.anatomy.phantom import make_phantom

@@ -19,8 +19,8 @@ near the surface; the transform is compute-bound, so only doing less work helps)
 1. **Coarse level** over the whole crop: the exact fine-grid signed distance sampled at every
    k-th voxel (``k`` = ``coarse_stride``: the largest of 4, 2, 1 with ``k·h_max ≤ 0.4 mm``,
    so the coarse spacing is ≤ 0.4 mm whatever the scan; k = 1 means one exact level, also the
-   default when all crops together are small, ≤ ``ONE_LEVEL_MAX_VOXELS``, e.g. the embedded
-   phantom, whose first start then compiles only the one-level kernels), computed
+   default for a small grid, ≤ ``ONE_LEVEL_MAX_VOXELS`` (200³; e.g. the embedded phantom,
+   whose first start then compiles only the one-level kernels), computed
    by :func:`~console.anatomy.sparse_edt.coarse_squared_edt` (each pass evaluated only where
    the next needs it). Between the samples it is trilinear.
 2. **Fine level**: the exact full-resolution field in bricks of 8³ voxels wherever the coarse
@@ -102,10 +102,11 @@ FORMAT_VERSION = 2  # bump when the stored layout or the build algorithm changes
 DEFAULT_BAND_MM = 0.8  # exact (fine level only) where the coarse interpolant is below this
 BLEND_MM = 0.4  # width of the fine → coarse blend beyond the band
 MAX_COARSE_SPACING_MM = 0.4  # coarse stride k: the largest of 4, 2, 1 with k·h_max ≤ this
-#: Below this many crop voxels in all (64 MB of int16) the default is one exact level
-#: (stride 1): cheap to build and store, and it needs only the one-level kernels, whose
-#: first-start compile is a third of the two-level ones' (the embedded phantom).
-ONE_LEVEL_MAX_VOXELS = 32_000_000
+#: A segmentation grid of at most this many voxels (200³) gets one exact level by default
+#: (stride 1): it builds in a fraction of a second and stores a few tens of MB, and it needs
+#: only the one-level kernels, whose first-start compile is a third of the two-level ones'
+#: (the embedded phantom, 5.4 M voxels). Real CTs (256³ and up) get two levels.
+ONE_LEVEL_MAX_VOXELS = 8_000_000
 COARSE_OVER_MM = 0.045  # asserted bound on the stored field's overestimate (see above)
 COARSE_UNDER_MM = 0.25  # asserted bound on its underestimate (ridges of the field; safe side)
 _NO_FINE = -1.0e30  # blend edge of an anatomy without a fine level (k = 1): never below it
@@ -463,7 +464,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
             this, blended to the coarse level over the next ``BLEND_MM``; must exceed the coarse
             cell diagonal (which keeps every anatomy's interior exact).
         stride: coarse stride k (1, 2 or 4; default: 1 when all crops together hold at most
-            :data:`ONE_LEVEL_MAX_VOXELS` voxels, else :func:`coarse_stride` of the spacing);
+            :data:`ONE_LEVEL_MAX_VOXELS` voxels (a small grid), else :func:`coarse_stride`;
             1 stores the exact field at every voxel (one level).
     """
     if not (math.isfinite(margin_mm) and margin_mm > 0):
@@ -491,11 +492,11 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         start = np.maximum(lo - pad, -1)
         stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
         boxes[name] = (lo, hi, start, stop)
-    total = sum(int(np.prod(b[3] - b[2])) for b in boxes.values())
     if stride is not None:
         k = int(stride)
     else:
-        k = 1 if total <= ONE_LEVEL_MAX_VOXELS else coarse_stride(spacing)
+        small = int(np.prod(seg.shape)) <= ONE_LEVEL_MAX_VOXELS
+        k = 1 if small else coarse_stride(spacing)
     diag = k * float(np.linalg.norm(spacing))
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
         raise SDFError(f"band {band_mm!r} mm: must exceed the coarse cell diagonal "
