@@ -130,6 +130,21 @@ class Tool:
         return self.name == other.name and abs(self.burr_radius_mm - other.burr_radius_mm) < 1e-9
 
 
+def check_thresholds(limits) -> None:
+    """Refuse (CalibrationError naming the field) a limit of a thresholds dataclass that is
+    not a finite number ≥ 0 (a NaN would silently disable its check), and a planar-set
+    guard that could not bite (:func:`.registration.check_mirror_threshold`)."""
+    name = type(limits).__name__
+    for f in dataclasses.fields(limits):
+        v = getattr(limits, f.name)
+        if isinstance(v, bool):
+            continue
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise CalibrationError(f"{name}.{f.name} {v!r}: finite and ≥ 0")
+    check_mirror_threshold(limits.registration_min_mirror_fre_mm,
+                           limits.registration_max_fre_mm, name)
+
+
 @dataclass(frozen=True)
 class StoreThresholds:
     """What a result in force must meet (checked when added and at every load).
@@ -155,14 +170,7 @@ class StoreThresholds:
     rigid_tol: float = 1e-6
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool):
-                continue
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise CalibrationError(f"StoreThresholds.{f.name} {v!r}: finite and ≥ 0")
-        check_mirror_threshold(self.registration_min_mirror_fre_mm,
-                               self.registration_max_fre_mm, "StoreThresholds")
+        check_thresholds(self)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

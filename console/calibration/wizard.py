@@ -76,8 +76,8 @@ from .errors import CalibrationError
 from .gravity import GravityThresholds, fit_gravity, plan_sweep
 from .handeye import HandEyeThresholds, calibrate_hand_eye, check_pose_diversity
 from .pivot import calibrate_pivot, pivot_aos, pivot_residuals
-from .registration import check_mirror_threshold, planar_refusal, register_points, rigid_fit
-from .store import CalibrationSet, CalibrationStore, StoreThresholds
+from .registration import planar_refusal, register_points, rigid_fit
+from .store import CalibrationSet, CalibrationStore, StoreThresholds, check_thresholds
 
 __all__ = [
     "STEP_NAMES",
@@ -170,14 +170,7 @@ class WizardThresholds:
     verification_max_error_mm: float = 1.0
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool):
-                continue
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise CalibrationError(f"WizardThresholds.{f.name} {v!r}: finite and ≥ 0")
-        check_mirror_threshold(self.registration_min_mirror_fre_mm,
-                               self.registration_max_fre_mm, "WizardThresholds")
+        check_thresholds(self)
 
     @classmethod
     def from_store(cls, st: StoreThresholds, **overrides) -> WizardThresholds:
