@@ -52,7 +52,7 @@ from console.calibration.wizard import (
     TouchSettings,
     WizardSettings,
 )
-from console.frames import apply, axis_angle_to_matrix, make_transform
+from console.frames import apply, axis_angle_to_matrix, invert, make_transform
 from console.robots import kinematics as kin
 from console.robots.sim import SimulatedREMS
 from console.tracking.sim_tracker import SimTracker, SimTrackerConfig
@@ -434,6 +434,31 @@ def test_planar_pins_are_refused_with_the_reason(calibrated):
     assert any("planar" in p and "mirror" in p for p in step.problems), step.problems
     with pytest.raises(CalibrationError):
         wiz.accept()
+
+
+def test_reference_frame_registration_verified_where_the_anatomy_is_at_the_touch(calibrated):
+    """Registered to the reference marker; the holder then moves 1.5 mm against the robot
+    before the landmark is touched: the touch is mapped with the marker's pose at the touch
+    (as the loop maps the burr), so the verification passes where the pose at Start would
+    put the landmark 1.5 mm off (beyond the 1 mm limit)."""
+    w = calibrated
+    wiz = w.wizard(steps=("registration", "verification"), settings=dataclasses.replace(
+        SETTINGS, registration=TouchSettings(frame="ref")))
+    wiz.start()
+    step = w.touch(wiz, w.pins_robot)
+    assert step.state is StepState.REVIEW, step.problems
+    wiz.accept()
+    assert w.store.calibration_set().needs_reference_marker
+    wiz.start()
+    moved = w.tracker.T_robot_ref
+    moved[:3, 3] += [1.5, 0.0, 0.0]
+    w.tracker.move_reference(moved)
+    landmark_robot = apply(invert(w.tracker.T_image_robot), w.landmark_image)
+    step = w.touch(wiz, [landmark_robot])
+    assert step.state is StepState.REVIEW, step.problems
+    assert step.quality["verification_error_mm"].value < 0.3
+    wiz.accept()
+    assert wiz.fixture_allowed
 
 
 def test_unordered_pins_and_tracker_frame(calibrated):

@@ -1383,6 +1383,7 @@ class VerificationStep(_TouchStep):
         super()._reset()
         self.error_mm: float | None = None
         self.p_image_touched: np.ndarray | None = None
+        self._cs = None
 
     def _begin(self, now: float) -> None:
         if self.settings.frame != "robot":
@@ -1392,17 +1393,22 @@ class VerificationStep(_TouchStep):
         if self.state is not StepState.COLLECTING:
             return
         try:
-            cs = self.wizard.store.calibration_set()
-            ref = None
-            if cs.needs_reference_marker:
-                pose = self.wizard.tracker.pose(self.wizard.ref_marker)
-                if not pose.ok:
-                    raise CalibrationError(f"the reference marker {self.wizard.ref_marker!r} "
-                                           f"is not seen ({pose.status})")
-                ref = np.array(pose.T_tracker_marker)
-            self._T_image_robot = cs.T_image_robot(ref)
+            self._cs = self.wizard.store.calibration_set()
+            self._T_image_robot = self._T_image_robot_now()
         except CalibrationError as exc:
             self._judge({}, [f"no registration to verify: {exc}"])
+
+    def _T_image_robot_now(self) -> np.ndarray:
+        """``T_image_robot`` as the loop would use it now: for a registration to the
+        reference marker, with the marker's live pose (CalibrationError when not seen)."""
+        ref = None
+        if self._cs.needs_reference_marker:
+            pose = self.wizard.tracker.pose(self.wizard.ref_marker)
+            if not pose.ok:
+                raise CalibrationError(f"the reference marker {self.wizard.ref_marker!r} is "
+                                       f"not seen ({pose.status})")
+            ref = np.array(pose.T_tracker_marker)
+        return self._cs.T_image_robot(ref)
 
     def _idle_instruction(self) -> str:
         return (f"{self.title}: press Start, then touch the landmark "
@@ -1411,7 +1417,9 @@ class VerificationStep(_TouchStep):
 
     def _collecting_instruction(self) -> str:
         state = "hold still" if self._armed else "move the burr to it"
-        return f"{self.title}: touch the landmark {self.wizard.landmark_name!r}, {state}."
+        msg = f" ({self._message})" if self._message else ""
+        return (f"{self.title}: touch the landmark {self.wizard.landmark_name!r}, "
+                f"{state}{msg}.")
 
     def _progress(self) -> tuple[float, dict]:
         return (1.0 if self._recorded else 0.0), {"touches": (len(self._recorded), 1)}
@@ -1420,6 +1428,12 @@ class VerificationStep(_TouchStep):
         p = self._touch()
         if p is None:
             return
+        if self._cs is not None and self._cs.needs_reference_marker:
+            try:  # the anatomy may have moved since Start: map the touch as the loop would
+                self._T_image_robot = self._T_image_robot_now()
+            except CalibrationError as exc:
+                self._message = str(exc)
+                return
         self._recorded.append(p)
         self.p_image_touched = apply(self._T_image_robot, p)
         self.error_mm = float(np.linalg.norm(self.p_image_touched - self.wizard.landmark_mm))
