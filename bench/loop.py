@@ -21,6 +21,7 @@ Target: p99 lateness ≤ 0.5 ms and ≤ 0.1 % missed ticks with the busy thread.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import threading
 from pathlib import Path
@@ -55,14 +56,12 @@ def floor(seconds: float, realtime_priority=10) -> dict:
     def body() -> None:
         out["scheduling"] = (set_thread_realtime_priority(realtime_priority)
                              if realtime_priority is not None else "normal")
-        timer = LoopTimer(1e-3)
+        n = int(seconds * 1000)
+        timer = LoopTimer(1e-3, history=n)  # the whole run in the statistics, as the loop's
         timer.start()
-        late = [timer.wait()[1] for _ in range(int(seconds * 1000))]
-        late.sort()
-        out.update(rate_hz=1000.0 * timer.ticks / (timer.ticks + timer.missed),
-                   late_p50_ms=late[len(late) // 2] * 1e3,
-                   late_p99_ms=late[int(0.99 * len(late))] * 1e3, late_max_ms=late[-1] * 1e3,
-                   missed=timer.missed, ticks=timer.ticks, busy_iterations=0,
+        for _ in range(n):
+            timer.wait()
+        out.update(dataclasses.asdict(timer.stats()), busy_iterations=0,
                    missed_pct=100.0 * timer.missed / (timer.ticks + timer.missed))
 
     th = threading.Thread(target=body)

@@ -142,8 +142,10 @@ class ConsoleOptions:
         elif self.fiducials or self.landmark:
             raise ValueError("--fiducials and --landmark apply to --backend rems --calibrate "
                              "(the simulator places its own pins)")
-        tracker_given = (self.tracker_prefix != "/atracsys" or self.tracker_units != "mm"
-                         or tuple(self.tracker_markers) != ("drill", "ref"))
+        cls = type(self)  # (a dataclass's class attributes are its defaults)
+        tracker_given = (self.tracker_prefix != cls.tracker_prefix
+                         or self.tracker_units != cls.tracker_units
+                         or tuple(self.tracker_markers) != tuple(cls.tracker_markers))
         wizard_here = self.backend == "sim" or self.calibrate
         if tracker_given and not (self.backend == "rems" and self.calibrate):
             raise ValueError("--tracker-prefix, --tracker-markers and --tracker-units apply to "
@@ -711,10 +713,13 @@ def rig_calibration_or_none(path: str, burr_radius_mm: float, calibrate: bool):
         return f"uncalibrated: {path} does not exist yet (the wizard writes it)"
     try:
         return load_rig_calibration(path, burr_radius_mm)
-    except ValueError as exc:
-        if "incomplete for the loop" in str(exc) or "reference marker" in str(exc):
-            return f"uncalibrated: {exc}"
-        raise
+    except NotUsableByTheLoop as exc:
+        return f"uncalibrated: {exc}"
+
+
+class NotUsableByTheLoop(ValueError):
+    """A calibration file that loads but cannot give the loop its geometry yet (incomplete,
+    or registered to the reference marker): ``--calibrate`` starts without geometry then."""
 
 
 def load_rig_calibration(path: str, burr_radius_mm: float):
@@ -750,13 +755,15 @@ def load_rig_calibration(path: str, burr_radius_mm: float):
     cs = CalibrationStore.load(path, tool).calibration_set()
     if not cs.complete:
         why = [f"no {k} calibration in force" for k in cs.missing()] + list(cs.warnings)
-        raise ValueError(f"--calibration {path}: incomplete for the loop: {'; '.join(why)}. "
-                         "--backend rems needs pivot, hand-eye, registration and gravity")
+        raise NotUsableByTheLoop(
+            f"--calibration {path}: incomplete for the loop: {'; '.join(why)}. "
+            "--backend rems needs pivot, hand-eye, registration and gravity")
     if cs.needs_reference_marker:
-        raise ValueError(f"--calibration {path}: the registration is to the reference marker, "
-                         "which the loop follows live only in a console that verified it: "
-                         "start with --calibrate (the wizard; redo the verification, then "
-                         "Apply), or register in the robot or tracker frame")
+        raise NotUsableByTheLoop(
+            f"--calibration {path}: the registration is to the reference marker, which the "
+            "loop follows live only in a console that verified it: start with --calibrate "
+            "(the wizard; redo the verification, then Apply), or register in the robot or "
+            "tracker frame")
     T = np.asarray(cs.T_image_robot(), dtype=float)
     p = np.asarray(cs.p_ee_tip, dtype=float).reshape(3)
     return invert(T), p, cs.compensate, f"calibration {path}"

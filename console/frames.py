@@ -71,6 +71,8 @@ its math in its own allocation-free kernel and does not call them per tick.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -90,6 +92,7 @@ __all__ = [
     "quat_wxyz_to_xyzw",
     "quat_xyzw_to_wxyz",
     "ras_to_lps_points",
+    "relative_rotation_angle",
     "rotation_angle_between",
 ]
 
@@ -376,6 +379,13 @@ def rotation_angle_between(R1, R2, tol: float = 1e-6) -> float:
     """
     R1 = _check_rotation(R1, "R1", tol)
     R2 = _check_rotation(R2, "R2", tol)
+    return relative_rotation_angle(R1, R2)
+
+
+def relative_rotation_angle(R1, R2) -> float:
+    """:func:`rotation_angle_between` without validating its inputs (rad): for per-tick and
+    per-sample code whose rotations were checked where they entered (tracker, kinematics)."""
     R = R1.T @ R2
-    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return float(np.arctan2(np.linalg.norm(vee), np.trace(R) - 1.0))
+    vee = (R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
+    return math.atan2(math.sqrt(vee[0] ** 2 + vee[1] ** 2 + vee[2] ** 2),
+                      R[0, 0] + R[1, 1] + R[2, 2] - 1.0)

@@ -458,8 +458,7 @@ class ConsoleCalibration:
                                        f"(missing {cs.missing()}, {cs.warnings})")
             reference = None
             if cs.needs_reference_marker:
-                reference = self._reference_tracking(cs)
-                T = reference.T_image_robot()[0]
+                reference, T = self._reference_tracking(cs)
             else:
                 T = np.asarray(cs.T_image_robot(), dtype=float)
             p = np.asarray(cs.p_ee_tip, dtype=float)
@@ -475,7 +474,8 @@ class ConsoleCalibration:
 
     def _reference_tracking(self, cs):
         """The loop's live following of the reference marker for a registration in frame
-        ``ref`` (CalibrationError when the marker is not seen now)."""
+        ``ref``, and ``T_image_robot`` from the marker's pose now (one read: the two belong
+        together); CalibrationError when the marker is not usable now."""
         from ..control.loop import ReferenceTracking
 
         marker = self.wizard.ref_marker
@@ -486,7 +486,7 @@ class ConsoleCalibration:
         if T is None:
             raise CalibrationError(f"cannot apply the calibration: the registration follows "
                                    f"the reference marker, which is not usable now ({why})")
-        return ref
+        return ref, T
 
     # ------------------------------------------------------------------ simulated user
     def simulate(self) -> None:

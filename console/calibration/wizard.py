@@ -69,7 +69,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..frames import apply, invert_rigid
+from ..frames import apply, invert_rigid, relative_rotation_angle
 from ..robots import kinematics as kin
 from ..robots.base import OperatingState
 from .errors import CalibrationError
@@ -313,10 +313,7 @@ class WizardSettings:
 
 def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     """Angle (deg) of ``R1ᵀ R2`` (no validation; accurate near 0)."""
-    R = R1.T @ R2
-    vee = (R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1])
-    return math.degrees(math.atan2(math.sqrt(vee[0] ** 2 + vee[1] ** 2 + vee[2] ** 2),
-                                   R[0, 0] + R[1, 1] + R[2, 2] - 1.0))
+    return math.degrees(relative_rotation_angle(R1, R2))
 
 
 def _mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:

@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..anatomy.sdf import SDFSet, query_point
+from ..frames import relative_rotation_angle
 from ..robots.base import Backend, OperatingState, Steppable
 from .admittance import AdmittanceGains, cartesian_velocity
 from .params import ParamStore
@@ -198,6 +199,7 @@ class ReferenceTracking:
                 return None, (f"{self.marker!r} {what}: {d_mm:.2f} mm / {d_deg:.2f}° "
                               f"(limit {lim_mm:g} mm / {lim_deg:g}°)")
         self._last[...] = T
+        # (The inverse by hand: the tracker checked the pose is rigid; no re-check per tick.)
         R_t = T[:3, :3].T
         T_ref_tracker = np.eye(4)
         T_ref_tracker[:3, :3] = R_t
@@ -208,8 +210,7 @@ class ReferenceTracking:
 def _pose_change(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     """Translation (mm) and rotation angle (deg) between two rigid 4×4 poses."""
     d = math.sqrt(float(np.sum((A[:3, 3] - B[:3, 3]) ** 2)))
-    c = (float(np.sum(A[:3, :3] * B[:3, :3])) - 1.0) / 2.0  # trace(Aᵀ B)
-    return d, math.degrees(math.acos(min(1.0, max(-1.0, c))))
+    return d, math.degrees(relative_rotation_angle(A[:3, :3], B[:3, :3]))
 
 
 @dataclass
