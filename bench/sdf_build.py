@@ -53,10 +53,12 @@ def _warm_up() -> None:
 
     lab = np.zeros((24, 24, 24), np.uint8)
     lab[9:14, 9:14, 9:14] = 1
-    for spacing in (1.0, 0.1):  # one exact level, and two levels (stride 4)
-        T = np.diag([spacing] * 3 + [1.0])
+    for stride in (1, 4):  # one exact level, and two levels (a grid this small defaults to one)
+        T = np.diag([0.1] * 3 + [1.0])
         seg = Segmentation([lab, lab.copy()], [Segment("x", 1, (0, 1), (1, 1, 1))], T)
-        fields = build_sdf(seg, margin_mm=2.0 * spacing, progress=False)
+        fields = build_sdf(seg, margin_mm=0.5, progress=False, stride=stride)
+        assert fields.levels("x")["coarse_stride"] == stride
+        assert stride == 1 or fields.info["work"]["x"].get("fine_bricks"), "no band warmed"
         fields.query_batch(np.zeros((2, 3)))
     signed_distance(lab == 1, (1.0, 1.0, 1.0))
 

@@ -110,7 +110,7 @@ def _build(args, seg):
 
     critical = args.critical or None
     if getattr(args, "out", None):
-        return build_sdf(seg, critical, args.margin), False
+        return build_sdf(seg, critical, args.margin, seg_hash=seg.content_hash()), False
     return load_or_build(seg, critical, args.margin)
 
 

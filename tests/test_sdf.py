@@ -635,10 +635,23 @@ def test_band_must_exceed_the_coarse_cell():
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2 ** 31), stride=st.sampled_from([2, 4]),
-       spacing=st.tuples(*[st.floats(0.05, 0.1)] * 3))
-def test_fine_level_exact_on_random_masks(seed, stride, spacing):
+       spacing=st.tuples(*[st.floats(0.05, 0.1)] * 3), slab=st.sampled_from([1, 9, 0]))
+def test_fine_level_exact_on_random_masks(seed, stride, spacing, slab):
     """Random blobs on random anisotropic grids: the fine level equals the exact kernel, every
-    inside voxel is fine, the layout validates, the far bound holds."""
+    inside voxel is fine, the layout validates, the far bound holds; whether passes 2–3 run
+    in one slab of brick rows (0: the default limit) or in many small ones."""
+    from console.anatomy import sparse_edt
+
+    default_slab = sparse_edt.SLAB_BRICKS
+    if slab:
+        sparse_edt.SLAB_BRICKS = slab
+    try:
+        _random_mask_checks(seed, stride, spacing, slab)
+    finally:
+        sparse_edt.SLAB_BRICKS = default_slab
+
+
+def _random_mask_checks(seed, stride, spacing, slab):
     rng = np.random.default_rng(seed)
     shape = (40, 36, 44)
     lab = np.zeros(shape, np.uint8)
@@ -652,6 +665,9 @@ def test_fine_level_exact_on_random_masks(seed, stride, spacing):
     seg = Segmentation([lab], [Segment("blob", 1, (0,), (1.0, 0.0, 0.0))], T)
     fields = build_sdf(seg, margin_mm=1.5, progress=False, stride=stride)
     assert fields.validate() is None
+    work = fields.info["work"]["blob"]
+    if slab == 1:  # one brick row per slab: several slabs ran
+        assert work["out_slabs"] > 1
     values, _, weight = reconstruct_levels(fields, "blob")
     ref = signed_distance(_field_mask(seg, fields, "blob"), seg.spacing_mm)
     fine = weight >= 1.0

@@ -9,6 +9,8 @@ import shutil
 import nrrd
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 from console.anatomy.labels import LabelEntry, LabelTable, read_label_table
@@ -338,6 +340,42 @@ def test_segmentation_invariants():
     with pytest.raises(SegmentationError, match="layer 1"):
         Segmentation([np.zeros((2, 2, 2), np.uint8)], [Segment("a", 1, (1,), (1, 1, 1))],
                      np.eye(4))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dtype=st.sampled_from([np.uint8, np.int16, np.uint16]),
+       order=st.sampled_from("CF"), data=st.data())
+def test_stats_of_chosen_segments_match_numpy(seed, dtype, order, data):
+    """Counts and boxes of any chosen subset, over two layers, whatever the values around
+    them (background, other labels, negative values, labels past 63): numpy's answer."""
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(v) for v in rng.integers(1, 40, 3))
+    values = [1, 2, 5, 62, 63, 64, 200] + ([-3, 1000] if dtype != np.uint8 else [])
+    labs = [np.where(rng.random(shape) < 0.7, 0, rng.choice(values, shape)).astype(dtype)
+            for _ in range(2)]
+    labs[1][labs[1] == labs[0]] = 0  # a label is in at most one layer at a voxel (as in files)
+    layers = [np.asfortranarray(lab) if order == "F" else lab for lab in labs]
+    labels = [1, 2, 5, 62, 63, 64, 200] + ([1000] if dtype != np.uint8 else [])
+    segs = [Segment(f"s{v}", v, (0, 1) if v % 2 else (1,), (1, 1, 1)) for v in labels]
+    seg = Segmentation(layers, segs, np.diag([0.5, 0.25, 1.0, 1.0]))
+    chosen = data.draw(st.lists(st.sampled_from([s.name for s in segs]), min_size=1,
+                                unique=True))
+    got = seg.stats(chosen)
+    assert [g.name for g in got] == chosen
+    full = {g.name: g for g in seg.stats()}
+    for g in got:
+        s_def = seg.segment(g.name)
+        inside = np.zeros(shape, bool)
+        for L in s_def.layers:
+            inside |= layers[L] == s_def.label
+        assert g.voxels == int(inside.sum()) == full[g.name].voxels
+        if g.voxels:
+            idx = np.argwhere(inside)
+            assert g.bbox_ijk == (tuple(idx.min(0).tolist()), tuple(idx.max(0).tolist()))
+        else:
+            assert g.bbox_ijk is None
+    with pytest.raises(KeyError, match="nope"):
+        seg.stats(["nope"])
 
 
 def test_unsupported_source(tmp_path):

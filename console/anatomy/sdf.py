@@ -76,6 +76,7 @@ is at least the distance to its bounding box away (≥ M): that lower bound is r
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -459,7 +460,9 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         margin_mm: crop margin M around each anatomy's bounding box (mm, ≥ largest τf + burr
             radius; points farther out get the far lower bound).
         progress: show a progress bar (default: when stderr is a terminal).
-        seg_hash: ``seg.content_hash()`` when the caller has it already (recorded in ``info``).
+        seg_hash: ``seg.content_hash()`` when the caller has it (recorded in ``info`` as the
+            fields' provenance; None records none: hashing is the cache's cost, not the build's,
+            and :func:`load_or_build` and ``vfconsole sdf build`` pass it).
         band_mm: the field is exact (fine level only) where the coarse interpolant is below
             this, blended to the coarse level over the next ``BLEND_MM``; must exceed the coarse
             cell diagonal (which keeps every anatomy's interior exact).
@@ -477,7 +480,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     spacing = seg.spacing_mm
     if stride is not None and int(stride) not in (1, 2, 4):
         raise SDFError(f"coarse stride {stride!r}: must be 1, 2 or 4")
-    stats = {s.name: s for s in seg.stats()}
+    stats = {s.name: s for s in seg.stats(names)}
     gaps = plane_spacing(seg.T_image_ijk)
     pad = np.ceil(margin_mm / gaps).astype(np.int64) + 1
     t0 = time.perf_counter()
@@ -501,21 +504,9 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
         raise SDFError(f"band {band_mm!r} mm: must exceed the coarse cell diagonal "
                        f"{diag:.3f} mm (stride {k}), or interiors would not be exact")
-    hasher = hash_future = None
-    if seg_hash is None:
-        # Hashing the voxels (recorded in info) releases the GIL: do it beside the build.
-        from concurrent.futures import ThreadPoolExecutor
-
-        hasher = ThreadPoolExecutor(1)
-        hash_future = hasher.submit(seg.content_hash)
-    try:
+    with _small_pages():
         data, bricks, imeta, fmeta, timings, levels = _build_all(
             seg, names, boxes, spacing, k, band_mm, progress)
-        if hash_future is not None:
-            seg_hash = hash_future.result()
-    finally:
-        if hasher is not None:
-            hasher.shutdown()
     build_s = round(time.perf_counter() - t0, 4)
     by_name = {s.name: s for s in seg.segments}
     info = {
@@ -534,6 +525,33 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
         margin_mm=float(margin_mm), info=info,
     )
+
+
+@contextlib.contextmanager
+def _small_pages():
+    """Allocate without numpy's transparent-huge-page advice for the duration (process-wide).
+
+    Why: numpy advises ``MADV_HUGEPAGE`` on every array of ≥ 4 MB, and with the common kernel
+    setting ``transparent_hugepage/defrag = madvise`` each first write to such an array may stall
+    in synchronous memory compaction. A build writes ≈ 1 GB of short-lived buffers once each; on
+    the 2-core VM the stalls took a fresh process's ear3_512 build from 2.6 s to 3.2–3.5 s, while
+    4 KB pages cost ≈ 0.3 ms per MB to fault. The build's arrays stay valid either way.
+    """
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # numpy < 2
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            _set_madvise_hugepage = None
+    if _set_madvise_hugepage is None:
+        yield
+        return
+    previous = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        _set_madvise_hugepage(previous)
 
 
 def _build_all(seg, names, boxes, spacing, k, band_mm, progress):

@@ -166,14 +166,16 @@ class Segmentation:
         return [s.name for s in self.segments if not s.drillable]
 
     # ---------------------------------------------------------------- summary
-    def stats(self) -> list[SegmentStats]:
-        """Per-segment voxel count, volume and bounding boxes, one pass per layer."""
+    def stats(self, names: list[str] | None = None) -> list[SegmentStats]:
+        """Per-segment voxel count, volume and bounding boxes, one pass per layer that holds
+        one of them; of every segment, or of ``names`` (in that order; KeyError if unknown)."""
+        chosen = self.segments if names is None else [self.segment(n) for n in names]
         per_layer = []
         for n, layer in enumerate(self.layers):
-            labels = np.unique([s.label for s in self.segments if n in s.layers]).astype(np.int64)
-            per_layer.append(_layer_counts_and_boxes(layer, labels))
+            labels = np.unique([s.label for s in chosen if n in s.layers]).astype(np.int64)
+            per_layer.append(_layer_counts_and_boxes(layer, labels) if labels.size else {})
         out = []
-        for seg in self.segments:
+        for seg in chosen:
             voxels = 0
             lo = np.array([np.iinfo(np.int64).max] * 3)
             hi = np.array([-1] * 3)
@@ -239,7 +241,9 @@ def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
     # Walk the array in memory order: a Fortran-ordered NRRD layer is a C-ordered transpose.
     fortran = layer.flags.f_contiguous and not layer.flags.c_contiguous
     view = layer.T if fortran else np.ascontiguousarray(layer)
-    counts, lo, hi = _label_stats_kernel(view, top)
+    wanted = np.zeros(top + 1, np.bool_)
+    wanted[labels] = True
+    counts, lo, hi = _label_stats_kernel(view, wanted)
     if fortran:
         lo, hi = lo[:, ::-1], hi[:, ::-1]
     out = {}
@@ -250,12 +254,40 @@ def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _stats_update(row, k0, k1, i, j, top, wanted, counts, lo, hi):
+    """Count and box-grow the wanted labels of row[k0:k1] (voxels (i, j, k))."""
+    for k in range(k0, k1):
+        v = row[k]
+        if v <= 0 or v > top or not wanted[v]:  # (label values are > 0)
+            continue
+        counts[v] += 1
+        if i < lo[v, 0]:
+            lo[v, 0] = i
+        if i > hi[v, 0]:
+            hi[v, 0] = i
+        if j < lo[v, 1]:
+            lo[v, 1] = j
+        if j > hi[v, 1]:
+            hi[v, 1] = j
+        if k < lo[v, 2]:
+            lo[v, 2] = k
+        if k > hi[v, 2]:
+            hi[v, 2] = k
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def _label_stats_kernel(layer, top):
-    """Counts (top+1,) and inclusive index boxes lo/hi (top+1, 3) of labels 0..top, one pass.
+def _label_stats_kernel(layer, wanted):
+    """Counts (top+1,) and inclusive index boxes lo/hi (top+1, 3) of the labels v ≤ top with
+    ``wanted[v]`` (top = len(wanted) − 1; others stay 0 / empty), one pass.
 
     Slabs of i-planes are counted in parallel, each into its own tables, merged at the end.
     """
+    top = wanted.shape[0] - 1
+    wanted_bits = np.uint64(0)
+    for v in range(1, top + 1):
+        if wanted[v]:
+            wanted_bits |= np.uint64(1) << np.uint64(min(v, 63))
     ni, nj, nk = layer.shape
     slabs = max(min(ni, 16), 1)
     counts_s = np.zeros((slabs, top + 1), np.int64)
@@ -265,23 +297,12 @@ def _label_stats_kernel(layer, top):
         counts, lo, hi = counts_s[s], lo_s[s], hi_s[s]
         for i in range(s * ni // slabs, (s + 1) * ni // slabs):
             for j in range(nj):
+                row = layer[i, j]
+                present = np.uint64(0)  # a bit per label value < 63, bit 63 for the rest
                 for k in range(nk):
-                    v = layer[i, j, k]
-                    if v == 0 or v > top:
-                        continue
-                    counts[v] += 1
-                    if i < lo[v, 0]:
-                        lo[v, 0] = i
-                    if i > hi[v, 0]:
-                        hi[v, 0] = i
-                    if j < lo[v, 1]:
-                        lo[v, 1] = j
-                    if j > hi[v, 1]:
-                        hi[v, 1] = j
-                    if k < lo[v, 2]:
-                        lo[v, 2] = k
-                    if k > hi[v, 2]:
-                        hi[v, 2] = k
+                    present |= np.uint64(1) << np.uint64(min(max(np.int64(row[k]), 0), 63))
+                if present & wanted_bits:
+                    _stats_update(row, 0, nk, i, j, top, wanted, counts, lo, hi)
     counts = np.zeros(top + 1, np.int64)
     lo = np.full((top + 1, 3), np.iinfo(np.int64).max, np.int64)
     hi = np.full((top + 1, 3), -1, np.int64)

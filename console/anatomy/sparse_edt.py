@@ -24,6 +24,13 @@ full kernel produces (the same winning parabola, or one of equal value). They di
   voxel is exact. The bricks each pass needs (and their radii) are planned backwards from the
   output bricks (:func:`_plan_axis`); the work is proportional to the band, not to the crop.
 
+Between passes 1 and 2 both keep the 1-D distance as a uint16 voxel count (half the memory
+of its float32 square; :func:`_squares` gives the same float32 square the full kernel
+stores). Passes 2 and 3 only combine values within one i-plane, so the band runs them slab by
+slab of brick rows (``SLAB_BRICKS``) through one small pass-2 pool that stays in cache. The
+brick kernels hand their columns to the threads round-robin: a static split of a crop in two
+halves left one core idle for a third of the time, as the band rarely sits evenly in a crop.
+
 Units: spacing in mm per index step along (i, j, k); squared distances in mm².
 """
 
@@ -32,7 +39,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 BRICK = 8  # voxels per brick edge (a power of two: the query indexes bricks with shifts)
 _SHIFT = 3  # log2(BRICK)
@@ -40,6 +47,10 @@ _MASK = BRICK - 1
 _INF = np.inf
 _BLOCK = 32  # lines gathered together along j so that reads use whole cache lines
 _NONE = -(1 << 40)  # "no feature seen yet" (a position far outside any grid)
+U16_NONE = 65535  # a pass-1 count meaning "no feature on this line" (grids are < 65535 long)
+#: Pass-2 bricks per slab of brick rows: passes 2 and 3 are local in i, so they run slab by
+#: slab through one small pass-2 pool (4 MB) that stays in cache instead of one pool per field.
+SLAB_BRICKS = 2048
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -97,11 +108,44 @@ def _reciprocals(h: float, n: int) -> np.ndarray:
     return 1.0 / (2.0 * float(h) ** 2 * d)
 
 
+class Scratch:
+    """Named grow-only work buffers, reused from one anatomy's build to the next (a fresh page
+    costs a fault the first time it is written; reused ones are mapped already). A buffer
+    handed out is valid until the same name is asked for again."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def array(self, name: str, shape, dtype=np.float32) -> np.ndarray:
+        """A C-contiguous array of ``shape`` and ``dtype`` (contents undefined)."""
+        shape = tuple(int(v) for v in shape)
+        dtype = np.dtype(dtype)
+        nbytes = max(int(np.prod(shape)), 1) * dtype.itemsize
+        buf = self._bufs.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self._bufs[name] = np.empty(nbytes, np.uint8)
+        return buf[:nbytes].view(dtype)[:int(np.prod(shape))].reshape(shape)
+
+    def pool(self, name: str, count: int, dtype=np.float32) -> np.ndarray:
+        """(max(count, 1), BRICK, BRICK, BRICK) of ``dtype``, contents undefined."""
+        return self.array(name, (max(count, 1), BRICK, BRICK, BRICK), dtype)
+
+
+def _squares(h: float) -> np.ndarray:
+    """``sq[d]`` = the squared distance (mm², float32-rounded as the full kernel stores it) of a
+    pass-1 count d; ``sq[U16_NONE]`` = +inf."""
+    sq = (np.arange(U16_NONE + 1, dtype=np.float64) * float(h)) ** 2
+    sq = sq.astype(np.float32).astype(np.float64)
+    sq[U16_NONE] = np.inf
+    return sq
+
+
 # ====================================================================== coarse lattice
 @njit(cache=True, nogil=True, parallel=True)
-def _c_pass1(mask, o0, k, h0, out):
-    """Squared 1-D distance along i to the nearest True voxel of ``mask``, on the i-planes
-    k·t (t < out.shape[0]) of a domain where ``mask`` sits at i-offset ``o0``.
+def _c_pass1(mask, o0, k, out):
+    """1-D distance along i (voxels, ``U16_NONE``: no feature on the line) to the nearest True
+    voxel of ``mask``, on the i-planes k·t (t < out.shape[0]) of a domain where ``mask`` sits
+    at i-offset ``o0``; :func:`_squares` turns a count into mm².
 
     ``out`` (m0, B1, B2) covers the box's (j, k) footprint only (other lines hold no feature).
     Every mask voxel is read twice (forward, backward) with branch-free updates; planes outside
@@ -119,7 +163,7 @@ def _c_pass1(mask, o0, k, h0, out):
             if ia % k == 0 and ia // k < m0:
                 t = ia // k
                 for l in range(b2):
-                    out[t, j, l] = (i - last[l]) if last[l] != _NONE else _INF
+                    out[t, j, l] = (i - last[l]) if last[l] != _NONE else U16_NONE
         nxt = np.full(b2, -_NONE, np.int64)
         for i in range(b0 - 1, -1, -1):
             row = mask[i, j]
@@ -129,11 +173,8 @@ def _c_pass1(mask, o0, k, h0, out):
             if ia % k == 0 and ia // k < m0:
                 t = ia // k
                 for l in range(b2):
-                    c = out[t, j, l]
-                    if nxt[l] != -_NONE and nxt[l] - i < c:
-                        c = nxt[l] - i
-                    c = c * h0
-                    out[t, j, l] = c * c
+                    if nxt[l] != -_NONE and nxt[l] - i < np.int64(out[t, j, l]):
+                        out[t, j, l] = nxt[l] - i
         # Planes before the box see the first feature (nxt), planes after it the last.
         for t in range(m0):
             ia = t * k
@@ -141,17 +182,15 @@ def _c_pass1(mask, o0, k, h0, out):
                 continue
             for l in range(b2):
                 if last[l] == _NONE:
-                    out[t, j, l] = _INF
+                    out[t, j, l] = U16_NONE
                 else:
-                    c = (nxt[l] + o0 - ia) if ia < o0 else (ia - o0 - last[l])
-                    c = c * h0
-                    out[t, j, l] = c * c
+                    out[t, j, l] = (nxt[l] + o0 - ia) if ia < o0 else (ia - o0 - last[l])
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _c_pass2(g, o1, k, h1, inv, out):
-    """Envelope along j of g (m0, B1, B2) (the box's j-range at offset o1), sampled at the
-    domain's j = k·t into out (m0, m1, B2)."""
+def _c_pass2(g, sq0, o1, k, h1, inv, out):
+    """Envelope along j of the pass-1 counts g (m0, B1, B2) (the box's j-range at offset o1;
+    squared through ``sq0``), sampled at the domain's j = k·t into out (m0, m1, B2)."""
     m0, b1, b2 = g.shape
     m1 = out.shape[1]
     for t0 in prange(m0):
@@ -164,7 +203,7 @@ def _c_pass2(g, o1, k, h1, inv, out):
             width = min(_BLOCK, b2 - l0)
             for j in range(b1):
                 for b in range(width):
-                    f[b, j] = g[t0, j, l0 + b]
+                    f[b, j] = sq0[g[t0, j, l0 + b]]
             for b in range(width):
                 _envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
             for t1 in range(m1):
@@ -212,10 +251,12 @@ def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) ->
     k = int(stride)
     h = [float(s) for s in spacing]
     b = mask.shape
-    g1 = np.empty((m[0], b[1], b[2]), np.float32)
-    _c_pass1(mask, o[0], k, h[0], g1)
+    if max(m[0] * k, b[0]) + max(o[0], 0) >= U16_NONE:
+        raise ValueError(f"grid of {m[0] * k} voxels along i: too long (< {U16_NONE})")
+    g1 = np.empty((m[0], b[1], b[2]), np.uint16)
+    _c_pass1(mask, o[0], k, g1)
     g2 = np.empty((m[0], m[1], b[2]), np.float32)
-    _c_pass2(g1, o[1], k, h[1], _reciprocals(h[1], b[1]), g2)
+    _c_pass2(g1, _squares(h[0]), o[1], k, h[1], _reciprocals(h[1], b[1]), g2)
     del g1
     g3 = np.empty((m[0], m[1], m[2]), np.float32)
     _c_pass3(g2, o[2], k, h[2], _reciprocals(h[2], b[2]), g3)
@@ -270,178 +311,188 @@ def _is_feature(mask, o0, o1, o2, invert, i, j, l):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _b_pass1(mask, o0, o1, o2, invert, n0, n1, n2, h0, R1, idx1, P1):
-    """Windowed 1-D squared distance along i on the bricks of R1 (into pool P1)."""
+def _b_pass1(mask, o0, o1, o2, invert, n0, n1, n2, h0, R1, idx1, P1, threads):
+    """Windowed 1-D distance along i, in voxels (``U16_NONE``: no feature on the line), on the
+    bricks of R1 (into the uint16 pool P1; :func:`_squares` turns a count into mm²)."""
     nb0, nb1, nb2 = R1.shape
     bm0, bm1, bm2 = mask.shape
-    const = 0.0 if invert else _INF
+    const = np.uint16(0 if invert else U16_NONE)
     flip = np.uint8(1 if invert else 0)
-    for q in prange(nb1 * nb2):
-        b1 = q // nb2
-        b2 = q % nb2
-        j_lo, j_hi = b1 * BRICK, min(b1 * BRICK + BRICK, n1)
-        l_lo, l_hi = b2 * BRICK, min(b2 * BRICK + BRICK, n2)
-        # The lines of this brick column that cross the mask's box; the others hold no
-        # feature (outside transform) or nothing but features (inside transform).
-        jb_lo, jb_hi = max(j_lo, o1), min(j_hi, o1 + bm1)
-        lb_lo, lb_hi = max(l_lo, o2), min(l_hi, o2 + bm2)
+    nt = min(threads, nb1 * nb2)
+    for th in prange(nt):  # columns interleaved over the threads: balanced work
         last = np.empty((BRICK, BRICK), np.int64)
         nxt = np.empty((BRICK, BRICK), np.int64)
-        b = 0
-        while b < nb0:
-            if R1[b, b1, b2] < 0.0:
-                b += 1
-                continue
-            s = b
-            while b < nb0 and R1[b, b1, b2] >= 0.0:
-                b += 1
-            e = b - 1
-            w_lo, w_hi = _window(R1[:, b1, b2], s, e, n0, h0)
-            o_lo = s * BRICK
-            o_hi = min(e * BRICK + BRICK, n0) - 1
-            for i in range(o_lo, o_hi + 1):
-                p = idx1[i >> _SHIFT, b1, b2]
+        for q in range(th, nb1 * nb2, nt):
+            b1 = q // nb2
+            b2 = q % nb2
+            j_lo, j_hi = b1 * BRICK, min(b1 * BRICK + BRICK, n1)
+            l_lo, l_hi = b2 * BRICK, min(b2 * BRICK + BRICK, n2)
+            # The lines of this brick column that cross the mask's box; the others hold no
+            # feature (outside transform) or nothing but features (inside transform).
+            jb_lo, jb_hi = max(j_lo, o1), min(j_hi, o1 + bm1)
+            lb_lo, lb_hi = max(l_lo, o2), min(l_hi, o2 + bm2)
+            b = 0
+            while b < nb0:
+                if R1[b, b1, b2] < 0.0:
+                    b += 1
+                    continue
+                s = b
+                while b < nb0 and R1[b, b1, b2] >= 0.0:
+                    b += 1
+                e = b - 1
+                w_lo, w_hi = _window(R1[:, b1, b2], s, e, n0, h0)
+                o_lo = s * BRICK
+                o_hi = min(e * BRICK + BRICK, n0) - 1
+                for i in range(o_lo, o_hi + 1):
+                    p = idx1[i >> _SHIFT, b1, b2]
+                    for jj in range(BRICK):
+                        for ll in range(BRICK):
+                            P1[p, i & _MASK, jj, ll] = const
+                if jb_lo >= jb_hi or lb_lo >= lb_hi:
+                    continue
                 for jj in range(BRICK):
                     for ll in range(BRICK):
-                        P1[p, i & _MASK, jj, ll] = const
-            if jb_lo >= jb_hi or lb_lo >= lb_hi:
-                continue
-            for jj in range(BRICK):
-                for ll in range(BRICK):
-                    last[jj, ll] = _NONE
-                    nxt[jj, ll] = -_NONE
-            # Forward: the last feature at or before i (branch-free update).
-            for i in range(w_lo, o_hi + 1):
-                if o0 <= i < o0 + bm0:
-                    for j in range(jb_lo, jb_hi):
-                        row = mask[i - o0, j - o1]
-                        for l_ in range(lb_lo, lb_hi):
-                            f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
-                            last[j - j_lo, l_ - l_lo] = max(last[j - j_lo, l_ - l_lo],
-                                                             f * (i - _NONE) + _NONE)
-                elif invert:
-                    for j in range(jb_lo, jb_hi):
-                        for l_ in range(lb_lo, lb_hi):
-                            last[j - j_lo, l_ - l_lo] = i
-                if i >= o_lo:
-                    p = idx1[i >> _SHIFT, b1, b2]
-                    ii = i & _MASK
-                    for j in range(jb_lo, jb_hi):
-                        for l_ in range(lb_lo, lb_hi):
-                            lf = last[j - j_lo, l_ - l_lo]
-                            P1[p, ii, j - j_lo, l_ - l_lo] = (i - lf) if lf != _NONE else _INF
-            # Backward: the next feature at or after i; keep the nearer, square.
-            for i in range(w_hi, o_lo - 1, -1):
-                if o0 <= i < o0 + bm0:
-                    for j in range(jb_lo, jb_hi):
-                        row = mask[i - o0, j - o1]
-                        for l_ in range(lb_lo, lb_hi):
-                            f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
-                            nxt[j - j_lo, l_ - l_lo] = min(nxt[j - j_lo, l_ - l_lo],
-                                                            f * (i + _NONE) - _NONE)
-                elif invert:
-                    for j in range(jb_lo, jb_hi):
-                        for l_ in range(lb_lo, lb_hi):
-                            nxt[j - j_lo, l_ - l_lo] = i
-                if i <= o_hi:
-                    p = idx1[i >> _SHIFT, b1, b2]
-                    ii = i & _MASK
-                    for j in range(jb_lo, jb_hi):
-                        for l_ in range(lb_lo, lb_hi):
-                            c = P1[p, ii, j - j_lo, l_ - l_lo]
-                            nf = nxt[j - j_lo, l_ - l_lo]
-                            if nf != -_NONE and nf - i < c:
-                                c = nf - i
-                            c = c * h0
-                            P1[p, ii, j - j_lo, l_ - l_lo] = c * c
+                        last[jj, ll] = _NONE
+                        nxt[jj, ll] = -_NONE
+                # Forward: the last feature at or before i (branch-free update).
+                for i in range(w_lo, o_hi + 1):
+                    if o0 <= i < o0 + bm0:
+                        for j in range(jb_lo, jb_hi):
+                            row = mask[i - o0, j - o1]
+                            for l_ in range(lb_lo, lb_hi):
+                                f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
+                                last[j - j_lo, l_ - l_lo] = max(last[j - j_lo, l_ - l_lo],
+                                                                 f * (i - _NONE) + _NONE)
+                    elif invert:
+                        for j in range(jb_lo, jb_hi):
+                            for l_ in range(lb_lo, lb_hi):
+                                last[j - j_lo, l_ - l_lo] = i
+                    if i >= o_lo:
+                        p = idx1[i >> _SHIFT, b1, b2]
+                        ii = i & _MASK
+                        for j in range(jb_lo, jb_hi):
+                            for l_ in range(lb_lo, lb_hi):
+                                lf = last[j - j_lo, l_ - l_lo]
+                                P1[p, ii, j - j_lo, l_ - l_lo] = ((i - lf) if lf != _NONE
+                                                                  else U16_NONE)
+                # Backward: the next feature at or after i; keep the nearer, square.
+                for i in range(w_hi, o_lo - 1, -1):
+                    if o0 <= i < o0 + bm0:
+                        for j in range(jb_lo, jb_hi):
+                            row = mask[i - o0, j - o1]
+                            for l_ in range(lb_lo, lb_hi):
+                                f = np.int64(np.uint8(row[l_ - o2]) ^ flip)
+                                nxt[j - j_lo, l_ - l_lo] = min(nxt[j - j_lo, l_ - l_lo],
+                                                                f * (i + _NONE) - _NONE)
+                    elif invert:
+                        for j in range(jb_lo, jb_hi):
+                            for l_ in range(lb_lo, lb_hi):
+                                nxt[j - j_lo, l_ - l_lo] = i
+                    if i <= o_hi:
+                        p = idx1[i >> _SHIFT, b1, b2]
+                        ii = i & _MASK
+                        for j in range(jb_lo, jb_hi):
+                            for l_ in range(lb_lo, lb_hi):
+                                c = np.int64(P1[p, ii, j - j_lo, l_ - l_lo])
+                                nf = nxt[j - j_lo, l_ - l_lo]
+                                if nf != -_NONE and nf - i < c:
+                                    P1[p, ii, j - j_lo, l_ - l_lo] = nf - i
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _b_pass2(n0, n1, n2, h1, inv, R2, idx1, P1, idx2, P2):
-    """Windowed envelope along j from pool P1 into the bricks of R2 (pool P2)."""
+def _b_pass2(row_lo, row_hi, base2, n0, n1, n2, h1, inv, R2, idx1, P1, sq1, idx2, P2,
+             threads):
+    """Windowed envelope along j from pool P1 (counts, squared through ``sq1``) into the
+    bricks of R2 in brick rows [row_lo, row_hi) (pool P2, slot ``idx2 − base2``)."""
     nb0, nb1, nb2 = R2.shape
-    for q in prange(nb0 * nb2):
-        b0 = q // nb2
-        b2 = q % nb2
+    nt = min(threads, (row_hi - row_lo) * nb2)
+    for th in prange(nt):  # columns interleaved over the threads: balanced work
         f = np.empty((BRICK, n1))
         o = np.empty((BRICK, n1))
         v = np.empty(n1, np.int64)
         z = np.empty(n1 + 1)
         gs = np.empty(n1)
-        lw = min(BRICK, n2 - b2 * BRICK)
-        b = 0
-        while b < nb1:
-            if R2[b0, b, b2] < 0.0:
-                b += 1
-                continue
-            s = b
-            while b < nb1 and R2[b0, b, b2] >= 0.0:
-                b += 1
-            e = b - 1
-            w_lo, w_hi = _window(R2[b0, :, b2], s, e, n1, h1)
-            L = w_hi - w_lo + 1
-            o_lo = s * BRICK
-            cnt = min(e * BRICK + BRICK, n1) - o_lo
-            for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
-                ii = i & _MASK
-                for j in range(w_lo, w_hi + 1):
-                    p = idx1[b0, j >> _SHIFT, b2]
-                    jj = j & _MASK
+        for q in range(th, (row_hi - row_lo) * nb2, nt):
+            b0 = row_lo + q // nb2
+            b2 = q % nb2
+            lw = min(BRICK, n2 - b2 * BRICK)
+            b = 0
+            while b < nb1:
+                if R2[b0, b, b2] < 0.0:
+                    b += 1
+                    continue
+                s = b
+                while b < nb1 and R2[b0, b, b2] >= 0.0:
+                    b += 1
+                e = b - 1
+                w_lo, w_hi = _window(R2[b0, :, b2], s, e, n1, h1)
+                L = w_hi - w_lo + 1
+                o_lo = s * BRICK
+                cnt = min(e * BRICK + BRICK, n1) - o_lo
+                for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
+                    ii = i & _MASK
+                    for j in range(w_lo, w_hi + 1):
+                        p = idx1[b0, j >> _SHIFT, b2]
+                        jj = j & _MASK
+                        for ll in range(lw):
+                            f[ll, j - w_lo] = sq1[P1[p, ii, jj, ll]]
                     for ll in range(lw):
-                        f[ll, j - w_lo] = P1[p, ii, jj, ll]
-                for ll in range(lw):
-                    _envelope_at(f[ll], L, h1, v, z, gs, inv, o[ll], o_lo - w_lo, 1, cnt)
-                for t in range(cnt):
-                    j = o_lo + t
-                    p = idx2[b0, j >> _SHIFT, b2]
-                    jj = j & _MASK
-                    for ll in range(lw):
-                        P2[p, ii, jj, ll] = o[ll, t]
+                        _envelope_at(f[ll], L, h1, v, z, gs, inv, o[ll], o_lo - w_lo, 1, cnt)
+                    for t in range(cnt):
+                        j = o_lo + t
+                        p = idx2[b0, j >> _SHIFT, b2] - base2
+                        jj = j & _MASK
+                        for ll in range(lw):
+                            P2[p, ii, jj, ll] = o[ll, t]
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _b_pass3(n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0, o1, o2, invert, half, inv_step,
-             idxF, pool):
+def _b_pass3(row_lo, row_hi, base2, n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0, o1, o2,
+             invert, half, inv_step, idxF, pool, threads):
     """Windowed envelope along k from pool P2; the signed distance of the voxels that are not
     features (outside voxels of the outside transform, inside voxels of the inside one),
-    quantised into ``pool`` (int16 bricks, ``idxF``)."""
+    quantised into ``pool`` (int16 bricks, ``idxF``); brick rows [row_lo, row_hi), their pass-2
+    bricks at slot ``idx2 − base2`` of P2."""
     nb0, nb1, nb2 = R3.shape
     sign = -1.0 if invert else 1.0
-    for q in prange(nb0 * nb1):
-        b0 = q // nb1
-        b1 = q % nb1
+    nt = min(threads, (row_hi - row_lo) * nb1)
+    for th in prange(nt):  # columns interleaved over the threads: balanced work
         f = np.empty(n2)
         o = np.empty(n2)
         v = np.empty(n2, np.int64)
         z = np.empty(n2 + 1)
         gs = np.empty(n2)
-        b = 0
-        while b < nb2:
-            if R3[b0, b1, b] < 0.0:
-                b += 1
-                continue
-            s = b
-            while b < nb2 and R3[b0, b1, b] >= 0.0:
-                b += 1
-            e = b - 1
-            w_lo, w_hi = _window(R3[b0, b1, :], s, e, n2, h2)
-            L = w_hi - w_lo + 1
-            o_lo = s * BRICK
-            cnt = min(e * BRICK + BRICK, n2) - o_lo
-            for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
-                ii = i & _MASK
-                for j in range(b1 * BRICK, min(b1 * BRICK + BRICK, n1)):
-                    jj = j & _MASK
-                    for l_ in range(w_lo, w_hi + 1):
-                        f[l_ - w_lo] = P2[idx2[b0, b1, l_ >> _SHIFT], ii, jj, l_ & _MASK]
-                    _envelope_at(f, L, h2, v, z, gs, inv, o, o_lo - w_lo, 1, cnt)
-                    for t in range(cnt):
-                        l_ = o_lo + t
-                        if _is_feature(mask, o0, o1, o2, invert, i, j, l_):
-                            continue
-                        val = sign * (math.sqrt(o[t]) - half)
-                        pool[idxF[b0, b1, l_ >> _SHIFT], ii, jj, l_ & _MASK] = np.int16(
-                            np.rint(val * inv_step))
+        for q in range(th, (row_hi - row_lo) * nb1, nt):
+            b0 = row_lo + q // nb1
+            b1 = q % nb1
+            b = 0
+            while b < nb2:
+                if R3[b0, b1, b] < 0.0:
+                    b += 1
+                    continue
+                s = b
+                while b < nb2 and R3[b0, b1, b] >= 0.0:
+                    b += 1
+                e = b - 1
+                w_lo, w_hi = _window(R3[b0, b1, :], s, e, n2, h2)
+                L = w_hi - w_lo + 1
+                o_lo = s * BRICK
+                cnt = min(e * BRICK + BRICK, n2) - o_lo
+                for i in range(b0 * BRICK, min(b0 * BRICK + BRICK, n0)):
+                    ii = i & _MASK
+                    for j in range(b1 * BRICK, min(b1 * BRICK + BRICK, n1)):
+                        jj = j & _MASK
+                        for l_ in range(w_lo, w_hi + 1):
+                            f[l_ - w_lo] = P2[idx2[b0, b1, l_ >> _SHIFT] - base2, ii, jj,
+                                              l_ & _MASK]
+                        _envelope_at(f, L, h2, v, z, gs, inv, o, o_lo - w_lo, 1, cnt)
+                        for t in range(cnt):
+                            l_ = o_lo + t
+                            if _is_feature(mask, o0, o1, o2, invert, i, j, l_):
+                                continue
+                            val = sign * (math.sqrt(o[t]) - half)
+                            pool[idxF[b0, b1, l_ >> _SHIFT], ii, jj, l_ & _MASK] = np.int16(
+                                np.rint(val * inv_step))
 
 
 def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
@@ -453,18 +504,19 @@ def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
     return idx, count
 
 
-class Scratch:
-    """Grow-only float32 buffers reused across anatomies (fresh pages cost a pass to fault in)."""
-
-    def __init__(self) -> None:
-        self._bufs: dict[str, np.ndarray] = {}
-
-    def pool(self, name: str, count: int) -> np.ndarray:
-        size = max(count, 1) * BRICK ** 3
-        buf = self._bufs.get(name)
-        if buf is None or buf.size < size:
-            buf = self._bufs[name] = np.empty(size, np.float32)
-        return buf[:size].reshape(max(count, 1), BRICK, BRICK, BRICK)
+def _slabs(R: np.ndarray, limit: int) -> list[tuple[int, int, int]]:
+    """Brick-row ranges [lo, hi) of at most ``limit`` needed bricks each (or one row), with the
+    pool index of each range's first brick: (lo, hi, base)."""
+    per_row = (R >= 0.0).reshape(R.shape[0], -1).sum(axis=1)
+    out, lo, count, base = [], 0, 0, 0
+    for row, c in enumerate(per_row.tolist()):
+        if count and count + c > limit:
+            out.append((lo, row, base))
+            lo, base, count = row, base + count, 0
+        count += c
+    if count:
+        out.append((lo, len(per_row), base))
+    return out
 
 
 def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, spacing,
@@ -488,6 +540,8 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
     """
     scratch = scratch or Scratch()
     n = [int(x) for x in domain]
+    if max(n) >= U16_NONE:
+        raise ValueError(f"grid {n} too long for the band transform (< {U16_NONE} voxels)")
     h = [float(s) for s in spacing]
     o = [int(x) for x in offset]
     R2 = np.full(R3.shape, -1.0)
@@ -496,10 +550,18 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
     _plan_axis(R2.transpose(0, 2, 1), n[1], h[1], R1.transpose(0, 2, 1))
     idx1, c1 = _pool_index(R1)
     idx2, c2 = _pool_index(R2)
-    P1 = scratch.pool("P1", c1)
-    P2 = scratch.pool("P2", c2)
-    _b_pass1(mask, o[0], o[1], o[2], invert, n[0], n[1], n[2], h[0], R1, idx1, P1)
-    _b_pass2(n[0], n[1], n[2], h[1], _reciprocals(h[1], n[1]), R2, idx1, P1, idx2, P2)
-    _b_pass3(n[0], n[1], n[2], h[2], _reciprocals(h[2], n[2]), R3, idx2, P2, mask, o[0], o[1],
-             o[2], invert, float(half), 1.0 / float(step), idxF, pool)
-    return {"pass1_bricks": c1, "pass2_bricks": c2, "pass3_bricks": int((R3 >= 0).sum())}
+    P1 = scratch.pool("P1", c1, np.uint16)
+    threads = get_num_threads()  # the kernels hand brick columns to threads round-robin
+    _b_pass1(mask, o[0], o[1], o[2], invert, n[0], n[1], n[2], h[0], R1, idx1, P1, threads)
+    slabs = _slabs(R2, SLAB_BRICKS)
+    P2 = scratch.pool("P2", max(hi_b - base for hi_b, base in
+                                zip([b for _, _, b in slabs[1:]] + [c2], [b for *_, b in slabs],
+                                    strict=True)))
+    sq1, inv1, inv2 = _squares(h[0]), _reciprocals(h[1], n[1]), _reciprocals(h[2], n[2])
+    for lo, hi, base in slabs:
+        _b_pass2(lo, hi, base, n[0], n[1], n[2], h[1], inv1, R2, idx1, P1, sq1, idx2, P2,
+                 threads)
+        _b_pass3(lo, hi, base, n[0], n[1], n[2], h[2], inv2, R3, idx2, P2, mask, o[0], o[1],
+                 o[2], invert, float(half), 1.0 / float(step), idxF, pool, threads)
+    return {"pass1_bricks": c1, "pass2_bricks": c2, "pass3_bricks": int((R3 >= 0).sum()),
+            "slabs": len(slabs)}
