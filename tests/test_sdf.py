@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 
+from console.anatomy import sdf as sdf_module
 from console.anatomy.edt import signed_distance, squared_edt
 from console.anatomy.sdf import (
     BLEND_MM,
@@ -551,6 +552,35 @@ def test_small_volumes_default_to_one_exact_level_large_ones_to_two():
     p = np.array(small.T_image_ijk[:3, 3]) + 5.0
     np.testing.assert_allclose(big.query(p).distance_mm, small.query(p).distance_mm,
                                atol=0.05)
+
+
+def test_build_restores_numpy_huge_page_advice():
+    """The build allocates without numpy's huge-page advice (see sdf._small_pages) and puts the
+    process's setting back afterwards, whichever it was, also when the build fails."""
+    mod = pytest.importorskip("numpy._core.multiarray")
+    shape = (30, 30, 30)
+    seg = analytic_seg(shape, grid(shape), lambda p: np.linalg.norm(p, axis=1) <= 1.0)
+    seen = []
+    real_build_all = sdf_module._build_all
+
+    def spy(*args):
+        seen.append(mod._set_madvise_hugepage(False))  # the setting during the build
+        return real_build_all(*args)
+
+    for setting in (True, False):
+        mod._set_madvise_hugepage(setting)
+        sdf_module._build_all = spy
+        try:
+            build_sdf(seg, margin_mm=1.0, progress=False)
+            assert mod._set_madvise_hugepage(setting) is setting
+            sdf_module._build_all = lambda *a: 1 / 0
+            with pytest.raises(ZeroDivisionError):
+                build_sdf(seg, margin_mm=1.0, progress=False)
+            assert mod._set_madvise_hugepage(setting) is setting
+        finally:
+            sdf_module._build_all = real_build_all
+            mod._set_madvise_hugepage(True)
+    assert seen == [False, False]
 
 
 def test_stride_one_is_the_old_exact_field():
