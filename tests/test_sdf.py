@@ -703,3 +703,28 @@ def _random_mask_checks(seed, stride, spacing, slab):
     fine = weight >= 1.0
     assert fine[ref < 0].all()
     np.testing.assert_allclose(values[fine], ref[fine], atol=1e-3 / 2 + 1e-5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rows=st.lists(st.integers(0, 12), min_size=1, max_size=12), limit=st.integers(1, 20))
+def test_slabs_cover_every_needed_brick_once(rows, limit):
+    """The slabs of passes 2–3: consecutive row ranges, every needed brick in exactly one,
+    ≤ limit bricks per slab unless it is one row's (and empty rows), pool bases in C order."""
+    from console.anatomy.sparse_edt import _pool_index, _slabs
+
+    R = np.full((len(rows), 3, 4), -1.0)
+    for r, c in enumerate(rows):
+        R[r].reshape(-1)[:c] = 1.0
+    idx, total = _pool_index(R)
+    slabs = _slabs(R, limit)
+    assert sum(c for *_, c in slabs) == total
+    for (lo, hi, base, count), nxt in zip(slabs, [*slabs[1:], None][:len(slabs)],
+                                          strict=True):
+        assert lo < hi and (nxt is None or nxt[0] == hi)
+        assert count == sum(rows[lo:hi])
+        assert count <= limit or sum(c > 0 for c in rows[lo:hi]) == 1
+        got = idx[lo:hi][idx[lo:hi] >= 0]
+        assert got.size == count and (count == 0 or (got.min() == base
+                                                     and got.max() == base + count - 1))
+    if slabs:
+        assert sum(rows[:slabs[0][0]]) == 0 and sum(rows[slabs[-1][1]:]) == 0

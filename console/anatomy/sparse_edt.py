@@ -504,18 +504,19 @@ def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
     return idx, count
 
 
-def _slabs(R: np.ndarray, limit: int) -> list[tuple[int, int, int]]:
-    """Brick-row ranges [lo, hi) of at most ``limit`` needed bricks each (or one row), with the
-    pool index of each range's first brick: (lo, hi, base)."""
+def _slabs(R: np.ndarray, limit: int) -> list[tuple[int, int, int, int]]:
+    """Consecutive brick-row ranges [lo, hi) holding every needed brick of ``R`` (≥ 0), at most
+    ``limit`` of them per range unless one row holds more: (lo, hi, base, count), ``base`` the
+    pool index (C order, :func:`_pool_index`) of the range's first needed brick."""
     per_row = (R >= 0.0).reshape(R.shape[0], -1).sum(axis=1)
     out, lo, count, base = [], 0, 0, 0
     for row, c in enumerate(per_row.tolist()):
         if count and count + c > limit:
-            out.append((lo, row, base))
+            out.append((lo, row, base, count))
             lo, base, count = row, base + count, 0
         count += c
     if count:
-        out.append((lo, len(per_row), base))
+        out.append((lo, len(per_row), base, count))
     return out
 
 
@@ -554,11 +555,9 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
     threads = get_num_threads()  # the kernels hand brick columns to threads round-robin
     _b_pass1(mask, o[0], o[1], o[2], invert, n[0], n[1], n[2], h[0], R1, idx1, P1, threads)
     slabs = _slabs(R2, SLAB_BRICKS)
-    P2 = scratch.pool("P2", max(hi_b - base for hi_b, base in
-                                zip([b for _, _, b in slabs[1:]] + [c2], [b for *_, b in slabs],
-                                    strict=True)))
+    P2 = scratch.pool("P2", max((c for *_, c in slabs), default=0))
     sq1, inv1, inv2 = _squares(h[0]), _reciprocals(h[1], n[1]), _reciprocals(h[2], n[2])
-    for lo, hi, base in slabs:
+    for lo, hi, base, _ in slabs:
         _b_pass2(lo, hi, base, n[0], n[1], n[2], h[1], inv1, R2, idx1, P1, sq1, idx2, P2,
                  threads)
         _b_pass3(lo, hi, base, n[0], n[1], n[2], h[2], inv2, R3, idx2, P2, mask, o[0], o[1],
