@@ -276,6 +276,20 @@ def _window(R, s, e, n, h):
     return max(lo, 0), min(hi, n - 1)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _next_run(R, start):
+    """The first run s..e of needed bricks (R ≥ 0) along a line at or after brick ``start``;
+    e < s if there is none."""
+    n = R.shape[0]
+    b = start
+    while b < n and R[b] < 0.0:
+        b += 1
+    s = b
+    while b < n and R[b] >= 0.0:
+        b += 1
+    return s, b - 1
+
+
 @njit(cache=True, nogil=True)
 def _plan_axis(Rin, n, h, Rout):
     """Radii the previous pass must serve, from this pass's bricks (last axis = pass axis).
@@ -331,16 +345,14 @@ def _b_pass1(mask, o0, o1, o2, invert, n0, n1, n2, h0, R1, idx1, P1, threads):
             # feature (outside transform) or nothing but features (inside transform).
             jb_lo, jb_hi = max(j_lo, o1), min(j_hi, o1 + bm1)
             lb_lo, lb_hi = max(l_lo, o2), min(l_hi, o2 + bm2)
-            b = 0
-            while b < nb0:
-                if R1[b, b1, b2] < 0.0:
-                    b += 1
-                    continue
-                s = b
-                while b < nb0 and R1[b, b1, b2] >= 0.0:
-                    b += 1
-                e = b - 1
-                w_lo, w_hi = _window(R1[:, b1, b2], s, e, n0, h0)
+            line = R1[:, b1, b2]
+            after = 0
+            while True:  # each run s..e of needed bricks along the line
+                s, e = _next_run(line, after)
+                if e < s:
+                    break
+                after = e + 1
+                w_lo, w_hi = _window(line, s, e, n0, h0)
                 o_lo = s * BRICK
                 o_hi = min(e * BRICK + BRICK, n0) - 1
                 for i in range(o_lo, o_hi + 1):
@@ -416,16 +428,14 @@ def _b_pass2(row_lo, row_hi, base2, n0, n1, n2, h1, inv, R2, idx1, P1, sq1, idx2
             b0 = row_lo + q // nb2
             b2 = q % nb2
             lw = min(BRICK, n2 - b2 * BRICK)
-            b = 0
-            while b < nb1:
-                if R2[b0, b, b2] < 0.0:
-                    b += 1
-                    continue
-                s = b
-                while b < nb1 and R2[b0, b, b2] >= 0.0:
-                    b += 1
-                e = b - 1
-                w_lo, w_hi = _window(R2[b0, :, b2], s, e, n1, h1)
+            line = R2[b0, :, b2]
+            after = 0
+            while True:  # each run s..e of needed bricks along the line
+                s, e = _next_run(line, after)
+                if e < s:
+                    break
+                after = e + 1
+                w_lo, w_hi = _window(line, s, e, n1, h1)
                 L = w_hi - w_lo + 1
                 o_lo = s * BRICK
                 cnt = min(e * BRICK + BRICK, n1) - o_lo
@@ -465,16 +475,14 @@ def _b_pass3(row_lo, row_hi, base2, n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0,
         for q in range(th, (row_hi - row_lo) * nb1, nt):
             b0 = row_lo + q // nb1
             b1 = q % nb1
-            b = 0
-            while b < nb2:
-                if R3[b0, b1, b] < 0.0:
-                    b += 1
-                    continue
-                s = b
-                while b < nb2 and R3[b0, b1, b] >= 0.0:
-                    b += 1
-                e = b - 1
-                w_lo, w_hi = _window(R3[b0, b1, :], s, e, n2, h2)
+            line = R3[b0, b1, :]
+            after = 0
+            while True:  # each run s..e of needed bricks along the line
+                s, e = _next_run(line, after)
+                if e < s:
+                    break
+                after = e + 1
+                w_lo, w_hi = _window(line, s, e, n2, h2)
                 L = w_hi - w_lo + 1
                 o_lo = s * BRICK
                 cnt = min(e * BRICK + BRICK, n2) - o_lo
