@@ -2,7 +2,8 @@
 
 1. All critical anatomies of ``stacks/ear3_512`` (512×512×505, 0.096 mm): wall time of the
    build (loading the PNG stack is timed apart), peak memory, stored bytes.
-   Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored.
+   Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored. ``build_sdf`` alone: the segmentation's content
+   hash (the cache key, which :func:`load_or_build` computes before building) is timed apart.
    Accuracy of the stored two-level field (``--no-accuracy`` skips it): at every voxel centre
    of every anatomy's crop, against the exact full-resolution field of the same mask (the
    one-level kernel, :func:`console.anatomy.edt.signed_distance`): the largest error where the
@@ -90,7 +91,11 @@ def _child(task: str, data: str, label: str, margin: float, out):
         t = time.perf_counter()
         fields = build_sdf(seg, margin_mm=margin, progress=False)
         wall = time.perf_counter() - t
-        out.put({"wall_s": wall, "load_s": load_s, "peak_extra_mb": _rss_mb() - rss0,
+        t = time.perf_counter()
+        seg.content_hash()
+        hash_s = time.perf_counter() - t
+        out.put({"wall_s": wall, "load_s": load_s, "hash_s": hash_s,
+                 "peak_extra_mb": _rss_mb() - rss0,
                  "stored_bytes": fields.stored_bytes, "anatomies": len(fields.names),
                  "per_anatomy_s": fields.info["per_anatomy_s"]})
         return
@@ -195,6 +200,9 @@ def main() -> int:
           f"build {ear['wall_s']:.2f} s (median of {ear['runs_s']}; target <= 3 s), "
           f"peak +{ear['peak_extra_mb']:.0f} MB, stored {ear['stored_bytes'] / 1e9:.3f} GB "
           f"(target <= 0.5 GB); PNG load {ear['load_s']:.2f} s (not in the build time)")
+    print(f"  content hash of the segmentation {ear['hash_s']:.2f} s: not in the build time "
+          "(build_sdf takes it from its caller; load_or_build computes it first, as the cache "
+          "key, so a console start that misses the cache pays build + hash)")
     print(f"RT143_256 '{args.label}' signed distance, whole {scipy_res['shape']} volume:")
     print(f"  scipy distance_transform_edt (baseline) {scipy_res['wall_s']:.3f} s, "
           f"peak +{scipy_res['peak_extra_mb']:.0f} MB")

@@ -556,8 +556,11 @@ def test_small_volumes_default_to_one_exact_level_large_ones_to_two():
 
 def test_build_restores_numpy_huge_page_advice():
     """The build allocates without numpy's huge-page advice (see sdf._small_pages) and puts the
-    process's setting back afterwards, whichever it was, also when the build fails."""
+    process's setting back afterwards, whichever it was, also when the build fails and when
+    builds overlap; without the (private) numpy switch it builds as usual."""
     mod = pytest.importorskip("numpy._core.multiarray")
+    original = mod._set_madvise_hugepage(True)
+    mod._set_madvise_hugepage(original)
     shape = (30, 30, 30)
     seg = analytic_seg(shape, grid(shape), lambda p: np.linalg.norm(p, axis=1) <= 1.0)
     seen = []
@@ -567,20 +570,98 @@ def test_build_restores_numpy_huge_page_advice():
         seen.append(mod._set_madvise_hugepage(False))  # the setting during the build
         return real_build_all(*args)
 
-    for setting in (True, False):
-        mod._set_madvise_hugepage(setting)
-        sdf_module._build_all = spy
-        try:
+    try:
+        for setting in (True, False):
+            mod._set_madvise_hugepage(setting)
+            sdf_module._build_all = spy
             build_sdf(seg, margin_mm=1.0, progress=False)
             assert mod._set_madvise_hugepage(setting) is setting
             sdf_module._build_all = lambda *a: 1 / 0
             with pytest.raises(ZeroDivisionError):
                 build_sdf(seg, margin_mm=1.0, progress=False)
             assert mod._set_madvise_hugepage(setting) is setting
-        finally:
             sdf_module._build_all = real_build_all
-            mod._set_madvise_hugepage(True)
+            with sdf_module._small_pages():  # overlapping builds: the last one out restores
+                with sdf_module._small_pages():
+                    pass
+                assert mod._set_madvise_hugepage(False) is False
+            assert mod._set_madvise_hugepage(setting) is setting
+    finally:
+        sdf_module._build_all = real_build_all
+        mod._set_madvise_hugepage(original)
     assert seen == [False, False]
+    real_setter = sdf_module._numpy_hugepage_setter
+    try:
+        for missing in (lambda: None, lambda: (lambda flag: 1 / 0)):
+            sdf_module._numpy_hugepage_setter = missing
+            fields = build_sdf(seg, margin_mm=1.0, progress=False)
+            assert fields.query(np.zeros(3)).distance_mm[0] < 0
+    finally:
+        sdf_module._numpy_hugepage_setter = real_setter
+    assert mod._set_madvise_hugepage(original) is original
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), spacing=st.tuples(*[st.floats(0.05, 0.3)] * 3))
+def test_coarse_lattice_at_stride_one_is_the_full_kernel_bit_for_bit(seed, spacing):
+    """The sparse coarse transform (uint16 pass-1 counts, squared through a table) at stride 1
+    over a padded domain equals the full kernel's float32 squared EDT exactly."""
+    from console.anatomy.sparse_edt import coarse_squared_edt
+
+    rng = np.random.default_rng(seed)
+    mask = rng.random((17, 13, 19)) < rng.uniform(0.002, 0.2)
+    mask[8, 6, 9] = True
+    off = rng.integers(0, 5, 3)
+    shape = np.array(mask.shape) + off + rng.integers(0, 5, 3)
+    domain = np.zeros(tuple(shape), bool)
+    domain[off[0]:off[0] + 17, off[1]:off[1] + 13, off[2]:off[2] + 19] = mask
+    got = coarse_squared_edt(mask, off, 1, shape, spacing)
+    assert np.array_equal(got, squared_edt(domain, spacing))
+
+
+def test_band_and_coarse_transforms_refuse_what_they_cannot_represent():
+    """uint16 pass-1 counts: grids of 65535 voxels or more along an axis are refused, as are
+    NaN band radii (they would leave bricks unwritten)."""
+    from console.anatomy.sparse_edt import (
+        U16_NONE,
+        band_signed_distance_into,
+        coarse_squared_edt,
+    )
+
+    mask = np.ones((1, 1, 1), bool)
+    with pytest.raises(ValueError, match="too long"):
+        coarse_squared_edt(mask, (0, 0, 0), 4, (U16_NONE // 4 + 1, 1, 1), (0.1, 0.1, 0.1))
+    R3 = np.full((1, 1, 1), -1.0)
+    idx = np.full((1, 1, 1), -1, np.int32)
+    pool = np.zeros((1, 8, 8, 8), np.int16)
+    with pytest.raises(ValueError, match="too long"):
+        band_signed_distance_into(mask, (0, 0, 0), False, (U16_NONE, 1, 1), (0.1,) * 3,
+                                  np.full((U16_NONE // 8 + 1, 1, 1), -1.0), 0.05, 1e-3, idx,
+                                  pool)
+    R3[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        band_signed_distance_into(mask, (0, 0, 0), False, (8, 8, 8), (0.1,) * 3, R3, 0.05,
+                                  1e-3, idx, pool)
+
+
+def test_build_is_the_same_on_one_thread():
+    """The brick kernels hand columns to the threads round-robin: one thread or all gives the
+    same stored field, bit for bit."""
+    import numba
+
+    shape = (60, 56, 64)
+    seg = analytic_seg(shape, grid(shape, np.full(3, 0.1)),
+                       lambda p: (np.linalg.norm(p, axis=1) <= 1.6) | (np.abs(p[:, 0]) < 0.25))
+    all_threads = build_sdf(seg, margin_mm=1.5, progress=False, stride=4)
+    assert all_threads.info["work"]["shape"]["fine_bricks"] > 0
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = build_sdf(seg, margin_mm=1.5, progress=False, stride=4)
+    finally:
+        numba.set_num_threads(before)
+    assert np.array_equal(one.data, all_threads.data)
+    assert np.array_equal(one.bricks, all_threads.bricks)
 
 
 def test_stride_one_is_the_old_exact_field():

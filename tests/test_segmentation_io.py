@@ -134,12 +134,12 @@ def test_every_slicer_file_bbox_within_segment_extent(shared_data, rel):
     early = "space" not in header
     start = np.array([int(v) for v in header.get("Segmentation_Extent", "0 0 0 0 0 0")
                       .split()][0::2]) if early else np.zeros(3, int)
-    for n, (s, st) in enumerate(zip(seg.segments, seg.stats(), strict=True)):
+    for n, (s, stat) in enumerate(zip(seg.segments, seg.stats(), strict=True)):
         ext = np.array([int(v) for v in header[f"Segment{n}_Extent"].split()])
         lo, hi = ext[0::2] - start, ext[1::2] - start
-        assert np.all(np.array(st.bbox_ijk[0]) >= lo), s.name
-        assert np.all(np.array(st.bbox_ijk[1]) <= hi), s.name
-        assert st.volume_mm3 == pytest.approx(st.voxels * seg.voxel_volume_mm3)
+        assert np.all(np.array(stat.bbox_ijk[0]) >= lo), s.name
+        assert np.all(np.array(stat.bbox_ijk[1]) <= hi), s.name
+        assert stat.volume_mm3 == pytest.approx(stat.voxels * seg.voxel_volume_mm3)
 
 
 # --------------------------------------------------------------------------- label maps
@@ -340,10 +340,15 @@ def test_segmentation_invariants():
     with pytest.raises(SegmentationError, match="layer 1"):
         Segmentation([np.zeros((2, 2, 2), np.uint8)], [Segment("a", 1, (1,), (1, 1, 1))],
                      np.eye(4))
+    for label in (0, -2):
+        with pytest.raises(SegmentationError, match=f"'a' has label value {label}"):
+            Segmentation([np.zeros((2, 2, 2), np.int16)], [Segment("a", label, (0,), (1, 1, 1))],
+                         np.eye(4))
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), dtype=st.sampled_from([np.uint8, np.int16, np.uint16]),
+@given(seed=st.integers(0, 2**31 - 1),
+       dtype=st.sampled_from([np.uint8, np.int16, np.uint16, np.int32, np.uint32, np.int64]),
        order=st.sampled_from("CF"), data=st.data())
 def test_stats_of_chosen_segments_match_numpy(seed, dtype, order, data):
     """Counts and boxes of any chosen subset, over two layers, whatever the values around

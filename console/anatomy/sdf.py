@@ -40,7 +40,7 @@ build and load).
 
 Accuracy (asserted in tests/test_sdf.py, measured by bench/sdf_build.py):
 
-* Where ``c ≤ band_mm`` (default 1 mm) the values are those of the exact full-resolution field
+* Where ``c ≤ band_mm`` (default 0.8 mm) the values are those of the exact full-resolution field
   (the same kernel arithmetic; int16 at 1 µm). Every point inside an anatomy is there: ``c`` at
   an inside point is below the coarse cell diagonal ``D = k·|h|`` (≤ 0.69 mm < band_mm, by
   the field's 1-Lipschitz continuity between voxel centres), so interiors, where trilinear
@@ -82,6 +82,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -176,7 +177,8 @@ class SDFSet:
         fmeta: (A, 10) float64: coarse step, fine step (mm), blend edge (mm; coarse only at
             and beyond), 1/blend width (1/mm), bbox face box lo ijk (3), hi ijk (3).
         margin_mm: the crop margin M the fields were built with.
-        info: build parameters, hashes, timings (JSON-serialisable).
+        info: build parameters, the segmentation's content hash (None when the builder
+            was not given it), cache key, timings (JSON-serialisable).
 
     ``kernel_args`` is the tuple ``(geom, data, bricks, imeta, fmeta)`` that
     :func:`query_point` takes after the point and burr radius.
@@ -527,31 +529,60 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     )
 
 
-@contextlib.contextmanager
-def _small_pages():
-    """Allocate without numpy's transparent-huge-page advice for the duration (process-wide).
+_PAGES_LOCK = threading.Lock()
+_pages_users = 0  # builds inside _small_pages now
+_pages_saved: bool | None = None  # numpy's setting before the first of them
 
-    Why: numpy advises ``MADV_HUGEPAGE`` on every array of ≥ 4 MB, and with the common kernel
-    setting ``transparent_hugepage/defrag = madvise`` each first write to such an array may stall
-    in synchronous memory compaction. A build writes ≈ 1 GB of short-lived buffers once each; on
-    the 2-core VM the stalls took a fresh process's ear3_512 build from 2.6 s to 3.2–3.5 s, while
-    4 KB pages cost ≈ 0.3 ms per MB to fault. The build's arrays stay valid either way.
-    """
+
+def _numpy_hugepage_setter():
+    """numpy's (private) switch of its huge-page advice, or None where this numpy has none."""
     try:
         from numpy._core.multiarray import _set_madvise_hugepage
     except ImportError:  # numpy < 2
         try:
             from numpy.core.multiarray import _set_madvise_hugepage
         except ImportError:
-            _set_madvise_hugepage = None
-    if _set_madvise_hugepage is None:
-        yield
-        return
-    previous = _set_madvise_hugepage(False)
+            return None
+    return _set_madvise_hugepage
+
+
+def _set_hugepage_advice(enabled: bool) -> bool | None:
+    """Set numpy's huge-page advice; the previous setting, or None if it cannot be set."""
+    setter = _numpy_hugepage_setter()
+    if setter is None:
+        return None
+    try:
+        return bool(setter(bool(enabled)))
+    except Exception:  # a private API that changed: allocate as numpy pleases
+        return None
+
+
+@contextlib.contextmanager
+def _small_pages():
+    """Allocate without numpy's transparent-huge-page advice while any build is inside.
+
+    Why: numpy advises ``MADV_HUGEPAGE`` on every array of ≥ 4 MB, and with the common kernel
+    setting ``transparent_hugepage/defrag = madvise`` each first write to such an array may stall
+    in synchronous memory compaction. A build writes ≈ 1 GB of short-lived buffers once each; on
+    the 2-core VM the stalls took a fresh process's ear3_512 build from 2.6 s to 3.2–3.5 s, while
+    4 KB pages cost ≈ 0.3 ms per MB to fault. The stored arrays get 4 KB pages too, as they do
+    when a cached field is memory-mapped (the usual case), so queries see no difference. It only
+    changes how numpy's own allocations are backed (numba's kernels allocate their scratch
+    apart), and it is process-wide: concurrent builds share one switch (the last one out
+    restores the setting the first one in found).
+    """
+    global _pages_users, _pages_saved
+    with _PAGES_LOCK:
+        if _pages_users == 0:
+            _pages_saved = _set_hugepage_advice(False)
+        _pages_users += 1
     try:
         yield
     finally:
-        _set_madvise_hugepage(previous)
+        with _PAGES_LOCK:
+            _pages_users -= 1
+            if _pages_users == 0 and _pages_saved is not None:
+                _set_hugepage_advice(_pages_saved)
 
 
 def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
@@ -560,10 +591,15 @@ def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
     parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
     tables = []
     off_d = off_b = 0
+    built = {}
     for name in _progress(names, progress):
         t = time.perf_counter()
         lo, hi, start, stop = boxes[name]
-        one = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch)
+        built[name] = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch)
+        timings[name] = round(time.perf_counter() - t, 4)
+    for name in names:
+        lo, hi, start, stop = boxes[name]
+        one = built.pop(name)
         coarse, pool, table = one["coarse"], one["pool"], one["table"]
         npool = 0 if pool is None else len(pool)
         imeta.append([off_d, off_d + coarse.size, off_b, npool, *start.tolist(),
@@ -577,7 +613,6 @@ def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
             tables.append(table.reshape(-1))
             off_d += pool.size
             off_b += table.size
-        timings[name] = round(time.perf_counter() - t, 4)
         levels[name] = one["work"]
     data = np.concatenate(parts) if parts else np.zeros(0, np.int16)
     bricks = np.concatenate(tables) if tables else np.zeros(0, np.int32)

@@ -120,8 +120,9 @@ class Segmentation:
                         f"{where}: segment {seg.name!r} refers to layer {L}, "
                         f"but there are {len(self.layers)}"
                     )
-            if seg.label == 0:
-                raise SegmentationError(f"{where}: segment {seg.name!r} has label value 0")
+            if seg.label <= 0:
+                raise SegmentationError(f"{where}: segment {seg.name!r} has label value "
+                                        f"{seg.label} (label values are > 0; 0 is background)")
 
     # ---------------------------------------------------------------- geometry
     @property

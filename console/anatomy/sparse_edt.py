@@ -2,7 +2,8 @@
 
 Both transforms below are the separable algorithm of :mod:`console.anatomy.edt` (1-D
 nearest-feature distance along i, then the Felzenszwalb–Huttenlocher lower envelope of
-parabolas along j, then along k, each line's envelope in float64, float32 between passes), in
+parabolas along j, then along k, each line's envelope in float64; between passes the values
+the full kernel keeps in float32, see below for pass 1), in
 the same pass order and arithmetic, so that wherever they produce a value it is the value the
 full kernel produces (the same winning parabola, or one of equal value). They differ only in
 *where* they evaluate:
@@ -49,7 +50,8 @@ _BLOCK = 32  # lines gathered together along j so that reads use whole cache lin
 _NONE = -(1 << 40)  # "no feature seen yet" (a position far outside any grid)
 U16_NONE = 65535  # a pass-1 count meaning "no feature on this line" (grids are < 65535 long)
 #: Pass-2 bricks per slab of brick rows: passes 2 and 3 are local in i, so they run slab by
-#: slab through one small pass-2 pool (4 MB) that stays in cache instead of one pool per field.
+#: slab through one small pass-2 pool (4 MB; more only where one brick row alone holds more)
+#: instead of one pool for the whole field.
 SLAB_BRICKS = 2048
 
 
@@ -387,7 +389,7 @@ def _b_pass1(mask, o0, o1, o2, invert, n0, n1, n2, h0, R1, idx1, P1, threads):
                                 lf = last[j - j_lo, l_ - l_lo]
                                 P1[p, ii, j - j_lo, l_ - l_lo] = ((i - lf) if lf != _NONE
                                                                   else U16_NONE)
-                # Backward: the next feature at or after i; keep the nearer, square.
+                # Backward: the next feature at or after i; keep the nearer count.
                 for i in range(w_hi, o_lo - 1, -1):
                     if o0 <= i < o0 + bm0:
                         for j in range(jb_lo, jb_hi):
@@ -551,6 +553,8 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
     n = [int(x) for x in domain]
     if max(n) >= U16_NONE:
         raise ValueError(f"grid {n} too long for the band transform (< {U16_NONE} voxels)")
+    if np.isnan(R3).any():  # a NaN radius would silently leave its brick unwritten (0 mm)
+        raise ValueError("band radii hold NaN")
     h = [float(s) for s in spacing]
     o = [int(x) for x in offset]
     R2 = np.full(R3.shape, -1.0)
