@@ -129,7 +129,7 @@ def _accuracy(seg, margin) -> dict:
     rows = {}
     for name in fields.names:
         lv = fields.levels(name)
-        start = fields.imeta[fields.index(name), 4:7]
+        start = np.asarray(lv["crop_start"])
         mask = _crop_mask(seg, name, start, start + np.asarray(lv["crop_shape"]))
         ref = signed_distance(mask, seg.spacing_mm)
         values, _, weight = reconstruct_levels(fields, name)

@@ -118,10 +118,10 @@ def main() -> int:
         return query_point(p, r, *kernel, dist, dirs, far, np.inf)
 
     crops = []
-    for a, name in enumerate(fields.names):
+    for name in fields.names:
         vals, _ = fields.field(name)
-        start = fields.imeta[a, 4:7]  # the crop's start ijk
-        crops.append((vals.astype(np.float64), start.astype(np.float64)))
+        start = np.asarray(fields.levels(name)["crop_start"], np.float64)
+        crops.append((vals.astype(np.float64), start))
 
     def baseline(p):
         return scipy_query(fields, crops, p, r)

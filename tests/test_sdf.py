@@ -791,12 +791,12 @@ def _random_mask_checks(seed, stride, spacing, slab):
 def test_slabs_cover_every_needed_brick_once(rows, limit):
     """The slabs of passes 2–3: consecutive row ranges, every needed brick in exactly one,
     ≤ limit bricks per slab unless it is one row's (and empty rows), pool bases in C order."""
-    from console.anatomy.sparse_edt import _pool_index, _slabs
+    from console.anatomy.sparse_edt import _slabs, pool_index
 
     R = np.full((len(rows), 3, 4), -1.0)
     for r, c in enumerate(rows):
         R[r].reshape(-1)[:c] = 1.0
-    idx, total = _pool_index(R)
+    idx, total = pool_index(R >= 0.0)
     slabs = _slabs(R, limit)
     assert sum(c for *_, c in slabs) == total
     for (lo, hi, base, count), nxt in zip(slabs, [*slabs[1:], None][:len(slabs)],

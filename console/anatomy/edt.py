@@ -13,8 +13,6 @@ Units: ``spacing`` in mm per index step along (i, j, k); output in mm².
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
 
@@ -22,11 +20,16 @@ _INF = np.inf
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _envelope_line(f, n, h, v, z, out):
-    """Lower envelope of parabolas h²(x−q)² + f[q] sampled at x = 0..n−1, into ``out``.
+def envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
+    """Lower envelope of parabolas ``h²(x − q)² + f[q]`` (q = 0..n−1), sampled at
+    ``x = x0 + stride·t`` for t = 0..cnt−1 into ``out[t]``.
 
-    ``f`` entries that are +inf (no feature on that line so far) take no part; if all are,
-    ``out`` is +inf. ``v`` (int) and ``z`` (float, n+1) are scratch buffers.
+    Felzenszwalb–Huttenlocher's construction, with the intersection of parabolas p < q
+    ``s = ((f_q + h²q²) − (f_p + h²p²)) / (2h²(q − p))`` taken as a product with the
+    precomputed ``inv[q − p] = 1/(2h²(q − p))`` (:func:`reciprocals`; the division dominated
+    the loop) and ``f_p + h²p²`` kept per vertex in ``g``. +inf entries take no part; if all
+    are, ``out`` is +inf. ``v`` (int, n), ``z`` (float, n+1) and ``g`` (float, n) are
+    scratch.
     """
     h2 = h * h
     k = -1
@@ -34,33 +37,41 @@ def _envelope_line(f, n, h, v, z, out):
         fq = f[q]
         if fq == _INF:
             continue
+        gq = fq + h2 * q * q
         if k < 0:
             k = 0
             v[0] = q
+            g[0] = gq
             z[0] = -_INF
             z[1] = _INF
             continue
-        # z[0] = -inf, so the loop always stops with k >= 0.
-        p = v[k]
-        s = ((fq + h2 * q * q) - (f[p] + h2 * p * p)) / (2.0 * h2 * (q - p))
+        s = (gq - g[k]) * inv[q - v[k]]
         while s <= z[k]:
             k -= 1
-            p = v[k]
-            s = ((fq + h2 * q * q) - (f[p] + h2 * p * p)) / (2.0 * h2 * (q - p))
+            s = (gq - g[k]) * inv[q - v[k]]
         k += 1
         v[k] = q
+        g[k] = gq
         z[k] = s
         z[k + 1] = _INF
     if k < 0:
-        for x in range(n):
-            out[x] = _INF
+        for t in range(cnt):
+            out[t] = _INF
         return
     j = 0
-    for x in range(n):
+    for t in range(cnt):
+        x = x0 + stride * t
         while z[j + 1] < x:
             j += 1
         d = x - v[j]
-        out[x] = h2 * d * d + f[v[j]]
+        out[t] = h2 * d * d + f[v[j]]
+
+
+def reciprocals(h: float, n: int) -> np.ndarray:
+    """``inv[d] = 1/(2h²d)`` for d = 1..n (inv[0] unused) for :func:`envelope_at`."""
+    d = np.arange(max(int(n), 1) + 1, dtype=np.float64)
+    d[0] = 1.0
+    return 1.0 / (2.0 * float(h) ** 2 * d)
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -87,25 +98,26 @@ def _pass_first(feature, hi, out):
                 out[i, j, k] = c * c
 
 
-_BLOCK = 32  # k-lines handled together so that gathers read whole cache lines
+BLOCK = 32  # lines handled together so that gathers read whole cache lines
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _pass_axis1(g, hj):
+def _pass_axis1(g, hj, inv):
     """Envelope pass along j, in place; for each i, blocks of k-lines gathered together."""
     ni, nj, nk = g.shape
     for i in prange(ni):
-        f = np.empty((_BLOCK, nj))  # scratch allocated once per plane
+        f = np.empty((BLOCK, nj))  # scratch allocated once per plane
         out = np.empty(nj)
         v = np.empty(nj, np.int64)
         z = np.empty(nj + 1)
-        for k0 in range(0, nk, _BLOCK):
-            width = min(_BLOCK, nk - k0)
+        gs = np.empty(nj)
+        for k0 in range(0, nk, BLOCK):
+            width = min(BLOCK, nk - k0)
             for j in range(nj):
                 for b in range(width):
                     f[b, j] = g[i, j, k0 + b]
             for b in range(width):
-                _envelope_line(f[b], nj, hj, v, z, out)
+                envelope_at(f[b], nj, hj, v, z, gs, inv, out, 0, 1, nj)
                 f[b, :nj] = out
             for j in range(nj):
                 for b in range(width):
@@ -113,7 +125,7 @@ def _pass_axis1(g, hj):
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _pass_axis2(g, hk):
+def _pass_axis2(g, hk, inv):
     """Envelope pass along k (contiguous lines), in place."""
     ni, nj, nk = g.shape
     for i in prange(ni):
@@ -121,22 +133,21 @@ def _pass_axis2(g, hk):
         out = np.empty(nk)
         v = np.empty(nk, np.int64)
         z = np.empty(nk + 1)
+        gs = np.empty(nk)
         for j in range(nj):
             for k in range(nk):
                 f[k] = g[i, j, k]
-            _envelope_line(f, nk, hk, v, z, out)
+            envelope_at(f, nk, hk, v, z, gs, inv, out, 0, 1, nk)
             for k in range(nk):
                 g[i, j, k] = out[k]
 
 
-def squared_edt(feature: np.ndarray, spacing, out: np.ndarray | None = None) -> np.ndarray:
+def squared_edt(feature: np.ndarray, spacing) -> np.ndarray:
     """Squared distance (mm²) from each voxel centre to the nearest ``True`` voxel centre.
 
     Args:
         feature: boolean array (I, J, K).
         spacing: voxel size along i, j, k in mm.
-        out: optional C-contiguous float32 (I, J, K) buffer to write into (reused by callers
-            that build many fields, to spare fresh pages).
     Returns:
         float32 array (I, J, K); +inf everywhere if there is no feature voxel. (float32 halves
         the memory traffic; squared distances up to 10⁴ mm² keep ≈10⁻⁶ mm in the distance, and
@@ -146,15 +157,12 @@ def squared_edt(feature: np.ndarray, spacing, out: np.ndarray | None = None) -> 
     if feature.ndim != 3:
         raise ValueError(f"feature must be 3-D, got shape {feature.shape}")
     hi, hj, hk = (float(s) for s in spacing)
-    if out is None:
-        out = np.empty(feature.shape, np.float32)
-    elif out.shape != feature.shape or out.dtype != np.float32 or not out.flags.c_contiguous:
-        raise ValueError("out must be a C-contiguous float32 array of the feature's shape")
+    out = np.empty(feature.shape, np.float32)
     # Along i first (plain 1-D distances, plane-wise sweeps), then the envelope passes along
     # j and k, whose lines lie within contiguous i-planes: no strided gathers across planes.
     _pass_first(feature, hi, out)
-    _pass_axis1(out, hj)
-    _pass_axis2(out, hk)
+    _pass_axis1(out, hj, reciprocals(hj, feature.shape[1]))
+    _pass_axis2(out, hk, reciprocals(hk, feature.shape[2]))
     return out
 
 
@@ -168,64 +176,11 @@ def _signed_combine(d2_out, d2_in, off, half, out):
     for i in prange(ni):
         for j in range(nj):
             for k in range(nk):
-                out[i, j, k] = _signed_value(d2_out, d2_in, off, half, i, j, k)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _signed_value(d2_out, d2_in, off, half, i, j, k):
-    """Signed distance (mm) of voxel (i, j, k) from its two squared EDTs (see above)."""
-    a = d2_out[i, j, k]
-    if a > 0.0:
-        return np.sqrt(a) - half
-    return half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _max_value(values):
-    """Largest entry of a 3-D array."""
-    m = -np.inf
-    for i in prange(values.shape[0]):
-        m = max(m, values[i].max())
-    return m
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _signed_quantise(d2_out, d2_in, off, half, inv_step, out):
-    """The signed distance of :func:`_signed_combine`, written as int16 in steps of 1/inv_step."""
-    ni, nj, nk = out.shape
-    for i in prange(ni):
-        for j in range(nj):
-            for k in range(nk):
-                v = _signed_value(d2_out, d2_in, off, half, i, j, k)
-                out[i, j, k] = np.int16(np.rint(v * inv_step))
-
-
-def signed_distance_int16(mask: np.ndarray, spacing, inner: tuple[slice, ...], min_step: float,
-                          out: np.ndarray, work: np.ndarray | None = None) -> float:
-    """:func:`signed_distance` quantised straight into ``out`` (int16, C-contiguous, mask's shape).
-
-    The step is ``min_step`` (mm) unless the field spans more than 32000 steps, then coarser
-    so that nothing saturates. ``work`` is an optional float32 buffer of the mask's shape.
-    Returns the step used, mm.
-    """
-    d2_out, d2_in, off, half = _both_edts(mask, spacing, inner, work)
-    span = max(math.sqrt(_max_value(d2_out)), math.sqrt(_max_value(d2_in))) - half
-    step = max(float(min_step), span / 32000.0)
-    _signed_quantise(d2_out, d2_in, off, half, 1.0 / step, out)
-    return step
-
-
-def _both_edts(mask, spacing, inner, work=None):
-    """(d2 to inside over the mask, d2 to outside over ``inner``, inner's offset, h_min/2)."""
-    mask = np.ascontiguousarray(mask, dtype=np.bool_)
-    if not mask.any() or mask.all():
-        raise ValueError("signed_distance needs both inside and outside voxels")
-    if inner is None:
-        inner = _grown_bbox(mask)
-    d2_out = squared_edt(mask, spacing, work)  # outside voxels: distance to the nearest inside
-    d2_in = squared_edt(~mask[inner], spacing)
-    off = np.array([sl.start for sl in inner], np.int64)
-    return d2_out, d2_in, off, 0.5 * float(min(spacing))
+                a = d2_out[i, j, k]
+                if a > 0.0:
+                    out[i, j, k] = np.sqrt(a) - half
+                else:
+                    out[i, j, k] = half - np.sqrt(d2_in[i - off[0], j - off[1], k - off[2]])
 
 
 def _grown_bbox(mask: np.ndarray) -> tuple[slice, ...]:
@@ -256,7 +211,15 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
     Returns:
         float32 array (I, J, K), mm.
     """
-    d2_out, d2_in, off, half = _both_edts(mask, spacing, inner)
+    mask = np.ascontiguousarray(mask, dtype=np.bool_)
+    if not mask.any() or mask.all():
+        raise ValueError("signed_distance needs both inside and outside voxels")
+    if inner is None:
+        inner = _grown_bbox(mask)
+    d2_out = squared_edt(mask, spacing)  # outside voxels: distance to the nearest inside
+    d2_in = squared_edt(~mask[inner], spacing)
+    off = np.array([sl.start for sl in inner], np.int64)
+    half = 0.5 * float(min(spacing))
     out = np.empty(d2_out.shape, np.float32)
     _signed_combine(d2_out, d2_in, off, half, out)
     return out

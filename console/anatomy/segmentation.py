@@ -256,9 +256,9 @@ def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _stats_update(row, k0, k1, i, j, top, wanted, counts, lo, hi):
-    """Count and box-grow the wanted labels of row[k0:k1] (voxels (i, j, k))."""
-    for k in range(k0, k1):
+def _stats_update(row, i, j, top, wanted, counts, lo, hi):
+    """Count and box-grow the wanted labels of one row (voxels (i, j, k))."""
+    for k in range(row.shape[0]):
         v = row[k]
         if v <= 0 or v > top or not wanted[v]:  # (label values are > 0)
             continue
@@ -303,7 +303,7 @@ def _label_stats_kernel(layer, wanted):
                 for k in range(nk):
                     present |= np.uint64(1) << np.uint64(min(max(np.int64(row[k]), 0), 63))
                 if present & wanted_bits:
-                    _stats_update(row, 0, nk, i, j, top, wanted, counts, lo, hi)
+                    _stats_update(row, i, j, top, wanted, counts, lo, hi)
     counts = np.zeros(top + 1, np.int64)
     lo = np.full((top + 1, 3), np.iinfo(np.int64).max, np.int64)
     hi = np.full((top + 1, 3), -1, np.int64)

@@ -2,8 +2,8 @@
 
 Both transforms below are the separable algorithm of :mod:`console.anatomy.edt` (1-D
 nearest-feature distance along i, then the Felzenszwalb–Huttenlocher lower envelope of
-parabolas along j, then along k, each line's envelope in float64; between passes the values
-the full kernel keeps in float32, see below for pass 1), in
+parabolas along j, then along k: its :func:`~console.anatomy.edt.envelope_at`, each line in
+float64; between passes the values the full kernel keeps in float32, see below for pass 1), in
 the same pass order and arithmetic, so that wherever they produce a value it is the value the
 full kernel produces (the same winning parabola, or one of equal value). They differ only in
 *where* they evaluate:
@@ -42,11 +42,12 @@ import math
 import numpy as np
 from numba import get_num_threads, njit, prange
 
+from .edt import BLOCK, envelope_at, reciprocals
+
 BRICK = 8  # voxels per brick edge (a power of two: the query indexes bricks with shifts)
 _SHIFT = 3  # log2(BRICK)
 _MASK = BRICK - 1
 _INF = np.inf
-_BLOCK = 32  # lines gathered together along j so that reads use whole cache lines
 _NONE = -(1 << 40)  # "no feature seen yet" (a position far outside any grid)
 U16_NONE = 65535  # a pass-1 count meaning "no feature on this line" (grids are < 65535 long)
 #: Pass-2 bricks per slab of brick rows: passes 2 and 3 are local in i, so they run slab by
@@ -55,82 +56,21 @@ U16_NONE = 65535  # a pass-1 count meaning "no feature on this line" (grids are 
 SLAB_BRICKS = 2048
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
-    """Lower envelope of parabolas ``h²(x − q)² + f[q]`` (q = 0..n−1), sampled at
-    ``x = x0 + stride·t`` for t = 0..cnt−1 into ``out[t]``.
-
-    The construction is :func:`console.anatomy.edt._envelope_line`'s, with its intersection
-    ``s = ((f_q + h²q²) − (f_p + h²p²)) / (2h²(q − p))`` taken as a product with the
-    precomputed ``inv[q − p] = 1/(2h²(q − p))`` (the division dominated the loop) and
-    ``f_p + h²p²`` kept per vertex in ``g``; the sampled value is the same
-    ``h²(x − v)² + f[v]``. +inf entries take no part; if all are, ``out`` is +inf. ``v``
-    (int, n), ``z`` (float, n+1) and ``g`` (float, n) are scratch.
-    """
-    h2 = h * h
-    k = -1
-    for q in range(n):
-        fq = f[q]
-        if fq == _INF:
-            continue
-        gq = fq + h2 * q * q
-        if k < 0:
-            k = 0
-            v[0] = q
-            g[0] = gq
-            z[0] = -_INF
-            z[1] = _INF
-            continue
-        s = (gq - g[k]) * inv[q - v[k]]
-        while s <= z[k]:
-            k -= 1
-            s = (gq - g[k]) * inv[q - v[k]]
-        k += 1
-        v[k] = q
-        g[k] = gq
-        z[k] = s
-        z[k + 1] = _INF
-    if k < 0:
-        for t in range(cnt):
-            out[t] = _INF
-        return
-    j = 0
-    for t in range(cnt):
-        x = x0 + stride * t
-        while z[j + 1] < x:
-            j += 1
-        d = x - v[j]
-        out[t] = h2 * d * d + f[v[j]]
-
-
-def _reciprocals(h: float, n: int) -> np.ndarray:
-    """``inv[d] = 1/(2h²d)`` for d = 1..n (inv[0] unused) for :func:`_envelope_at`."""
-    d = np.arange(max(int(n), 1) + 1, dtype=np.float64)
-    d[0] = 1.0
-    return 1.0 / (2.0 * float(h) ** 2 * d)
-
-
 class Scratch:
-    """Named grow-only work buffers, reused from one anatomy's build to the next (a fresh page
-    costs a fault the first time it is written; reused ones are mapped already). A buffer
+    """Named grow-only brick pools, reused from one anatomy's build to the next (a fresh page
+    costs a fault the first time it is written; reused ones are mapped already). A pool
     handed out is valid until the same name is asked for again."""
 
     def __init__(self) -> None:
         self._bufs: dict[str, np.ndarray] = {}
 
-    def array(self, name: str, shape, dtype=np.float32) -> np.ndarray:
-        """A C-contiguous array of ``shape`` and ``dtype`` (contents undefined)."""
-        shape = tuple(int(v) for v in shape)
-        dtype = np.dtype(dtype)
-        nbytes = max(int(np.prod(shape)), 1) * dtype.itemsize
-        buf = self._bufs.get(name)
-        if buf is None or buf.size < nbytes:
-            buf = self._bufs[name] = np.empty(nbytes, np.uint8)
-        return buf[:nbytes].view(dtype)[:int(np.prod(shape))].reshape(shape)
-
     def pool(self, name: str, count: int, dtype=np.float32) -> np.ndarray:
         """(max(count, 1), BRICK, BRICK, BRICK) of ``dtype``, contents undefined."""
-        return self.array(name, (max(count, 1), BRICK, BRICK, BRICK), dtype)
+        count = max(int(count), 1)
+        buf = self._bufs.get(name)
+        if buf is None or buf.dtype != dtype or len(buf) < count:
+            buf = self._bufs[name] = np.empty((count, BRICK, BRICK, BRICK), dtype)
+        return buf[:count]
 
 
 def _squares(h: float) -> np.ndarray:
@@ -196,18 +136,18 @@ def _c_pass2(g, sq0, o1, k, h1, inv, out):
     m0, b1, b2 = g.shape
     m1 = out.shape[1]
     for t0 in prange(m0):
-        f = np.empty((_BLOCK, b1))
-        o = np.empty((_BLOCK, m1))
+        f = np.empty((BLOCK, b1))
+        o = np.empty((BLOCK, m1))
         v = np.empty(b1, np.int64)
         z = np.empty(b1 + 1)
         gs = np.empty(b1)
-        for l0 in range(0, b2, _BLOCK):
-            width = min(_BLOCK, b2 - l0)
+        for l0 in range(0, b2, BLOCK):
+            width = min(BLOCK, b2 - l0)
             for j in range(b1):
                 for b in range(width):
                     f[b, j] = sq0[g[t0, j, l0 + b]]
             for b in range(width):
-                _envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
+                envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
             for t1 in range(m1):
                 for b in range(width):
                     out[t0, t1, l0 + b] = o[b, t1]
@@ -228,7 +168,7 @@ def _c_pass3(g, o2, k, h2, inv, out):
         for t1 in range(m1):
             for l in range(b2):
                 f[l] = g[t0, t1, l]
-            _envelope_at(f, b2, h2, v, z, gs, inv, o, -o2, k, m2)
+            envelope_at(f, b2, h2, v, z, gs, inv, o, -o2, k, m2)
             for t2 in range(m2):
                 out[t0, t1, t2] = o[t2]
 
@@ -258,10 +198,10 @@ def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) ->
     g1 = np.empty((m[0], b[1], b[2]), np.uint16)
     _c_pass1(mask, o[0], k, g1)
     g2 = np.empty((m[0], m[1], b[2]), np.float32)
-    _c_pass2(g1, _squares(h[0]), o[1], k, h[1], _reciprocals(h[1], b[1]), g2)
+    _c_pass2(g1, _squares(h[0]), o[1], k, h[1], reciprocals(h[1], b[1]), g2)
     del g1
     g3 = np.empty((m[0], m[1], m[2]), np.float32)
-    _c_pass3(g2, o[2], k, h[2], _reciprocals(h[2], b[2]), g3)
+    _c_pass3(g2, o[2], k, h[2], reciprocals(h[2], b[2]), g3)
     return g3
 
 
@@ -449,7 +389,7 @@ def _b_pass2(row_lo, row_hi, base2, n0, n1, n2, h1, inv, R2, idx1, P1, sq1, idx2
                         for ll in range(lw):
                             f[ll, j - w_lo] = sq1[P1[p, ii, jj, ll]]
                     for ll in range(lw):
-                        _envelope_at(f[ll], L, h1, v, z, gs, inv, o[ll], o_lo - w_lo, 1, cnt)
+                        envelope_at(f[ll], L, h1, v, z, gs, inv, o[ll], o_lo - w_lo, 1, cnt)
                     for t in range(cnt):
                         j = o_lo + t
                         p = idx2[b0, j >> _SHIFT, b2] - base2
@@ -495,7 +435,7 @@ def _b_pass3(row_lo, row_hi, base2, n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0,
                         for l_ in range(w_lo, w_hi + 1):
                             f[l_ - w_lo] = P2[idx2[b0, b1, l_ >> _SHIFT] - base2, ii, jj,
                                               l_ & _MASK]
-                        _envelope_at(f, L, h2, v, z, gs, inv, o, o_lo - w_lo, 1, cnt)
+                        envelope_at(f, L, h2, v, z, gs, inv, o, o_lo - w_lo, 1, cnt)
                         for t in range(cnt):
                             l_ = o_lo + t
                             if _is_feature(mask, o0, o1, o2, invert, i, j, l_):
@@ -505,10 +445,11 @@ def _b_pass3(row_lo, row_hi, base2, n0, n1, n2, h2, inv, R3, idx2, P2, mask, o0,
                                 np.rint(val * inv_step))
 
 
-def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
-    """(int32 index of each needed brick into a pool, −1 elsewhere; number of bricks)."""
-    need = R >= 0.0
-    idx = np.full(R.shape, -1, np.int32)
+def pool_index(need: np.ndarray) -> tuple[np.ndarray, int]:
+    """(int32 index of each needed brick (``need`` True) into a pool, in C order, −1 elsewhere;
+    number of bricks)."""
+    need = np.asarray(need, dtype=np.bool_)
+    idx = np.full(need.shape, -1, np.int32)
     count = int(need.sum())
     idx[need] = np.arange(count, dtype=np.int32)
     return idx, count
@@ -517,7 +458,7 @@ def _pool_index(R: np.ndarray) -> tuple[np.ndarray, int]:
 def _slabs(R: np.ndarray, limit: int) -> list[tuple[int, int, int, int]]:
     """Consecutive brick-row ranges [lo, hi) holding every needed brick of ``R`` (≥ 0), at most
     ``limit`` of them per range unless one row holds more: (lo, hi, base, count), ``base`` the
-    pool index (C order, :func:`_pool_index`) of the range's first needed brick."""
+    pool index (C order, :func:`pool_index`) of the range's first needed brick."""
     per_row = (R >= 0.0).reshape(R.shape[0], -1).sum(axis=1)
     out, lo, count, base = [], 0, 0, 0
     for row, c in enumerate(per_row.tolist()):
@@ -561,14 +502,14 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
     _plan_axis(R3, n[2], h[2], R2)
     R1 = np.full(R3.shape, -1.0)
     _plan_axis(R2.transpose(0, 2, 1), n[1], h[1], R1.transpose(0, 2, 1))
-    idx1, c1 = _pool_index(R1)
-    idx2, c2 = _pool_index(R2)
+    idx1, c1 = pool_index(R1 >= 0.0)
+    idx2, c2 = pool_index(R2 >= 0.0)
     P1 = scratch.pool("P1", c1, np.uint16)
     threads = get_num_threads()  # the kernels hand brick columns to threads round-robin
     _b_pass1(mask, o[0], o[1], o[2], invert, n[0], n[1], n[2], h[0], R1, idx1, P1, threads)
     slabs = _slabs(R2, SLAB_BRICKS)
     P2 = scratch.pool("P2", max((c for *_, c in slabs), default=0))
-    sq1, inv1, inv2 = _squares(h[0]), _reciprocals(h[1], n[1]), _reciprocals(h[2], n[2])
+    sq1, inv1, inv2 = _squares(h[0]), reciprocals(h[1], n[1]), reciprocals(h[2], n[2])
     for lo, hi, base, _ in slabs:
         _b_pass2(lo, hi, base, n[0], n[1], n[2], h[1], inv1, R2, idx1, P1, sq1, idx2, P2,
                  threads)

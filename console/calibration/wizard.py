@@ -732,7 +732,7 @@ class _SweepStep(WizardStep):
             T = np.asarray(robot.measured_cp().T)
             G = self._goal_T(goal_q)
             d = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
-            a = math.radians(_angle_deg(T[:3, :3], G[:3, :3]))
+            a = relative_rotation_angle(T[:3, :3], G[:3, :3])
             return (d <= m.at_target_tol_mm and a <= m.at_target_tol_rad,
                     f"pose error {d:.3g} mm / {math.degrees(a):.3g}°")
         dq = np.abs(np.asarray(robot.measured_js().position) - goal_q)
