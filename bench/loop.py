@@ -31,8 +31,8 @@ sys.path.insert(0, str(HERE.parent))
 
 from console.anatomy.phantom import make_phantom  # noqa: E402
 from console.anatomy.sdf import load_or_build  # noqa: E402
+from console.app.trial import TrialSpec, run_trial  # noqa: E402
 from console.control.timing import LoopTimer, set_thread_realtime_priority  # noqa: E402
-from console.trial import TrialSpec, run_trial  # noqa: E402
 
 
 def busy(stop: threading.Event, counter: list, priority=None) -> None:

@@ -38,13 +38,13 @@ def free_port() -> int:
 
 
 def run_rate(rate_hz: float, seconds: float, seg, fields, env) -> dict:
-    from console.control.loop import ControlLoop, LoopConfig, LoopThread
     from console.control.params import LiveParams, ParamStore
     from console.frames import invert
+    from console.loop import ControlLoop, LoopConfig, LoopThread
+    from console.rigs import place_anatomy
     from console.robots import scenarios
     from console.robots.rems import RobotPacedTimer, make_rems_backend
     from console.robots.sim_node import make_sim
-    from console.trial import place_anatomy
 
     r = ros1.ros()
     ns = f"/REMS/Bench{int(rate_hz)}"

@@ -195,18 +195,13 @@ def cmd_sdf_export(args) -> int:
 
 
 def cmd_run(args) -> int:
-    """The console: loop thread against the simulator, viser scene and REST API on localhost."""
+    """The console: loop thread against the backend, viser scene and REST API on localhost
+    (the composition root, ``console/app/server.py``, builds and runs it)."""
     if args.summary:
         return _pipeline_summary(args)
-    from .anatomy.sdf import load_or_build
-    from .app import (
-        SIM_GROUND_TRUTH_WARNING,
-        Console,
-        ConsoleOptions,
-        ConsoleServer,
-        ServeOptions,
-        is_loopback,
-    )
+    from .app.network import is_loopback
+    from .app.server import ServeOptions, run_console, run_replay
+    from .surface import ConsoleOptions
 
     t_start = time.perf_counter()
     token = args.token
@@ -235,76 +230,33 @@ def cmd_run(args) -> int:
         if code:
             return code
     _check_ports(serve)  # fail at once, before the slow steps
+    open_browser = args.open_browser or (args.open_browser is None and _has_display())
     if args.replay:
-        return _serve_replay(args, serve, t_start)
-    from .warmup import start_if_cold
+        return run_replay(args.replay, args.sessions_dir, serve, load=_replay_loader(args),
+                          t_start=t_start)
+    return run_console(options, serve, load=lambda: _load(args), source=args.source,
+                       critical=args.critical or None, margin=args.margin,
+                       sessions_dir=args.sessions_dir, open_browser=open_browser,
+                       t_start=t_start)
 
-    if start_if_cold() is not None:  # first start: compile kernels beside the field build
-        print("first start: compiling the compiled kernels (cached for later starts)",
+
+def _replay_loader(args):
+    """``load(session)``: the replayed session's segmentation — ``--anatomy``, or by default
+    (``phantom``) the anatomy the session recorded."""
+    def load(session):
+        if args.source == "phantom" and session.meta.get("anatomy", {}).get("source"):
+            args.source = session.meta["anatomy"]["source"]
+        print(f"[1/2] loading anatomy {args.source} for the replay of {session.id} ...",
               flush=True)
-    print(f"[1/4] loading anatomy {args.source} ...", flush=True)
-    seg = _load(args)
-    print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    fields, cached = load_or_build(seg, args.critical or None, args.margin)
-    print(f"      {', '.join(fields.names)}: {'from cache' if cached else 'built'}",
-          flush=True)
-    print(f"[3/4] loop against the {args.backend} backend "
-          f"({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    try:
-        console = Console(seg, fields, options, source=args.source,
-                          sessions_dir=args.sessions_dir)
-    except (ImportError, RuntimeError) as exc:  # ROS missing, no master/robot, units
-        print(f"vfconsole: error: {args.backend} backend: {exc}", file=sys.stderr)
-        return EXIT_INPUT_ERROR
-    if options.sim_ground_truth:
-        print(f"WARNING: {SIM_GROUND_TRUTH_WARNING}: the geometry (T_image_robot, p_ee_tip) "
-              "and the load compensation are the simulator's own model, right only for "
-              f"`vfconsole sim-node` on {options.ns}.", file=sys.stderr, flush=True)
-    server = ConsoleServer(console, serve)
-    print(f"[4/4] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+        return _load(args)
 
-    def ready() -> None:
-        print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
-              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
-              "Ctrl-C stops (the robot is held first).", flush=True)
-        if args.open_browser or (args.open_browser is None and _has_display()):
-            import webbrowser
-
-            webbrowser.open(server.viewer_url)
-
-    return _serve_until_interrupted(server, ready)
-
-
-def _serve_replay(args, serve, t_start: float) -> int:
-    """``run --replay SESSION``: the recorded session through the console, no robot."""
-    from .app import ConsoleServer
-    from .replay import ReplayConsole
-    from .session import load_session, resolve
-
-    session = load_session(resolve(args.replay, args.sessions_dir))
-    for problem in session.problems:
-        print(f"warning: {session.id}: {problem}", file=sys.stderr)
-    if args.source == "phantom" and session.meta.get("anatomy", {}).get("source"):
-        args.source = session.meta["anatomy"]["source"]  # the recorded anatomy by default
-    print(f"[1/2] loading anatomy {args.source} for the replay of {session.id} ...",
-          flush=True)
-    console = ReplayConsole(session, _load(args))
-    server = ConsoleServer(console, serve)
-    print(f"[2/2] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-
-    def ready() -> None:
-        print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s (REPLAY of "
-              f"{session.id}: no robot)\n"
-              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
-              "Ctrl-C stops.", flush=True)
-
-    return _serve_until_interrupted(server, ready)
+    return load
 
 
 def _check_rems(options) -> int:
     """``run --backend rems``'s early checks: the calibration loads, ROS 1 imports (the
     install hint otherwise). 0 when fine, else the exit status (message printed)."""
-    from .app import rig_calibration_or_none
+    from .rigs.calibration_file import rig_calibration_or_none
     from .robots import ros1
 
     if options.calibration:
@@ -312,7 +264,7 @@ def _check_rems(options) -> int:
         rig_calibration_or_none(options.calibration, options.burr_radius_mm,
                                 options.calibrate)
     if options.calibrate:
-        from .calibration.console_wizard import read_rems_points
+        from .surface.calibration import read_rems_points
 
         # A bad, short or planar pin file: exit 2 naming it, before the slow steps.
         for w in read_rems_points(options.fiducials, options.landmark)["warnings"]:
@@ -332,46 +284,12 @@ def _has_display() -> bool:
 
 
 def _check_ports(serve) -> None:
-    from .app import PortBusyError, port_free
+    from .app.network import PortBusyError, port_free
 
     for port, option in ((serve.port, "--port"), (serve.api_port, "--api-port")):
         if not port_free(serve.host, port):
             raise PortBusyError(f"port {port} on {serve.host} is in use (another vfconsole?): "
                                 f"pass {option} with a free port")
-
-
-def _serve_until_interrupted(server, ready) -> int:
-    """Start ``server``, call ``ready()``, block until Ctrl-C or SIGTERM, then stop cleanly
-    (robot held, servers closed) — also when the signal comes during start-up."""
-    import signal
-
-    def terminate(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, terminate)
-    code = 0
-    try:
-        server.start()
-        ready()
-        while True:
-            time.sleep(0.2)
-            loop_thread = server.console.thread
-            if loop_thread is not None and not loop_thread.is_alive():
-                print(f"vfconsole: the control loop stopped: {loop_thread.error!r}",
-                      file=sys.stderr)
-                code = 1
-                break
-            if server.ui_error is not None:
-                print(f"vfconsole: the UI thread failed: {server.ui_error!r}", file=sys.stderr)
-                code = 1
-                break
-    except KeyboardInterrupt:
-        print("\nstopping: robot held ...", flush=True)
-    finally:
-        server.stop()
-        signal.signal(signal.SIGTERM, previous)
-    print("vfconsole stopped.", flush=True)
-    return code
 
 
 def _pipeline_summary(args) -> int:
@@ -413,8 +331,8 @@ def _pipeline_summary(args) -> int:
 def cmd_trial(args) -> int:
     """A headless trial: the loop against the simulator, driven by a scripted surgeon."""
     from .anatomy.sdf import load_or_build
+    from .app.trial import TrialSpec, run_trial
     from .control.virtual_fixture import FixtureParams, preset
-    from .trial import TrialSpec, run_trial
 
     seg = _load(args)
     fields, _ = load_or_build(seg, None, args.margin)
@@ -653,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from .anatomy.sdf import SDFError
     from .anatomy.segmentation import SegmentationError
-    from .app import PortBusyError
+    from .app.network import PortBusyError
 
     try:
         return args.func(args)

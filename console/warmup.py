@@ -43,10 +43,10 @@ def compile_kernels() -> None:
     from .anatomy.meshes import BoneMesher, anatomy_meshes
     from .anatomy.phantom import make_phantom
     from .anatomy.sdf import build_sdf
-    from .app import Console
     from .drilling.metrics import TrialMetrics
     from .drilling.volume import DrillVolume
     from .robots.sim import SimulatedREMS
+    from .surface import Console
 
     seg = make_phantom(0.5)
     sim = SimulatedREMS()

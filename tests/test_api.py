@@ -16,17 +16,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from console.api import make_api
-from console.app import (
-    CommandError,
-    Console,
-    ConsoleServer,
-    PortBusyError,
-    ServeOptions,
-    bind_socket,
-    is_loopback,
-    start_point,
-)
+from console.app.network import PortBusyError, bind_socket, is_loopback
+from console.app.server import ConsoleServer, ServeOptions
 from console.cli import main
+from console.rigs import start_point
+from console.surface import CommandError, Console
 
 LAB = "Bony Labyrinth"
 

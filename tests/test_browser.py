@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from console.anatomy.phantom import make_phantom
-from console.launch import ConsoleProcess
+from console.app.launch import ConsoleProcess
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-quic",

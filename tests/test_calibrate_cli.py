@@ -8,7 +8,6 @@ import argparse
 import json
 import re
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -317,30 +316,6 @@ def test_help_lists_the_actions(capsys):
         build_parser().parse_args(["calibrate", "--help"])
     out = capsys.readouterr().out
     assert "pivot" in out and "register" in out
-
-
-def test_hand_eye_slot(monkeypatch, capsys):
-    calls = []
-
-    def add_handeye_action(actions):
-        calls.append(actions)
-        p = actions.add_parser("hand-eye", help="fake")
-        p.set_defaults(func=lambda args: 0)
-
-    fake = types.ModuleType("console.calibration.handeye")
-    fake.add_handeye_action = add_handeye_action
-    monkeypatch.setitem(sys.modules, "console.calibration.handeye", fake)
-    args = build_parser().parse_args(["calibrate", "hand-eye"])
-    assert calls and args.func(args) == 0
-    # Absent module (or absent function): no action, no error.
-    monkeypatch.setitem(sys.modules, "console.calibration.handeye", None)
-    with pytest.raises(SystemExit):
-        build_parser().parse_args(["calibrate", "hand-eye"])
-    capsys.readouterr()
-    monkeypatch.setitem(sys.modules, "console.calibration.handeye",
-                        types.ModuleType("console.calibration.handeye"))
-    with pytest.raises(SystemExit):
-        build_parser().parse_args(["calibrate", "hand-eye"])
 
 
 def test_through_vfconsole_main(capsys, tmp_path, monkeypatch):

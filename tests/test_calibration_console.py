@@ -1,4 +1,4 @@
-"""The calibration wizard in the console (console/calibration/console_wizard.py, the loop's
+"""The calibration wizard in the console (console/surface/calibration.py, the loop's
 calibration motion, /api/calibration, the Calibration tab).
 
 The loop is ticked by hand (no thread): each "UI tick" runs 33 loop ticks (33 ms of robot
@@ -20,7 +20,6 @@ import viser
 from fastapi.testclient import TestClient
 
 from console.api import make_api
-from console.app import Console
 from console.calibration.wizard import (
     GravitySweepSettings,
     HandEyePlanSettings,
@@ -30,6 +29,7 @@ from console.calibration.wizard import (
 from console.frames import apply, invert
 from console.robots import kinematics as kin
 from console.robots.base import OperatingState
+from console.surface import Console
 
 FAST = WizardSettings(
     gravity=GravitySweepSettings(motion=MotionSettings(
@@ -333,7 +333,7 @@ def test_a_recording_carries_the_calibration_in_force(full, tmp_path):
     """meta.json of a session started after Apply names each result in force with its
     metrics, and the transforms the loop uses."""
     from console.session import load_session
-    from console.session.live import LiveSessions
+    from console.surface.recording import LiveSessions
 
     c, _, _, _ = full
     live = LiveSessions(c, tmp_path / "sessions")

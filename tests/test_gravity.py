@@ -25,8 +25,8 @@ from console.calibration.gravity import (
     plan_sweep,
     roll_tilt_from_pose,
 )
-from console.control.loop import LoopConfig
 from console.frames import axis_angle_to_matrix, make_transform
+from console.loop import LoopConfig
 from console.robots.sim import SimulatedREMS
 
 ROLL, TILT = (-0.6, 0.6), (-0.5, 0.5)  # rad: the sweep box

@@ -17,7 +17,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from console.calibration import handeye
 from console.calibration.errors import CalibrationError
 from console.calibration.handeye import (
     HandEyeThresholds,
@@ -267,9 +266,10 @@ def _parser(add=add_handeye_action):
     return p
 
 
-def test_action_reachable_from_handeye_module():
-    # console/calibration/commands.py looks for handeye.add_handeye_action (a lazy wrapper).
-    args = _parser(handeye.add_handeye_action).parse_args(
+def test_action_reachable_from_the_vfconsole_parser():
+    from console.cli import build_parser
+
+    args = build_parser().parse_args(
         ["calibrate", "hand-eye", "--robot", "r.csv", "--tracker", "t", "--json"])
     assert args.func.__name__ == "cmd_hand_eye" and args.json and args.min_poses == 20
 

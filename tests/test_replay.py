@@ -7,10 +7,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from console.api import make_api
-from console.app import CommandError
-from console.replay import ReplayConsole, ReplayPlayer
+from console.app.trial import TrialSpec, run_trial
+from console.rigs.replay import ReplayPlayer
 from console.session import load_session
-from console.trial import TrialSpec, run_trial
+from console.surface import CommandError
+from console.surface.replay import ReplayConsole
 
 
 class FakeClock:
@@ -155,7 +156,7 @@ def test_replay_in_the_ui_shows_replay_and_moves_the_drill(replay):
 
 
 def test_vfconsole_run_replay(recorded, tmp_path):
-    from console.launch import ConsoleProcess
+    from console.app.launch import ConsoleProcess
 
     _, session = recorded
     proc = ConsoleProcess(["--replay", session.id, "--sessions-dir", str(session.path.parent)],

@@ -68,11 +68,11 @@ def _params(fields):
 def ros_rig(seg, fields, backend, start_image):
     """The loop on the REMS backend, wired as ``trial.sim_rig`` (ground-truth load
     compensation from the same simulator model the node runs)."""
-    from console.control.loop import ControlLoop, LoopConfig
     from console.control.params import ParamStore
     from console.frames import invert
+    from console.loop import ControlLoop, LoopConfig
+    from console.rigs import place_anatomy
     from console.robots.sim_node import make_sim
-    from console.trial import place_anatomy
 
     model = make_sim(seed=0)
     T_robot_image = place_anatomy(model, start_image)
@@ -91,7 +91,7 @@ def ros_rig(seg, fields, backend, start_image):
 
 
 def start_thread(loop, backend):
-    from console.control.loop import LoopThread
+    from console.loop import LoopThread
     from console.robots.rems import RobotPacedTimer
 
     th = LoopThread(loop, timer=RobotPacedTimer(backend, 1.0 / RATE_HZ))
@@ -172,7 +172,7 @@ def test_not_enabled_no_command_and_gui_enable(rems, phantom):
 def test_rate_hand_force_and_fixture_match_in_process(rems, phantom):
     """Hand pulls the burr into the labyrinth: the robot moves by its admittance, the
     console's F_C stops it short of the surface, as the in-process simulator does."""
-    from console.trial import sim_rig
+    from console.rigs import sim_rig
 
     node, backend = rems
     seg, fields = phantom

@@ -25,10 +25,11 @@ import pytest
 from ros_fixtures import RATE_HZ, ROOT, Node, master_env, require_ros
 from test_calib_store import TOOL, _full_store, results  # noqa: F401  (a fixture)
 
-from console.app import NEEDS_CALIBRATION, SIM_GROUND_TRUTH_WARNING
+from console.app.launch import ConsoleProcess, free_port
 from console.cli import main
-from console.launch import ConsoleProcess, free_port
+from console.rigs.calibration_file import NEEDS_CALIBRATION
 from console.robots import ros1
+from console.surface import SIM_GROUND_TRUTH_WARNING
 
 LAB = "Bony Labyrinth"
 
@@ -102,8 +103,8 @@ def test_a_complete_calibration_gives_the_loop_its_chain(tmp_path, results):  # 
     """A real store file (simulated pivot, hand-eye, gravity, registration; the store
     tests' ``results``): the loop's T_robot_image, p_ee_tip and load compensation are the
     calibration's, near the simulator's truth."""
-    from console.app import load_rig_calibration
     from console.frames import apply
+    from console.rigs.calibration_file import load_rig_calibration
 
     res = results
     path = tmp_path / "setup.json"
@@ -253,16 +254,16 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
     from fastapi.testclient import TestClient
 
     from console.api import make_api
-    from console.app import Console, ConsoleOptions, start_point
+    from console.rigs import place_anatomy, start_point
     from console.robots.sim_node import make_sim
-    from console.trial import place_anatomy
+    from console.surface import Console, ConsoleOptions
     from console.ui import ConsoleUI, open_server
 
     seg, fields = phantom
     model = make_sim()
     T_robot_image = place_anatomy(model, start_point(seg))
     bias = model.sensor_bias()
-    import console.app
+    from console.rigs import calibration_file
 
     loaded = []
 
@@ -271,7 +272,7 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
         return (T_robot_image, model.T_ee_tip[:3, 3],
                 lambda T, w: w - model.ground_truth_load(T) - bias, f"calibration {path}")
 
-    monkeypatch.setattr(console.app, "load_rig_calibration", load)
+    monkeypatch.setattr(calibration_file, "load_rig_calibration", load)
 
     ns = "/REMS/Calibrated"
     node = Node(rosmaster, ns)
@@ -325,8 +326,6 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
     measured_cp``): the gravity sweep and the hand-eye pose plan move the robot by
     ``move_cp`` over ROS, and the hand-eye recovers the sim node's ground truth; an
     incomplete set cannot be applied."""
-    from console.app import UNCALIBRATED_WARNING, CommandError, Console, ConsoleOptions
-    from console.calibration.console_wizard import default_points
     from console.calibration.errors import CalibrationError
     from console.calibration.wizard import (
         GravitySweepSettings,
@@ -335,6 +334,8 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
         WizardSettings,
     )
     from console.robots import sim_node
+    from console.surface import UNCALIBRATED_WARNING, CommandError, Console, ConsoleOptions
+    from console.surface.calibration import default_points
 
     seg, fields = phantom
     stats = {s.name: s for s in seg.stats()}
@@ -431,7 +432,7 @@ def test_calibrate_option_checks(capsys, tmp_path):
 
 
 def test_options_that_would_be_ignored_are_refused():
-    from console.app import ConsoleOptions
+    from console.surface import ConsoleOptions
 
     with pytest.raises(ValueError, match="--tracker-prefix.*--backend rems --calibrate"):
         ConsoleOptions(tracker_prefix="/ndi")

@@ -1,6 +1,6 @@
 """Trackers over CRTK topics (issue 7 §3) against the real sim node over a real rosmaster.
 
-``console.robots.rems.TrackerTopics`` is the project's ``Tracker`` (``console/tracking/base``)
+``console.tracking.crtk.TrackerTopics`` is the project's ``Tracker`` (``console/tracking/base``)
 fed by ``/atracsys/<marker>/measured_cp`` (PoseStamped). Checked here, end to end over ROS:
 the drill and reference marker poses equal the simulator's ground truth (``sim_node``'s
 ``T_TRACKER_ROBOT``, ``T_ROBOT_REF``, ``T_EE_MARKER`` and the true tip on ``<ns>/sim/stats``)
@@ -64,7 +64,7 @@ def node(rosmaster):
 
 
 def _tracker(**kw):
-    from console.robots.rems import TrackerConfig, TrackerTopics
+    from console.tracking.crtk import TrackerConfig, TrackerTopics
 
     return TrackerTopics(TrackerConfig(**kw))
 

@@ -8,8 +8,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from console.api import make_api
-from console.app import Console
 from console.session import SessionError, load_session
+from console.surface import Console
 
 
 @pytest.fixture()

@@ -11,9 +11,9 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from console.control.loop import Snapshot
 from console.control.params import LiveParams, ParamEvent
 from console.control.safety import SafetyEvent
+from console.loop import Snapshot
 from console.session import Recorder, SessionError, load_session, resolve
 from console.session import schema as sch
 from console.session.reader import read_samples
@@ -337,7 +337,7 @@ def test_reader_errors_name_the_folder(tmp_path):
 
 
 def test_sink_errors_never_reach_the_loop(phantom):
-    from console.trial import sim_rig
+    from console.rigs import sim_rig
 
     seg, fields = phantom
     params = LiveParams.from_preset(fields.names, drill_on=True)

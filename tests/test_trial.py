@@ -16,15 +16,15 @@ import pytest
 
 from console.anatomy.phantom import make_phantom
 from console.anatomy.sdf import load_or_build
+from console.app.trial import TrialSpec, run_trial
 from console.cli import main
-from console.control.loop import ControlLoop, LoopConfig
 from console.control.params import LiveParams, ParamStore
 from console.control.virtual_fixture import FixtureParams
+from console.loop import ControlLoop, LoopConfig
 from console.robots import scenarios
 from console.robots.base import Backend, OperatingState
 from console.robots.sim import SimulatedREMS
 from console.robots.sim_physics import load_wrench_robot, wrench_robot_to_ee
-from console.trial import TrialSpec, run_trial
 
 
 def sim_loop(fields):
@@ -108,7 +108,7 @@ def test_sustained_overrun_latches_isolated_does_not(phantom):
 def test_injected_overrun_in_real_time_latches(phantom):
     """The simulator's overrun hook stalls each step 2 ms: the real-time loop thread falls
     behind every tick and the safety layer latches a sustained overrun (no rate asserted)."""
-    from console.control.loop import LoopThread
+    from console.loop import LoopThread
 
     seg, fields = phantom
     sim, loop = sim_loop(fields)
@@ -442,8 +442,8 @@ def test_trial_spec_refuses_a_bad_realtime_priority():
 def test_reference_tracking_known_answer_and_staleness():
     """``T_image_robot = T_image_ref @ inv(T_tracker_ref) @ T_tracker_robot`` from the latest
     pose; a pose that is not ok, or older than ``stale_s``, gives None and the reason."""
-    from console.control.loop import ReferenceTracking
     from console.frames import axis_angle_to_matrix, invert, make_transform
+    from console.loop import ReferenceTracking
     from console.tracking.base import MarkerPose, invalid_pose
 
     class FakeTracker:
@@ -540,7 +540,7 @@ def test_calibration_motion_waits_for_its_own_resume_to_show(phantom, lag, abort
     """Entering calibration motion resumes the robot the loop had paused; a robot that still
     reads PAUSED for a while after (its state message on the way) is not "paused by someone
     else" for RESUME_GRACE_S; one still paused after that aborts the mode with that reason."""
-    from console.control.loop import RESUME_GRACE_S
+    from console.loop import RESUME_GRACE_S
 
     seg, fields = phantom
     sim = _LaggyState(lag)
@@ -573,7 +573,7 @@ def test_calibration_motion_waits_for_its_own_resume_to_show(phantom, lag, abort
 def test_a_dying_loop_thread_pauses_the_robot(phantom):
     """An exception in a tick stops the loop thread: a zero wrench is not zero motion on the
     compliance path, so the robot is paused too, and the error is kept for the console."""
-    from console.control.loop import LoopThread
+    from console.loop import LoopThread
 
     seg, fields = phantom
     sim, loop = sim_loop(fields)

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import viser
 
-from console.app import Console
 from console.control.params import ParamEvent
+from console.surface import Console
 from console.ui import LABELS, TAB_NAMES, ConsoleUI, PortInUseError, open_server
 from console.ui import scene as scene_mod
 

@@ -1046,7 +1046,7 @@ def _value(data, bricks, imeta, fmeta, a, x, y, z):
     return _sample(data, bricks, imeta, fmeta, a, x, y, z)[0]
 
 
-@njit(cache=True)  # holds the GIL: see DESIGN §6 note in console/control/loop.py
+@njit(cache=True)  # holds the GIL: see DESIGN §6 note in console/loop/control_loop.py
 def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, out_far,
                 smooth_below_mm=np.inf):
     """Query every anatomy at image point ``p`` (3,) mm; fills the outputs, allocates nothing.

@@ -1,4 +1,4 @@
-"""The ``vfconsole calibrate`` command for recorded data (issue 5 §5).
+"""The ``vfconsole calibrate`` command for recorded data.
 
 ``vfconsole calibrate pivot POSES_DIR_OR_FILE [--method aos|ransac|sphere] [--json]``
     POSES: a folder of 4×4 text files (``T_tracker_marker``, mm; taken in natural file-name
@@ -13,7 +13,7 @@
     unless ``--unordered``; ``--targets``: markups whose points are the TRE targets (image
     frame); ``--fle``: RMS 3-D fiducial localisation error, mm (default: estimated from FRE).
 ``vfconsole calibrate hand-eye …``
-    Added by :func:`console.calibration.handeye.add_handeye_action` when that module has it.
+    :mod:`.handeye_cli` (``vfconsole calibrate hand-eye --help``).
 
 ``--json`` prints one document carrying every metric by its exact name (``PivotResult`` /
 ``RegistrationResult.as_dict()`` plus the input paths); without it a readable summary.
@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError
+from .handeye_cli import add_handeye_action
 from .markups import read_markups
 from .pivot import METHODS, calibrate_pivot
 from .pose_files import PoseFileError, read_numeric_csv, read_poses, read_text, units_warnings
@@ -194,27 +195,6 @@ def _print_registration(args, image, res, doc) -> None:
 # --------------------------------------------------------------------------- parser
 
 
-def _add_handeye_slot(actions) -> bool:
-    """Let :mod:`console.calibration.handeye` add its action, if it has one; True if it did.
-
-    Only a missing module or a missing ``add_handeye_action`` is tolerated; any other import
-    error in that module is raised (a broken module must not silently drop its command).
-    """
-    module = f"{__package__}.handeye"
-    try:
-        from .handeye import add_handeye_action
-    except ModuleNotFoundError as exc:
-        if exc.name == module:
-            return False
-        raise
-    except ImportError as exc:
-        if exc.name == module and "add_handeye_action" in str(exc):
-            return False
-        raise
-    add_handeye_action(actions)
-    return True
-
-
 def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     """Add ``calibrate`` (actions ``pivot``, ``hand-eye`` if available, ``register``) to ``sub``.
 
@@ -244,7 +224,7 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     pivot.add_argument("--json", action="store_true", help="one JSON document")
     pivot.set_defaults(func=cmd_calibrate_pivot)
 
-    _add_handeye_slot(actions)
+    add_handeye_action(actions)
 
     reg = actions.add_parser(
         "register", help="paired-point registration image <- measured (robot/tracker)",

@@ -64,7 +64,6 @@ from .errors import CalibrationError
 
 __all__ = [
     "HandEyeResult",
-    "add_handeye_action",
     "HandEyeThresholds",
     "MethodDisagreement",
     "PoseDiversity",
@@ -653,11 +652,3 @@ def calibrate_hand_eye(T_robot_ee, T_tracker_marker,
         heldout_rms_mm=h_mm, heldout_rms_deg=h_deg, heldout_method=how,
         methods=tuple(methods), pairing_mismatch_deg=pairing, diversity=diversity,
         rotation_scale_mm=th.rotation_scale_mm, flags=tuple(flags))
-
-
-def add_handeye_action(actions):
-    """Add ``calibrate hand-eye`` to the ``calibrate`` subparsers (the CLI lives in
-    :mod:`.handeye_cli`, imported only when called, so this module stays pure math)."""
-    from .handeye_cli import add_handeye_action as _add
-
-    return _add(actions)

@@ -324,7 +324,7 @@ def virtual_fixture_force(
 # --------------------------------------------------------------------------- numba kernel
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/control/loop.py
+@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
 def vf_force_into(f_hand, dist, dirs, tau0, tauf, lam, mode_int, out_f_sdf, out_f_c):
     """The law of :func:`virtual_fixture_force` for the 1 kHz loop; allocates nothing.
 

@@ -168,7 +168,7 @@ def _thresholds(tau, A: int, what: str) -> np.ndarray:
     return t.copy()
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/control/loop.py
+@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
 def _accumulate(dt, d, tau0, tauf, counts, vv, min_d, t0, tf, vol):
     """One tick, in place: minima, times within τ0/τf, and volumes from voxel counts.
 

@@ -561,7 +561,7 @@ def _process_run(state, crit, dirty, i, j, k0, k1, counts, shift, box):
         box[5] = max(box[5], last)
 
 
-@njit(cache=True, error_model="numpy")  # holds the GIL: see console/control/loop.py
+@njit(cache=True, error_model="numpy")  # holds the GIL: see console/loop/control_loop.py
 def _remove_sphere_kernel(state, crit, dirty, geom, px, py, pz, r, last, counts, totals,
                           box, shift, scratch):
     """Remove the sphere (p, r) (image mm) from ``state``; allocates nothing.

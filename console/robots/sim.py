@@ -339,7 +339,7 @@ class SimulatedREMS:
             self._state = OperatingState.DISABLED
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/control/loop.py
+@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
 def _sim_step(q, qdot, kp, G, mu, qdot_max, q_min, q_max, dt, target, has_target, hand_k,
               enabled, hand_in_law, w_cmd, load, T_tip, J, f_hand, true_ee, q_new, qdot_new,
               w):
@@ -395,7 +395,7 @@ def _true_sensor_wrench(T_tip, kp, f_hand, load, out):
     _wrench_ee(T_ee, load, f_hand, tip_ee, out)
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/control/loop.py
+@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
 def _load_wrench_ee(T_ee, load, zero3, out):
     """The drill load alone (weight + cable), about the ee origin, in ee axes."""
     _wrench_ee(T_ee, load, zero3, zero3, out)

@@ -320,6 +320,45 @@ class SimNode:
         self._stop.set()
 
 
+class SimNodeHand:
+    """The virtual surgeon's hand of a ``vfconsole sim-node`` on ``ns``, driven by a client
+    (the console with ``--sim-ground-truth``) over ``<ns>/sim/control``.
+
+    Connecting waits up to ``timeout_s`` for the node to subscribe: no subscriber means no
+    sim node on the namespace (a real robot?), where the simulator's ground truth would be
+    wrong geometry, so :class:`RuntimeError` refuses it.
+    """
+
+    def __init__(self, ns: str, timeout_s: float) -> None:
+        r = ros1.ros()
+        self._String = r.std_msgs.String
+        topic = ros1.join_ns(ns, "sim/control")
+        self._pub = r.rospy.Publisher(topic, r.std_msgs.String, queue_size=10)
+        deadline = time.monotonic() + timeout_s
+        while self._pub.get_num_connections() < 1:
+            if time.monotonic() > deadline:
+                self._pub.unregister()
+                raise RuntimeError(
+                    f"--sim-ground-truth: nothing subscribes {topic}, so {ns} is not "
+                    "`vfconsole sim-node`. The simulator's ground truth is only for the sim "
+                    "node; a real robot needs --calibration FILE.")
+            time.sleep(0.01)
+
+    def _send(self, **doc) -> None:
+        self._pub.publish(self._String(data=json.dumps(doc)))
+
+    def pull(self, p_robot) -> None:
+        """Pull the burr toward ``p_robot`` (3,) robot mm through the node's hand spring."""
+        self._send(hand_target=[float(v) for v in p_robot])
+
+    def reset(self) -> None:
+        """Put the hand on the burr (no pull)."""
+        self._send(reset_hand=True)
+
+    def close(self) -> None:
+        self._pub.unregister()
+
+
 def add_sim_node_parser(sub) -> argparse.ArgumentParser:
     """Add the ``sim-node`` command to an argparse subparsers object (the CLI calls this;
     dispatch with ``args.func(args)``)."""

@@ -1,4 +1,4 @@
-"""The browser console: viser 3D scene and panels over a :class:`~console.app.Console`.
+"""The browser console: viser 3D scene and panels over a :class:`~console.surface.Console`.
 
 The only package that imports viser (DESIGN §3). No threads here: the app's UI thread calls
 
@@ -33,7 +33,7 @@ class ConsoleUI:
 
     Args:
         server: from :func:`open_server` (the caller stops it, after :meth:`close`).
-        console: the :class:`~console.app.Console`.
+        console: the :class:`~console.surface.Console`.
         meshes: send the anatomy and bone meshes (False: a scene without them, for tests
             of the rest).
     """

@@ -1,6 +1,6 @@
 """The Calibration tab: the guided calibration wizard (issue 5 §4) in the console.
 
-It calls the console's :class:`~console.calibration.console_wizard.ConsoleCalibration`
+It calls the console's :class:`~console.surface.calibration.ConsoleCalibration`
 (``console.calibration``) — the same object ``/api/calibration`` calls. Per step: title and
 state, the instruction, a progress bar and the counts, the quality table (metric, value,
 threshold, ✓/✗), the problems and the live numbers; the buttons (:data:`CALIBRATION_LABELS`)

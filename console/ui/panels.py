@@ -23,8 +23,8 @@ import time
 import numpy as np
 import viser
 
-from ..app import PARAM_BOUNDS, PRESETS, CommandError
-from ..control.virtual_fixture import MODES
+from ..control.virtual_fixture import MODES, PRESETS
+from ..surface.values import PARAM_BOUNDS, CommandError
 from . import scene as scene_mod
 from .calibration_tab import CalibrationTab
 from .notify import notify_refusal

@@ -116,7 +116,7 @@ def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Scene:
-    """The 3D scene of one :class:`~console.app.Console` on a viser server.
+    """The 3D scene of one :class:`~console.surface.Console` on a viser server.
 
     Args:
         server: the running viser server (:func:`console.ui.server.open_server`).

@@ -1,7 +1,7 @@
 """The Session tab: record sessions, take notes, list them and open reports; in a replay, the
 player (play/pause, speed, timeline).
 
-It calls the console's :class:`~console.session.live.LiveSessions` (``console.sessions``) or,
+It calls the console's :class:`~console.surface.recording.LiveSessions` (``console.sessions``) or,
 in a replay, :meth:`ReplayConsole.control` — the same objects the REST API calls.
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import viser
 
-from ..app import CommandError
+from ..surface.values import CommandError
 from .notify import notify_refusal
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")

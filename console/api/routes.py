@@ -1,6 +1,6 @@
 """The REST API (FastAPI), served in the console process beside the viser scene.
 
-Every route calls the same :class:`~console.app.Console` methods as the panels, so a change
+Every route calls the same :class:`~console.surface.Console` methods as the panels, so a change
 through the API shows up in the sliders and vice versa. Parameter documents are validated
 by :meth:`Console.update_params`; a refused value answers **422** with the message naming
 the field (``{"detail": "..."}``). OpenAPI docs are served at ``/docs`` (schema at
@@ -39,7 +39,7 @@ from fastapi import Body, Depends, FastAPI, Header, HTTPException
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
-from .app import CommandError, Console
+from ..surface import CommandError, Console
 
 
 def web_assets_dir():
@@ -179,8 +179,8 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         """A wizard action (``start``, ``accept``, ``refuse`` {reason}, ``retry``
         {settings}, ``finish``, ``undo``, ``restart`` {step}, ``simulate``, ``apply``);
         the snapshot after it. Refused (a failing step's accept, a wrong state): 422."""
-        from .calibration.console_wizard import ACTIONS
-        from .calibration.errors import CalibrationError
+        from ..calibration.errors import CalibrationError
+        from ..surface.calibration import ACTIONS
 
         cal = calibration()
         if action not in ACTIONS:
@@ -221,7 +221,7 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         return live
 
     def session_call(fn, *args):
-        from .session import SessionError
+        from ..session import SessionError
 
         try:
             return fn(*args)

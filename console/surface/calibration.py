@@ -28,7 +28,7 @@ process missed hundreds of ticks. ``tick`` only polls the solve's future; the st
 :meth:`close` shuts the worker down (also when this object is collected).
 
 Robot motion. Start of a robot-driven step (gravity, hand-eye) enters the loop's
-*calibration motion* mode (``console/control/loop.py``: no fixture command, no pause, every
+*calibration motion* mode (``console/loop/control_loop.py``: no fixture command, no pause, every
 safety check kept; any problem aborts the sweep and pauses the robot at once); the manager
 refuses the step with the loop's reason, and ends the mode when the step ends (after the
 robot's return move) or is refused.
@@ -55,13 +55,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calibration.errors import CalibrationError
+from ..calibration.solver import make_process_solver, warm_up
+from ..calibration.store import CalibrationStore, Tool
+from ..calibration.wizard import CalibrationWizard, StepState, WizardSettings
 from ..frames import apply as apply_T
 from ..robots import kinematics as kin
 from ..robots.base import OperatingState
-from .errors import CalibrationError
-from .solver import make_process_solver, warm_up
-from .store import CalibrationStore, Tool
-from .wizard import CalibrationWizard, StepState, WizardSettings
+from .values import finite_or_none
 
 __all__ = ["ACTIONS", "ConsoleCalibration", "SIM_USER_STEPS", "default_points"]
 
@@ -109,9 +110,9 @@ def read_rems_points(fiducials: str, landmark: str,
     :func:`.registration.planar_refusal` at the store's default limit unless given) and
     ``--landmark`` (its first point), with the files' warnings (e.g. a coordinate system
     assumed). CalibrationError naming the file — at start-up, not after three steps."""
-    from .markups import read_markups
-    from .registration import planar_refusal
-    from .store import StoreThresholds
+    from ..calibration.markups import read_markups
+    from ..calibration.registration import planar_refusal
+    from ..calibration.store import StoreThresholds
 
     pins = read_markups(fiducials)
     mark = read_markups(landmark)
@@ -144,7 +145,7 @@ def rems_points(fiducials: str, landmark: str, stats: dict, critical,
 class ConsoleCalibration:
     """The console's calibration manager (module docstring).
 
-    ``console``: the :class:`~console.app.Console`. ``path``: the store file (default
+    ``console``: the :class:`~console.surface.Console`. ``path``: the store file (default
     ``<sessions dir>/calibration-sim.json`` on the simulator). ``settings``/``thresholds``:
     the wizard's (tests use faster motions). ``tool``: the drill tool (default: named by
     the console's burr radius). ``solver``: ``"process"`` (default: the solves run in a
@@ -194,7 +195,7 @@ class ConsoleCalibration:
     def _init_rems(self, console, settings, thresholds, solver) -> None:
         """The REMS (or the sim node): the store file given with ``--calibration``; with
         ``--calibrate`` the wizard over the robot's CRTK topics and the tracker's
-        (:class:`~console.robots.rems.TrackerTopics`), pins and landmark from the
+        (:class:`~console.tracking.crtk.TrackerTopics`), pins and landmark from the
         ``--fiducials`` / ``--landmark`` markups; without it the tab shows the file in force."""
         opt = console.options
         try:
@@ -208,7 +209,7 @@ class ConsoleCalibration:
                                 "with --calibrate (plus --fiducials and --landmark markups) to "
                                 "calibrate in the wizard")
             return
-        from ..robots.rems import TrackerConfig, TrackerTopics
+        from ..tracking.crtk import TrackerConfig, TrackerTopics
 
         self.points = rems_points(opt.fiducials, opt.landmark, console.stats,
                                   console.fields.names,
@@ -282,7 +283,6 @@ class ConsoleCalibration:
 
     def snapshot(self) -> dict:
         """The ``GET /api/calibration`` document (JSON-ready)."""
-        from ..app import _finite_or_none
 
         with self._lock:
             wiz = self.wizard.snapshot() if self.wizard is not None else None
@@ -313,7 +313,7 @@ class ConsoleCalibration:
                                           for k, v in self.points["targets"].items()},
                            "landmark_mm": self.points["landmark"].tolist()},
             }
-        return _finite_or_none(doc)
+        return finite_or_none(doc)
 
     def _hand_hint(self, cur) -> str | None:
         """On a real robot, a hand-driven step while Enable is off: the loop keeps the robot
@@ -476,7 +476,7 @@ class ConsoleCalibration:
         """The loop's live following of the reference marker for a registration in frame
         ``ref``, and ``T_image_robot`` from the marker's pose now (one read: the two belong
         together); CalibrationError when the marker is not usable now."""
-        from ..control.loop import ReferenceTracking
+        from ..loop import ReferenceTracking
 
         marker = self.wizard.ref_marker
         ref = ReferenceTracking(self.tracker, marker,

@@ -66,12 +66,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..anatomy.sdf import SDFSet, query_point
-from ..frames import relative_rotation_angle
+from ..control.admittance import AdmittanceGains, cartesian_velocity
+from ..control.params import ParamStore
+from ..control.safety import SafetyConfig, SafetyEvent, SafetyInputs, SafetyMonitor
+from ..control.virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
 from ..robots.base import Backend, OperatingState, Steppable
-from .admittance import AdmittanceGains, cartesian_velocity
-from .params import ParamStore
-from .safety import SafetyConfig, SafetyEvent, SafetyInputs, SafetyMonitor
-from .virtual_fixture import MODES, TAU_F_MAX_MM, vf_force_into
+from .reference import ReferenceTracking
 
 GravityHook = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (T_robot_ee, w_ee) -> w_ee
 
@@ -132,85 +132,6 @@ class Snapshot:
     enable: bool = False
     estop: bool = False
     params: object = None
-
-
-class ReferenceTracking:
-    """A registration to the anatomy's reference marker (frame ``ref``), followed live.
-
-    Each tick ``T_image_robot = T_image_ref @ inv(T_tracker_ref) @ T_tracker_robot`` with the
-    marker's latest pose from ``tracker`` (a :class:`~console.tracking.base.Tracker`), so the
-    fixture follows the anatomy when it moves against the robot. ``T_image_ref`` (4, 4):
-    the registration (image ← reference marker); ``T_tracker_robot`` (4, 4): the hand-eye's
-    robot-world part; mm. A pose that is not ok or older than ``stale_s`` (DESIGN §9: 0.1 s)
-    makes the loop compute nothing and hold (safety condition ``tracker_invalid``). So does a
-    pose that cannot be the anatomy's own motion — one that jumps more than ``max_step_mm`` /
-    ``max_step_deg`` from the last accepted frame (a slipped clamp, a bad fit), that has moved
-    more than ``max_drift_mm`` / ``max_drift_deg`` from where it was when the registration
-    was applied (verify again), or whose device fit error exceeds ``max_fit_error_mm``: the
-    fixture is never moved to a place nobody verified.
-    """
-
-    def __init__(self, tracker, marker: str, T_image_ref, T_tracker_robot,
-                 stale_s: float = 0.1, *, max_step_mm: float = 0.5, max_step_deg: float = 0.5,
-                 max_drift_mm: float = 2.0, max_drift_deg: float = 1.0,
-                 max_fit_error_mm: float = 0.5) -> None:
-        self.tracker = tracker
-        self.marker = str(marker)
-        self.T_image_ref = np.asarray(T_image_ref, dtype=np.float64).reshape(4, 4).copy()
-        self.T_tracker_robot = np.asarray(T_tracker_robot, dtype=np.float64).reshape(4, 4).copy()
-        if not (np.isfinite(self.T_image_ref).all() and np.isfinite(self.T_tracker_robot).all()):
-            raise ValueError("ReferenceTracking: finite T_image_ref and T_tracker_robot")
-        limits = dict(stale_s=stale_s, max_step_mm=max_step_mm, max_step_deg=max_step_deg,
-                      max_drift_mm=max_drift_mm, max_drift_deg=max_drift_deg,
-                      max_fit_error_mm=max_fit_error_mm)
-        for k, v in limits.items():
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"ReferenceTracking.{k} {v!r}: a finite number > 0")
-            setattr(self, k, float(v))
-        self.T_tracker_ref_applied: np.ndarray | None = None  # at the first accepted pose
-        self._last: np.ndarray | None = None  # the last accepted T_tracker_ref
-
-    def T_image_robot(self) -> tuple[np.ndarray | None, str]:
-        """``(T_image_robot, "")`` from the marker's latest pose, or ``(None, why)`` — also
-        when the tracker raises (the loop must not stop; the hold is the answer)."""
-        try:
-            p = self.tracker.pose(self.marker)
-            now = self.tracker.now_s()
-        except Exception as exc:  # a tracker that fails is a missing pose, never a crash
-            return None, f"{self.marker!r}: tracker error {exc!r}"
-        if not p.ok:
-            return None, f"{self.marker!r} {p.status}"
-        age = now - p.t_s
-        if not age <= self.stale_s:
-            return None, f"{self.marker!r} stale ({age * 1e3:.0f} ms)"
-        T = p.T_tracker_marker
-        if p.fit_error_mm is not None and not p.fit_error_mm <= self.max_fit_error_mm:
-            return None, (f"{self.marker!r} fit error {p.fit_error_mm:.2f} mm > "
-                          f"{self.max_fit_error_mm:g} mm")
-        if self._last is None:
-            self._last = T.copy()
-            self.T_tracker_ref_applied = T.copy()
-        for ref_T, lim_mm, lim_deg, what in (
-                (self._last, self.max_step_mm, self.max_step_deg, "jumped"),
-                (self.T_tracker_ref_applied, self.max_drift_mm, self.max_drift_deg,
-                 "moved since the registration was applied")):
-            d_mm, d_deg = _pose_change(ref_T, T)
-            if d_mm > lim_mm or d_deg > lim_deg:
-                return None, (f"{self.marker!r} {what}: {d_mm:.2f} mm / {d_deg:.2f}° "
-                              f"(limit {lim_mm:g} mm / {lim_deg:g}°)")
-        self._last[...] = T
-        # (The inverse by hand: the tracker checked the pose is rigid; no re-check per tick.)
-        R_t = T[:3, :3].T
-        T_ref_tracker = np.eye(4)
-        T_ref_tracker[:3, :3] = R_t
-        T_ref_tracker[:3, 3] = -R_t @ T[:3, 3]
-        return self.T_image_ref @ T_ref_tracker @ self.T_tracker_robot, ""
-
-
-def _pose_change(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    """Translation (mm) and rotation angle (deg) between two rigid 4×4 poses."""
-    d = math.sqrt(float(np.sum((A[:3, 3] - B[:3, 3]) ** 2)))
-    return d, math.degrees(relative_rotation_angle(A[:3, :3], B[:3, :3]))
 
 
 @dataclass
@@ -294,7 +215,8 @@ class ControlLoop:
         # Until when a PAUSED reading is the loop's own resume still on its way (a robot over
         # ROS reports the new state some ticks later): not "paused by someone else".
         self._resume_pending_until = -math.inf
-        self._tracker_problem = ""  # this tick's reference-marker problem ("" when none)
+        #: This tick's reference-marker problem ("" when none; read by the status).
+        self.tracker_problem = ""
         # Calibration motion (module docstring): requested by another thread, entered and
         # aborted by the tick; the queued calibration swap (applied between ticks).
         self._calib_request: bool | None = None
@@ -354,7 +276,7 @@ class ControlLoop:
             if not _finite6(w_ee):
                 self._compensated_ok = usable = False
         located = usable and self.config.geometry_known
-        self._tracker_problem = ""
+        self.tracker_problem = ""
         if located and self.config.reference is not None:
             located = self._follow_reference()
         if usable and not located:
@@ -401,7 +323,7 @@ class ControlLoop:
             self._gate_robot(decision.hold, st.state)
             # Also hold whenever this tick could not compute the fixture (belt and braces:
             # the safety layer has latched a fault for every such input already).
-            self.hold = (decision.hold or not usable or bool(self._tracker_problem)
+            self.hold = (decision.hold or not usable or bool(self.tracker_problem)
                          or st.state is not OperatingState.ENABLED)
             self._command(self.hold, decision)
         if self.drill is not None and P.drill_on and located:
@@ -437,10 +359,10 @@ class ControlLoop:
 
     def _follow_reference(self) -> bool:
         """This tick's ``T_image_robot`` from the live reference marker; False (and the
-        reason in ``_tracker_problem``) when its pose is not usable."""
+        reason in :attr:`tracker_problem`) when its pose is not usable."""
         T, why = self.config.reference.T_image_robot()
         if T is None:
-            self._tracker_problem = why
+            self.tracker_problem = why
             return False
         self.config.T_image_robot = T
         self._R_robot_image[:] = T[:3, :3].T
@@ -580,7 +502,7 @@ class ControlLoop:
             pose_age_s=st.t_s - cp.t_s, loop_late_s=lateness_s, loop_missed=missed,
             cmd_linear_speed=self._cmd_speed[0], cmd_angular_speed=self._cmd_speed[1],
             cmd_force=float(np.sqrt(self._f_c @ self._f_c)), acknowledge=ack,
-            tracker_ok=not self._tracker_problem, tracker_problem=self._tracker_problem)
+            tracker_ok=not self.tracker_problem, tracker_problem=self.tracker_problem)
         decision = self.safety.evaluate(self.clock(), inputs)
         if decision.fault is not None and (self.decision is None
                                            or self.decision.fault is not decision.fault):
@@ -652,59 +574,3 @@ def _finite6(w) -> bool:
     return len(w) == 6 and all(math.isfinite(x) for x in w)
 
 
-class LoopThread:
-    """Runs :meth:`ControlLoop.tick` at the loop rate on absolute deadlines, in a thread."""
-
-    def __init__(self, loop: ControlLoop, timer=None, realtime_priority: int | None = None
-                 ) -> None:
-        from .timing import LoopTimer
-
-        self.loop = loop
-        self.timer = timer or LoopTimer(loop.dt)
-        #: SCHED_FIFO priority asked for the loop thread (None: normal scheduling), and
-        #: what the OS granted (``timing.set_thread_realtime_priority``'s answer).
-        self.realtime_priority = realtime_priority
-        self.scheduling = "normal"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="vfconsole-loop", daemon=True)
-        self.error: BaseException | None = None
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def is_alive(self) -> bool:
-        return self._thread.is_alive()
-
-    @property
-    def native_id(self) -> int | None:
-        """The OS thread id (None before start)."""
-        return self._thread.native_id
-
-    def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        try:
-            if self.realtime_priority is not None:
-                from .timing import set_thread_realtime_priority
-
-                self.scheduling = set_thread_realtime_priority(self.realtime_priority)
-            self.timer.start()
-            last = 0
-            while not self._stop.is_set():
-                k, late_s = self.timer.wait()
-                self.loop.tick(late_s, max(0, k - last - 1))
-                last = k
-        except BaseException as exc:  # surfaced to the owner; the robot is left held
-            self.error = exc
-            self.loop.hold = True
-            # On the compliance path a zero wrench is not zero motion (the robot's own
-            # admittance follows the hand): pause it as well, whatever else fails.
-            for stop in (lambda: self.loop.backend.servo_cf(np.zeros(6)),
-                         lambda: self.loop.backend.state_command("pause")):
-                try:
-                    stop()
-                except Exception:
-                    pass
-            raise

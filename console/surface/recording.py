@@ -1,7 +1,7 @@
 """Recording from the running console: start/stop, notes, the session list, reports.
 
 The Session tab and the REST API (``/api/session/...``) both call one :class:`LiveSessions`
-owned by the :class:`~console.app.Console`, so a recording started in one shows in the
+owned by the :class:`~console.surface.Console`, so a recording started in one shows in the
 other. The recorder is the same as for headless trials (``recorder.Recorder`` on the loop's
 per-tick sink, real-time time base): the loop never blocks on disk, and an operator's note
 is written and fsynced before the call returns.
@@ -14,8 +14,8 @@ import threading
 import time
 from pathlib import Path
 
-from .reader import list_sessions, load_session, resolve
-from .recorder import Recorder, SessionError, session_meta, sessions_dir
+from ..session.reader import list_sessions, load_session, resolve
+from ..session.recorder import Recorder, SessionError, session_meta, sessions_dir
 
 
 def calibration_in_force(console) -> dict:
@@ -39,7 +39,7 @@ class LiveSessions:
     """Session recording for one console.
 
     Args:
-        console: the :class:`~console.app.Console` (its loop, anatomy, fields, parameters).
+        console: the :class:`~console.surface.Console` (its loop, anatomy, fields, parameters).
         root: the sessions folder (None: ``$VFCONSOLE_SESSIONS`` or ``./sessions``).
     """
 
@@ -139,7 +139,7 @@ class LiveSessions:
 
     def report(self, ids: list[str]) -> Path:
         """Write the HTML report of sessions ``ids`` into the sessions folder; its path."""
-        from .report import render_report
+        from ..session.report import render_report
 
         if not ids:
             raise SessionError("no sessions given for the report")

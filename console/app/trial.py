@@ -12,20 +12,14 @@ import dataclasses
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
-from .anatomy.sdf import SDFSet
-from .anatomy.segmentation import Segmentation
-from .control.loop import ControlLoop, LoopConfig, LoopThread
-from .control.params import LiveParams, ParamStore
-from .control.timing import configure_realtime, restore_realtime
-from .control.virtual_fixture import FixtureParams, preset
-from .drilling.metrics import TrialMetrics
-from .drilling.volume import DrillVolume
-from .frames import invert, make_transform
-from .robots import scenarios
-from .robots.sim import SimConfig, SimulatedREMS
-from .robots.sim_physics import ForceSensor
+from ..anatomy.sdf import SDFSet
+from ..anatomy.segmentation import Segmentation
+from ..control.params import LiveParams
+from ..control.timing import configure_realtime, restore_realtime
+from ..control.virtual_fixture import FixtureParams, preset
+from ..loop import LoopThread
+from ..rigs import SimRig, sim_rig
+from ..robots import scenarios
 
 SCENARIOS = ("novice", "expert")
 
@@ -71,62 +65,10 @@ def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenari
     return scenarios.replay(spec.scenario)
 
 
-def place_anatomy(sim: SimulatedREMS, start_image: np.ndarray) -> np.ndarray:
-    """``T_robot_image`` putting the scenario's start point at the burr's home position.
-
-    The image axes are kept parallel to the robot's (image +z superior = robot up), so the
-    surgeon drills "down" in both; the ground truth a registration would estimate.
-    """
-    return make_transform(np.eye(3), sim.tip_robot() - np.asarray(start_image))
-
-
-@dataclass
-class SimRig:
-    """The loop wired to a simulated REMS over one anatomy (what trials and the console run).
-
-    ``T_robot_image``: where the anatomy sits in the robot frame (ground truth; a
-    registration would estimate it).
-    """
-
-    sim: SimulatedREMS
-    loop: ControlLoop
-    params: ParamStore
-    drill: DrillVolume
-    metrics: TrialMetrics
-    T_robot_image: np.ndarray
-
-
-def sim_rig(seg: Segmentation, fields: SDFSet, params: LiveParams, start_image: np.ndarray,
-            *, seed: int = 0, rate_hz: float = 1000.0, command: str = "compliance",
-            clock=time.monotonic) -> SimRig:
-    """Simulator, placement, load compensation, drilling and metrics around one loop.
-
-    ``start_image`` (3,) mm: the image point put at the burr's home position.
-    ``params``: the loop's starting :class:`LiveParams` (names = the fields' names).
-    """
-    sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=seed), rate_hz=rate_hz))
-    T_robot_image = place_anatomy(sim, start_image)
-    bias = sim.sensor_bias()  # constant: read once, not every tick
-
-    def compensate(T_robot_ee, w_ee):
-        # Until calibration lands: the simulator's exact load model and bias.
-        return w_ee - sim.ground_truth_load(T_robot_ee) - bias
-
-    config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
-                        gravity=compensate, rate_hz=rate_hz, command=command)
-    drill = DrillVolume.from_segmentation(seg, critical=list(fields.names))
-    ref = params.fixture[0]
-    metrics = TrialMetrics(fields.names, ref.tau0_mm, ref.tauf_mm,
-                           voxel_volume_mm3=seg.voxel_volume_mm3)
-    store = ParamStore(params, clock=clock)
-    loop = ControlLoop(sim, fields, store, config, drill, metrics, clock=clock)
-    return SimRig(sim, loop, store, drill, metrics, T_robot_image)
-
-
 def start_recording(seg: Segmentation, fields: SDFSet, spec: TrialSpec, rig: SimRig,
                     scenario_name: str):
     """A :class:`console.session.Recorder` started on ``rig``'s loop for this trial."""
-    from .session import Recorder, session_meta, sessions_dir
+    from ..session import Recorder, session_meta, sessions_dir
 
     loop = rig.loop
     name = spec.session_name or f"trial-{scenario_name}-vf{'on' if spec.vf_on else 'off'}"

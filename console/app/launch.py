@@ -68,7 +68,7 @@ class ConsoleProcess:
             [sys.executable, "-u", *(os.environ.get("VFCONSOLE_LAUNCH", "-m console.cli")
                                      .split()), *self.args], env=self.env,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            cwd=str(Path(__file__).resolve().parents[1]))
+            cwd=str(Path(__file__).resolve().parents[2]))
         threading.Thread(target=self._read, daemon=True).start()
         deadline = time.monotonic() + self.ready_timeout_s
         while not self._ready.wait(0.1):
