@@ -11,7 +11,8 @@ every scene update carries a new pose), then, side by side in one run, measures 
 - the console process's CPU (user + system, % of one core).
 
 Ratios are against the 0-client phase (the baseline, same process, same run).
-Targets (issue 4): p99 lateness ≤ 0.5 ms, ≤ 0.1 % missed ticks, ≥ 25 updates/s per browser.
+Targets (docs/architecture.md, threads and timing): p99 lateness ≤ 0.5 ms, ≤ 0.1 % missed
+ticks, ≥ 25 updates/s per browser.
 
     python bench/console.py [--seconds 20] [--json]
 """

@@ -467,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--preset", default="dental_stone",
                      help="fixture parameters: dental_stone or temporal_bone")
     run.add_argument("--mode", default="paper", choices=["paper", "passive"],
-                     help="compliance rule (DESIGN §2)")
+                     help="compliance rule (docs/virtual-fixture.md)")
     run.add_argument("--burr-radius", type=float, default=1.0, metavar="MM",
                      help="burr radius (default 1.0)")
     run.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",

@@ -1,6 +1,7 @@
 """Coordinate-frame, unit and quaternion conventions of vfconsole, and the helpers that keep them.
 
-This docstring is the one place the conventions are written down (DESIGN §4). Every module
+This docstring is the one place the conventions are written down (docs/architecture.md).
+Every module
 follows them; a name that breaks them is a bug.
 
 Transforms

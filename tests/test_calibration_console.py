@@ -353,7 +353,7 @@ def test_registration_to_the_reference_marker_is_followed_live(full):
     anatomy's reference-marker frame and applied: the loop follows the marker every tick —
     the burr's image position stays right when the anatomy holder moves 5 mm against the
     robot (patient motion) — and a frozen tracker makes it hold and latch
-    ``tracker_invalid`` within the 0.1 s staleness limit plus two ticks (DESIGN §9)."""
+    ``tracker_invalid`` within the 0.1 s staleness limit plus two ticks (docs/safety.md)."""
     import dataclasses
 
     c, client, _, _ = full

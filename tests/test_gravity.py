@@ -1,7 +1,8 @@
 """Drill + cable load compensation (console/calibration/gravity.py).
 
 The simulated check drives the real simulator (teleport for the sweep, move_jp for the
-held-out poses, measured_cf, no hand) and holds the fit to DESIGN §8 (0.02–0.03 N held-out;
+held-out poses, measured_cf, no hand) and holds the fit to docs/calibration.md (0.02–0.03 N
+held-out;
 asserted ≤ 0.05 N against the sensor's own noisy readings). Hypothesis: the physics part is
 exact on noise-free physics data for any mass, centre of mass and bias; the 1 kHz kernel
 equals the vectorised prediction. Refusals: too few poses, too small a sweep, spin,

@@ -38,7 +38,7 @@ from console.frames import (
 )
 
 REAL = "calib/scikit-surgery_handeye_viking_18_36_09"
-# The wizard's acceptance (issue 5 §4): hand-eye within 0.2 mm / 0.1°.
+# The wizard's acceptance (docs/calibration.md): hand-eye within 0.2 mm / 0.1°.
 TOL_MM, TOL_DEG = 0.2, 0.1
 
 

@@ -109,16 +109,17 @@ def test_ransac_is_reproducible_for_a_seed():
     assert a.as_dict() == b.as_dict()
 
 
-# --------------------------------------------------------------------------- noise (DESIGN §8)
+# ------------------------------------------------------------- noise (docs/calibration.md)
 
 
 def test_simulated_tip_error_matches_the_analytic_covariance():
-    """0.02 mm tracker noise, 200 poses, 30° cone (DESIGN §8: tip error ≈ 0.013 mm).
+    """0.02 mm tracker noise, 200 poses, 30° cone (docs/calibration.md: tip error ≈ 0.013 mm).
 
     Noise model: isotropic 0.02 mm per axis on the marker position, exact rotations, tilt
     uniform in [0, 30°]. AOS is then linear least squares, so the expected RMS tip error is
     exactly σ·sqrt(trace[(AᵀA)⁻¹]_tt) (≈ 0.0103 mm for this draw of orientations: the same
-    order as DESIGN's 0.013, whose noise model is not written down). The test derives its
+    order as the design's 0.013 (docs/calibration.md), whose noise model is not written
+    down). The test derives its
     tolerances from that number: the Monte Carlo RMS over 60 repeats within 20 % of it, every
     single calibration within 3.2× it (the chi(3) 99.99 % point is ≈ 3.0× the RMS), and the
     result's own uncertainty numbers consistent with it.

@@ -1,6 +1,6 @@
 """The REMS backend over real ROS 1: a rosmaster on loopback, the sim node, the real loop.
 
-Issue 7 §4: the compliance wrench arrives at ≥ 95 % of the configured rate; a hand force in
+docs/backends.md: the compliance wrench arrives at ≥ 95 % of the configured rate; a hand force in
 the simulator moves the robot through its admittance law with the console's F_C applied and
 the fixture holds the drill off the anatomy as in-process; units convert (a 1 mm move reads
 1 mm, mm and SI robots); a killed sim node is detected, the loop holds and latches, and the
@@ -101,7 +101,7 @@ def start_thread(loop, backend):
 
 @pytest.fixture(scope="module", autouse=True)
 def realtime():
-    """The interpreter settings the console runs its loop under (DESIGN §6): without
+    """The interpreter settings the console runs its loop under (docs/architecture.md): without
     ``gc.freeze`` a full collection of this test process's heap pauses every thread for
     100-150 ms (measured), longer than ``stale_s``, and the loop rightly latches."""
     from console.control.timing import configure_realtime, restore_realtime

@@ -1,4 +1,4 @@
-"""``vfconsole run --backend rems`` end to end over real ROS 1 (issue 7).
+"""``vfconsole run --backend rems`` end to end over real ROS 1 (docs/backends.md).
 
 A real ``rosmaster`` on loopback, ``vfconsole sim-node`` as a subprocess, and ``vfconsole run
 --backend rems --sim-ground-truth`` as a subprocess, driven through its REST API: the status

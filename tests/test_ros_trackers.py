@@ -1,4 +1,4 @@
-"""Trackers over CRTK topics (issue 7 §3) against the real sim node over a real rosmaster.
+"""Trackers over CRTK topics (docs/backends.md) against the real sim node over a real rosmaster.
 
 ``console.tracking.crtk.TrackerTopics`` is the project's ``Tracker`` (``console/tracking/base``)
 fed by ``/atracsys/<marker>/measured_cp`` (PoseStamped). Checked here, end to end over ROS:

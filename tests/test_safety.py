@@ -1,4 +1,4 @@
-"""Tests of the safety state machine (DESIGN §9): each behaviour, then random input sequences
+"""Tests of the safety state machine (docs/safety.md): each behaviour, then random input sequences
 checked against invariants (same-tick hold, latching, no automatic recovery)."""
 
 from __future__ import annotations

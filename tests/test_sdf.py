@@ -1,6 +1,6 @@
 """Signed distance fields: known answers on analytic shapes, storage, cache, export, query.
 
-Error bounds asserted (binary masks limit accuracy to about half a voxel, DESIGN §5):
+Error bounds asserted (binary masks limit accuracy to about half a voxel, docs/distance-fields.md):
 * distance: |SDF − true| ≤ h_max − h_min/2 + 0.01 mm within the crop on an axis-aligned grid:
   the mask puts a surface up to h/2 off along an axis of spacing h, and the half-voxel
   correction takes h_min/2 where a face along that axis is h/2 from the voxel centre (0.21 mm

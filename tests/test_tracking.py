@@ -68,7 +68,8 @@ def test_scene_follows_a_given_registration():
 
 
 def test_pivot_recovers_the_true_tip():
-    """DESIGN §8 scenario: 0.02 mm fiducial noise, 200 poses, ≈30° cone → tip ≤ 0.05 mm."""
+    """The docs/calibration.md scenario: 0.02 mm fiducial noise, 200 poses, ≈30° cone → tip
+    ≤ 0.05 mm."""
     robot = SimulatedREMS()
     tr = SimTracker(robot, SimTrackerConfig(seed=3))
     T = _pivot_poses(robot, tr, 200, np.radians(21.0))

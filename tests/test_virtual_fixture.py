@@ -1,4 +1,5 @@
-"""Property tests of the virtual-fixture law (DESIGN §2), both modes, numpy API and kernel.
+"""Property tests of the virtual-fixture law (docs/virtual-fixture.md), both modes, numpy API
+and kernel.
 
 Notation as in the module: ``a = F_H · u`` (negative = approaching), ``s = |F_SDF|``.
 The helpers ``_approach_overshoot`` and ``_retreat_loss`` are the predicates of the main
@@ -363,7 +364,8 @@ def test_tauf_discontinuity_value(params, expected):
 
 
 def test_tauf_step_documented_figure():
-    # DESIGN's "5 %" is exp(-3) = 4.98 % at the dental stone; the docstring states the figure.
+    # docs/virtual-fixture.md's "5 %" is exp(-3) = 4.98 % at the dental stone; the docstring
+    # states the figure.
     assert f"{100 * math.exp(-3.0):.2f} %" == "4.98 %"
     assert "4.98 %" in vf.__doc__ and "0.000912" in vf.__doc__
 

@@ -199,7 +199,7 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
 
     ``raw = EDT(to inside) − EDT(to outside)`` between voxel centres, then half the smallest
     spacing is taken off ``|raw|`` keeping the sign, which puts the zero level on the voxel
-    faces (DESIGN §5). Accuracy is bounded by the binary mask: about ±h/2.
+    faces (docs/distance-fields.md). Accuracy is bounded by the binary mask: about ±h/2.
 
     Args:
         mask: boolean (I, J, K), True inside the anatomy; needs inside and outside voxels.

@@ -1,6 +1,6 @@
 """Signed distance fields of the critical anatomies: build, store, cache, export, query.
 
-Convention (DESIGN §5): ``SDF < 0`` inside the anatomy, ``> 0`` outside, ``0`` on its
+Convention (docs/distance-fields.md): ``SDF < 0`` inside the anatomy, ``> 0`` outside, ``0`` on its
 boundary (the voxel faces of the mask); exact Euclidean distance between voxel centres with
 the grid's anisotropic spacing, then half the smallest spacing taken off ``|SDF|``. A binary
 mask limits the accuracy to about ±h/2 (h the voxel size); on an anisotropic grid the bound is
@@ -1046,7 +1046,7 @@ def _value(data, bricks, imeta, fmeta, a, x, y, z):
     return _sample(data, bricks, imeta, fmeta, a, x, y, z)[0]
 
 
-@njit(cache=True)  # holds the GIL: see DESIGN §6 note in console/loop/control_loop.py
+@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
 def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, out_far,
                 smooth_below_mm=np.inf):
     """Query every anatomy at image point ``p`` (3,) mm; fills the outputs, allocates nothing.

@@ -485,7 +485,8 @@ def band_signed_distance_into(mask: np.ndarray, offset, invert: bool, domain, sp
         domain: the crop's shape (n0, n1, n2); the brick grid is ``ceil(n / BRICK)``.
         R3: float64 (nb0, nb1, nb2): per brick an upper bound (mm) on the distance of its voxels
             of this class to their nearest feature; −1 for bricks not to compute.
-        half: h_min/2 (DESIGN §5); step: quantisation step (mm); idxF, pool: the output bricks
+        half: h_min/2 (docs/distance-fields.md); step: quantisation step (mm); idxF, pool: the
+        output bricks
             (int32 index over the brick grid, int16 (count, BRICK, BRICK, BRICK)).
     Returns:
         Work counts (bricks per pass), for the build report.

@@ -1,4 +1,4 @@
-"""Calibration of the drilling setup (DESIGN §1, §8; issue 5): pure, UI-agnostic solvers for
+"""Calibration of the drilling setup (docs/calibration.md): pure, UI-agnostic solvers for
 the chain robot ← drill marker (hand-eye, with robot ← tracker), drill marker ← burr centre
 (pivot), image ← robot/tracker (paired-point registration) and the drill + cable load on the
 force sensor (gravity model), each citing its method and returning its result with the

@@ -1,4 +1,4 @@
-"""Drill + cable load compensation of the force sensor (DESIGN §8; issue 5 §2).
+"""Drill + cable load compensation of the force sensor (docs/calibration.md).
 
 The sensor at the flange (frame ``ee``) reads the surgeon's hand plus the drill's weight,
 its cable's pull and the sensor's bias. This module fits that load from a hands-off sweep of
@@ -39,7 +39,7 @@ Extrapolation is refused: :meth:`GravityModel.predict` raises
 ``margin_rad``); the 1 kHz hook :meth:`GravityModel.compensate` cannot raise in the loop, so
 it returns an all-NaN wrench there (an invalid sample — never a number that looks right) and
 counts it in ``out_of_range_count`` / ``last_in_range``. The loop must treat a non-finite
-compensated wrench as an invalid force sample (hold and latch, DESIGN §9).
+compensated wrench as an invalid force sample (hold and latch, docs/safety.md).
 
 Quality numbers (:class:`GravityFit`): ``rms_force_n`` (fit), ``heldout_rms_force_n`` and
 ``heldout_rms_moment_nmm`` (k-fold, of the chosen degree), ``cv_rms_force_n`` per candidate
@@ -84,7 +84,7 @@ class GravityThresholds:
     """Fit settings and refusal thresholds.
 
     Attributes:
-        degrees: candidate Bernstein degrees for cross-validation (DESIGN §8: 2–3).
+        degrees: candidate Bernstein degrees for cross-validation (docs/calibration.md: 2–3).
         folds: k of the k-fold cross-validation (seeded, so a set always gives one answer).
         min_poses: fewest sweep poses accepted.
         min_range_deg: smallest roll and tilt range (max − min, degrees) accepted: below it

@@ -1,5 +1,5 @@
 """Hand-eye and robot-world calibration: the drill marker on the end-effector and the tracker
-in the robot base, from paired poses (DESIGN §8; issue 5 §2).
+in the robot base, from paired poses (docs/calibration.md).
 
 Problem
 -------
@@ -44,7 +44,8 @@ and scores the left-out poses: ``heldout_rms_mm``/``heldout_rms_deg``, method in
 ``heldout_method``.
 
 Refusals (:class:`~console.calibration.errors.CalibrationError`): fewer than ``min_poses``
-pairs (DESIGN §8: 20 settled poses), rotation spread below ``±min_rotation_spread_deg`` about
+pairs (docs/calibration.md: 20 settled poses), rotation spread below
+``±min_rotation_spread_deg`` about
 two axes (30°), mismatched counts, non-rigid or non-finite poses. Method disagreement above
 its thresholds and a pairing mismatch (the rotation angle of a relative motion is the same
 seen from either side: ``angle(A_j⁻¹A_i) = angle(B_j⁻¹B_i)``) are *flagged* in the result.
@@ -83,12 +84,12 @@ _RIGID_TOL = 1e-4  # recorded matrices carry ~8 digits; looser than that is not 
 
 @dataclass(frozen=True)
 class HandEyeThresholds:
-    """Acceptance thresholds and refinement settings (defaults: DESIGN §8).
+    """Acceptance thresholds and refinement settings (defaults: docs/calibration.md).
 
     Attributes:
-        min_poses: fewest pose pairs accepted (DESIGN §8: ≥ 20 settled poses).
+        min_poses: fewest pose pairs accepted (docs/calibration.md: ≥ 20 settled poses).
         min_rotation_spread_deg: required half-range (±, degrees) of the robot's rotations
-            about each of two principal axes (DESIGN §8: ±30° about two axes).
+            about each of two principal axes (docs/calibration.md: ±30° about two axes).
         max_disagreement_mm: a closed-form method further than this from the refined
             solution (X translation, or Y at the tracked marker positions) is flagged, mm.
         max_disagreement_deg: the same for rotation (X or Y), degrees.
@@ -130,7 +131,7 @@ class HandEyeThresholds:
 
 @dataclass(frozen=True)
 class PoseDiversity:
-    """How much the robot rotated over the set (DESIGN §8 check).
+    """How much the robot rotated over the set (docs/calibration.md check).
 
     ``rotation_spread_deg`` (3,): half-range (max − min)/2 in degrees of the robot's rotation
     vectors (relative to their chordal mean) along their principal axes, largest first; the

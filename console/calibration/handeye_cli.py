@@ -1,4 +1,5 @@
-"""``vfconsole calibrate hand-eye``: hand-eye calibration of recorded paired poses (issue 5 §5).
+"""``vfconsole calibrate hand-eye``: hand-eye calibration of recorded paired poses
+(docs/calibration.md).
 
 ::
 

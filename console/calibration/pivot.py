@@ -22,7 +22,7 @@ Methods (Yaniv, "Which pivot calibration?", Proc. SPIE 9415, 941527, 2015):
   closer than ``threshold_mm`` (a 3-D distance, mm) to the hypothesis's pivot ``P``. This is
   scikit-surgery's criterion (``pivot_calibration_with_ransac``, its ``error_threshold``).
 
-Quality numbers (DESIGN §8, named exactly): with the 3-D residual of pose ``i``
+Quality numbers (docs/calibration.md, named exactly): with the 3-D residual of pose ``i``
 ``e_i = R_i t + p_i − P``:
 
 * ``rms_3d_mm`` = sqrt(mean_i |e_i|²), the 3-D RMS distance;
@@ -76,7 +76,7 @@ __all__ = [
 ]
 
 METHODS = ("aos", "ransac", "sphere")
-#: IGSIO's default minimum orientation spread (DESIGN §8).
+#: IGSIO's default minimum orientation spread (docs/calibration.md).
 DEFAULT_MIN_SPREAD_DEG = 15.0
 #: Condition number of the AOS matrix above which the set is refused as near rank-deficient.
 #: A 15° cone of 20 poses gives ≈ 20–40; rotation about one axis only gives ≳ 1e7 with noise.

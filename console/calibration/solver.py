@@ -1,4 +1,4 @@
-"""The calibration wizard's solver process (issue 5; DESIGN §8).
+"""The calibration wizard's solver process (docs/calibration.md).
 
 The wizard's solves (hand-eye ≈ 1.6 s with its held-out refits, pivot with its bootstrap,
 gravity, registration) are pure numpy and hold the GIL while they run; on the console's UI

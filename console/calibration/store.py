@@ -1,4 +1,5 @@
-"""The calibration store: one JSON file per setup, every result with its evidence (issue 5 §3).
+"""The calibration store: one JSON file per setup, every result with its evidence
+(docs/calibration.md).
 
 File layout (``schema_version`` 1)::
 
@@ -149,7 +150,8 @@ def check_thresholds(limits) -> None:
 class StoreThresholds:
     """What a result in force must meet (checked when added and at every load).
 
-    Defaults: DESIGN §8 where it gives a number (pivot orientation spread ≥ 15° and rank 6;
+    Defaults: docs/calibration.md where it gives a number (pivot orientation spread ≥ 15° and
+    rank 6;
     hand-eye ≥ 20 poses and ≥ ±30° about two axes); the residual limits are this module's
     choice for drilling near nerves (simulated results are 10× inside them) — set them per
     site. ``hand_eye_refuse_flagged``: refuse a hand-eye whose closed-form methods disagree

@@ -5,7 +5,7 @@ Units: mm, N, N·mm, s, rad. Every vector is in the ``robot`` (base) frame, at t
 point** (the burr centre): the wrench is the force and moment there, the twist the velocity
 of that point and the angular velocity of the tool.
 
-The law (DESIGN §1)
+The law (docs/virtual-fixture.md)
 -------------------
 The REMS moves so that its tool twist follows the admittance ``G w``::
 
@@ -74,7 +74,7 @@ numba kernel writing into caller-owned arrays; it allocates nothing: the 5×5 sy
 solved by a hand-written Cholesky factorisation held in scalars. For task weights, call it
 with the rows of ``J`` and the entries of ``G`` multiplied by ``√W`` (the same solution).
 The numpy functions validate their inputs (this module's API boundary); the kernel only
-checks shapes (DESIGN §4: not inside the 1 kHz path).
+checks shapes (docs/architecture.md: not inside the 1 kHz path).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class AdmittanceGains:
 
     ``translation_gain`` (mm/s per N, ``≥ 0``), default 1.0: a 5 N push moves the drill at
     5 mm/s, the speed of the authors' REMS examples; the 10 N at which the clamp starts
-    is a firm push. It also leaves stability margin against a stiff contact (DESIGN §6:
+    is a firm push. It also leaves stability margin against a stiff contact (docs/architecture.md:
     ``G·k·τ < π/2`` allows ``k`` up to ≈310 N/mm at the REMS's 5 ms).
     ``rotation_gain`` (rad/s per N·mm, ``≥ 0``), default 5e-4: the same feel for a twist of
     the handle as for a push, at a grip ``L = √(translation/rotation) ≈ 45 mm`` from the

@@ -1,4 +1,4 @@
-"""The safety layer (DESIGN §9): a state machine evaluated once per control tick.
+"""The safety layer (docs/safety.md): a state machine evaluated once per control tick.
 
 Pure: no threads, no clock of its own (time is an input), no robot. The loop calls
 :meth:`SafetyMonitor.evaluate` at the start of every tick with what it measured and what it
@@ -45,7 +45,7 @@ Conditions (checked every tick, in every state; priority order)
 ``pose_invalid``       tracker/pose missing or older than ``stale_s`` (the fixture would be
                        computed at a wrong place: "fixture off is unsafe").
 ``tracker_invalid``    the live reference-marker pose the loop follows (a registration to
-                       the anatomy's marker) is missing, invalid or stale (DESIGN §9: the
+                       the anatomy's marker) is missing, invalid or stale (docs/safety.md: the
                        anatomy's place is unknown, so the fixture is too).
 ``overrun_stall``      this tick is later than ``overrun_stall_s``: the previous command ran
                        unsupervised for longer than data may be stale.
@@ -119,7 +119,7 @@ CONDITIONS = (
 class SafetyConfig:
     """Limits of the safety layer, validated (ValueError naming the field).
 
-    ``stale_s`` = 0.1: a force or pose sample older than this (s) is invalid (DESIGN §9).
+    ``stale_s`` = 0.1: a force or pose sample older than this (s) is invalid (docs/safety.md).
     ``force_saturation_n`` = 50.0: the ATI Nano handle sensor's force range (SI-50, ±50 N
     on x/y); ``torque_saturation_nmm`` = 500.0: its moment range (N·mm).
     ``overrun_budget_s`` = 0.5e-3: a tick later than this (half a 1 kHz period, ≈4× the
@@ -273,7 +273,7 @@ def _finite_nonneg(x) -> bool:
 
 
 class SafetyMonitor:
-    """The safety state machine of DESIGN §9 (see the module docstring).
+    """The safety state machine of docs/safety.md (see the module docstring).
 
     ``config``: :class:`SafetyConfig` (default: the documented defaults). Starts ``idle``.
     Single-threaded: the loop owns it; others read its decisions and drained events.

@@ -1,4 +1,5 @@
-"""The loop timer of the admittance thread (DESIGN §6), and the interpreter settings it needs.
+"""The loop timer of the admittance thread, and the interpreter settings it needs
+(docs/architecture.md, threads and timing).
 
 What held ≈990 Hz with p99 lateness ≈0.12 ms on 2 cores with a CPU-bound neighbour thread:
 
@@ -268,7 +269,7 @@ class RealtimeSettings:
 def configure_realtime(
     switch_interval_s: float = 2e-4, freeze_gc: bool = True
 ) -> RealtimeSettings:
-    """Apply the interpreter settings of DESIGN §6; return the previous ones.
+    """Apply the interpreter settings of docs/architecture.md; return the previous ones.
 
     ``sys.setswitchinterval(switch_interval_s)`` (s, > 0; 2e-4 … 5e-4 measured good): a
     thread holding the GIL is asked to release it after this long instead of 5 ms.

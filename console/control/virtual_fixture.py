@@ -1,7 +1,8 @@
 """The SDF virtual-fixture law: per-anatomy fixture force ``F_SDF`` and compliance force ``F_C``.
 
 Pure functions (numpy, and one numba kernel for the 1 kHz loop); no threads, no UI, no robot.
-Implements DESIGN §2 exactly. Units: forces in **N**, distances in **mm**, ``λ`` in **1/mm**.
+Implements docs/virtual-fixture.md exactly. Units: forces in **N**, distances in **mm**, ``λ``
+in **1/mm**.
 All vectors are in one frame, whichever the caller uses (the loop uses ``robot``): ``f_hand``
 and the per-anatomy unit directions ``n_a`` must be expressed in the same axes.
 
@@ -55,7 +56,7 @@ Known discontinuities (of the paper's law, kept on purpose)
 -----------------------------------------------------------
 1. At ``d = τf`` the force drops from ``F_max · exp(λ (τ0 − τf))`` to 0. Dental-stone preset
    (τ0 = 1, τf = 4, λ = 1): ``exp(−3) = 0.04979`` — a **4.98 %** of ``F_max`` step (the
-   "5 %" of DESIGN §2). Temporal-bone preset (τ0 = 0.5, τf = 4, λ = 2): ``exp(−7) =
+   "5 %" of docs/virtual-fixture.md). Temporal-bone preset (τ0 = 0.5, τf = 4, λ = 2): ``exp(−7) =
    0.000912`` (0.09 %).
 2. In mode ``paper`` ``F_C`` jumps from ``−F_H∥`` (→ 0 as ``a → 0⁻``) to ``F_SDF`` (magnitude
    ``s``) as the hand's component along ``u`` changes sign from approach to sideways/retreat.
@@ -66,7 +67,8 @@ Hot path
 :func:`vf_force_into` is the same law as one ``nogil`` numba kernel that writes into
 caller-owned arrays and allocates nothing; the 1 kHz loop calls it with parameters prepared
 once by :func:`params_arrays` and a mode from :func:`mode_to_int`. The numpy functions
-validate their inputs (this is the module's API boundary); the kernel does not (DESIGN §4:
+validate their inputs (this is the module's API boundary); the kernel does not
+(docs/architecture.md:
 not inside the 1 kHz path) — the loop validates the force sensor and SDF query itself.
 """
 
@@ -99,7 +101,8 @@ __all__ = [
 ]
 
 #: Largest allowed τf (mm). Each anatomy's SDF is computed only inside a crop margin M ≥ τf +
-#: burr radius (DESIGN §5: M ≈ 10 mm) and reports "far" beyond it; 8 mm leaves 2 mm for the
+#: burr radius (docs/distance-fields.md: M ≈ 10 mm) and reports "far" beyond it; 8 mm leaves
+#: 2 mm for the
 #: burr, so no τf can rely on distances the SDF never computed.
 TAU_F_MAX_MM = 8.0
 
@@ -122,7 +125,7 @@ _UNIT_TOL = 1e-6
 
 @dataclass(frozen=True)
 class FixtureParams:
-    """Fixture parameters of one anatomy (DESIGN §2).
+    """Fixture parameters of one anatomy (docs/virtual-fixture.md).
 
     ``tau0_mm``: distance (mm, from the burr surface) below which the approach is fully
     constrained, ``≥ 0``. ``tauf_mm``: distance (mm) from which the fixture is off,
@@ -157,7 +160,7 @@ class FixtureParams:
             raise ValueError(f"FixtureParams.lam must be > 0 (1/mm), got {self.lam}")
 
 
-#: The paper's parameters (DESIGN §1).
+#: The paper's parameters (docs/virtual-fixture.md).
 PRESETS: dict[str, FixtureParams] = {
     "dental_stone": FixtureParams(tau0_mm=1.0, tauf_mm=4.0, lam=1.0),
     "temporal_bone": FixtureParams(tau0_mm=0.5, tauf_mm=4.0, lam=2.0),

@@ -11,7 +11,8 @@ Per tick the loop calls ``update(dt_s, distances_mm, removal)``:
   counts of ``DrillVolume.remove_sphere_counts`` (``[bone voxels, damaged voxels per
   anatomy]``, needs ``voxel_volume_mm3``), or None (drill off).
 
-"Within τ0" means ``d < τ0`` and "within τf" ``d < τf``: the fixture law's zones (DESIGN §2:
+"Within τ0" means ``d < τ0`` and "within τf" ``d < τf``: the fixture law's zones
+(docs/virtual-fixture.md:
 full constraint below τ0, a force below τf, none at ``d ≥ τf``), so the time within τf is
 the time the fixture acted on that anatomy.
 """

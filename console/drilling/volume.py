@@ -61,7 +61,7 @@ grid; ``take_dirty_chunks()`` returns and clears them, so a UI re-meshes only th
 
 Threads: a ``DrillVolume`` has one owner (the control loop). The kernel releases the GIL, so
 a UI thread must not call ``take_dirty_chunks`` or read masks while ``remove_sphere`` runs;
-let the owner fetch the dirty chunks and hand them over (DESIGN §6: one writer).
+let the owner fetch the dirty chunks and hand them over (docs/architecture.md: one writer).
 """
 
 from __future__ import annotations

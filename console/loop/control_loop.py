@@ -1,6 +1,6 @@
 """The control loop: one tick reads the robot, computes the fixture, commands, publishes.
 
-Per tick (DESIGN §1, §6, §9):
+Per tick (docs/architecture.md, docs/safety.md):
 
 1. apply queued parameter changes (atomically, recorded as events);
 2. advance a simulated backend by one period (a real robot runs by itself);
@@ -26,7 +26,7 @@ ticks 0.67 → 0.31 %. The thread wrapper (:class:`LoopThread`) runs ticks
 on the absolute-deadline timer; :meth:`ControlLoop.tick` is also called directly by
 ``--fast`` trials, which then run as fast as they compute with identical results.
 
-Calibration motion (issue 5, the wizard's robot-driven sweeps). Normally a hold pauses the
+Calibration motion (the wizard's robot-driven sweeps). Normally a hold pauses the
 robot (:meth:`ControlLoop._gate_robot`), which also cancels any ``move_jp``: the gravity and
 hand-eye sweeps could never move, since the operator keeps hands off and does not press
 Enable. :meth:`ControlLoop.begin_calibration_motion` (only the console's calibration manager

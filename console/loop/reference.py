@@ -21,7 +21,7 @@ class ReferenceTracking:
     marker's latest pose from ``tracker`` (a :class:`~console.tracking.base.Tracker`), so the
     fixture follows the anatomy when it moves against the robot. ``T_image_ref`` (4, 4):
     the registration (image ← reference marker); ``T_tracker_robot`` (4, 4): the hand-eye's
-    robot-world part; mm. A pose that is not ok or older than ``stale_s`` (DESIGN §9: 0.1 s)
+    robot-world part; mm. A pose that is not ok or older than ``stale_s`` (docs/safety.md: 0.1 s)
     makes the loop compute nothing and hold (safety condition ``tracker_invalid``). So does a
     pose that cannot be the anatomy's own motion — one that jumps more than ``max_step_mm`` /
     ``max_step_deg`` from the last accepted frame (a slipped clamp, a bad fit), that has moved

@@ -55,7 +55,13 @@ def load_rig_calibration(path: str, burr_radius_mm: float):
     refused here: only the console's wizard (``--calibrate``) applies one, after a
     verification touch in that session.
     """
-    from ..calibration.store import CalibrationStore, Tool
+    try:
+        from ..calibration.store import CalibrationStore, Tool
+    except ImportError:  # a trimmed install: refuse, never start without the geometry
+        raise ValueError(f"--calibration {path}: this build has no calibration store to "
+                         "load it with (console/calibration/store.py); --backend rems cannot "
+                         "start without one (--sim-ground-truth only for `vfconsole "
+                         "sim-node`)") from None
 
     # The console has no tool name of its own yet: the file's name, with the console's burr
     # radius, so a file for another burr size is refused by the store.

@@ -2,7 +2,8 @@
 
 A plausible model, not the manufacturer's geometry
 --------------------------------------------------
-DESIGN §7 knows the REMS only as "a linear delta stage (three prismatic carriages at 120°) +
+docs/backends.md describes the REMS only as "a linear delta stage (three prismatic carriages
+at 120°) +
 roll + tilt" with approximate joint limits. This module models exactly that structure; every
 dimension is a parameter of :class:`RemsGeometry` whose defaults are plausible numbers, not
 Galen's. Replace them (``dataclasses.replace``) when real numbers exist; nothing else changes.
@@ -34,7 +35,7 @@ The model
   - ``tilt > 0`` (at roll 0): the drill swings toward robot **−x** (``Ry`` takes −z to
     ``(−sin tilt, 0, −cos tilt)``).
 
-Frames (``T_<to>_<from>``, DESIGN §4)
+Frames (``T_<to>_<from>``, docs/architecture.md)
 -------------------------------------
 ``robot``     base; z up along the rails, origin on the rails' axis at carriage height 0.
 ``platform``  the translating platform: origin at its centre ``p``, axes parallel to ``robot``.
@@ -184,7 +185,7 @@ class RemsGeometry:
     ``roll``. ``p_tilt_ee`` (0, 0, −30): the flange in ``tilt``. ``p_ee_tip`` (0, 0, −150): the
     burr centre in ``ee`` (tool length 150 mm along −z; set it from the pivot and hand-eye
     calibration). At home the burr is 280 mm below the platform centre.
-    ``q_min``, ``q_max`` (5,): joint limits (DESIGN §7: carriages −270…+260 mm, roll ±1.57
+    ``q_min``, ``q_max`` (5,): joint limits (docs/backends.md: carriages −270…+260 mm, roll ±1.57
     rad, tilt −1.04…0.96 rad). ``qdot_max`` (5,): joint speed limits (50 mm/s, 1 rad/s).
 
     Validated on construction (ValueError naming the field): finite numbers, positive
@@ -434,7 +435,7 @@ def frame_transforms(q, geom: RemsGeometry) -> dict[str, np.ndarray]:
     """Every frame of the chain: ``{"platform", "roll", "tilt", "ee", "tip"}`` → ``T_robot_<f>``.
 
     ``q`` (5,) ``[c1, c2, c3 mm, roll, tilt rad]``; each value (4, 4), robot frame, mm. For a
-    scene tree that mirrors the frames (DESIGN §11). Raises ValueError like
+    scene tree that mirrors the frames (docs/architecture.md). Raises ValueError like
     :func:`delta_forward`. Joint limits are not checked.
     """
     geom = _check_geom(geom)

@@ -1,6 +1,6 @@
 """The REMS (or any CRTK robot) over ROS 1 topics, behind the :class:`~.base.Backend` protocol.
 
-Topics, relative to the namespace (default ``/REMS/Research``, DESIGN §7):
+Topics, relative to the namespace (default ``/REMS/Research``, docs/backends.md):
 
 ==========================  ===========================  ======================================
 ``measured_cp``             geometry_msgs/PoseStamped    in: ``T_robot_ee``

@@ -3,7 +3,7 @@
 The core package never imports ROS. Only this module (and the backends that call it) do, and
 only when a ROS backend is asked for.
 
-Where ROS comes from (DESIGN §7, issue 7 §1): the ROS 1 (Noetic-era ros_comm) client libraries
+Where ROS comes from (docs/backends.md): the ROS 1 (Noetic-era ros_comm) client libraries
 are Debian packages built for Debian's ``/usr/bin/python3`` (3.11 on bookworm), installed in
 ``/usr/lib/python3/dist-packages``. The console runs in the project's own Python (pyenv/venv,
 same 3.11 ABI), which does not see that folder. :func:`ros` first tries a plain import; when

@@ -1,6 +1,6 @@
 """The simulated REMS: a backend like any other, with its own 1 kHz admittance controller.
 
-What it models (DESIGN §7): the 5-DOF kinematics of ``kinematics.py`` (delta stage + roll +
+What it models (docs/backends.md): the 5-DOF kinematics of ``kinematics.py`` (delta stage + roll +
 tilt); the robot's own admittance law ``q̇ = argmin |G (F_H + F_C) − J q̇|`` (damped least
 squares, ``control/admittance.py``), where ``F_H`` is the surgeon's hand force and ``F_C``
 the compliance wrench the console sends on ``servo_cf``; a drill with weight and a cable, so

@@ -1,4 +1,4 @@
-"""The calibration wizard inside the running console (issue 5; DESIGN §8, §9).
+"""The calibration wizard inside the running console (docs/calibration.md, docs/safety.md).
 
 :class:`ConsoleCalibration` (``Console.calibration``) is the one object the Calibration tab
 and ``/api/calibration`` both call. It owns, on the simulator backend:

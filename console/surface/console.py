@@ -54,7 +54,7 @@ class ConsoleOptions:
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
     seed: int = 0
-    switch_interval_s: float = 1e-4  # DESIGN §6: the loop needs the GIL back quickly
+    switch_interval_s: float = 1e-4  # docs/architecture.md: the loop needs the GIL back quickly
     realtime_priority: int | None = 10  # SCHED_FIFO for the loop thread where permitted
     # The REMS backend (``--backend rems``): CRTK namespace, the robot's Cartesian length
     # unit, and where the geometry comes from: a calibration file, or (only against

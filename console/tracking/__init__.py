@@ -1,4 +1,5 @@
-"""Optical trackers (DESIGN §1, §9; issue 5 §1): timestamped marker poses ``T_tracker_marker``.
+"""Optical trackers (docs/architecture.md, docs/safety.md): timestamped marker poses
+``T_tracker_marker``.
 
 * :mod:`.base` — the :class:`~.base.Tracker` protocol, :class:`~.base.MarkerPose` (validity
   as for the robot's readings: ``t_s == 0`` or ``valid == False`` is invalid, never zeros) and

@@ -9,7 +9,7 @@ Validity (the robot readings' convention, ``console/robots/base.py``): ``t_s`` i
 the tracker's clock (:meth:`Tracker.now_s`: the console's monotonic clock for a real device,
 the simulator's clock for the simulated one). **``t_s == 0`` or ``valid == False`` means
 invalid**; an invalid pose carries an all-NaN matrix, never zeros or the last good value, and
-``status`` says why. A pose older than ``stale_after_s`` (default 0.1 s, DESIGN §9) is
+``status`` says why. A pose older than ``stale_after_s`` (default 0.1 s, docs/safety.md) is
 returned invalid with status ``"STALE"`` — the safety layer decides what to do (hold, latch).
 
 Statuses: ``OK``; ``NEVER_SEEN`` (no sample yet); ``MISSING`` (the device reported the marker
@@ -38,7 +38,7 @@ __all__ = [
     "mark_stale",
 ]
 
-#: DESIGN §9: a tracker pose older than this is stale (seconds).
+#: docs/safety.md: a tracker pose older than this is stale (seconds).
 DEFAULT_STALE_AFTER_S = 0.1
 
 STATUSES = ("OK", "NEVER_SEEN", "MISSING", "OUT_OF_VIEW", "BLOCKED", "INVALID", "NOT_RIGID",

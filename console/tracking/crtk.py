@@ -28,7 +28,7 @@ class TrackerConfig:
     drill and the anatomy reference marker by default). ``units``: the topics' length unit,
     ``"mm"`` or ``"m"`` (SI), never guessed: :meth:`TrackerTopics.check_units` checks it
     against ``plausible_mm``, the marker's distance from the camera (100…5000 mm).
-    ``stale_s``: a pose older than this is stale (DESIGN §9, 0.1 s). ``quat_norm_tol``: a
+    ``stale_s``: a pose older than this is stale (docs/safety.md: 0.1 s). ``quat_norm_tol``: a
     wire quaternion whose norm is further than this from 1 is not a rotation (``NOT_RIGID``;
     within it, it is normalised)."""
 

@@ -1,6 +1,7 @@
 """The browser console: viser 3D scene and panels over a :class:`~console.surface.Console`.
 
-The only package that imports viser (DESIGN §3). No threads here: the app's UI thread calls
+The only package that imports viser (docs/architecture.md). No threads here: the app's UI
+thread calls
 
 - :meth:`ConsoleUI.update` at ≈30 Hz (reads ``console.snapshot``: poses, force arrows,
   proximity lines and label, the hand gizmo; fills the plots' ring buffer),

@@ -1,4 +1,4 @@
-"""The Calibration tab: the guided calibration wizard (issue 5 §4) in the console.
+"""The Calibration tab: the guided calibration wizard in the console (``docs/calibration.md``).
 
 It calls the console's :class:`~console.surface.calibration.ConsoleCalibration`
 (``console.calibration``) — the same object ``/api/calibration`` calls. Per step: title and

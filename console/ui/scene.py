@@ -1,7 +1,7 @@
 """The console's 3D scene: anatomy, robot and drill, forces, proximity, the virtual hand.
 
 World frame of the viewer = the **image** frame (LPS, mm; +z superior is "up"). The scene tree
-mirrors the frame tree (DESIGN §11):
+mirrors the frame tree (docs/architecture.md):
 
 - ``/anatomy/<name>``: the critical anatomies (one mesh each, Slicer colour), sent once;
   ``/anatomy/bone/<chunk>`` the remaining drillable material (semi-transparent, one mesh

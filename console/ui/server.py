@@ -1,7 +1,7 @@
 """The viser server of the console: bound where asked, or refused (never silently moved).
 
 viser 1.1 serves its page and WebSocket on one port and, when that port is busy, quietly
-moves to the next free one (DESIGN §10). An operator who opens ``http://127.0.0.1:8080``
+moves to the next free one (docs/architecture.md). An operator who opens ``http://127.0.0.1:8080``
 would then see another program — or another console. :func:`open_server` compares the
 port viser bound with the one asked for and refuses with :class:`PortInUseError` instead.
 

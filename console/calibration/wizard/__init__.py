@@ -8,7 +8,8 @@ The wizard walks the operator through the calibration chain, in order:
    measured pose still for ``settle_s``), averages the force sensor for ``average_s`` and fits
    :func:`.gravity.fit_gravity`.
 2. ``hand_eye`` — a robot-driven pose plan (a roll × tilt grid of ±``roll_deg``/±``tilt_deg``
-   with carriage offsets; DESIGN §8 asks ≥ 20 settled poses and ≥ ±30° about two axes, which
+   with carriage offsets; docs/calibration.md asks ≥ 20 settled poses and ≥ ±30° about two
+   axes, which
    the REMS roll (±90°) and tilt (−60…+55°) ranges allow); at each settled pose the tracker's
    drill-marker pose and the robot's ``measured_cp`` are averaged; then
    :func:`.handeye.calibrate_hand_eye`.

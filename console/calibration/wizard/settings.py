@@ -49,7 +49,8 @@ REF_PAIR_MAX_DT_S = 0.02
 
 @dataclass(frozen=True)
 class WizardThresholds:
-    """Acceptance thresholds of the wizard (defaults: DESIGN §8 and :class:`StoreThresholds`).
+    """Acceptance thresholds of the wizard (defaults: docs/calibration.md and
+    :class:`StoreThresholds`).
 
     A result in ``review`` passes all of these; the store checks its own on ``accept``.
     ``pivot_max_outlier_fraction``: the share of poses whose 3-D residual exceeds 3 × the RMS
