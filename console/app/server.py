@@ -51,8 +51,9 @@ class ServeOptions:
     panel_hz: float = 5.0  # panels (status, metrics, plots)
     mesh_hz: float = 2.0  # re-meshing of drilled bone
     #: SCHED_FIFO priority for the console's other threads (UI, servers), below the loop's;
-    #: None leaves them normal. See ``timing.raise_process_threads``.
-    threads_priority: int | None = 1
+    #: None (the default) leaves them normal: raised to FIFO 1 they starved a browser on the
+    #: same 2-core machine (0.25 frames/s, clicks 10–100 s late; docs/architecture.md).
+    threads_priority: int | None = None
 
 
 class ConsoleServer:
