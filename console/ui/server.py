@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import viser
 
+from .viser_patches import apply_viser_patches
+
 #: Name shown in the browser tab and the title bar.
 TITLE = "vfconsole"
 #: Brand colour (RGB 0..255) of the panels' buttons and sliders: a surgical teal.
@@ -35,6 +37,7 @@ def open_server(host: str, port: int, *, verbose: bool = False) -> viser.ViserSe
     Raises:
         PortInUseError: viser could not bind ``port`` (it bound another one, now stopped).
     """
+    apply_viser_patches()  # before the server makes its first message buffer
     server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=verbose)
     bound = server.get_port()
     if port != 0 and bound != port:
