@@ -308,11 +308,61 @@ def test_plots_show_the_last_seconds(ui, console):
         ui.update()
         times.append(console.snapshot.t_s)
     ui.refresh_panels()
-    t, *dist = ui.panels.distance_plot.data
+    t, *series = ui.panels.distance_plot.data
+    A = len(console.fields.names)
+    dist, (tau0, tauf) = series[:A], series[A:]
     assert t.shape == (5,) and t[-1] == 0.0 and np.all(np.diff(t) > 0)
     assert np.allclose(t, np.array(times) - times[-1])  # seconds before the newest sample
-    assert len(dist) == len(console.fields.names)
+    assert len(series) == A + 2
     assert np.all(np.concatenate(dist) <= 10.0)
+    # τ0/τf lines: the nearest anatomy's thresholds wherever it is within the plotted range.
+    k = console.fields.names.index(console.snapshot.nearest)
+    f = console.params.current.fixture[k]
+    near = dist[k] < 10.0
+    assert np.allclose(tau0[near], f.tau0_mm) and np.allclose(tauf[near], f.tauf_mm)
+    assert np.all(np.isnan(tau0[~near]))
+    # The force plot spans at least 0..2 N, so 0.1 N of sensor noise is not magnified.
+    y = ui.panels.force_plot.scales["y"]
+    assert not y["auto"] and y["range"][0] == 0.0 and y["range"][1] >= 2.0
+
+
+def test_missed_ticks_are_a_share_coloured_above_normal():
+    from console.ui.panels import Panels
+
+    def html(missed, ticks):
+        return Panels._loop_md({"loop": {"missed": missed, "ticks": ticks}})
+
+    assert "0.10 %" in html(10, 9990) and "above normal" not in html(10, 9990)
+    assert "#b36b00" in html(100, 9900) and "1.00 % — above normal" in html(100, 9900)
+    assert "#c00000" in html(500, 9500)
+
+
+def test_views_frame_the_anatomy_and_follow_the_drill(ui, console):
+    from console.ui.scene import CAMERA_FOV_RAD, VIEWS, framing_distance
+
+    scene = ui.scene
+    for _ in range(3):
+        console.loop.tick()
+    snap = console.snapshot
+    for name in VIEWS:
+        pos, look = scene.view(name, snap)
+        assert np.all(np.isfinite(pos)) and np.all(np.isfinite(look))
+    # Framed: the whole box's bounding sphere fits the vertical field of view.
+    pos, look = scene.camera_pose()
+    r = scene.extent_mm * np.sqrt(3) / 2
+    dist = np.linalg.norm(pos - look)
+    assert np.isclose(dist, framing_distance(scene.extent_mm))
+    assert np.arcsin(r / dist) < CAMERA_FOV_RAD / 2
+    top, _ = scene.view("Top", snap)
+    assert top[2] - look[2] > 0.99 * dist  # from superior
+    pos, look = scene.view("Along the drill", snap)
+    assert np.allclose(look, snap.p_image_tip)
+    shaft = scene._shaft_axis_image(snap)
+    assert np.dot((pos - look) / np.linalg.norm(pos - look), shaft) > 0.9  # behind the burr
+    # Every critical anatomy has a name label above its box, and they can be hidden.
+    assert set(scene.name_labels) == set(console.fields.names)
+    scene.show_name_labels(False)
+    assert not any(h.visible for h in scene.name_labels.values())
 
 
 # ---------------------------------------------------------------------- drilling

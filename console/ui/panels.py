@@ -65,6 +65,12 @@ PLOT_WINDOW_S = 10.0
 PLOT_BUFFER = 1024
 #: Distances above this are plotted at it (the fixture acts well within it).
 PLOT_DISTANCE_CAP_MM = 10.0
+#: The force plot's y axis spans at least 0..this (N), so sensor noise is not magnified.
+FORCE_PLOT_MIN_N = 2.0
+#: Missed ticks as a share of all ticks: normal up to the first value (these VMs' own floor
+#: is 0.1–0.4 %), amber up to the second, red above (``docs/architecture.md``).
+MISSED_NORMAL = 0.005
+MISSED_ALARM = 0.02
 #: A browser's edit the console has not taken up within this time is shown as the console's.
 STALE_EDIT_S = 2.0
 
@@ -117,8 +123,11 @@ class Panels:
         self._d = np.zeros((A, PLOT_BUFFER))
         self._fh = np.zeros(PLOT_BUFFER)
         self._fc = np.zeros(PLOT_BUFFER)
+        # τ0 and τf of the nearest anatomy at each sample (NaN: none near).
+        self._tau = np.full((2, PLOT_BUFFER), np.nan)
         self._n = 0  # samples written
         self._plotted_n = -1
+        self._force_top = FORCE_PLOT_MIN_N
 
         gui = server.gui
         doc = console.params_doc()
@@ -161,6 +170,12 @@ class Panels:
 
     def _build_live(self, doc: dict) -> None:
         gui, c = self.server.gui, self.console
+        if self.scene is not None:
+            self.views = gui.add_button_group("View", scene_mod.VIEWS)
+            self.views.on_click(lambda event: self.scene.apply_view(
+                event.target.value, [event.client] if event.client is not None else None))
+            self.names_on = gui.add_checkbox("Anatomy names", True)
+            self.names_on.on_update(lambda _: self.scene.show_name_labels(self.names_on.value))
         self.status_md = gui.add_markdown("")
         self._button("enable", lambda: c.enable("ui"), color="green", icon="player-play")
         self._button("disable", lambda: c.disable("ui"), icon="player-pause")
@@ -170,7 +185,7 @@ class Panels:
         self._bind(("drill_on",), gui.add_checkbox(LABELS["drill_on"], doc["drill_on"]))
         self._button("reset_hand", self._reset_hand, icon="hand-stop",
                      hint="Let go of the burr and put the hand back on it")
-        self.loop_md = gui.add_markdown("")
+        self.loop_md = gui.add_html("")
         #: The robot backend's topics (``status["backend_topics"]``: the REMS over ROS):
         #: per topic age, rate, stale; connected; the backend's notice. Empty for the sim.
         self.backend_md = gui.add_markdown("")
@@ -228,10 +243,14 @@ class Panels:
                   for s in self.console.seg.segments}
         empty = np.zeros(0)
         x_series = {"label": "t (s)"}
+        tau_series = ({"label": "τ0 (nearest)", "stroke": scene_mod._css(scene_mod.ZONE_RED),
+                       "width": 1.5, "dash": [6, 4]},
+                      {"label": "τf (nearest)", "stroke": scene_mod._css(scene_mod.ZONE_AMBER),
+                       "width": 1.5, "dash": [6, 4]})
         self.distance_plot = gui.add_uplot(
-            data=(empty,) + tuple(empty for _ in self._names),
+            data=(empty,) + tuple(empty for _ in self._names) + (empty, empty),
             series=(x_series,) + tuple({"label": n, "stroke": colors.get(n, "#333"),
-                                        "width": 2} for n in self._names),
+                                        "width": 2} for n in self._names) + tau_series,
             title=f"Distance to anatomy (mm, shown ≤ {PLOT_DISTANCE_CAP_MM:g})",
             scales=self._plot_scales(), aspect=1.6)
         self.force_plot = gui.add_uplot(
@@ -241,15 +260,15 @@ class Panels:
                      "width": 2},
                     {"label": "|F_C| (N)", "stroke": scene_mod._css(scene_mod.FORCES[2][3]),
                      "width": 2}),
-            title="Force (N)", scales=self._plot_scales(),
+            title="Force (N)", scales=self._plot_scales(FORCE_PLOT_MIN_N),
             aspect=1.6)
 
     @staticmethod
-    def _plot_scales() -> dict:
+    def _plot_scales(y_max: float | None = None) -> dict:
         """x: seconds before the newest sample, fixed window (uPlot keeps an auto x range
-        from the first data it saw); y: auto."""
-        return {"x": {"time": False, "auto": False, "range": (-PLOT_WINDOW_S, 0.0)},
-                "y": {"auto": True}}
+        from the first data it saw); y: auto, or ``0..y_max`` when given."""
+        y = {"auto": True} if y_max is None else {"auto": False, "range": (0.0, float(y_max))}
+        return {"x": {"time": False, "auto": False, "range": (-PLOT_WINDOW_S, 0.0)}, "y": y}
 
     # ------------------------------------------------------------------ inputs
     def _bind(self, key: Key, handle):
@@ -301,6 +320,13 @@ class Panels:
         np.minimum(d, PLOT_DISTANCE_CAP_MM, out=self._d[:, i])
         self._fh[i] = math.sqrt(float(fh @ fh))
         self._fc[i] = math.sqrt(float(fc @ fc)) if np.all(np.isfinite(fc)) else 0.0
+        k = self._names.index(snap.nearest) if snap.nearest in self._names else -1
+        params = snap.params if snap.params is not None else self.console.params.current
+        if k >= 0 and d[k] < PLOT_DISTANCE_CAP_MM:
+            f = params.fixture[k]
+            self._tau[0, i], self._tau[1, i] = f.tau0_mm, f.tauf_mm
+        else:
+            self._tau[:, i] = np.nan
         self._n += 1
 
     # ------------------------------------------------------------------ a few Hz
@@ -352,8 +378,15 @@ class Panels:
         if m:
             keep = t >= t[-1] - PLOT_WINDOW_S
             idx, t = idx[keep], t[keep] - t[-1]
-        self.distance_plot.data = (t,) + tuple(self._d[a, idx] for a in range(len(self._names)))
-        self.force_plot.data = (t, self._fh[idx], self._fc[idx])
+        self.distance_plot.data = ((t,) + tuple(self._d[a, idx] for a in range(len(self._names)))
+                                   + (self._tau[0, idx], self._tau[1, idx]))
+        fh, fc = self._fh[idx], self._fc[idx]
+        top = max(FORCE_PLOT_MIN_N, 1.1 * float(max(fh.max(initial=0.0), fc.max(initial=0.0))))
+        top = FORCE_PLOT_MIN_N * 2 ** math.ceil(math.log2(top / FORCE_PLOT_MIN_N))  # stable
+        if top != self._force_top:
+            self._force_top = top
+            self.force_plot.scales = self._plot_scales(top)
+        self.force_plot.data = (t, fh, fc)
 
     # ------------------------------------------------------------------ text
     @staticmethod
@@ -412,15 +445,27 @@ class Panels:
 
     @staticmethod
     def _loop_md(s: dict) -> str:
+        """The loop's timing as a small table; missed ticks as a share, coloured above
+        normal (:data:`MISSED_NORMAL`, :data:`MISSED_ALARM`)."""
         lp, st = s.get("loop") or {}, s.get("streams") or {}
-        return ("| Loop | |\n|---|---|\n"
-                f"| Rate | {_fmt(lp.get('rate_hz'), '{:.0f}')} Hz |\n"
-                f"| Lateness p50 / p99 | {_fmt(lp.get('late_p50_ms'), '{:.3f}')} / "
-                f"{_fmt(lp.get('late_p99_ms'), '{:.3f}')} ms |\n"
-                f"| Missed | {lp.get('missed', 0)} of {lp.get('ticks', 0)} |\n"
-                f"| Pose age | {_fmt(st.get('pose_age_ms'), '{:.1f}')} ms |\n"
-                f"| Force age | {_fmt(st.get('force_age_ms'), '{:.1f}')} ms |\n"
-                f"| Snapshot age | {_fmt(st.get('snapshot_age_ms'), '{:.1f}')} ms |")
+        missed, ticks = int(lp.get("missed") or 0), int(lp.get("ticks") or 0)
+        share = missed / max(ticks + missed, 1)
+        color = ("#c00000" if share > MISSED_ALARM else "#b36b00" if share > MISSED_NORMAL
+                 else "inherit")
+        note = (" — above normal" if share > MISSED_NORMAL else "")
+        rows = [
+            ("Rate", f"{_fmt(lp.get('rate_hz'), '{:.0f}')} Hz"),
+            ("Lateness p50 / p99", f"{_fmt(lp.get('late_p50_ms'), '{:.3f}')} / "
+                                   f"{_fmt(lp.get('late_p99_ms'), '{:.3f}')} ms"),
+            ("Missed ticks", f"<span style='color:{color};font-weight:600'>"
+                             f"{100 * share:.2f} %{note}</span> ({missed} of {ticks + missed})"),
+            ("Pose age", f"{_fmt(st.get('pose_age_ms'), '{:.1f}')} ms"),
+            ("Force age", f"{_fmt(st.get('force_age_ms'), '{:.1f}')} ms"),
+            ("Snapshot age", f"{_fmt(st.get('snapshot_age_ms'), '{:.1f}')} ms"),
+        ]
+        body = "".join(f"<tr><td>{k}</td><td>{v}</td></tr>" for k, v in rows)
+        return (f"<table style='font-size:0.9em'><tr><th colspan=2 align=left>Loop</th></tr>"
+                f"{body}</table>")
 
     @staticmethod
     def _backend_md(s: dict) -> str:

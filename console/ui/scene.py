@@ -33,8 +33,15 @@ import viser
 
 from ..frames import matrix_to_quat
 
-#: Force arrows: mm of arrow per N of force.
-FORCE_SCALE_MM_PER_N = 2.0
+#: Force arrows: mm of arrow per N of force (a 1 N push reads as a 4 mm arrow beside a 1 mm
+#: burr; the whole phantom is ≈60 mm).
+FORCE_SCALE_MM_PER_N = 4.0
+#: Arrow geometry (mm): thick enough to read at the framed distance.
+ARROW_SHAFT_MM = 0.35
+ARROW_HEAD_RADIUS_MM = 0.9
+ARROW_HEAD_LENGTH_MM = 1.6
+#: Proximity lines: width on screen (px), drawn over the meshes.
+LINE_WIDTH_PX = 5.0
 #: Arrows shorter than this (mm) are hidden rather than drawn as a stub.
 MIN_ARROW_MM = 0.05
 #: (key, label, Snapshot attribute, colour RGB 0..255) of the force arrows.
@@ -50,14 +57,24 @@ ZONE_GREEN = (40, 170, 60)  # beyond τf (legend only: such lines are not drawn)
 #: Colours of the drillable bone and of damaged critical voxels.
 BONE_OPACITY = 0.35
 DAMAGE_COLOR = (230, 0, 0)
-#: Initial camera distance from the anatomy (mm), clipping planes (mm).
-CAMERA_DISTANCE_MM = 150.0
+#: Clipping planes (mm).
 CAMERA_NEAR_MM = 1.0
 CAMERA_FAR_MM = 2000.0
-#: Camera direction from the anatomy centre (image frame: left, anterior, superior).
+#: The viewer's vertical field of view (viser's default, 75°).
+CAMERA_FOV_RAD = math.radians(75.0)
+#: The framed anatomy's largest side fills this fraction of the view's height.
+FRAME_FILL = 0.8
+#: Camera direction from the anatomy centre for the oblique start view (image frame:
+#: left, anterior, superior).
 CAMERA_DIRECTION = np.array([0.45, -0.6, 0.65])
-#: Burr and shaft look.
-BURR_COLOR = (212, 175, 55)
+#: The close view along the drill: the camera this far behind the burr (mm).
+DRILL_VIEW_MM = 45.0
+#: The views the operator can pick (:meth:`Scene.view`), the first is the start view.
+VIEWS = ("Oblique", "Top", "Lateral", "Along the drill")
+#: Burr and shaft look (the halo is a wireframe shell that shows through the hand gizmo).
+BURR_COLOR = (255, 200, 0)
+BURR_HALO_COLOR = (255, 120, 0)
+BURR_HALO_MM = 0.8
 SHAFT_COLOR = (150, 150, 160)
 SHAFT_RADIUS_MM = 0.6
 HAND_SCALE_MM = 10.0
@@ -96,11 +113,23 @@ def anatomy_box(stats) -> tuple[np.ndarray, float]:
     return (lo + hi) / 2.0, float(np.max(hi - lo))
 
 
-def camera_pose(center_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Initial camera (position, look_at), image mm: :data:`CAMERA_DISTANCE_MM` from the
-    anatomy centre along :data:`CAMERA_DIRECTION`, +z up."""
-    d = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
-    return np.asarray(center_mm) + CAMERA_DISTANCE_MM * d, np.array(center_mm, dtype=float)
+def framing_distance(extent_mm: float) -> float:
+    """Camera distance (mm) at which a box of largest side ``extent_mm`` fits the view: its
+    bounding sphere (radius ``extent·√3/2``) spans :data:`FRAME_FILL` of the vertical field
+    of view."""
+    r = max(float(extent_mm), 1.0) * math.sqrt(3.0) / 2.0
+    return r / (FRAME_FILL * math.sin(CAMERA_FOV_RAD / 2.0))
+
+
+def camera_pose(center_mm: np.ndarray, extent_mm: float,
+                direction=CAMERA_DIRECTION) -> tuple[np.ndarray, np.ndarray]:
+    """Camera (position, look_at), image mm, framing a box of largest side ``extent_mm``
+    around ``center_mm`` from ``direction`` (image frame; the oblique start view by default),
+    +z up."""
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+    c = np.asarray(center_mm, dtype=float)
+    return c + framing_distance(extent_mm) * d, c.copy()
 
 
 def _same_mesh(handle, mesh) -> bool:
@@ -183,6 +212,25 @@ class Scene:
             self.anatomy[m.name] = self.server.scene.add_mesh_simple(
                 f"/anatomy/{m.name}", vertices=m.vertices, faces=m.faces,
                 color=_rgb255(m.color), side="double")
+        self._add_name_labels(names)
+
+    def _add_name_labels(self, names) -> None:
+        """``/labels/<name>``: each critical anatomy's name above the top of its box (drawn
+        over the meshes, so a name is never hidden)."""
+        self.name_labels: dict[str, viser.LabelHandle] = {}
+        for name in names:
+            st = self.console.stats.get(name)
+            if st is None or st.bbox_mm is None:
+                continue
+            lo, hi = (np.asarray(v, dtype=float) for v in st.bbox_mm)
+            top = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + 1.0])
+            self.name_labels[name] = self.server.scene.add_label(
+                f"/labels/{name}", text=name, position=top, anchor="bottom-center",
+                font_screen_scale=0.8)
+
+    def show_name_labels(self, on: bool) -> None:
+        for h in getattr(self, "name_labels", {}).values():
+            h.visible = bool(on)
 
     def _add_bone(self) -> None:
         """``/anatomy/bone/*`` and ``/anatomy/damage/*``: the drill volume's display chunks."""
@@ -209,6 +257,11 @@ class Scene:
                 faces=np.asarray(shaft.faces, np.int32), color=SHAFT_COLOR)
         self.burr = scene.add_icosphere("/robot/ee/drill/burr", radius=self._burr_r,
                                         color=BURR_COLOR, subdivisions=3, position=tip)
+        # A wireframe shell round the burr: it shows through the hand gizmo and the bone.
+        self.burr_halo = scene.add_icosphere(
+            "/robot/ee/drill/burr_halo", radius=self._burr_r + BURR_HALO_MM,
+            color=BURR_HALO_COLOR, subdivisions=1, wireframe=True, position=tip,
+            cast_shadow=False, receive_shadow=False)
         self.tip_axes = scene.add_frame("/robot/ee/drill/burr/axes", axes_length=5.0,
                                         axes_radius=0.2)
 
@@ -218,21 +271,24 @@ class Scene:
         for key, _, _, color in FORCES:
             self.arrows[key] = self.server.scene.add_arrows(
                 f"/forces/{key}", points=self._arrow_pts[key], colors=color,
-                shaft_radius=0.25, head_radius=0.6, head_length=1.5, visible=False)
+                shaft_radius=ARROW_SHAFT_MM, head_radius=ARROW_HEAD_RADIUS_MM,
+                head_length=ARROW_HEAD_LENGTH_MM, visible=False)
 
     def _add_proximity(self) -> None:
         self.lines = self.server.scene.add_line_segments(
             "/proximity/lines", points=np.zeros((1, 2, 3), np.float32), colors=ZONE_AMBER,
-            thickness=3.0, thickness_units="screen", visible=False)
+            thickness=LINE_WIDTH_PX, thickness_units="screen", visible=False)
         self.label = self.server.scene.add_label(
             "/proximity/label", text="", visible=False, anchor="bottom-left",
             font_screen_scale=1.0)
 
     def _add_hand(self) -> None:
         """``/hand``: translation-only gizmo; dragging pulls the burr toward it."""
+        # No plane sliders (their squares sit on the burr) and see-through, so the burr and
+        # its halo stay visible under the gizmo.
         self.hand = self.server.scene.add_transform_controls(
-            "/hand", scale=HAND_SCALE_MM, disable_rotations=True, depth_test=False,
-            position=self.console.tip_image())
+            "/hand", scale=HAND_SCALE_MM, disable_rotations=True, disable_sliders=True,
+            depth_test=False, opacity=0.6, position=self.console.tip_image())
         self.hand.on_update(self._on_hand)
 
     def _set_initial_camera(self) -> None:
@@ -243,10 +299,59 @@ class Scene:
         cam.near, cam.far = CAMERA_NEAR_MM, CAMERA_FAR_MM
 
     def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return camera_pose(self.center_mm)
+        """The start view: oblique, framed on the whole segmentation."""
+        return camera_pose(self.center_mm, self.extent_mm)
+
+    def view(self, name: str, snap=None) -> tuple[np.ndarray, np.ndarray]:
+        """Camera (position, look_at), image mm, of the view ``name`` (:data:`VIEWS`).
+
+        ``Top``: from superior (+z), framed on the anatomy. ``Lateral``: from the side of the
+        image x axis on which the drill starts (the approach side), framed. ``Along the
+        drill``: :data:`DRILL_VIEW_MM` behind the burr along the drill's shaft, looking at the
+        burr (``snap``: the latest snapshot; without a valid pose, the start view).
+        """
+        if name == "Top":
+            return camera_pose(self.center_mm, self.extent_mm, (0.0, -0.05, 1.0))
+        if name == "Lateral":
+            start = self.console.tip_image()
+            side = 1.0 if not np.isfinite(start[0]) or start[0] >= self.center_mm[0] else -1.0
+            return camera_pose(self.center_mm, self.extent_mm, (side, 0.0, 0.15))
+        if name == "Along the drill":
+            axis = self._shaft_axis_image(snap)
+            if axis is not None:
+                tip = np.asarray(snap.p_image_tip, dtype=float)
+                # Slightly off the axis, so the shaft does not hide the burr.
+                side = np.cross(axis, [0.0, 0.0, 1.0])
+                if np.linalg.norm(side) < 1e-6:
+                    side = np.array([1.0, 0.0, 0.0])
+                d = axis + 0.35 * side / np.linalg.norm(side)
+                return tip + DRILL_VIEW_MM * d / np.linalg.norm(d), tip
+        return self.camera_pose()
+
+    def _shaft_axis_image(self, snap) -> np.ndarray | None:
+        """Unit vector (image frame) from the burr up the shaft towards the flange, or None
+        without a valid pose."""
+        if snap is None or not (np.all(np.isfinite(snap.p_image_tip))
+                                and np.all(np.isfinite(snap.T_robot_ee))):
+            return None
+        n = float(np.linalg.norm(self._p_ee_tip))
+        if n < 1e-6:
+            return None
+        R = self._R_image_robot @ np.asarray(snap.T_robot_ee)[:3, :3]
+        return R @ (-self._p_ee_tip / n)
+
+    def apply_view(self, name: str, clients=None) -> None:
+        """Move the camera of ``clients`` (every connected browser by default) to ``view``."""
+        pos, look = self.view(name, self.console.snapshot)
+        targets = self.server.get_clients().values() if clients is None else clients
+        for client in targets:
+            with client.atomic():
+                client.camera.position = pos
+                client.camera.look_at = look
+                client.camera.up_direction = (0.0, 0.0, 1.0)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        """Surgical-scale camera for every new browser tab."""
+        """Surgical-scale camera, framed on the anatomy, for every new browser tab."""
         pos, look = self.camera_pose()
         with client.atomic():
             client.camera.near = CAMERA_NEAR_MM
@@ -314,6 +419,7 @@ class Scene:
         if p.burr_radius_mm != self._burr_r:
             self._burr_r = float(p.burr_radius_mm)
             self.burr.radius = self._burr_r
+            self.burr_halo.radius = self._burr_r + BURR_HALO_MM
 
     def _loop_T_image_robot(self) -> np.ndarray:
         loop = getattr(self.console, "loop", None)
