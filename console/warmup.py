@@ -26,11 +26,23 @@ def marker_path() -> Path:
 
 
 def start_if_cold() -> subprocess.Popen | None:
-    """Start the compiling child unless this installation's kernels are marked warm."""
+    """Start the compiling child unless this installation's kernels are marked warm. On
+    Linux the child is ended by the kernel if the console dies first (``PR_SET_PDEATHSIG``),
+    so not even a ``kill -9`` of the console leaves it behind."""
     if marker_path().exists():
         return None
     return subprocess.Popen([sys.executable, "-m", "console.warmup"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the parent dies (Linux prctl)."""
+    import ctypes
+    import signal
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 
 
 def compile_kernels() -> None:

@@ -26,6 +26,8 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-q
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync"]
 VIEWPORT = {"width": 1280, "height": 800}
+#: How long one browser step (a click, a fill, a read) may take before it fails (s).
+BROWSER_STEP_S = 120
 LAB = "Bony Labyrinth"
 ARTIFACTS = Path(os.environ.get("VFCONSOLE_ARTIFACTS",
                                 Path(__file__).resolve().parents[1] / "test-artifacts"))
@@ -56,15 +58,17 @@ def page(console_process):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         pg = browser.new_page(viewport=VIEWPORT)
-        pg.set_default_timeout(30_000)
+        # Generous deadlines: on a busy 2-core machine a software-rendered page can take tens
+        # of seconds to answer; each step still waits on its condition, never a fixed time.
+        pg.set_default_timeout(BROWSER_STEP_S * 1000)
         pg.goto(console_process.viewer_url)
         pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
-                             "!document.body.innerText.includes('Connecting')", timeout=90_000)
+                             "!document.body.innerText.includes('Connecting')", timeout=180_000)
         yield pg
         browser.close()
 
 
-def wait_until(predicate, timeout_s: float = 10.0, page=None):
+def wait_until(predicate, timeout_s: float = 60.0, page=None):
     """Poll ``predicate`` (letting the page process events) until true; its last value."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -191,8 +195,8 @@ def _camera():
     """The console's initial camera for the embedded phantom (the UI's own functions)."""
     from console.ui.scene import anatomy_box, camera_pose
 
-    center, _ = anatomy_box(make_phantom().stats())
-    return camera_pose(center)
+    center, extent = anatomy_box(make_phantom().stats())
+    return camera_pose(center, extent)
 
 
 def _project(p, page) -> tuple[float, float]:

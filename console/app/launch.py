@@ -60,16 +60,34 @@ class ConsoleProcess:
     def output(self) -> str:
         return "".join(self.lines)
 
-    def start(self) -> ConsoleProcess:
-        """Start the child and block until it prints that it is ready (RuntimeError with its
-        output if it exits or times out first)."""
-        t0 = time.perf_counter()
+    def spawn(self) -> ConsoleProcess:
+        """Start the child (its output is collected in :attr:`lines`) without waiting."""
+        self._t0 = time.perf_counter()
         self.proc = subprocess.Popen(
             [sys.executable, "-u", *(os.environ.get("VFCONSOLE_LAUNCH", "-m console.cli")
                                      .split()), *self.args], env=self.env,
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             cwd=str(Path(__file__).resolve().parents[2]))
         threading.Thread(target=self._read, daemon=True).start()
+        return self
+
+    def wait_for_line(self, prefix: str, timeout_s: float = 120.0) -> bool:
+        """Whether the child printed a line starting with ``prefix`` (after stripping
+        leading spaces) within ``timeout_s`` (False also when it exited first)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(line.lstrip().startswith(prefix) for line in list(self.lines)):
+                return True
+            if self.proc is None or self.proc.poll() is not None:
+                return any(line.lstrip().startswith(prefix) for line in list(self.lines))
+            time.sleep(0.05)
+        return False
+
+    def start(self) -> ConsoleProcess:
+        """Start the child and block until it prints that it is ready (RuntimeError with its
+        output if it exits or times out first)."""
+        self.spawn()
+        t0 = self._t0
         deadline = time.monotonic() + self.ready_timeout_s
         while not self._ready.wait(0.1):
             if self.proc.poll() is not None or time.monotonic() > deadline:

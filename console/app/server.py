@@ -11,7 +11,7 @@ module that wires threads (``docs/architecture.md``).
 
 from __future__ import annotations
 
-import signal
+import contextlib
 import sys
 import threading
 import time
@@ -26,6 +26,7 @@ from ..surface.console import (
     initial_params,
 )
 from .network import PortBusyError, bind_socket, is_loopback, port_free, url_host
+from .startup import StopSignals
 
 
 def compose_console(seg, fields, options: ConsoleOptions, *, source: str = "",
@@ -195,16 +196,18 @@ class ConsoleServer:
             self.viser = None
 
 
-def serve_until_interrupted(server, ready) -> int:
-    """Start ``server``, call ``ready()``, block until Ctrl-C or SIGTERM, then stop cleanly
-    (robot held, servers closed) — also when the signal comes during start-up."""
-    def terminate(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, terminate)
+def serve_until_interrupted(server, ready, starting=contextlib.nullcontext,
+                            signals: StopSignals | None = None) -> int:
+    """Start ``server`` (inside ``starting()``, e.g. a start-up step), call ``ready()``,
+    block until Ctrl-C or SIGTERM, then stop cleanly (robot held, servers closed) — also when
+    the signal comes while it starts. ``signals``: the caller's installed
+    :class:`~console.app.startup.StopSignals` (None: installed here for the call)."""
+    own = signals is None
+    signals = StopSignals().install() if own else signals
     code = 0
     try:
-        server.start()
+        with starting():
+            server.start()
         ready()
         while True:
             time.sleep(0.2)
@@ -218,13 +221,20 @@ def serve_until_interrupted(server, ready) -> int:
                 print(f"vfconsole: the UI thread failed: {server.ui_error!r}", file=sys.stderr)
                 code = 1
                 break
-    except KeyboardInterrupt:
+    except BaseException as exc:
+        if not signals.caused(exc):
+            raise
         print("\nstopping: robot held ...", flush=True)
     finally:
         server.stop()
-        signal.signal(signal.SIGTERM, previous)
+        if own:
+            signals.restore()
     print("vfconsole stopped.", flush=True)
     return code
+
+
+#: Exit status of a start-up interrupted by Ctrl-C or SIGTERM (128 + SIGINT, as shells do).
+EXIT_INTERRUPTED = 130
 
 
 def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: str,
@@ -232,37 +242,62 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
                 t_start: float | None = None) -> int:
     """``vfconsole run``: the anatomy (``load()``), its distance fields (cache or build),
     the rig and console, the servers; serve until Ctrl-C or SIGTERM. The exit status:
-    0, 1 when the loop or the UI thread failed, 2 when the backend could not start."""
+    0, 1 when the loop or the UI thread failed, 2 when the backend could not start,
+    :data:`EXIT_INTERRUPTED` when Ctrl-C or SIGTERM came during start-up.
+
+    Start-up is four numbered steps, each printed with its own duration and a progress line
+    every 2 s while it runs (``startup.Steps``); the URLs are printed once the console
+    serves. At the first start of an installation a second process compiles the numba
+    kernels meanwhile (``console/warmup.py``); it is reaped when it ends and stopped with
+    the console, whatever stops it.
+    """
     from ..anatomy.sdf import load_or_build
     from ..warmup import start_if_cold
+    from .startup import Steps, WarmupChild
 
-    t_start = time.perf_counter() if t_start is None else t_start
-    if start_if_cold() is not None:  # first start: compile kernels beside the field build
-        print("first start: compiling the compiled kernels (cached for later starts)",
-              flush=True)
-    print(f"[1/4] loading anatomy {source} ...", flush=True)
-    seg = load()
-    print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
-    fields, cached = load_or_build(seg, critical, margin)
-    print(f"      {', '.join(fields.names)}: {'from cache' if cached else 'built'}",
-          flush=True)
-    print(f"[3/4] loop against the {options.backend} backend "
-          f"({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+    signals = StopSignals().install()
+    steps = Steps(4, t_start=t_start)
+    warmup = WarmupChild(start_if_cold())
+    console = None
     try:
-        console = compose_console(seg, fields, options, source=source,
-                                  sessions_dir=sessions_dir)
-    except (ImportError, RuntimeError) as exc:  # ROS missing, no master/robot, units
-        print(f"vfconsole: error: {options.backend} backend: {exc}", file=sys.stderr)
-        return 2
-    if options.sim_ground_truth:
-        print(f"WARNING: {SIM_GROUND_TRUTH_WARNING}: the geometry (T_image_robot, p_ee_tip) "
-              "and the load compensation are the simulator's own model, right only for "
-              f"`vfconsole sim-node` on {options.ns}.", file=sys.stderr, flush=True)
-    server = ConsoleServer(console, serve)
-    print(f"[4/4] scene and servers ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
+        if warmup.running:
+            steps.say("first start of this installation: compiling the numba kernels in a "
+                      "second process (cached for later starts)")
+        with steps.step(f"loading anatomy {source}"):
+            seg = load()
+        with steps.step("distance fields"):
+            fields, cached = load_or_build(seg, critical, margin)
+            where = (f"loaded from the cache ({fields.info.get('cache_key', '?')[:12]})"
+                     if cached else "built and cached")
+            steps.say(f"      {', '.join(fields.names)}: {where}")
+        with steps.step(f"loop against the {options.backend} backend"):
+            try:
+                console = compose_console(seg, fields, options, source=source,
+                                          sessions_dir=sessions_dir)
+            except (ImportError, RuntimeError) as exc:  # ROS missing, no master/robot
+                print(f"vfconsole: error: {options.backend} backend: {exc}", file=sys.stderr)
+                return 2
+        if options.sim_ground_truth:
+            print(f"WARNING: {SIM_GROUND_TRUTH_WARNING}: the geometry (T_image_robot, "
+                  "p_ee_tip) and the load compensation are the simulator's own model, right "
+                  f"only for `vfconsole sim-node` on {options.ns}.", file=sys.stderr,
+                  flush=True)
+        server = ConsoleServer(console, serve)
+    except BaseException as exc:
+        warmup.stop()
+        signals.restore()
+        if not signals.caused(exc):
+            raise
+        print(f"\nstart-up interrupted after {steps.elapsed_s:.1f} s; nothing was served",
+              flush=True)
+        if console is not None:
+            console.stop()
+        return EXIT_INTERRUPTED
 
     def ready() -> None:
-        print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
+        if not warmup.running:
+            warmup.stop()  # (reaps it)
+        print(f"vfconsole ready in {steps.elapsed_s:.1f} s\n"
               f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
               "Ctrl-C stops (the robot is held first).", flush=True)
         if open_browser:
@@ -270,7 +305,12 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
 
             webbrowser.open(server.viewer_url)
 
-    return serve_until_interrupted(server, ready)
+    try:
+        return serve_until_interrupted(server, ready, signals=signals,
+                                       starting=lambda: steps.step("scene and servers"))
+    finally:
+        warmup.stop()
+        signals.restore()
 
 
 def run_replay(session_id: str, sessions_dir, serve: ServeOptions, *, load,

@@ -11,9 +11,11 @@ viser has no Origin check and no authentication: the caller binds loopback by de
 
 from __future__ import annotations
 
+import contextlib
+
 import viser
 
-from .viser_patches import apply_viser_patches
+from .viser_patches import apply_viser_patches, quiet_viser_banner
 
 #: Name shown in the browser tab and the title bar.
 TITLE = "vfconsole"
@@ -38,7 +40,8 @@ def open_server(host: str, port: int, *, verbose: bool = False) -> viser.ViserSe
         PortInUseError: viser could not bind ``port`` (it bound another one, now stopped).
     """
     apply_viser_patches()  # before the server makes its first message buffer
-    server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=verbose)
+    with contextlib.nullcontext() if verbose else quiet_viser_banner():
+        server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=verbose)
     bound = server.get_port()
     if port != 0 and bound != port:
         server.stop()

@@ -19,6 +19,7 @@ reproduces the interleaving deterministically, with and without the fix.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 
 #: viser releases this module was written for and tested against (pyproject pins the same).
@@ -81,3 +82,19 @@ def apply_viser_patches() -> None:
 
     cls.__init__ = __init__
     cls._vfconsole_loop_event = True
+
+
+@contextlib.contextmanager
+def quiet_viser_banner():
+    """Silence viser's own start-up banner (its URL box, printed with ``rich`` whatever its
+    ``verbose``) while a server starts: ``vfconsole run`` prints the URLs itself, once the
+    whole console is ready. ``rich``'s global console is quiet for that time only."""
+    import rich
+
+    console = rich.get_console()
+    before = console.quiet
+    console.quiet = True
+    try:
+        yield
+    finally:
+        console.quiet = before
