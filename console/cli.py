@@ -31,6 +31,8 @@ import numpy as np
 from . import __version__
 
 EXIT_INPUT_ERROR = 2
+#: ``vfconsole trial``: the trial ran, but a safety fault latched during it.
+EXIT_FAULT = 3
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -347,15 +349,20 @@ def cmd_trial(args) -> int:
                      preset=args.preset, fixture=fixture, seconds=args.seconds,
                      seed=args.seed, fast=args.fast, burr_radius_mm=args.burr_radius,
                      record=args.record, sessions_dir=args.sessions_dir,
-                     session_name=args.name, notes=args.notes or "")
+                     session_name=args.name, notes=args.notes or "", mode=args.mode,
+                     subject=args.subject)
 
     def announce(folder) -> None:
         print(f"recording: {folder}", file=sys.stderr, flush=True)
 
     doc = run_trial(seg, fields, spec, announce=announce)
+    code = EXIT_FAULT if doc["faults"] else 0
+    if code:
+        print(f"vfconsole trial: a fault latched during the trial ({'; '.join(doc['faults'])}): "
+              "its results are those of a held robot", file=sys.stderr)
     if args.json:
         print(json.dumps(doc))
-        return 0
+        return code
     print(f"trial: {doc['scenario']} towards {args.target}, fixture {args.vf}, "
           f"{doc['duration_s']:.1f} s ({doc['ticks']} ticks)")
     print(f"drilled {doc['drilled_mm3']:.2f} mm3")
@@ -371,7 +378,7 @@ def cmd_trial(args) -> int:
         print("faults: " + "; ".join(doc["faults"]))
     if "session" in doc:
         print(f"session: {doc['session']}")
-    return 0
+    return code
 
 
 def _top_of(seg, name: str) -> np.ndarray:
@@ -483,10 +490,17 @@ def build_parser() -> argparse.ArgumentParser:
                     "or a CSV hand path t_s,x_mm,y_mm,z_mm), with drilling; prints the "
                     "trial metrics.")
     _source_args(trial, default="phantom")
-    trial.add_argument("--scenario", default="novice", metavar="novice|expert|FILE")
+    trial.add_argument("--scenario", default="novice", metavar="novice|expert|FILE",
+                       help="the scripted surgeon: novice (pushes steadily into the target), "
+                            "expert (sweeps over it at a 5 mm standoff) or a CSV hand path "
+                            "t_s,x_mm,y_mm,z_mm in image mm (default %(default)s)")
     trial.add_argument("--target", default="Bony Labyrinth", metavar="NAME",
                        help="the anatomy the scenario heads for (default Bony Labyrinth)")
-    trial.add_argument("--vf", choices=["on", "off"], default="on", help="virtual fixture")
+    trial.add_argument("--vf", choices=["on", "off"], default="on",
+                       help="the virtual fixture on or off (default %(default)s)")
+    trial.add_argument("--mode", choices=["paper", "passive"], default="paper",
+                       help="the compliance rule (docs/virtual-fixture.md; default "
+                            "%(default)s)")
     trial.add_argument("--preset", default="dental_stone",
                        help="dental_stone or temporal_bone")
     trial.add_argument("--tau0", type=float, metavar="MM", help="override the preset's tau0")
@@ -497,7 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
     trial.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
     trial.add_argument("--fast", action="store_true",
                        help="step as fast as it computes (same results for the same seed)")
-    trial.add_argument("--burr-radius", type=float, default=1.0, metavar="MM")
+    trial.add_argument("--burr-radius", type=float, default=1.0, metavar="MM",
+                       help="burr radius in mm (default %(default)s)")
     trial.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
                        help="distance-field crop margin")
     trial.add_argument("--json", action="store_true", help="one JSON document")
@@ -507,6 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="where sessions go (default: $VFCONSOLE_SESSIONS or ./sessions)")
     trial.add_argument("--name", metavar="NAME", help="session name (default: trial-...)")
     trial.add_argument("--notes", metavar="TEXT", help="operator notes for the session")
+    trial.add_argument("--subject", metavar="NAME",
+                       help="who drilled, for the report's per-subject rows (default: the "
+                            "scenario's name)")
     trial.set_defaults(func=cmd_trial)
 
     anatomy = sub.add_parser("anatomy", help="inspect segmentations").add_subparsers(

@@ -131,9 +131,23 @@ def test_preset_and_gains_through_the_api(client, console):
     doc = client.get("/api/params").json()
     assert doc["preset"] == "temporal_bone"
     assert all(a["tau0_mm"] == 0.5 and a["lam"] == 2.0 for a in doc["anatomies"].values())
-    assert doc["gains"]["translation_gain"] == 0.5
+    assert doc["gains"]["translation_gain_mm_s_per_n"] == 0.5  # the name says its unit
     # The simulated robot's own admittance now uses the new gain.
     assert console.backend.config.gains.translation_gain == 0.5
+    # The names with units are accepted too; one gain under both names is refused.
+    r = client.put("/api/params", json={"gains": {"max_linear_speed_mm_s": 8.0}})
+    assert r.status_code == 200 and r.json()["gains"]["max_linear_speed_mm_s"] == 8.0
+    r = client.put("/api/params", json={"gains": {"translation_gain": 0.4,
+                                                  "translation_gain_mm_s_per_n": 0.6}})
+    assert r.status_code == 422 and "same gain" in r.json()["detail"]
+
+
+def test_refusals_are_in_plain_words(client):
+    r = client.put("/api/params", json={"anatomies": {"Bony Labyrinth": {"tauf_mm": 0.5,
+                                                                         "tau0_mm": 1.0}}})
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert "Bony Labyrinth" in detail and "tauf_mm" in detail and "FixtureParams" not in detail
 
 
 def test_enable_estop_acknowledge_cycle(client, console):

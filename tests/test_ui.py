@@ -268,7 +268,21 @@ def test_estop_button_latches_a_fault(ui, console):
     assert console.snapshot.safety == "fault"
     ui.refresh_panels()
     assert "E-STOP" in ui.panels.banner.content
-    assert "estop" in ui.panels.faults_md.content
+    # The fault in words, its code not repeated ("estop: estop: ...").
+    assert "E-STOP: e-stop engaged" in ui.panels.faults_md.content
+    assert "estop: estop" not in ui.panels.faults_md.content + ui.panels.banner.content
+
+
+def test_fault_text_and_plain_words():
+    from console.surface.values import fault_text, plain_words
+
+    assert fault_text("estop: e-stop engaged") == "E-STOP: e-stop engaged"
+    assert fault_text("overrun_sustained: 10 overruns in a row; force_invalid: stale "
+                      "(130 ms)") == ("control loop overrunning: 10 overruns in a row; "
+                                      "force sensor invalid: stale (130 ms)")
+    assert fault_text("something else") == "something else"
+    assert plain_words("FixtureParams.tauf_mm (3.0) must be > tau0_mm (4.0)") == \
+        "tauf_mm (3.0) must be > tau0_mm (4.0)"
 
 
 def test_labels_and_tabs_for_the_browser(ui, console):

@@ -105,10 +105,24 @@ def _read_project_csv(text: str, path: Path) -> list[LabelEntry]:
             color = _float_color(row["slicer_color_float"], path, n)
         elif png is not None:
             color = tuple(c / 255.0 for c in png)
-        else:
-            raise SegmentationError(f"{path}: row {n}: no colour")
+        else:  # only label,name: a colour from the default palette, by label
+            color = default_color(label)
         out.append(LabelEntry(label, name, color, png))  # type: ignore[arg-type]
     return out
+
+
+#: Colours (RGB 0..1) for labels a table gives no colour: distinct hues, light enough to see
+#: the meshes' shading (label k gets entry (k − 1) mod len).
+DEFAULT_PALETTE = (
+    (0.90, 0.80, 0.55), (0.85, 0.30, 0.30), (0.95, 0.85, 0.20), (0.30, 0.45, 0.85),
+    (0.35, 0.75, 0.45), (0.75, 0.45, 0.80), (0.95, 0.55, 0.20), (0.30, 0.75, 0.80),
+    (0.80, 0.60, 0.45), (0.60, 0.80, 0.30), (0.85, 0.45, 0.60), (0.50, 0.55, 0.95),
+)
+
+
+def default_color(label: int) -> tuple[float, float, float]:
+    """The default palette's colour for ``label``."""
+    return DEFAULT_PALETTE[(int(label) - 1) % len(DEFAULT_PALETTE)]
 
 
 def _read_segment_color_csv(text: str, path: Path) -> list[LabelEntry]:

@@ -235,11 +235,14 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
 
     @app.post("/api/session/start", dependencies=auth)
     def post_session_start(doc: Annotated[Any, Body(examples=[{"name": "cadaver-3-left",
+                                                                "subject": "surgeon A",
                                                                 "notes": "VF on"}])]) -> dict:
-        """Start recording a session (``name``, optional ``notes``)."""
+        """Start recording a session (``name``, optional ``subject`` (default: the name) and
+        ``notes``)."""
         doc = doc if isinstance(doc, dict) else {}
         folder = session_call(sessions().start, str(doc.get("name", "session")),
-                              str(doc.get("notes", "")), "api")
+                              str(doc.get("notes", "")), "api",
+                              str(doc["subject"]) if doc.get("subject") else None)
         return {"folder": str(folder), **sessions().status()}
 
     @app.post("/api/session/stop", dependencies=auth)

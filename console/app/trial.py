@@ -39,6 +39,8 @@ class TrialSpec:
     burr_radius_mm: float = 1.0
     rate_hz: float = 1000.0
     command: str = "compliance"  # or "velocity": the console runs the admittance law
+    #: The compliance rule (docs/virtual-fixture.md): ``paper`` or ``passive``.
+    mode: str = "paper"
     #: SCHED_FIFO priority for the loop thread of a real-time trial (None: normal
     #: scheduling; the console asks for 10), where the OS permits it.
     realtime_priority: int | None = None
@@ -54,6 +56,8 @@ class TrialSpec:
     sessions_dir: str | None = None
     session_name: str | None = None
     notes: str = ""
+    #: Who drilled, for the report's per-subject rows (None: the scenario's name).
+    subject: str | None = None
 
 
 def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenarios.Scenario:
@@ -81,7 +85,7 @@ def start_recording(seg: Segmentation, fields: SDFSet, spec: TrialSpec, rig: Sim
     spec_doc = dataclasses.asdict(spec)
     meta = session_meta(
         seg=seg, fields=fields, params=rig.params.current, calibration=calibration,
-        backend="sim", notes=spec.notes, subject=seg.source or "phantom",
+        backend="sim", notes=spec.notes, subject=spec.subject or scenario_name,
         config={"trial": spec_doc, "scenario": scenario_name,
                 "loop": {"rate_hz": loop.config.rate_hz, "command": loop.config.command,
                          "force_stale_s": loop.config.force_stale_s},
@@ -106,7 +110,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
     scen = make_scenario(seg, fields, spec)
     fixture = spec.fixture or preset(spec.preset)
     params = LiveParams(tuple(fields.names), (fixture,) * len(fields.names),
-                        (True,) * len(fields.names), vf_on=spec.vf_on,
+                        (True,) * len(fields.names), vf_on=spec.vf_on, mode=spec.mode,
                         burr_radius_mm=spec.burr_radius_mm, drill_on=True)
     rig = sim_rig(seg, fields, params, scen.start_image, seed=spec.seed,
                   rate_hz=spec.rate_hz, command=spec.command)
@@ -139,6 +143,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
             rec.stop()
     out["scenario"] = scen.name
     out["vf_on"] = spec.vf_on
+    out["mode"] = spec.mode
     out["ticks"] = loop.tick_index
     out["faults"] = sorted(set(loop.faults))
     if rec is not None:

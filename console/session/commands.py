@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from .export import FORMATS, export_session
-from .reader import list_sessions, load_session, resolve
+from .reader import gaps_in_words, list_sessions, load_session, resolve
 from .recorder import SessionError, sessions_dir
 
 
@@ -27,21 +27,23 @@ def add_sessions_parser(sub) -> None:
     ss = sessions.add_subparsers(dest="sessions_command", required=True, metavar="COMMAND")
     p = ss.add_parser("list", help="the recorded sessions")
     _dir_arg(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="one JSON document")
     p.set_defaults(func=cmd_list)
     p = ss.add_parser("show", help="summary and metrics of one session")
-    p.add_argument("id", metavar="ID")
+    p.add_argument("id", metavar="ID", help="session folder name, or a unique prefix of it")
     _dir_arg(p)
     p.add_argument("--json", action="store_true", help="one JSON document")
     p.set_defaults(func=cmd_show)
     p = ss.add_parser("export", help="write a session as CSV or HDF5")
-    p.add_argument("id", metavar="ID")
+    p.add_argument("id", metavar="ID", help="session folder name, or a unique prefix of it")
     _dir_arg(p)
-    p.add_argument("--format", choices=FORMATS, required=True)
+    p.add_argument("--format", choices=FORMATS, required=True,
+                   help="csv (one file per table) or hdf5 (one file)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: the session's)")
     p.set_defaults(func=cmd_export)
     p = ss.add_parser("report", help="HTML report of one or more sessions")
-    p.add_argument("ids", metavar="ID", nargs="+")
+    p.add_argument("ids", metavar="ID", nargs="+",
+                   help="sessions to report on (folder names or unique prefixes)")
     _dir_arg(p)
     p.add_argument("--out", metavar="FILE.html",
                    help="output file (default: report-<first id>.html in the sessions folder)")
@@ -108,8 +110,11 @@ def cmd_show(args) -> int:
         f = m["force_n"][key]
         if f["mean"] is not None:
             print(f"{label:<8} mean {f['mean']:.3f} N, p95 {f['p95']:.3f} N, max {f['max']:.3f} N")
-    for g in s.gaps:
-        print(f"gap: {json.dumps(g)}")
+    words = gaps_in_words(s.gaps)
+    if words:
+        print(f"gaps: {words}")
+    if m["faults"]:
+        print(f"faults: {'; '.join(m['faults'])}")
     return 0
 
 

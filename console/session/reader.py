@@ -244,3 +244,27 @@ def resolve(session_id: str, root=None) -> Path:
         raise SessionError(f"{base}: {session_id!r} matches {len(found)} sessions: "
                            f"{', '.join(s.name for s in found)}")
     return found[0]
+
+
+def gaps_in_words(gaps: list[dict]) -> str:
+    """The gaps of a session (:func:`load_session`'s ``gaps``) as one sentence for people,
+    "" when there are none: dropped ticks in total and where, late stretches and the
+    longest, and a recording cut short with what was lost."""
+    parts = []
+    dropped = [g for g in gaps if g["kind"] == "dropped"]
+    if dropped:
+        n = sum(g["ticks_missing"] for g in dropped)
+        where = ", ".join(f"{g['t_s']:.2f} s" for g in dropped[:3])
+        more = f" and {len(dropped) - 3} more places" if len(dropped) > 3 else ""
+        parts.append(f"{n} tick(s) dropped in {len(dropped)} place(s) (at {where}{more})")
+    late = [g for g in gaps if g["kind"] == "late"]
+    if late:
+        worst = max(late, key=lambda g: g["duration_s"])
+        parts.append(f"{len(late)} late stretch(es), the longest {worst['duration_s']:.3f} s "
+                     f"at {worst['t_s']:.2f} s")
+    for g in gaps:
+        if g["kind"] == "end":
+            lost = g.get("lost_s")
+            parts.append("the recording was cut short (no end marker)"
+                         + (f", at least {lost:.2f} s lost at the end" if lost else ""))
+    return "; ".join(parts)

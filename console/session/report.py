@@ -3,8 +3,9 @@
 The metrics are recomputed from the samples alone, the way ``drilling.metrics.TrialMetrics``
 counts them during the trial (so the two agree; a test checks it):
 
-* duration: recorded ticks × ``dt``; drilled volume and damage per anatomy: the per-tick
-  voxel counts × the voxel volume (``meta.anatomy.voxel_volume_mm3``);
+* duration: the span of the time column plus one tick (dropped ticks do not shorten it);
+  drilled volume and damage per anatomy: the per-tick voxel counts × the voxel volume
+  (``meta.anatomy.voxel_volume_mm3``);
 * minimum distance per anatomy: the smallest finite burr-surface distance;
 * time within τ0 / τf per anatomy: ``dt`` × ticks with ``d < τ0`` / ``d < τf``, with the
   thresholds in force at each tick (``meta.params`` at start, then each ``fixture`` change
@@ -16,9 +17,11 @@ viewable offline) has per trial these numbers, the parameter timeline and three 
 (distance and force over time with τ0/τf and the parameter changes marked; the burr path
 projected on the axial and coronal planes, coloured by the distance to the nearest anatomy,
 with drilled and damaging ticks and each anatomy's closest approach marked), and across the
-trials a comparison in the form of the paper's Table II (subject; damage without and with
-the fixture; drilled volume without and with). The numbers are also embedded as JSON
-(``<script type="application/json" id="report-data">``) for tools.
+trials a comparison in the form of the paper's Table II (per subject; damage without and with
+the fixture; drilled volume without and with), from which a trial with a latched fault is
+left out and counted apart: its fixture was holding, not guiding, when the fault came. The
+numbers are also embedded as JSON, in ``<script type="application/json" id="report-data">``,
+for tools.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from importlib import resources
 
 import numpy as np
 
-from .reader import Session
+from .reader import Session, gaps_in_words
 from .recorder import jsonable
 
 
@@ -93,16 +96,7 @@ def session_metrics(s: Session) -> dict:
         with np.errstate(invalid="ignore"):
             t0[a] = float(np.count_nonzero(d < tau0[:, k]) * dt)
             tf[a] = float(np.count_nonzero(d < tauf[:, k]) * dt)
-    ev = s.events
-    timeline = []
-    if len(ev):
-        keep = ev[ev["kind"].isin(["param", "fault", "ack", "safety_state", "estop", "note",
-                                   "calibration", "disk_low", "disk_stop", "overflow"])]
-        for r in keep.to_dict("records"):
-            timeline.append({k: v for k, v in r.items()
-                             if k in ("t_s", "tick", "kind", "name", "old", "new", "source",
-                                      "message", "text", "value")
-                             and not (isinstance(v, float) and math.isnan(v))})
+    timeline = _timeline(s)
     trial = meta.get("trial", {})
     params = meta.get("params", {})
     return jsonable({
@@ -113,7 +107,7 @@ def session_metrics(s: Session) -> dict:
         "vf_on": bool(params.get("vf_on", trial.get("vf_on", False))),
         "scenario": trial.get("scenario"), "target": trial.get("target"),
         "burr_radius_mm": params.get("burr_radius_mm"),
-        "samples": n, "duration_s": n * dt,
+        "samples": n, "duration_s": _duration_s(S, dt),
         "drilled_mm3": float(S["removed_bone_vox"].to_numpy().sum() * vv) if n else 0.0,
         "damage_mm3": damage, "damage_total_mm3": float(sum(damage.values())),
         "min_distance_mm": min_d, "time_within_tau0_s": t0, "time_within_tauf_s": tf,
@@ -127,13 +121,62 @@ def session_metrics(s: Session) -> dict:
     })
 
 
+def _duration_s(S, dt: float) -> float:
+    """Seconds the samples span (the time column), plus the last tick's period."""
+    if not len(S):
+        return 0.0
+    t = S["t_s"].to_numpy()
+    return float(t[-1] - t[0]) + dt
+
+
+#: Event kinds that go in a trial's timeline.
+TIMELINE_KINDS = ("param", "fault", "ack", "safety_state", "estop", "note", "calibration",
+                  "calibration_applied", "disk_low", "disk_stop", "overflow")
+
+
+def _timeline(s: Session) -> list[dict]:
+    """Parameter changes, faults and the other events worth a line, in time order. A fault
+    that latched in the samples but has no ``fault`` event (an older recorder) gets its line
+    from the samples, so the timeline never says "no faults" while the trial had one."""
+    ev = s.events
+    timeline = []
+    if len(ev):
+        keep = ev[ev["kind"].isin(TIMELINE_KINDS)]
+        for r in keep.to_dict("records"):
+            timeline.append({k: v for k, v in r.items()
+                             if k in ("t_s", "tick", "kind", "name", "old", "new", "source",
+                                      "message", "text", "value")
+                             and not (isinstance(v, float) and math.isnan(v))})
+    seen = {str(e.get("message", "")) for e in timeline if e.get("kind") == "fault"}
+    S = s.samples
+    if len(S):
+        f = S["faults"].to_numpy(object)
+        t = S["t_s"].to_numpy()
+        ticks = S["tick"].to_numpy()
+        for j in range(len(f)):
+            msg = f[j] or ""
+            if msg and (j == 0 or f[j - 1] != msg) and not any(
+                    part in seen or any(part in m for m in seen) for part in msg.split("; ")):
+                timeline.append({"t_s": float(t[j]), "tick": int(ticks[j]), "kind": "fault",
+                                 "message": msg})
+                seen.add(msg)
+    return sorted(timeline, key=lambda e: (e.get("t_s") if e.get("t_s") is not None
+                                           else math.inf))
+
+
 def comparison_table(metrics: list[dict]) -> list[dict]:
     """Table II of the paper: per subject, damage and drilled volume without / with the
-    fixture (mean over that subject's trials of each kind; ``n_*`` trials counted)."""
+    fixture (mean over that subject's trials of each kind; ``n_*`` trials counted). A trial
+    with a latched fault is not averaged (its fixture was holding the robot, not guiding the
+    surgeon): it is counted in ``faulted_without`` / ``faulted_with``."""
     rows: dict[str, dict] = {}
     for m in metrics:
-        r = rows.setdefault(m["subject"] or "?", {"subject": m["subject"] or "?",
-                                                  "_off": [], "_on": []})
+        subject = m["subject"] or "?"
+        r = rows.setdefault(subject, {"subject": subject, "_off": [], "_on": [],
+                                      "faulted_without": 0, "faulted_with": 0})
+        if m["faults"]:
+            r["faulted_with" if m["vf_on"] else "faulted_without"] += 1
+            continue
         r["_on" if m["vf_on"] else "_off"].append(m)
     out = []
     for r in rows.values():
@@ -144,7 +187,9 @@ def comparison_table(metrics: list[dict]) -> list[dict]:
                     "damage_with_mm3": mean(r["_on"], "damage_total_mm3"),
                     "drilled_without_mm3": mean(r["_off"], "drilled_mm3"),
                     "drilled_with_mm3": mean(r["_on"], "drilled_mm3"),
-                    "n_without": len(r["_off"]), "n_with": len(r["_on"])})
+                    "n_without": len(r["_off"]), "n_with": len(r["_on"]),
+                    "faulted_without": r["faulted_without"],
+                    "faulted_with": r["faulted_with"]})
     return out
 
 
@@ -308,7 +353,7 @@ def trial_html(s: Session, m: dict, figs: dict[str, str]) -> str:
         f"<td class=l>{html.escape(json.dumps(e.get('new')) if 'new' in e else '')}</td>"
         f"<td class=l>{html.escape(str(e.get('source', e.get('message', e.get('text', '')))))}"
         f"</td></tr>" for e in m["parameter_timeline"]) or (
-        "<tr><td colspan=6 class=l>no parameter changes or faults</td></tr>")
+        "<tr><td colspan=6 class=l>no parameter changes, faults or notes</td></tr>")
     warn = ""
     if s.truncated:
         lost = [g for g in s.gaps if g["kind"] == "end"]
@@ -317,8 +362,11 @@ def trial_html(s: Session, m: dict, figs: dict[str, str]) -> str:
         warn = f"<p class=warn>Recording cut short (no end marker){tail}.</p>"
     other_gaps = [g for g in s.gaps if g["kind"] != "end"]
     if other_gaps:
-        warn += f"<p class=warn>{len(other_gaps)} gap(s) in the samples: " + html.escape(
-            json.dumps(other_gaps[:5])) + "</p>"
+        warn += f"<p class=warn>Gaps in the samples: {html.escape(gaps_in_words(other_gaps))}."\
+                "</p>"
+    if m["faults"]:
+        warn += ("<p class=warn>A fault latched during this trial: it is left out of the "
+                 "comparison table.</p>")
     img = "".join(f'<figure><img alt="{k}" src="data:image/png;base64,{v}"></figure>'
                   for k, v in figs.items())
     return f"""
@@ -359,7 +407,8 @@ def render_report(sessions: list[Session], with_figures: bool = True) -> str:
     rows = "".join(
         f"<tr><td>{html.escape(r['subject'])}</td><td>{_f(r['damage_without_mm3'])}</td>"
         f"<td>{_f(r['damage_with_mm3'])}</td><td>{_f(r['drilled_without_mm3'])}</td>"
-        f"<td>{_f(r['drilled_with_mm3'])}</td><td>{r['n_without']} / {r['n_with']}</td></tr>"
+        f"<td>{_f(r['drilled_with_mm3'])}</td><td>{r['n_without']} / {r['n_with']}</td>"
+        f"<td>{r['faulted_without']} / {r['faulted_with']}</td></tr>"
         for r in table)
     body = "".join(trial_html(s, m, figures(s, m) if with_figures else {})
                    for s, m in zip(sessions, metrics, strict=True))
@@ -376,7 +425,7 @@ d &lt; τ0 (d &lt; τf).</p>
 <h2>Comparison (Table II form)</h2>
 <table class=table-ii>
 <tr><th rowspan=2>subject</th><th colspan=2>damage (mm³)</th><th colspan=2>drilled volume (mm³)
-</th><th rowspan=2>trials w/o / w/</th></tr>
+</th><th rowspan=2>trials w/o / w/</th><th rowspan=2>left out, fault latched w/o / w/</th></tr>
 <tr><th>w/o fixture</th><th>w/ fixture</th><th>w/o fixture</th><th>w/ fixture</th></tr>
 {rows}
 </table>

@@ -12,10 +12,20 @@ import dataclasses
 from ..control.admittance import AdmittanceGains
 from ..control.params import LiveParams
 from ..control.virtual_fixture import MODES, FixtureParams, preset
-from .values import CommandError, as_bool, as_number
+from .values import CommandError, as_bool, as_number, plain_words
 
-#: The gains' names in a parameter document.
-GAIN_KEYS = tuple(f.name for f in dataclasses.fields(AdmittanceGains))
+#: The gains' names in a parameter document, with their units (field of
+#: :class:`AdmittanceGains` → document name). The field names are accepted as aliases.
+GAIN_NAMES = {
+    "translation_gain": "translation_gain_mm_s_per_n",
+    "rotation_gain": "rotation_gain_rad_s_per_nmm",
+    "damping": "damping",
+    "max_linear_speed": "max_linear_speed_mm_s",
+    "max_angular_speed": "max_angular_speed_rad_s",
+}
+assert set(GAIN_NAMES) == {f.name for f in dataclasses.fields(AdmittanceGains)}
+#: Document name (or alias) → field.
+_GAIN_FIELD = {**{v: k for k, v in GAIN_NAMES.items()}, **{k: k for k in GAIN_NAMES}}
 
 
 def params_to_doc(p: LiveParams, preset_name: str) -> dict:
@@ -26,7 +36,7 @@ def params_to_doc(p: LiveParams, preset_name: str) -> dict:
         "mode": p.mode,
         "burr_radius_mm": p.burr_radius_mm,
         "drill_on": p.drill_on,
-        "gains": dataclasses.asdict(p.gains),
+        "gains": {GAIN_NAMES[k]: v for k, v in dataclasses.asdict(p.gains).items()},
         "anatomies": {n: {"enabled": on, "tau0_mm": f.tau0_mm, "tauf_mm": f.tauf_mm,
                           "lam": f.lam}
                       for n, f, on in zip(p.names, p.fixture, p.enabled, strict=True)},
@@ -61,14 +71,22 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
         changes["burr_radius_mm"] = as_number(doc["burr_radius_mm"], "burr_radius_mm")
     if "gains" in doc:
         g = doc["gains"]
-        if not isinstance(g, dict) or set(g) - set(GAIN_KEYS):
-            raise CommandError(f"gains must be an object with keys among {list(GAIN_KEYS)}")
+        if not isinstance(g, dict) or set(g) - set(_GAIN_FIELD):
+            raise CommandError(f"gains must be an object with keys among "
+                               f"{list(GAIN_NAMES.values())}")
         values = dataclasses.asdict(cur.gains)
-        values.update({k: as_number(v, f"gains.{k}") for k, v in g.items()})
+        given: dict[str, str] = {}
+        for key, v in g.items():
+            field = _GAIN_FIELD[key]
+            if field in given:
+                raise CommandError(f"gains: {given[field]} and {key} are the same gain; "
+                                   "give one")
+            given[field] = key
+            values[field] = as_number(v, f"gains.{key}")
         try:
             changes["gains"] = AdmittanceGains(**values)
         except ValueError as exc:
-            raise CommandError(str(exc)) from None
+            raise CommandError(plain_words(str(exc))) from None
     fixture = dict(zip(cur.names, cur.fixture, strict=True))
     touched: set[str] = set()
     if "preset" in doc:
@@ -100,7 +118,8 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
                 try:
                     fixture[name] = FixtureParams(**vals)
                 except ValueError as exc:
-                    raise CommandError(f"anatomies[{name!r}]: {exc}") from None
+                    raise CommandError(f"anatomies[{name!r}]: {plain_words(str(exc))}") \
+                        from None
                 touched.add(name)
         if enabled:
             changes["enabled"] = enabled

@@ -54,9 +54,12 @@ class LiveSessions:
     def recording(self) -> bool:
         return self.recorder is not None and self.recorder.recording
 
-    def start(self, name: str = "session", notes: str = "", source: str = "ui") -> Path:
-        """Start recording a new session now; its folder. SessionError when one runs."""
+    def start(self, name: str = "session", notes: str = "", source: str = "ui",
+              subject: str | None = None) -> Path:
+        """Start recording a new session now; its folder. SessionError when one runs.
+        ``subject``: who drills, for the report's per-subject rows (default: the name)."""
         name = (name or "session").strip() or "session"
+        subject = (subject or "").strip() or name
         with self._lock:
             if self.recording:
                 raise SessionError(f"already recording {self.recorder.folder.name}: stop it "
@@ -73,7 +76,7 @@ class LiveSessions:
             meta = session_meta(
                 seg=c.seg, fields=c.fields, params=c.params.current, calibration=calibration,
                 backend=c.options.backend, notes=notes, source=c.source,
-                subject=c.source or "phantom",
+                subject=subject,
                 config={"console": dataclasses.asdict(c.options),
                         "loop": {"rate_hz": loop.config.rate_hz,
                                  "command": loop.config.command,

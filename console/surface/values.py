@@ -83,3 +83,46 @@ def nearest_doc(snap, names) -> dict | None:
     k = list(names).index(snap.nearest)
     return {"name": snap.nearest, "distance_mm": float(snap.distances_mm[k]),
             "beyond_field": bool(snap.far[k])}
+
+
+#: What the safety layer's condition codes mean, for people (``docs/safety.md``).
+CONDITION_WORDS = {
+    "estop": "E-STOP",
+    "force_invalid": "force sensor invalid",
+    "force_saturated": "force sensor saturated",
+    "pose_invalid": "robot pose invalid",
+    "tracker_invalid": "reference marker unusable",
+    "overrun_stall": "control loop stalled",
+    "overrun_sustained": "control loop overrunning",
+    "command_invalid": "command not a number",
+    "velocity_hard": "commanded speed above the hard limit",
+    "force_hard": "commanded force above the hard limit",
+    "distance_invalid": "distance to an anatomy not a number",
+    "overspeed": "measured tip speed above the hard limit",
+}
+
+#: Class names of the validators, which an operator should not have to read.
+_INTERNAL_PREFIXES = ("FixtureParams.", "AdmittanceGains.", "LiveParams.", "SafetyConfig.",
+                      "LoopConfig.")
+
+
+def plain_words(message: str) -> str:
+    """A validator's message without class names: ``FixtureParams.tauf_mm (3.0) must be >
+    tau0_mm (4.0)`` → ``tauf_mm (3.0) must be > tau0_mm (4.0)`` (the fields keep their unit
+    suffix)."""
+    for prefix in _INTERNAL_PREFIXES:
+        message = message.replace(prefix, "")
+    return message
+
+
+def fault_text(message: str) -> str:
+    """A latched fault's message for people: each ``code: detail`` part with the code in
+    words, once (``estop: e-stop engaged`` → ``E-STOP: e-stop engaged``)."""
+    parts = []
+    for part in str(message).split("; "):
+        code, sep, detail = part.partition(": ")
+        if sep and code in CONDITION_WORDS:
+            parts.append(f"{CONDITION_WORDS[code]}: {detail}")
+        else:
+            parts.append(part)
+    return "; ".join(parts)

@@ -24,7 +24,8 @@ import numpy as np
 import viser
 
 from ..control.virtual_fixture import MODES, PRESETS
-from ..surface.values import PARAM_BOUNDS, CommandError
+from ..surface.parameters import GAIN_NAMES
+from ..surface.values import PARAM_BOUNDS, CommandError, fault_text
 from . import scene as scene_mod
 from .calibration_tab import CalibrationTab
 from .notify import notify_refusal
@@ -226,7 +227,8 @@ class Panels:
         self.fixture_error = gui.add_markdown("")
         with gui.add_folder(LABELS["gains_folder"], expand_by_default=False):
             for g in ("translation_gain", "rotation_gain", "max_linear_speed"):
-                self._slider(("gains", g), g, LABELS[g], doc["gains"][g])
+                name = GAIN_NAMES[g]
+                self._slider(("gains", name), g, LABELS[g], doc["gains"][name])
         self.anatomy_folders = {}
         for name in self._names:
             a = doc["anatomies"][name]
@@ -401,7 +403,7 @@ class Panels:
         elif status.get("estop"):
             bg, text = "#c00000", "E-STOP ENGAGED — robot held"
         elif status.get("fault"):
-            bg, text = "#c00000", f"FAULT — {status['fault']['message']}"
+            bg, text = "#c00000", f"FAULT — {fault_text(status['fault']['message'])}"
         elif status.get("hold", True):
             bg, text = "#8a6d00", f"HOLD — safety {status.get('safety') or '—'}"
         else:
@@ -433,11 +435,12 @@ class Panels:
     @staticmethod
     def _faults_md(s: dict) -> str:
         fault = s.get("fault")
-        lines = [f"**Fault:** {fault['code']}: {fault['message']}" if fault
+        lines = [f"**Fault:** {fault_text(fault['message'])}" if fault
                  else "**Fault:** none"]
         hist = s.get("fault_history") or []
         if hist:
-            lines.append("**History:**\n\n" + "\n".join(f"- {m}" for m in hist[-8:]))
+            lines.append("**History:**\n\n" + "\n".join(f"- {fault_text(m)}"
+                                                        for m in hist[-8:]))
         cond = s.get("conditions") or []
         if cond:
             lines.append("**Conditions:** " + ", ".join(cond))

@@ -36,6 +36,7 @@ class SessionTab:
     # ------------------------------------------------------------------ live console
     def _build_recording(self, gui) -> None:
         self.name = gui.add_text("Session name", initial_value="session")
+        self.subject = gui.add_text("Subject (default: the name)", initial_value="")
         self.notes = gui.add_text("Notes at start", initial_value="")
         self.start_button = gui.add_button("Start recording", color="red", icon="player-record")
         self.start_button.on_click(lambda e: self._guard(e, self._start))
@@ -53,7 +54,8 @@ class SessionTab:
         self.list_md = gui.add_markdown("")
 
     def _start(self) -> None:
-        folder = self.console.sessions.start(self.name.value, self.notes.value, "ui")
+        folder = self.console.sessions.start(self.name.value, self.notes.value, "ui",
+                                             subject=self.subject.value)
         self.messages.append(f"recording {folder.name}")
 
     def _stop(self) -> None:
