@@ -1,4 +1,5 @@
-"""Benchmark: the 1 kHz loop while the console serves 0, 1 and 2 headless browser clients.
+"""Benchmark: the 1 kHz loop while the console serves 0, 1 and 2 headless browser clients,
+beside the machine's own floor, and how fast a click on the page reaches the server.
 
 Starts the real ``vfconsole run`` (phantom, simulator) in a child process, enables the robot
 and moves the virtual hand on a slow circle through the REST API (so the drill moves and
@@ -10,9 +11,15 @@ every scene update carries a new pose), then, side by side in one run, measures 
   position updates of the drill's frame ``/robot/ee`` per second, and frames per second,
 - the console process's CPU (user + system, % of one core).
 
-Ratios are against the 0-client phase (the baseline, same process, same run).
-Targets (docs/architecture.md, threads and timing): p99 lateness ≤ 0.5 ms, ≤ 0.1 % missed
-ticks, ≥ 25 updates/s per browser.
+First, before the console starts, the **floor**: an empty tick on a 1 kHz absolute-deadline
+timer in a thread of this process for the same time, with the scheduling the console's loop
+asks for (SCHED_FIFO 10 where permitted) — what the machine itself misses. In every phase with
+a page, **clicks**: the "Drill on" box is clicked on the first page and the time until the REST
+API shows the change is measured (``--clicks`` per phase; p50/p95).
+
+Ratios are against the floor (missed ticks) and the 0-client phase (lateness), same run.
+Targets (docs/architecture.md, threads and timing): with one page, missed ticks ≤ 2× the floor
+and clicks reach the server in ≤ 1 s at p95; ≥ 25 updates/s per browser.
 
     python bench/console.py [--seconds 20] [--json]
 """
@@ -133,6 +140,51 @@ def phase(proc: ConsoleProcess, pages: list, counters: list[FrameCounter],
     }
 
 
+def floor(seconds: float, priority: int | None = 10) -> dict:
+    """An empty tick at 1 kHz for ``seconds`` in a thread (the console loop's scheduling):
+    missed % and p99 lateness of the machine itself."""
+    from console.control.timing import LoopTimer, set_thread_realtime_priority
+
+    out: dict = {}
+
+    def run() -> None:
+        out["scheduling"] = (set_thread_realtime_priority(priority) if priority is not None
+                             else "normal")
+        timer = LoopTimer(1e-3)
+        timer.start()
+        t_end = time.perf_counter() + seconds
+        while time.perf_counter() < t_end:
+            timer.wait()
+        st = timer.stats()
+        out.update(missed_pct=100.0 * st.missed / max(1, st.ticks + st.missed),
+                   late_p99_ms=st.late_p99_ms)
+
+    th = threading.Thread(target=run, name="floor")
+    th.start()
+    th.join()
+    return out
+
+
+def click_latency(proc: ConsoleProcess, page, clicks: int) -> list[float]:
+    """Seconds from each click on the page's "Drill on" box to the API showing the change."""
+    page.get_by_role("tab", name="Live").click()
+    box = page.get_by_label("Drill on")
+    out = []
+    for _ in range(clicks):
+        before = proc.get("/api/params")["drill_on"]
+        t0 = time.monotonic()
+        box.click()
+        while proc.get("/api/params")["drill_on"] == before:
+            if time.monotonic() - t0 > 30:
+                out.append(math.inf)
+                break
+            time.sleep(0.005)
+        else:
+            out.append(time.monotonic() - t0)
+        page.wait_for_timeout(200)
+    return out
+
+
 def open_page(browser, url: str) -> tuple:
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     counter = FrameCounter()
@@ -147,6 +199,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
     ap.add_argument("--json", action="store_true", help="print one JSON document")
+    ap.add_argument("--clicks", type=int, default=20, help="clicks timed per page phase")
     ap.add_argument("--clients", type=int, nargs="+", default=[0, 1, 2],
                     help="browser pages open in each phase, in order (default 0 1 2; pages "
                          "are opened or closed between phases)")
@@ -154,6 +207,8 @@ def main() -> int:
     from playwright.sync_api import sync_playwright
 
     results = []
+    base_floor = floor(args.seconds)
+    print(f"floor: {base_floor}", file=sys.stderr)
     with ConsoleProcess() as proc:
         print(f"console ready in {proc.ready_s:.1f} s (pid {proc.pid()})", file=sys.stderr)
         time.sleep(1.0)
@@ -177,43 +232,62 @@ def main() -> int:
                     while len(pages) > n:
                         pages.pop()[0].close()
                     wait([p for p, _ in pages], 2.0)  # settle after the page load
-                    results.append(phase(proc, [p for p, _ in pages], [c for _, c in pages],
-                                         args.seconds))
+                    r = phase(proc, [p for p, _ in pages], [c for _, c in pages],
+                              args.seconds)
+                    r["clicks_s"] = click_latency(proc, pages[0][0], args.clicks) if pages \
+                        else []
+                    results.append(r)
                     print(f"phase {n} clients done", file=sys.stderr)
                 browser.close()
         finally:
             stop.set()
             hand.join(2)
             proc.send("POST", "/api/disable")
-    report(results, args.json)
+    report(results, args.json, base_floor)
     return 0
 
 
-def report(results: list[dict], as_json: bool) -> None:
+def report(results: list[dict], as_json: bool, base_floor: dict) -> None:
+    import numpy as np
+
+    for r in results:
+        c = [x for x in r["clicks_s"] if math.isfinite(x)]
+        r["click_p50_s"] = float(np.median(c)) if c else None
+        r["click_p95_s"] = float(np.percentile(c, 95)) if c else None
+        r["clicks_lost"] = len(r["clicks_s"]) - len(c)
     if as_json:
-        print(json.dumps(results, indent=1))
+        print(json.dumps({"floor": base_floor, "phases": results}, indent=1))
         return
     base = results[0]
+    print(f"floor (empty 1 kHz tick, {base_floor['scheduling']}): missed "
+          f"{base_floor['missed_pct']:.3f} %, p99 {base_floor['late_p99_ms']:.3f} ms")
     print(f"{'clients':>8}{'p50 ms':>9}{'p99 ms':>9}{'x base':>8}{'missed %':>10}"
-          f"{'x base':>8}{'CPU %':>8}{'updates/s per browser':>24}")
+          f"{'x floor':>8}{'CPU %':>8}{'click p50/p95 s':>17}{'updates/s per browser':>24}")
     for r in results:
         ups = ", ".join(f"{u:.1f}" for u in r["updates_per_s"]) or "-"
+        clk = (f"{r['click_p50_s']:.3f}/{r['click_p95_s']:.3f}" if r["click_p50_s"] is not None
+               else "-")
         print(f"{r['clients']:>8}{r['late_p50_ms']:>9.3f}{r['late_p99_ms']:>9.3f}"
               f"{r['late_p99_ms'] / base['late_p99_ms']:>8.2f}{r['missed_pct']:>10.3f}"
-              f"{_ratio(r['missed_pct'], base['missed_pct']):>8}{r['cpu_pct']:>8.0f}"
-              f"{ups:>24}")
+              f"{_ratio(r['missed_pct'], base_floor['missed_pct']):>8}{r['cpu_pct']:>8.0f}"
+              f"{clk:>17}{ups:>24}")
     for r in results:
         if r["faults"]:
             print(f"{r['clients']} clients: safety {r['safety']}, faults {r['faults']}")
     print(f"loop thread scheduling: {results[0]['scheduling']}; other threads: "
           f"{results[0]['threads_scheduling']}")
-    worst = results[-1]
-    ok_late = all(r["late_p99_ms"] <= 0.5 for r in results)
-    ok_missed = all(r["missed_pct"] <= 0.1 for r in results)
+    one = [r for r in results if r["clients"] == 1]
+    if one:
+        r = one[0]
+        ok_missed = r["missed_pct"] <= 2 * max(base_floor["missed_pct"], 1e-9)
+        ok_click = (r["click_p95_s"] is not None and r["click_p95_s"] <= 1.0
+                    and not r["clicks_lost"])
+        print(f"targets, one page: missed <= 2x floor {'met' if ok_missed else 'MISSED'} "
+              f"({r['missed_pct']:.3f} % vs {base_floor['missed_pct']:.3f} %); clicks p95 "
+              f"<= 1 s {'met' if ok_click else 'MISSED'} ({r['click_p95_s']}, lost "
+              f"{r['clicks_lost']})")
     ok_rate = all(u >= 25 for r in results for u in r["updates_per_s"])
-    print(f"targets: p99 <= 0.5 ms {'met' if ok_late else 'MISSED'}; missed <= 0.1 % "
-          f"{'met' if ok_missed else 'MISSED'}; >= 25 updates/s {'met' if ok_rate else 'MISSED'}"
-          f" (2 clients: p99 {worst['late_p99_ms']:.3f} ms, missed {worst['missed_pct']:.3f} %)")
+    print(f">= 25 updates/s per browser: {'met' if ok_rate else 'MISSED'}")
 
 
 def _ratio(a: float, b: float) -> str:

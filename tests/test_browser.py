@@ -11,32 +11,15 @@ A screenshot goes to ``test-artifacts/`` (or ``$VFCONSOLE_ARTIFACTS``).
 from __future__ import annotations
 
 import math
-import os
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from browser_fixtures import ARTIFACTS, VIEWPORT, chromium_page, wait_until
 
 from console.anatomy.phantom import make_phantom
 from console.app.launch import ConsoleProcess
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-quic",
-                 "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync"]
-VIEWPORT = {"width": 1280, "height": 800}
-#: How long one browser step (a click, a fill, a read) may take before it fails (s).
-BROWSER_STEP_S = 120
 LAB = "Bony Labyrinth"
-ARTIFACTS = Path(os.environ.get("VFCONSOLE_ARTIFACTS",
-                                Path(__file__).resolve().parents[1] / "test-artifacts"))
-
-
-def _unavailable(reason: str):
-    if os.environ.get("CI"):
-        pytest.fail(f"browser tests cannot run in CI: {reason}")
-    pytest.skip(reason)
 
 
 @pytest.fixture(scope="module")
@@ -49,36 +32,8 @@ def console_process(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(console_process):
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        _unavailable("playwright is not installed (pip install -e '.[test]')")
-    if not Path(CHROMIUM).exists():
-        _unavailable(f"{CHROMIUM} is missing (apt-get install chromium)")
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        pg = browser.new_page(viewport=VIEWPORT)
-        # Generous deadlines: on a busy 2-core machine a software-rendered page can take tens
-        # of seconds to answer; each step still waits on its condition, never a fixed time.
-        pg.set_default_timeout(BROWSER_STEP_S * 1000)
-        pg.goto(console_process.viewer_url)
-        pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
-                             "!document.body.innerText.includes('Connecting')", timeout=180_000)
+    with chromium_page(console_process.viewer_url) as pg:
         yield pg
-        browser.close()
-
-
-def wait_until(predicate, timeout_s: float = 60.0, page=None):
-    """Poll ``predicate`` (letting the page process events) until true; its last value."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value or time.monotonic() > deadline:
-            return value
-        if page is not None:
-            page.wait_for_timeout(100)
-        else:
-            time.sleep(0.1)
 
 
 def fixture_input(page, anatomy: str, label: str):

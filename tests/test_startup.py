@@ -109,6 +109,8 @@ def test_ready_output_has_steps_no_viser_banner_and_the_url_last(tmp_path):
     assert before_ready.count("done in") == 4
     assert "built and cached" in before_ready and "loaded from the cache" not in before_ready
     assert "first start of this installation" in before_ready
+    sched = [ln for ln in before_ready.splitlines() if ln.startswith("loop scheduling:")]
+    assert len(sched) == 1 and ("SCHED_FIFO" in sched[0] or "CAP_SYS_NICE" in sched[0])
     assert _all_gone(kids), "a child process outlived the console"
     # A second start of the same input says where its fields come from.
     again = ConsoleProcess(env=_fresh(tmp_path), ready_timeout_s=300)

@@ -16,7 +16,7 @@ import viser
 
 from console.control.params import ParamEvent
 from console.surface import Console
-from console.ui import LABELS, TAB_NAMES, ConsoleUI, PortInUseError, open_server
+from console.ui import TAB_NAMES, ConsoleUI, PortInUseError, open_server
 from console.ui import scene as scene_mod
 
 
@@ -229,7 +229,7 @@ def test_slider_change_is_one_ui_request(ui, console):
 def test_other_inputs_go_through_update_params(ui, console):
     client_set(ui.panels.inputs[("mode",)], "passive")
     client_set(ui.panels.inputs[("drill_on",)], True)
-    client_set(ui.panels.inputs[("gains", "translation_gain")], 2.0)
+    client_set(ui.panels.inputs[("gains", "translation_gain_mm_s_per_n")], 2.0)
     client_set(ui.panels.inputs[("anatomies", "Sigmoid Sinus", "enabled")], False)
     console.loop.tick()
     p = console.params.current
@@ -261,8 +261,14 @@ def test_preset_button_applies_to_every_anatomy_and_syncs(ui, console):
     assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == ["ui"]
 
 
-def test_estop_button_latches_a_fault(ui, console):
-    click(ui.panels.buttons["estop"])
+def test_estop_posts_to_the_api_and_latches_a_fault(ui, console):
+    # The page's E-STOP is a form to the REST API, not a websocket message (ui/banner.py).
+    assert ui.panels.estop.content == ""  # before the API serves, nothing to post to
+    ui.panels.set_api_url("http://127.0.0.1:8081")
+    html = ui.panels.estop.content
+    assert "action='http://127.0.0.1:8081/api/estop'" in html and "method=post" in html
+    assert "position:fixed" in html and "E-STOP" in html
+    console.estop("ui")  # what that POST calls
     assert console.loop.operator_estop is True
     console.loop.tick()
     assert console.snapshot.safety == "fault"
@@ -287,7 +293,6 @@ def test_fault_text_and_plain_words():
 
 def test_labels_and_tabs_for_the_browser(ui, console):
     assert tuple(ui.tabs) == TAB_NAMES
-    assert ui.panels.buttons["estop"].label == LABELS["estop"] == "E-STOP"
     for name in console.fields.names:
         assert ui.panels.anatomy_folders[name].label == name
         assert _slider(ui, name, "tau0_mm").label == "τ0 (mm)"

@@ -107,7 +107,7 @@ class ConsoleServer:
             t0 = time.perf_counter()
             self.viser = ui.open_server(opt.host, opt.port)
             self.ui = ui.ConsoleUI(self.viser, self.console)
-            self.ui.panels.session_tab.api_url = self.api_url  # reports open from the API
+            self.ui.panels.set_api_url(self.api_url)  # E-STOP posts there, reports open
             self.log(f"scene ready in {time.perf_counter() - t0:.1f} s")
         except BaseException:
             api_sock.close()
@@ -233,6 +233,24 @@ def serve_until_interrupted(server, ready, starting=contextlib.nullcontext,
     return code
 
 
+def scheduling_line(console) -> str:
+    """One line: the scheduling the loop thread got and, when real time was refused, why and
+    what to do (README, "Scheduling")."""
+    thread = console.thread
+    if thread is None:
+        return "loop scheduling: no loop thread"
+    deadline = time.monotonic() + 1.0
+    while thread.scheduling == "normal" and thread.realtime_priority is not None \
+            and time.monotonic() < deadline:
+        time.sleep(0.01)  # the thread sets its own scheduling as it starts
+    got = thread.scheduling
+    if got.startswith("SCHED_FIFO") or thread.realtime_priority is None:
+        return f"loop scheduling: {got} (other threads normal)"
+    return (f"loop scheduling: normal — real-time {got}. The loop may miss ticks when the "
+            "machine is busy: run as root, or give this Python CAP_SYS_NICE (sudo setcap "
+            "cap_sys_nice+ep <python>) or an rtprio limit (limits.conf: <user> - rtprio 20)")
+
+
 #: Exit status of a start-up interrupted by Ctrl-C or SIGTERM (128 + SIGINT, as shells do).
 EXIT_INTERRUPTED = 130
 
@@ -297,6 +315,7 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
     def ready() -> None:
         if not warmup.running:
             warmup.stop()  # (reaps it)
+        print(scheduling_line(console), flush=True)
         print(f"vfconsole ready in {steps.elapsed_s:.1f} s\n"
               f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
               "Ctrl-C stops (the robot is held first).", flush=True)

@@ -26,6 +26,7 @@ import viser
 from ..control.virtual_fixture import MODES, PRESETS
 from ..surface.parameters import GAIN_NAMES
 from ..surface.values import PARAM_BOUNDS, CommandError, fault_text
+from . import banner as banner_mod
 from . import scene as scene_mod
 from .calibration_tab import CalibrationTab
 from .notify import notify_refusal
@@ -36,7 +37,6 @@ TAB_NAMES = ("Live", "Virtual fixture", "Plots", "Calibration", "Session")
 
 #: Labels of the inputs (for browser tests): top level, then per tab.
 LABELS = {
-    "estop": "E-STOP",
     "enable": "Enable",
     "disable": "Disable",
     "release_estop": "Release emergency stop",
@@ -132,10 +132,10 @@ class Panels:
 
         gui = server.gui
         doc = console.params_doc()
-        self.buttons["estop"] = gui.add_button(
-            LABELS["estop"], color="red", icon="alert-octagon",
-            hint="Hold the robot at once and latch a fault (one click)")
-        self.buttons["estop"].on_click(lambda _: console.estop("ui"))
+        # E-STOP: an HTML form to the REST API, fixed in the window's corner, independent of
+        # this websocket (ui/banner.py); its address is known once the API serves.
+        self.estop = gui.add_html("")
+        self._seq = 0
         self.banner = gui.add_html(self._banner_html(console.status()))
         self.tab_group = gui.add_tab_group()
         self.tabs = {name: self.tab_group.add_tab(name) for name in TAB_NAMES}
@@ -391,30 +391,37 @@ class Panels:
         self.force_plot.data = (t, fh, fc)
 
     # ------------------------------------------------------------------ text
+    def set_api_url(self, api_url: str) -> None:
+        """Where the REST API serves: the E-STOP posts there, reports open from there."""
+        self.session_tab.api_url = api_url
+        self.estop.content = banner_mod.estop_html(api_url)
+
+    def _banner_html(self, status: dict) -> str:
+        """The state banner (replay / loop stopped / e-stop / fault / hold / active), with the
+        state's time and the page's own staleness clock (``ui/banner.py``)."""
+        self._seq += 1
+        text, color = self.state_line(status)
+        snap_age = (status.get("streams") or {}).get("snapshot_age_ms")
+        state_time = (time.time() - snap_age / 1e3) if snap_age is not None else None
+        return banner_mod.banner_html(text, color, self._seq, state_time,
+                                      (status.get("geometry") or {}).get("warning"))
+
     @staticmethod
-    def _banner_html(status: dict) -> str:
-        """One coloured line: replay / e-stop / fault / hold / active."""
+    def state_line(status: dict) -> tuple[str, str]:
+        """(text, background colour) of the banner for ``status``."""
         replay = status.get("replay")
         if replay:
-            bg, text = "#5b2a86", (f"REPLAY — {replay['session']} — no robot "
-                                   f"({replay['t_s']:.1f} / {replay['duration_s']:.1f} s)")
-        elif status.get("loop_error"):
-            bg, text = "#c00000", f"{status['loop_error']} — robot paused; restart the console"
-        elif status.get("estop"):
-            bg, text = "#c00000", "E-STOP ENGAGED — robot held"
-        elif status.get("fault"):
-            bg, text = "#c00000", f"FAULT — {fault_text(status['fault']['message'])}"
-        elif status.get("hold", True):
-            bg, text = "#8a6d00", f"HOLD — safety {status.get('safety') or '—'}"
-        else:
-            bg, text = "#1e7b34", f"ACTIVE — safety {status.get('safety')}"
-        html = (f"<div style='background:{bg};color:#fff;padding:4px 8px;border-radius:4px;"
-                f"font-weight:600'>{_escape(text)}</div>")
-        warning = (status.get("geometry") or {}).get("warning")
-        if warning:  # e.g. SIM GROUND TRUTH — not for a real robot
-            html += ("<div style='background:#6a1b9a;color:#fff;padding:4px 8px;margin-top:4px;"
-                     f"border-radius:4px;font-weight:700'>{_escape(warning)}</div>")
-        return html
+            return (f"REPLAY — {replay['session']} — no robot "
+                    f"({replay['t_s']:.1f} / {replay['duration_s']:.1f} s)"), "#5b2a86"
+        if status.get("loop_error"):
+            return f"{status['loop_error']} — robot paused; restart the console", "#c00000"
+        if status.get("estop"):
+            return "E-STOP ENGAGED — robot held", "#c00000"
+        if status.get("fault"):
+            return f"FAULT — {fault_text(status['fault']['message'])}", "#c00000"
+        if status.get("hold", True):
+            return f"HOLD — safety {status.get('safety') or '—'}", "#8a6d00"
+        return f"ACTIVE — safety {status.get('safety')}", "#1e7b34"
 
     @staticmethod
     def _status_md(s: dict) -> str:
@@ -509,7 +516,3 @@ class Panels:
         """Detach the callbacks (the server is the caller's to stop)."""
         for h in self.inputs.values():
             h.remove_update_callback()
-
-
-def _escape(text: str) -> str:
-    return (str(text).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;"))

@@ -72,8 +72,8 @@ DRILL_VIEW_MM = 45.0
 #: The views the operator can pick (:meth:`Scene.view`), the first is the start view.
 VIEWS = ("Oblique", "Top", "Lateral", "Along the drill")
 #: Burr and shaft look (the halo is a wireframe shell that shows through the hand gizmo).
-BURR_COLOR = (255, 200, 0)
-BURR_HALO_COLOR = (255, 120, 0)
+BURR_COLOR = (225, 228, 238)  # steel: no hue of the arrows' or lines'
+BURR_HALO_COLOR = (120, 90, 255)
 BURR_HALO_MM = 0.8
 SHAFT_COLOR = (150, 150, 160)
 SHAFT_RADIUS_MM = 0.6

@@ -1,0 +1,167 @@
+"""The operator's view never lies, through a real browser (console/ui/banner.py,
+console/ui/viser_patches.py): the banner follows every state change within 1 s for minutes on
+end; a page whose stream stalls says NOT LIVE within a second, and its E-STOP still reaches
+the server; the fixture's arrows and distance lines are on screen near an anatomy."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from browser_fixtures import chromium_page, screenshot, wait_until
+
+from console.anatomy.phantom import make_phantom
+from console.app.launch import ConsoleProcess
+
+#: How long the banner test keeps the page open (s), and how late the banner may follow.
+SOAK_S = 180.0
+FOLLOW_S = 1.0
+
+
+@pytest.fixture(scope="module")
+def console_process(tmp_path_factory):
+    proc = ConsoleProcess(env={"VFCONSOLE_CACHE": str(tmp_path_factory.mktemp("cache"))})
+    proc.start()
+    yield proc
+    assert proc.stop() == 0, proc.output[-3000:]
+
+
+def _banner_state(page) -> str:
+    return page.evaluate("() => (document.querySelector('.vf-banner') || {dataset: {}})"
+                         ".dataset.state || ''")
+
+
+def _wait_banner(page, prefix: str, timeout_s: float) -> float | None:
+    """Seconds until the page's banner starts with ``prefix`` (None: not within timeout)."""
+    t0 = time.monotonic()
+    try:
+        page.wait_for_function(
+            "p => { const b = document.querySelector('.vf-banner');"
+            " return b !== null && b.dataset.state.startsWith(p); }",
+            arg=prefix, timeout=timeout_s * 1000, polling=20)
+    except Exception:  # playwright's TimeoutError
+        return None
+    return time.monotonic() - t0
+
+
+def test_the_banner_follows_every_state_change_for_three_minutes(console_process):
+    api = console_process
+    cycle = [  # (API call, the banner's new state)
+        (("POST", "/api/enable"), "ACTIVE"),
+        (("POST", "/api/disable"), "HOLD"),
+        (("POST", "/api/enable"), "ACTIVE"),
+        (("POST", "/api/estop"), "E-STOP ENGAGED"),
+        (("POST", "/api/estop/release"), "FAULT"),
+        (("POST", "/api/faults/ack"), "HOLD"),
+    ]
+    lags: list[tuple[str, float | None]] = []
+    with chromium_page(api.viewer_url) as page:
+        assert _wait_banner(page, "HOLD", 60) is not None, _banner_state(page)
+        t_end = time.monotonic() + SOAK_S
+        while time.monotonic() < t_end:
+            for (method, route), state in cycle:
+                code, _ = api.send(method, route)
+                assert code == 200, route
+                lag = _wait_banner(page, state, 30)
+                lags.append((state, lag))
+                assert lag is not None, (f"the banner never showed {state}; it says "
+                                         f"{_banner_state(page)!r}")
+        screenshot(page, "banner_after_soak.png")
+    late = [(s, round(lag, 3)) for s, lag in lags if lag > FOLLOW_S]
+    assert len(lags) >= 60 and not late, f"{len(late)} of {len(lags)} changes late: {late}"
+
+
+def _stream_stall(page, on: bool) -> None:
+    """Stop (or restart) the scene's stream reaching the page: viser's websocket lives in a
+    Web Worker that hands each message to the page with ``postMessage``; the workers'
+    ``postMessage`` is wrapped to drop them while stalled (the socket itself stays open,
+    as in the stalls seen in the field)."""
+    assert page.workers, "no Web Worker: viser's client changed; re-check this test"
+    for worker in page.workers:  # (which one holds the socket is viser's business)
+        _wrap_post(worker, on)
+
+
+def _wrap_post(worker, on: bool) -> None:
+    worker.evaluate("""on => {
+        if (!self.__vfWrapped) {
+            const post = self.postMessage.bind(self);
+            self.postMessage = (...a) => { if (!self.__vfStall) post(...a); };
+            self.__vfWrapped = true;
+        }
+        self.__vfStall = on;
+    }""", on)
+
+
+def test_a_stalled_page_says_not_live_and_its_estop_still_works(console_process):
+    api = console_process
+    stale_visible = ("() => { const s = document.querySelector('.vf-stale');"
+                     " return s !== null && getComputedStyle(s).visibility === 'visible'; }")
+    with chromium_page(api.viewer_url) as page:
+        assert not page.evaluate(stale_visible)
+        _stream_stall(page, True)
+        # The page's own clock covers the banner 0.5 s after its last copy (CSS, no server);
+        # a busy machine may delay our look at it, never the cover itself.
+        page.wait_for_function(stale_visible, timeout=30_000, polling=50)
+        assert "NOT LIVE" in page.inner_text("body")
+        screenshot(page, "page_not_live.png")
+        assert api.get("/api/status")["estop"] is False
+        page.get_by_role("button", name="E-STOP", exact=True).click()
+        assert wait_until(lambda: api.get("/api/status")["estop"], page=page), \
+            "the E-STOP did not reach the server while the stream was stalled"
+        _stream_stall(page, False)  # the stream comes back: live again, and says E-STOP
+        page.wait_for_function(f"() => !({stale_visible})()", timeout=30_000)
+        assert _wait_banner(page, "E-STOP ENGAGED", 30) is not None
+    api.send("POST", "/api/estop/release")
+    api.send("POST", "/api/faults/ack")
+
+
+def _hue_pixels(png: bytes) -> dict[str, int]:
+    """Pixels of the distance lines' and the fixture arrows' hues in a screenshot. By hue, not
+    exact colour: the arrows are shaded meshes seen through the semi-transparent bone."""
+    from io import BytesIO
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(BytesIO(png)).convert("RGB"), dtype=int)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return {
+        "distance line (amber or red)": int(np.count_nonzero(
+            ((r > 190) & (g > 110) & (g < 200) & (b < 90))  # amber, τ0 ≤ d < τf
+            | ((r > 170) & (g < 60) & (b < 60)))),  # red, d < τ0
+        "F_SDF arrow (magenta)": int(np.count_nonzero((r > g + 50) & (b > g + 40))),
+        "F_C arrow (teal)": int(np.count_nonzero((g > r + 50) & (b > r + 40)
+                                                 & (np.abs(g - b) < 80))),
+    }
+
+
+def test_arrows_and_distance_lines_are_on_screen_near_an_anatomy(console_process):
+    api = console_process
+    lab = next(s for s in make_phantom().stats() if s.name == "Bony Labyrinth")
+    lo, hi = (np.asarray(v) for v in lab.bbox_mm)
+    params = api.get("/api/params")
+    burr_r = params["burr_radius_mm"]
+    tauf = params["anatomies"]["Bony Labyrinth"]["tauf_mm"]
+    # The hand pulls the burr 1 mm into the labyrinth's top: the fixture stops it near τ0,
+    # with the hand still pulling (F_H, hence F_SDF and F_C, stay non-zero).
+    target = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + burr_r - 1.0]
+    assert api.send("POST", "/api/enable")[0] == 200
+    with chromium_page(api.viewer_url) as page:
+        assert api.send("POST", "/api/hand", {"p_image_mm": target})[0] == 200
+
+        def near():
+            s = api.get("/api/status")
+            n = s.get("nearest") or {}
+            return (n.get("name") == "Bony Labyrinth" and n["distance_mm"] < tauf
+                    and (s["hand"]["force_n"] or 0) > 0.2 and s)
+
+        assert wait_until(near, page=page), api.get("/api/status")
+        page.get_by_role("tab", name="Live").click()
+        page.get_by_role("button", name="Along the drill").click()
+        page.wait_for_timeout(1500)  # the camera's move, then a few rendered frames
+        png = page.screenshot()
+        screenshot(page, "fixture_near_labyrinth.png")
+    api.send("POST", "/api/hand/reset")
+    api.send("POST", "/api/disable")
+    counts = _hue_pixels(png)
+    assert all(n >= 40 for n in counts.values()), counts
