@@ -21,14 +21,13 @@ the problem.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, jsonsafe
 
 EXIT_INPUT_ERROR = 2
 #: ``vfconsole trial``: the trial ran, but a safety fault latched during it.
@@ -101,7 +100,7 @@ def _print_segments(doc: dict) -> None:
 def cmd_anatomy_info(args) -> int:
     doc = _segments_json(_load(args))
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
     else:
         _print_segments(doc)
     return 0
@@ -145,7 +144,7 @@ def cmd_sdf_build(args) -> int:
     doc = _fields_json(fields, cached, args.out)
     doc["elapsed_s"] = round(elapsed, 4)
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return 0
     where = f"written to {args.out}" if args.out else ("loaded from cache" if cached else "cached")
     print(f"{len(fields.names)} distance fields, margin {fields.margin_mm} mm, "
@@ -170,7 +169,7 @@ def cmd_sdf_query(args) -> int:
     q = fields.query([args.x, args.y, args.z], args.burr_radius)
     doc = q.as_dict()
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return 0
     print(f"at ({args.x}, {args.y}, {args.z}) mm image, burr radius {args.burr_radius} mm:")
     for a in doc["anatomies"]:
@@ -286,9 +285,10 @@ def _has_display() -> bool:
 
 
 def _check_ports(serve) -> None:
-    from .app.network import PortBusyError, port_free
+    from .app.network import PortBusyError, check_port, port_free
 
     for port, option in ((serve.port, "--port"), (serve.api_port, "--api-port")):
+        check_port(port, option)
         if not port_free(serve.host, port):
             raise PortBusyError(f"port {port} on {serve.host} is in use (another vfconsole?): "
                                 f"pass {option} with a free port")
@@ -336,8 +336,6 @@ def cmd_trial(args) -> int:
     from .app.trial import TrialSpec, run_trial
     from .control.virtual_fixture import FixtureParams, preset
 
-    seg = _load(args)
-    fields, _ = load_or_build(seg, None, args.margin)
     fixture = None
     if any(v is not None for v in (args.tau0, args.tauf, args.lam)):
         base = preset(args.preset)
@@ -352,6 +350,9 @@ def cmd_trial(args) -> int:
                      session_name=args.name, notes=args.notes or "", mode=args.mode,
                      subject=args.subject)
 
+    seg = _load(args)  # (the spec is checked first: a bad option fails at once)
+    fields, _ = load_or_build(seg, None, args.margin)
+
     def announce(folder) -> None:
         print(f"recording: {folder}", file=sys.stderr, flush=True)
 
@@ -361,7 +362,7 @@ def cmd_trial(args) -> int:
         print(f"vfconsole trial: a fault latched during the trial ({'; '.join(doc['faults'])}): "
               "its results are those of a held robot", file=sys.stderr)
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return code
     print(f"trial: {doc['scenario']} towards {args.target}, fixture {args.vf}, "
           f"{doc['duration_s']:.1f} s ({doc['ticks']} ticks)")
@@ -589,12 +590,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from .anatomy.sdf import SDFError
     from .anatomy.segmentation import SegmentationError
-    from .app.network import PortBusyError
+    from .app.network import BindError
 
     try:
         return args.func(args)
     except (SegmentationError, SDFError, _InputError, KeyError, ValueError,
-            PortBusyError) as exc:
+            BindError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         print(f"vfconsole: error: {msg}", file=sys.stderr)
         return EXIT_INPUT_ERROR

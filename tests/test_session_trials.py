@@ -123,7 +123,7 @@ def test_report_of_two_trials_has_the_right_numbers(two_trials, tmp_path, capsys
     row = re.search(r'<table class=table-ii>.*?</tr>\s*<tr>.*?</tr>\s*<tr>(.*?)</tr>', text,
                     re.S).group(1)
     cells = re.findall(r"<td>(.*?)</td>", row)
-    assert cells[0] == "phantom"
+    assert cells[0] == "novice"  # rows per subject: the scenario, by default
     assert [float(c) for c in cells[1:5]] == pytest.approx(
         [sum(off["damage_mm3"].values()), sum(on["damage_mm3"].values()),
          off["drilled_mm3"], on["drilled_mm3"]], abs=6e-4)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import socket
 
@@ -18,28 +19,56 @@ def is_loopback(host: str) -> bool:
         return False  # a host name: assume it reaches the network
 
 
-class PortBusyError(OSError):
+class BindError(OSError):
+    """The console cannot listen where it was asked (a bad port or host); the message says
+    which option to change."""
+
+
+class PortBusyError(BindError):
     """A port the console needs is taken (the message names it and the option to change)."""
 
 
 def bind_socket(host: str, port: int, option: str):
     """A listening TCP socket on ``host:port``; :class:`PortBusyError` naming ``option``."""
+    check_port(port, option)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
+    except socket.gaierror as exc:
+        sock.close()
+        raise BindError(f"--host {host}: cannot resolve it ({exc.strerror}); pass an address "
+                        "of this machine, e.g. 127.0.0.1") from None
     except OSError as exc:
         sock.close()
-        raise PortBusyError(f"cannot listen on {host}:{port} ({exc.strerror}); another "
-                            f"program (another vfconsole?) uses it: pass {option} "
-                            "with a free port") from None
+        if exc.errno == errno.EADDRINUSE:
+            raise PortBusyError(f"cannot listen on {host}:{port} ({exc.strerror}); another "
+                                f"program (another vfconsole?) uses it: pass {option} "
+                                "with a free port") from None
+        if exc.errno == errno.EADDRNOTAVAIL:
+            raise BindError(f"--host {host}: not an address of this machine "
+                            f"({exc.strerror})") from None
+        if exc.errno == errno.EACCES:
+            raise BindError(f"cannot listen on {host}:{port} ({exc.strerror}): ports below "
+                            f"1024 need root; pass {option} with a port of 1024 or more") \
+                from None
+        raise BindError(f"cannot listen on {host}:{port} ({exc.strerror})") from None
     sock.listen(128)
     return sock
 
 
+def check_port(port, option: str = "--port") -> int:
+    """``port`` if it is a TCP port (0..65535; 0: the OS picks one), else BindError naming
+    ``option``."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise BindError(f"{option} {port!r}: a TCP port is an integer in 1..65535")
+    return port
+
+
 def port_free(host: str, port: int) -> bool:
-    """Whether ``host:port`` can be bound now (checked before the slow start-up steps)."""
+    """Whether ``host:port`` can be bound now (checked before the slow start-up steps);
+    BindError when it never could (a bad port, an unknown host)."""
     try:
         bind_socket(host, port, "").close()
     except PortBusyError:

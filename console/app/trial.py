@@ -9,6 +9,7 @@ compute (no thread, no clock): the same seed gives the same result.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -46,6 +47,12 @@ class TrialSpec:
     realtime_priority: int | None = None
 
     def __post_init__(self) -> None:
+        s = self.seconds
+        if s is not None and (isinstance(s, bool) or not isinstance(s, int | float)
+                              or not math.isfinite(s) or s <= 0):
+            raise ValueError(f"trial length {s!r} s: must be a finite number of seconds > 0")
+        if self.mode not in ("paper", "passive"):
+            raise ValueError(f"mode {self.mode!r}: paper or passive")
         p = self.realtime_priority
         if p is not None and (isinstance(p, bool) or not isinstance(p, int)
                               or not 1 <= p <= 99):

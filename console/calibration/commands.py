@@ -25,12 +25,12 @@ them into exit status 2 and ``vfconsole: error: …``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from .. import jsonsafe
 from .errors import CalibrationError
 from .handeye_cli import add_handeye_action
 from .markups import read_markups
@@ -96,7 +96,7 @@ def cmd_calibrate_pivot(args) -> int:
         raise CalibrationError(f"{args.poses}: {exc}") from None
     doc = {"poses": str(args.poses), **res.as_dict()}
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return 0
     pct = doc["residual_3d_percentiles_mm"]
     print(f"pivot calibration ({res.method}) of {res.n_poses} poses from {args.poses}")
@@ -160,7 +160,7 @@ def cmd_calibrate_register(args) -> int:
                              "max_mm": float(region.tre_mm.max()),
                              "mean_mm": float(region.tre_mm.mean())}
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return 0
     _print_registration(args, image, res, doc)
     return 0

@@ -6,11 +6,11 @@ Every subcommand takes ``--sessions-dir DIR`` (default ``$VFCONSOLE_SESSIONS`` o
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
 
+from .. import jsonsafe
 from .export import FORMATS, export_session
 from .reader import gaps_in_words, list_sessions, load_session, resolve
 from .recorder import SessionError, sessions_dir
@@ -57,8 +57,10 @@ def _summary(path: Path) -> dict:
         return {"id": path.name, "error": str(exc)}
     m = s.meta
     n = len(s.samples)
+    t = s.samples["t_s"].to_numpy() if n else None
     return {"id": s.id, "name": m.get("name"), "start_time": m.get("start_time"),
-            "duration_s": n * s.dt_s, "samples": n, "complete": s.complete,
+            "duration_s": float(t[-1] - t[0]) + s.dt_s if n else 0.0, "samples": n,
+            "complete": s.complete,
             "truncated": s.truncated, "notes": m.get("notes", "")}
 
 
@@ -66,7 +68,7 @@ def cmd_list(args) -> int:
     root = sessions_dir(args.sessions_dir)
     rows = [_summary(p) for p in list_sessions(root)]
     if args.json:
-        print(json.dumps(rows))
+        print(jsonsafe.dumps(rows))
         return 0
     if not rows:
         print(f"no sessions in {root}")
@@ -92,7 +94,7 @@ def cmd_show(args) -> int:
         "stopped_reason", "notes", "software", "overflow")},
         "problems": s.problems, "events": len(s.events), **m}
     if args.json:
-        print(json.dumps(doc))
+        print(jsonsafe.dumps(doc))
         return 0
     print(f"session {s.id} ({'complete' if s.complete else 'TRUNCATED'})  {s.path}")
     for p in s.problems:

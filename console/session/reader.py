@@ -18,6 +18,7 @@ their last complete line. It is then ``complete == False`` and ``truncated == Tr
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,9 +79,14 @@ def read_events(path: Path) -> tuple[list[dict], dict]:
         if not raw.strip():
             continue
         try:
-            out.append(json.loads(raw))
-        except json.JSONDecodeError:
+            doc = json.loads(raw)  # (bytes: invalid UTF-8 is a ValueError too)
+        except ValueError:
             info["bad_lines"] += 1
+            continue
+        if not isinstance(doc, dict) or not isinstance(doc.get("kind"), str):
+            info["bad_lines"] += 1  # a line that is not an event object
+            continue
+        out.append(doc)
     return out, info
 
 
@@ -141,6 +147,31 @@ class Session:
         return float(self.meta["start_unix_s"]) + self.samples["t_s"].to_numpy()
 
 
+def check_meta(meta, meta_path: Path) -> None:
+    """SessionError naming the field when ``meta.json`` cannot describe a session: not an
+    object, a time step or rate that is not a positive finite number, anatomies that are not
+    a list of names, anatomy columns that are not a table."""
+    if not isinstance(meta, dict):
+        raise SessionError(f"{meta_path}: not a JSON object (a {type(meta).__name__})")
+    for key in ("dt_s", "rate_hz"):
+        v = meta.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
+                              or not math.isfinite(v) or v <= 0):
+            raise SessionError(f"{meta_path}: {key} {v!r} must be a finite number > 0")
+    names = meta.get("anatomies", [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise SessionError(f"{meta_path}: anatomies must be a list of names")
+    cols = meta.get("anatomy_columns", {})
+    if not isinstance(cols, dict) or not all(
+            isinstance(c, dict) and {"distance", "far", "damaged"} <= set(c)
+            for c in cols.values()):
+        raise SessionError(f"{meta_path}: anatomy_columns must map each anatomy to its "
+                           "distance, far and damaged columns")
+    missing = [n for n in names if n not in cols]
+    if missing:
+        raise SessionError(f"{meta_path}: anatomy_columns lacks {missing}")
+
+
 def load_session(path) -> Session:
     """Read the session folder ``path`` (see :class:`Session`); SessionError names what is
     wrong when it is not a session at all."""
@@ -152,11 +183,17 @@ def load_session(path) -> Session:
         raise SessionError(f"{path}: not a session (no {META_FILE})")
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # (invalid UTF-8 and bad JSON are ValueErrors)
         raise SessionError(f"{meta_path}: unreadable ({exc})") from None
+    check_meta(meta, meta_path)
     problems: list[str] = []
     anatomies = meta.get("anatomies", [])
-    table, sinfo = read_samples(path / SAMPLES_FILE, anatomies)
+    try:
+        table, sinfo = read_samples(path / SAMPLES_FILE, anatomies)
+    except SessionError:
+        raise
+    except Exception as exc:  # a damaged stream must be refused, never half-read
+        raise SessionError(f"{path / SAMPLES_FILE}: unreadable ({exc})") from None
     if sinfo["truncated"]:
         problems.append(f"{SAMPLES_FILE}: read {sinfo['batches']} complete batches; the rest "
                         f"is cut ({sinfo['error']})")

@@ -303,6 +303,28 @@ class Recorder:
         and its ``events``), start the recorder thread; returns the folder."""
         if self.folder is not None:
             raise SessionError(f"{self.folder}: recording already started")
+        try:
+            return self._start(loop)
+        except OSError as exc:  # read-only, full, gone: a clear error, no half a session
+            folder, self.folder = self.folder, None
+            self._close_files()
+            if folder is not None:
+                shutil.rmtree(folder, ignore_errors=True)
+            raise SessionError(f"{folder or self.root}: cannot record a session there "
+                               f"({exc.strerror or exc})") from None
+
+    def _close_files(self) -> None:
+        """Close whatever :meth:`_start` opened (after it failed)."""
+        for name in ("_writer", "_sink_file", "_ev_file"):
+            f = getattr(self, name, None)
+            if f is not None:
+                try:
+                    f.close()
+                except Exception:  # closing a half-open file on a failing disk
+                    pass
+                setattr(self, name, None)
+
+    def _start(self, loop) -> Path:
         self.root.mkdir(parents=True, exist_ok=True)
         free = self.disk_usage(self.root).free
         if free < self.disk_stop_bytes:

@@ -130,8 +130,10 @@ class LiveSessions:
                 import json
 
                 meta = json.loads((path / "meta.json").read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                out.append({"id": path.name, "readable": False})
+                if not isinstance(meta, dict):
+                    raise ValueError("meta.json is not a JSON object")
+            except (OSError, ValueError) as exc:
+                out.append({"id": path.name, "readable": False, "error": str(exc)})
                 continue
             out.append({"id": path.name, "readable": True,
                         "complete": bool(meta.get("complete")),

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from ..anatomy.sdf import BURR_RADIUS_MAX_MM
 from ..control.virtual_fixture import TAU_F_MAX_MM
+from ..jsonsafe import finite_or_none  # noqa: F401 (the surface's JSON-safe docs)
 
 #: Slider bounds the panels and the API share (the validators enforce the hard ones).
 PARAM_BOUNDS = {
@@ -42,21 +41,6 @@ def as_number(v, name: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
         raise CommandError(f"{name} must be a finite number, got {v!r}")
     return float(v)
-
-
-def finite_or_none(x):
-    """JSON-ready copy: NaN/inf → None (JSON has no NaN; None says "no value", never 0)."""
-    if isinstance(x, dict):
-        return {k: finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [finite_or_none(v) for v in x]
-    if isinstance(x, float | np.floating):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def hex_color(rgb) -> str:
