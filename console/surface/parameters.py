@@ -64,7 +64,7 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
                            "the burr is in the image is unknown; finish the calibration "
                            "and apply it first")
     if "mode" in doc:
-        if doc["mode"] not in MODES:
+        if not isinstance(doc["mode"], str) or doc["mode"] not in MODES:
             raise CommandError(f"mode {doc['mode']!r}: valid {', '.join(MODES)}")
         changes["mode"] = doc["mode"]
     if "burr_radius_mm" in doc:
@@ -90,6 +90,8 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
     fixture = dict(zip(cur.names, cur.fixture, strict=True))
     touched: set[str] = set()
     if "preset" in doc:
+        if not isinstance(doc["preset"], str):
+            raise CommandError(f"preset must be a preset's name, got {doc['preset']!r}")
         try:
             p = preset(doc["preset"])
         except ValueError as exc:

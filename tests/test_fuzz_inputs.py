@@ -1,0 +1,144 @@
+"""Fuzzing the inputs people hand the console (hypothesis): 3D Slicer markups, session
+folders and API payloads. Each mutated input ends in a clear error of the module's own kind
+(naming the file or field) or in a correct result — never another exception, a 500, or a
+change that was refused and still applied. Bounded: a few seconds each (≤ 60 s in all).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from console.api import make_api
+from console.calibration.markups import MarkupsError, read_markups
+from console.cli import main
+from console.session import SessionError, load_session
+from console.surface import Console
+
+FUZZ = settings(max_examples=80, deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                       HealthCheck.too_slow])
+
+
+def _mutate(data: bytes, draw_ops) -> bytes:
+    """Apply (kind, position, byte) edits: flip, delete, insert, truncate."""
+    b = bytearray(data)
+    for kind, pos, val in draw_ops:
+        if not b:
+            break
+        i = pos % len(b)
+        if kind == "flip":
+            b[i] ^= val or 1
+        elif kind == "delete":
+            del b[i]
+        elif kind == "insert":
+            b.insert(i, val)
+        else:
+            del b[i:]
+    return bytes(b)
+
+
+OPS = st.lists(st.tuples(st.sampled_from(["flip", "delete", "insert", "truncate"]),
+                         st.integers(0, 1 << 20), st.integers(0, 255)), min_size=1, max_size=6)
+
+
+# --------------------------------------------------------------------------- markups
+@pytest.fixture(scope="module")
+def markup_files(shared_data):
+    files = sorted((shared_data / "slicer" / "markups").rglob("*"))
+    files = [f for f in files if f.suffix in (".fcsv", ".json")]
+    assert files, "no markups in the shared data"
+    return files
+
+
+@FUZZ
+@given(pick=st.integers(0, 100), ops=OPS)
+def test_mutated_markups_read_or_refuse_clearly(markup_files, tmp_path_factory, pick, ops):
+    src = markup_files[pick % len(markup_files)]
+    path = tmp_path_factory.mktemp("mk") / src.name
+    path.write_bytes(_mutate(src.read_bytes(), ops))
+    try:
+        m = read_markups(path, allow_empty=True)
+    except MarkupsError as exc:
+        assert str(path) in str(exc) or path.name in str(exc), exc
+        return
+    import numpy as np
+
+    assert np.all(np.isfinite(m.positions_lps))  # a result is a real geometry, never NaN
+
+
+# --------------------------------------------------------------------------- sessions
+@pytest.fixture(scope="module")
+def good_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sess")
+    assert main(["trial", "--fast", "--seconds", "0.3", "--record", "--sessions-dir",
+                 str(root), "--name", "fuzz"]) == 0
+    return next(root.iterdir())
+
+
+@FUZZ
+@given(which=st.sampled_from(["meta.json", "events.jsonl", "samples.arrows"]), ops=OPS)
+def test_mutated_sessions_load_or_refuse_clearly(good_session, tmp_path_factory, which, ops):
+    d = tmp_path_factory.mktemp("s") / good_session.name
+    shutil.copytree(good_session, d)
+    f = d / which
+    f.write_bytes(_mutate(f.read_bytes(), ops))
+    try:
+        s = load_session(d)
+    except SessionError as exc:
+        assert str(d) in str(exc), exc
+        return
+    # Loaded: what it read is self-consistent, and damage is reported, not hidden.
+    assert len(s.samples) == 0 or s.samples["tick"].is_monotonic_increasing
+    assert isinstance(s.problems, list)
+
+
+# --------------------------------------------------------------------------- API payloads
+@pytest.fixture(scope="module")
+def api(phantom, tmp_path_factory):
+    seg, fields = phantom
+    console = Console(seg, fields, sessions_dir=tmp_path_factory.mktemp("api-sessions"))
+    client = TestClient(make_api(console))
+    yield console, client
+    console.stop()
+
+
+JSONS = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6)
+    | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["vf_on", "mode", "burr_radius_mm", "drill_on", "gains", "anatomies",
+                         "preset", "Bony Labyrinth", "tau0_mm", "tauf_mm", "lam", "enabled",
+                         "translation_gain", "damping", "p_image_mm", "name", "ids", "x"]),
+        inner, max_size=4),
+    max_leaves=12)
+
+
+@FUZZ
+@given(doc=JSONS)
+def test_fuzzed_parameter_documents_are_applied_whole_or_refused_whole(api, doc):
+    console, client = api
+    console.loop.tick()  # (the last example's accepted change applied first)
+    before = client.get("/api/params").json()
+    r = client.put("/api/params", json=doc)
+    assert r.status_code in (200, 422), (r.status_code, r.text)
+    if r.status_code == 422:
+        console.loop.tick()
+        assert client.get("/api/params").json() == before  # refused: nothing changed
+        assert r.json()["detail"]  # says why (a message, or FastAPI's list for no body)
+
+
+@FUZZ
+@given(route=st.sampled_from(["/api/hand", "/api/session/note", "/api/sessions/report",
+                              "/api/calibration/retry", "/api/calibration/restart"]),
+       doc=JSONS)
+def test_fuzzed_command_bodies_never_break_the_api(api, route, doc):
+    _, client = api
+    r = client.post(route, content=json.dumps(doc), headers={"content-type":
+                                                             "application/json"})
+    assert r.status_code < 500, (route, doc, r.status_code, r.text)
