@@ -205,15 +205,23 @@ def cmd_run(args) -> int:
 
     t_start = time.perf_counter()
     token = args.token
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise _InputError("--tls-cert and --tls-key go together (PEM certificate and key)")
     if not is_loopback(args.host):
         import secrets
 
         token = token or secrets.token_urlsafe(24)
-        print(f"WARNING: binding {args.host}: the console is reachable from the network. The "
-              "3D page (viser) has NO authentication: anyone who reaches "
-              f"port {args.port} can press enable. The REST API needs the token "
-              f"{token} (Authorization: Bearer ...).", file=sys.stderr)
-    serve = ServeOptions(host=args.host, port=args.port, api_port=args.api_port, token=token)
+        print(f"WARNING: binding {args.host}: the console is reachable beyond this machine's "
+              "loopback address (other users, other machines). The page, its websocket and "
+              f"the REST API need the token {token} (the console link below carries it "
+              "once; API: Authorization: Bearer ...).", file=sys.stderr)
+        if not args.tls_cert:
+            print("WARNING: no --tls-cert/--tls-key: the token and every command travel in "
+                  "CLEAR over the network; anyone on the path can read them.",
+                  file=sys.stderr)
+    serve = ServeOptions(host=args.host, port=args.port, api_port=args.api_port, token=token,
+                         tls_cert=args.tls_cert, tls_key=args.tls_key,
+                         allow_hosts=tuple(args.allow_host or ()))
     rate = args.rate if args.rate is not None else (200.0 if args.backend == "rems" else 1000.0)
     options = ConsoleOptions(backend=args.backend, preset=args.preset, mode=args.mode,
                              burr_radius_mm=args.burr_radius, rate_hz=rate, seed=args.seed,
@@ -447,11 +455,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulator seed (sensor noise; --sim-ground-truth: the sim node's "
                           "--seed)")
     run.add_argument("--host", default="127.0.0.1",
-                     help="address to bind (default 127.0.0.1; anything else exposes an "
-                          "unauthenticated 3D page and needs an API token)")
+                     help="address to bind (default 127.0.0.1; any other, 127.0.0.2 "
+                          "included, makes the page, its websocket and the API need the "
+                          "token)")
     run.add_argument("--port", type=int, default=8080, help="console (viser) port")
     run.add_argument("--api-port", type=int, default=8081, help="REST API port")
-    run.add_argument("--token", help="API token for a non-loopback bind (default: generated)")
+    run.add_argument("--token", help="the token the page, its websocket and the API need "
+                                     "(default: generated for a bind beyond 127.0.0.1/::1; "
+                                     "given on loopback: required there too)")
+    run.add_argument("--tls-cert", metavar="PEM",
+                     help="serve HTTPS and WSS with this certificate (with --tls-key)")
+    run.add_argument("--tls-key", metavar="PEM", help="the certificate's private key")
+    run.add_argument("--allow-host", metavar="NAME", action="append",
+                     help="another name the console is reached by (the Host header; e.g. "
+                          "the DNS name in the certificate); repeatable")
     run.add_argument("--open-browser", action=argparse.BooleanOptionalAction, default=None,
                      help="open the console in the default browser (default: when there is "
                           "a display)")

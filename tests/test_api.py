@@ -35,9 +35,18 @@ def console(phantom):
     c.stop()
 
 
+def api_client(console, **kw) -> TestClient:
+    """A TestClient of the API over ``console`` (fresh reads: the tests tick by hand) that
+    sends JSON and holds control, as an operator's script would."""
+    c = TestClient(make_api(console, read_cache_s=0.0, **kw),
+                   headers={"Content-Type": "application/json"})
+    assert c.post("/api/control/take", json={"confirm": True}).status_code == 200
+    return c
+
+
 @pytest.fixture()
 def client(console):
-    return TestClient(make_api(console, viewer_url="http://127.0.0.1:9999"))
+    return api_client(console, viewer_url="http://127.0.0.1:9999")
 
 
 def ticks(console, n=5):
@@ -88,7 +97,8 @@ def test_put_params_applies_between_ticks_and_records_an_event(client, console):
     assert doc["anatomies"][LAB] == {"enabled": True, "tau0_mm": 2.0, "tauf_mm": 4.0,
                                      "lam": 1.0}
     ev = [e for e in console.loop.events if getattr(e, "name", None) == "fixture"]
-    assert ev and ev[-1].source == "api" and ev[-1].new[LAB] == (2.0, 4.0, 1.0)
+    # The source names the client: API, from the test client's address.
+    assert ev and ev[-1].source == "api testclient" and ev[-1].new[LAB] == (2.0, 4.0, 1.0)
     assert ev[-1].old[LAB] == (1.0, 4.0, 1.0)
 
 
@@ -200,7 +210,9 @@ def test_token_required_when_configured(console):
     assert client.get("/api/status", headers={"Authorization": "Bearer nope"}).status_code == 401
     assert client.get("/api/status",
                       headers={"Authorization": "Bearer s3cret"}).status_code == 200
-    assert client.post("/api/estop", headers={"X-API-Token": "s3cret"}).status_code == 200
+    assert client.post("/api/estop", json={},
+                       headers={"X-API-Token": "s3cret"}).status_code == 200
+    assert client.get("/docs").status_code == 401  # the docs too, not only /api
 
 
 def test_update_params_is_the_same_path_as_the_panels(console):
@@ -220,8 +232,8 @@ def test_start_point_is_above_the_drillable_material(phantom):
     assert p[2] == pytest.approx(top + 5.0)
 
 
-@pytest.mark.parametrize("host, loop", [("127.0.0.1", True), ("127.0.0.2", True),
-                                        ("::1", True), ("localhost", True),
+@pytest.mark.parametrize("host, loop", [("127.0.0.1", True), ("127.0.0.2", False),
+                                        ("127.2", False), ("::1", True), ("localhost", True),
                                         ("0.0.0.0", False), ("192.168.1.5", False),
                                         ("example.org", False)])
 def test_is_loopback(host, loop):

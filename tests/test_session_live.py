@@ -27,8 +27,16 @@ def ticks(console, n):
         console.loop.tick()
 
 
+def controlling_client(console) -> TestClient:
+    """An API client that sends JSON and holds control."""
+    client = TestClient(make_api(console, read_cache_s=0.0),
+                        headers={"Content-Type": "application/json"})
+    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
+    return client
+
+
 def test_record_note_and_stop_through_the_api(console):
-    client = TestClient(make_api(console))
+    client = controlling_client(console)
     assert client.get("/api/session").json()["recording"] is False
     r = client.post("/api/session/start", json={"name": "bench-1", "notes": "phantom, VF on"})
     assert r.status_code == 200, r.text
@@ -52,9 +60,13 @@ def test_record_note_and_stop_through_the_api(console):
     kinds = list(s.events["kind"])
     assert "note" in kinds and "param" in kinds
     note = s.events[s.events["kind"] == "note"].iloc[0]
-    assert note["text"] == "burr touched the stone" and note["source"] == "api"
+    assert note["text"] == "burr touched the stone" and note["source"] == "api testclient"
     param = s.events[s.events["kind"] == "param"].iloc[0]
-    assert param["source"] == "api"
+    assert param["source"] == "api testclient"  # the client: API, and its address
+    commands = s.events[s.events["kind"] == "command"]
+    assert {"session_note", "params"} <= set(commands["command"])
+    assert set(commands["client"]) == {"api testclient"} and set(commands["via"]) == {"api"}
+    assert commands["accepted"].all()
     assert s.meta["notes"] == "phantom, VF on" and s.meta["backend"] == "sim"
     assert s.meta["params"]["burr_radius_mm"] == 1.0
     cal = s.meta["calibration"]
@@ -63,7 +75,7 @@ def test_record_note_and_stop_through_the_api(console):
 
 
 def test_report_from_the_console_is_served(console):
-    client = TestClient(make_api(console))
+    client = controlling_client(console)
     console.sessions.start("for-report")
     ticks(console, 100)
     console.sessions.stop()

@@ -38,16 +38,17 @@ def server():
 @pytest.fixture()
 def ui(server, console):
     u = ConsoleUI(server, console)
+    console.operator.take(u.panels.control.client_of(1), confirm=True)  # page 1 commands
     yield u
     u.close()
 
 
 class FakeClient:
-    """Stands in for the browser tab that made a change (records notifications)."""
+    """Stands in for the browser tab that made a change (records notifications); page 1
+    holds control in the ``ui`` fixture, other ids are observers."""
 
-    client_id = 1
-
-    def __init__(self) -> None:
+    def __init__(self, client_id: int = 1) -> None:
+        self.client_id = client_id
         self.notifications: list[tuple[str, str]] = []
 
     def add_notification(self, title, body, **kw):
@@ -64,13 +65,18 @@ def client_set(handle, value, client=None):
     return client
 
 
-def click(button):
+def click(button, client=None):
+    client = client or FakeClient()
     for cb in list(button._impl.update_cb):
-        cb(viser.GuiEvent(client=FakeClient(), client_id=1, target=button))
+        cb(viser.GuiEvent(client=client, client_id=client.client_id, target=button))
+    return client
 
 
-def ui_events(console, source="ui"):
-    return [e for e in console.loop.events if isinstance(e, ParamEvent) and e.source == source]
+def ui_events(console, via="page"):
+    """Parameter events whose source is ``via`` (``page 1 ?``: the page; ``api``: a
+    caller that passed the word)."""
+    return [e for e in console.loop.events if isinstance(e, ParamEvent)
+            and e.source.split()[0] == via]
 
 
 def free_port() -> int:
@@ -258,7 +264,8 @@ def test_preset_button_applies_to_every_anatomy_and_syncs(ui, console):
     for name in console.fields.names:
         assert _slider(ui, name, "tau0_mm").value == pytest.approx(0.5)
         assert _slider(ui, name, "lam").value == pytest.approx(2.0)
-    assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == ["ui"]
+    assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == [
+        "page 1 ?"]  # the page that clicked (no websocket here: address unknown)
 
 
 def test_estop_button_latches_a_fault(ui, console):

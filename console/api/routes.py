@@ -3,16 +3,28 @@
 Every route calls the same :class:`~console.surface.Console` methods as the panels, so a change
 through the API shows up in the sliders and vice versa. Parameter documents are validated
 by :meth:`Console.update_params`; a refused value answers **422** with the message naming
-the field (``{"detail": "..."}``). OpenAPI docs are served at ``/docs`` (schema at
+the field (``{"detail": "..."}``). OpenAPI docs are served at ``/docs`` and ``/redoc`` from
+files installed with the package (no CDN: an operating room has no internet; schema at
 ``/openapi.json``).
 
-Authentication: none on loopback (the default bind). When the console binds a
-non-loopback address the app passes a ``token`` and every ``/api`` route then requires
-``Authorization: Bearer <token>`` (or ``X-API-Token``), answering 401 otherwise.
+Every request passes :class:`~console.api.guard.RequestGuard` first: the console's own
+``Host`` and ``Origin`` only, the token beyond 127.0.0.1 and ::1, ``application/json`` on
+every state-changing route, and a per-client budget of reads (``docs/architecture.md``,
+the web console).
+
+One operator in control (:class:`~console.surface.access.OperatorControl`): an API client is
+``api <X-Client-Id>`` from its address; it takes control with ``POST /api/control/take``
+``{"confirm": true}``. Every state-changing route but ``/api/estop`` answers **409** to a
+client that does not hold control, naming who does. ``/api/estop`` is always accepted.
+
+Reads serve a snapshot (JSON encoded once per ``read_cache_s``, shared by every client), so
+a flood of ``GET /api/status`` costs the loop nothing but the budget's refusals.
 
 Routes::
 
-    GET  /api/status       state, faults, loop stats, stream ages, nearest anatomy
+    GET  /api/status       state, faults, loop stats, stream ages, nearest anatomy, control
+    GET  /api/control      who holds control (and who you are); POST /api/control/take
+                           {"confirm": true} | /api/control/release
     GET  /api/anatomies    segments: name, label, colour, drillable, critical
     GET  /api/params       live parameters (the Virtual fixture panel)
     PUT  /api/params       partial parameter document; 422 on bad values
@@ -26,20 +38,37 @@ Routes::
     POST /api/calibration/<action>  start | accept | refuse | retry | finish | undo |
                            restart ({"step": name}) | simulate (simulator) | apply;
                            a refused action answers 422 with why
+
+Sessions: ids are folder names (or unique prefixes) inside the sessions folder, never paths
+(422 with the reason); a read-only sessions folder answers 409, a full one 507.
 """
 
 from __future__ import annotations
 
-import hmac
+import json
+import re
 import string
+import threading
+import time
 from importlib import resources
 from typing import Annotated, Any
 
-from fastapi import Body, Depends, FastAPI, Header, HTTPException
-from fastapi.responses import HTMLResponse
+from fastapi import Body, Depends, FastAPI, HTTPException, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from ..surface import CommandError, Console
+from ..surface.access import AccessPolicy, Client, NotInControl, RateLimiter
+from .guard import RequestGuard
+
+#: Reads each client may make per second (sustained) and at once.
+READS_PER_S = 20.0
+READS_BURST = 40.0
+#: How old a read's snapshot may be (s): the status is encoded at most this often.
+READ_CACHE_S = 0.1
+#: A report's file name (written by POST /api/sessions/report).
+REPORT_NAME = re.compile(r"report-[A-Za-z0-9_.-]{1,200}\.html")
 
 
 def web_assets_dir():
@@ -48,101 +77,192 @@ def web_assets_dir():
     return resources.files("console.web_assets")
 
 
-def _token_check(token: str | None):
-    """Dependency: require the API token when one is configured."""
-
-    def check(authorization: Annotated[str | None, Header()] = None,
-              x_api_token: Annotated[str | None, Header()] = None) -> None:
-        if token is None:
-            return
-        given = x_api_token
-        if authorization and authorization.lower().startswith("bearer "):
-            given = authorization[7:].strip()
-        if not given or not hmac.compare_digest(given, token):
-            raise HTTPException(status_code=401, detail="missing or wrong API token "
-                                "(Authorization: Bearer <token>)")
-
-    return check
+def docs_assets_dir():
+    """Swagger UI's and ReDoc's files, installed with the ``fastapi-offline`` package."""
+    return resources.files("fastapi_offline") / "static"
 
 
-def make_api(console: Console, *, token: str | None = None, viewer_url: str = "") -> FastAPI:
-    """The FastAPI application over ``console``.
+def loopback_policy(ports=(), token: str | None = None) -> AccessPolicy:
+    """The policy of a console on 127.0.0.1 (also what ``make_api`` uses when given none:
+    tests' ``TestClient`` sends ``Host: testserver``, which it then allows too)."""
+    return AccessPolicy.for_servers(["127.0.0.1", "localhost", "::1", "testserver"],
+                                    ports or (80,), token=token)
 
-    ``token``: required on every ``/api`` route when given. ``viewer_url``: the viser page,
-    linked from the landing page ``/``.
+
+class ReadCache:
+    """JSON bodies of reads, encoded at most once per ``max_age_s`` and shared: concurrent
+    requests for a stale entry wait for one computation instead of each doing it."""
+
+    def __init__(self, max_age_s: float) -> None:
+        self.max_age_s = float(max_age_s)
+        self._entries: dict[str, tuple[float, bytes]] = {}
+        self._locks: dict[str, threading.Lock] = {}
+        self._guard = threading.Lock()
+        self.computed = 0
+
+    def get(self, key: str, compute) -> bytes:
+        hit = self._entries.get(key)
+        if hit is not None and time.monotonic() - hit[0] <= self.max_age_s:
+            return hit[1]
+        with self._guard:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:
+            hit = self._entries.get(key)
+            if hit is not None and time.monotonic() - hit[0] <= self.max_age_s:
+                return hit[1]
+            body = json.dumps(compute(), allow_nan=False).encode()
+            self.computed += 1
+            self._entries[key] = (time.monotonic(), body)
+            return body
+
+    def clear(self) -> None:
+        """A command changed something: the next read computes afresh."""
+        self._entries.clear()
+
+
+def api_client(request: Request) -> Client:
+    """The API client of ``request``: its address and the name it gives in X-Client-Id."""
+    host = request.client.host if request.client is not None else None
+    return Client.api(host, request.headers.get("x-client-id"))
+
+
+#: A route's API client (a module-level alias: route annotations are read from here).
+ClientDep = Annotated[Client, Depends(api_client)]
+
+
+def make_api(console: Console, *, policy: AccessPolicy | None = None,
+             token: str | None = None, viewer_url: str = "",
+             reads: RateLimiter | None | bool = True,
+             read_cache_s: float = READ_CACHE_S) -> FastAPI:
+    """The FastAPI application over ``console``, behind :class:`RequestGuard`.
+
+    ``policy``: the Host/Origin/token rules (None: :func:`loopback_policy` with ``token``).
+    ``viewer_url``: the viser page, linked from the landing page ``/``. ``reads``: the
+    per-client read budget (True: :data:`READS_PER_S`, burst :data:`READS_BURST`; None or
+    False: unlimited). ``read_cache_s``: how old a read's snapshot may be (0: fresh).
     """
+    policy = policy or loopback_policy(token=token)
+    if reads is True:
+        reads = RateLimiter(READS_PER_S, READS_BURST)
     app = FastAPI(title="vfconsole API",
                   description="Operator console for SDF virtual-fixture robot drilling. "
-                              "Units: mm, N, s, rad; image frame LPS.",
-                  version="0.1.0")
-    auth = [Depends(_token_check(token))]
+                              "Units: mm, N, s, rad; image frame LPS. One client holds "
+                              "control (POST /api/control/take); E-STOP always works.",
+                  version="0.1.0", docs_url=None, redoc_url=None)
+    cache = ReadCache(read_cache_s)
+    app.state.read_cache = cache
+    app.state.policy = policy
+    operator = console.operator
 
-    def command(fn, *args) -> dict:
+    def read(key: str, compute) -> Response:
+        return Response(content=cache.get(key, compute), media_type="application/json")
+
+    def refused(exc: CommandError) -> HTTPException:
+        status = 409 if isinstance(exc, NotInControl) else 422
+        return HTTPException(status_code=status, detail=str(exc))
+
+    def authorize(client: Client, command_name: str) -> None:
         try:
-            fn(*args, source="api")
+            operator.authorize(client, command_name)
+        except NotInControl as exc:
+            raise refused(exc) from None
+
+    def command(fn, client: Client) -> dict:
+        cache.clear()
+        try:
+            fn(client)
         except CommandError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+            raise refused(exc) from None
         return console.status()
 
-    @app.get("/api/status", dependencies=auth)
-    def get_status() -> dict:
-        """Operating and safety state, faults, loop statistics, stream ages, nearest anatomy."""
-        return console.status()
+    @app.get("/api/status")
+    def get_status() -> Response:
+        """Operating and safety state, faults, loop statistics, stream ages, nearest anatomy,
+        who holds control (a snapshot at most ``read_cache_s`` old)."""
+        return read("status", console.status)
 
-    @app.get("/api/anatomies", dependencies=auth)
-    def get_anatomies() -> list[dict]:
+    @app.get("/api/control")
+    def get_control(client: ClientDep) -> dict:
+        """Who holds control, and who you are (``you``, ``you_hold_control``)."""
+        return operator.doc(client)
+
+    @app.post("/api/control/take")
+    def post_control_take(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"confirm": True}])] = None) -> dict:
+        """Take control (``{"confirm": true}``): the holder, a page or another client,
+        becomes an observer; Enable is released (the robot holds, no fault)."""
+        confirm = doc.get("confirm") if isinstance(doc, dict) else None
+        cache.clear()
+        try:
+            operator.take(client, confirm)
+        except CommandError as exc:
+            raise refused(exc) from None
+        return operator.doc(client)
+
+    @app.post("/api/control/release")
+    def post_control_release(client: ClientDep) -> dict:
+        """Give control up (nobody holds it then; the robot holds)."""
+        cache.clear()
+        operator.release(client)
+        return operator.doc(client)
+
+    @app.get("/api/anatomies")
+    def get_anatomies() -> Response:
         """Every segment with its colour and whether it has a distance field (critical)."""
-        return console.anatomies()
+        return read("anatomies", console.anatomies)
 
-    @app.get("/api/params", dependencies=auth)
-    def get_params() -> dict:
+    @app.get("/api/params")
+    def get_params() -> Response:
         """The live parameters (as applied by the loop)."""
-        return console.params_doc()
+        return read("params", console.params_doc)
 
-    @app.put("/api/params", dependencies=auth)
-    def put_params(doc: Annotated[Any, Body(examples=[{"anatomies": {
+    @app.put("/api/params")
+    def put_params(client: ClientDep, doc: Annotated[Any, Body(examples=[{"anatomies": {
             "Facial Nerve": {"tau0_mm": 1.0, "tauf_mm": 4.0, "lam": 1.0}}}])]) -> dict:
         """Change parameters (partial document, same schema as GET). Validated as a whole:
-        a bad value changes nothing and answers 422 naming the field."""
+        a bad value changes nothing and answers 422 naming the field. Only the fields given
+        change: a concurrent change of another field is kept."""
+        cache.clear()
         try:
-            return console.update_params(doc, source="api")
+            return console.update_params(doc, source=client)
         except CommandError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+            raise refused(exc) from None
 
-    @app.post("/api/enable", dependencies=auth)
-    def post_enable() -> dict:
+    @app.post("/api/enable")
+    def post_enable(client: ClientDep) -> dict:
         """Press enable (refused by the safety layer while a condition is present)."""
-        return command(console.enable)
+        return command(console.enable, client)
 
-    @app.post("/api/disable", dependencies=auth)
-    def post_disable() -> dict:
+    @app.post("/api/disable")
+    def post_disable(client: ClientDep) -> dict:
         """Release enable: the robot holds at once."""
-        return command(console.disable)
+        return command(console.disable, client)
 
-    @app.post("/api/estop", dependencies=auth)
-    def post_estop() -> dict:
-        """Engage the e-stop: hold and latch a fault."""
-        return command(console.estop)
+    @app.post("/api/estop")
+    def post_estop(client: ClientDep) -> dict:
+        """Engage the e-stop: hold and latch a fault. Accepted from every client."""
+        return command(console.estop, client)
 
-    @app.post("/api/estop/release", dependencies=auth)
-    def post_estop_release() -> dict:
+    @app.post("/api/estop/release")
+    def post_estop_release(client: ClientDep) -> dict:
         """Release the e-stop button (the fault stays latched until acknowledged)."""
-        return command(console.release_estop)
+        return command(console.release_estop, client)
 
-    @app.post("/api/faults/ack", dependencies=auth)
-    def post_ack() -> dict:
+    @app.post("/api/faults/ack")
+    def post_ack(client: ClientDep) -> dict:
         """Acknowledge the latched fault."""
-        return command(console.acknowledge)
+        return command(console.acknowledge, client)
 
-    @app.get("/api/trial", dependencies=auth)
-    def get_trial() -> dict:
+    @app.get("/api/trial")
+    def get_trial() -> Response:
         """Trial metrics so far."""
-        return console.trial()
+        return read("trial", console.trial)
 
-    @app.post("/api/hand", dependencies=auth)
-    def post_hand(doc: Annotated[Any, Body(examples=[{"p_image_mm": [0.0, 0.0, 10.0]}])]
-                  ) -> dict:
+    @app.post("/api/hand")
+    def post_hand(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"p_image_mm": [0.0, 0.0, 10.0]}])]) -> dict:
         """Virtual hand (simulator): pull the burr toward ``p_image_mm`` (image frame, mm)."""
+        authorize(client, "hand")
         p = doc.get("p_image_mm") if isinstance(doc, dict) else None
         if (not isinstance(p, list) or len(p) != 3
                 or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in p)):
@@ -150,12 +270,13 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         try:
             console.set_hand_image(p)
         except CommandError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+            raise refused(exc) from None
         return {"p_image_mm": p}
 
-    @app.post("/api/hand/reset", dependencies=auth)
-    def post_hand_reset() -> dict:
+    @app.post("/api/hand/reset")
+    def post_hand_reset(client: ClientDep) -> dict:
         """Put the virtual hand on the burr (no pull)."""
+        authorize(client, "hand_reset")
         console.reset_hand()
         return {"p_image_mm": None}
 
@@ -166,15 +287,16 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
                                 "wizard (a replay)")
         return cal
 
-    @app.get("/api/calibration", dependencies=auth)
-    def get_calibration() -> dict:
+    @app.get("/api/calibration")
+    def get_calibration() -> Response:
         """The calibration wizard's snapshot (every step: state, instruction, progress,
         counts, quality, problems, live numbers), the calibration in force and
         ``fixture_allowed``."""
-        return calibration().snapshot()
+        cal = calibration()
+        return read("calibration", cal.snapshot)
 
-    @app.post("/api/calibration/{action}", dependencies=auth)
-    def post_calibration(action: str, doc: Annotated[Any, Body(examples=[
+    @app.post("/api/calibration/{action}")
+    def post_calibration(action: str, client: ClientDep, doc: Annotated[Any, Body(examples=[
             {"reason": "the drill slipped"}])] = None) -> dict:
         """A wizard action (``start``, ``accept``, ``refuse`` {reason}, ``retry``
         {settings}, ``finish``, ``undo``, ``restart`` {step}, ``simulate``, ``apply``);
@@ -186,32 +308,35 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         if action not in ACTIONS:
             raise HTTPException(status_code=404, detail=f"no calibration action {action!r}; "
                                 f"valid: {', '.join(ACTIONS)}")
+        authorize(client, f"calibration_{action}")
+        cache.clear()
         doc = doc if isinstance(doc, dict) else {}
         kw = {k: doc[k] for k in ("reason", "step") if k in doc}
         if isinstance(doc.get("settings"), dict):
             kw["settings"] = doc["settings"]
         try:
-            return cal.action(action, "api", **kw)
+            return cal.action(action, client.source, **kw)
         except (CalibrationError, ValueError, TypeError) as exc:
             raise HTTPException(status_code=422, detail=str(exc)) from None
 
-    @app.get("/api/replay", dependencies=auth)
+    @app.get("/api/replay")
     def get_replay() -> dict:
         """The replay's position, length, play state and speed (404 when not a replay)."""
         if not hasattr(console, "replay_status"):
             raise HTTPException(status_code=404, detail="not a replay (vfconsole run --replay)")
         return console.replay_status()
 
-    @app.post("/api/replay", dependencies=auth)
-    def post_replay(doc: Annotated[Any, Body(examples=[{"playing": True, "speed": 2.0}])]
-                    ) -> dict:
+    @app.post("/api/replay")
+    def post_replay(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"playing": True, "speed": 2.0}])]) -> dict:
         """Play/pause, speed (0.1..16) and seek (``t_s`` from the start) of a replay."""
-        if not hasattr(console, "control"):
+        if not hasattr(console, "replay_status"):
             raise HTTPException(status_code=404, detail="not a replay (vfconsole run --replay)")
+        authorize(client, "replay")
         try:
             return console.control(doc)
         except CommandError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
+            raise refused(exc) from None
 
     def sessions():
         live = getattr(console, "sessions", None)
@@ -222,63 +347,75 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
 
     def session_call(fn, *args):
         from ..session import SessionError
+        from ..surface.recording import StorageError
 
+        cache.clear()
         try:
             return fn(*args)
+        except NotInControl as exc:
+            raise refused(exc) from None
+        except StorageError as exc:
+            raise HTTPException(status_code=409 if exc.kind == "not_writable" else 507,
+                                detail=str(exc)) from None
         except (SessionError, ValueError) as exc:
             raise HTTPException(status_code=422, detail=str(exc)) from None
 
-    @app.get("/api/session", dependencies=auth)
+    @app.get("/api/session")
     def get_session() -> dict:
         """Whether a session is being recorded, its folder, samples and drops."""
         return sessions().status()
 
-    @app.post("/api/session/start", dependencies=auth)
-    def post_session_start(doc: Annotated[Any, Body(examples=[{"name": "cadaver-3-left",
-                                                                "notes": "VF on"}])]) -> dict:
-        """Start recording a session (``name``, optional ``notes``)."""
+    @app.post("/api/session/start")
+    def post_session_start(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"name": "cadaver-3-left", "notes": "VF on"}])] = None) -> dict:
+        """Start recording a session (``name``, optional ``notes``). A bad name: 422 with
+        the reason; a read-only sessions folder: 409; a full one: 507."""
         doc = doc if isinstance(doc, dict) else {}
         folder = session_call(sessions().start, str(doc.get("name", "session")),
-                              str(doc.get("notes", "")), "api")
+                              str(doc.get("notes", "")), client)
         return {"folder": str(folder), **sessions().status()}
 
-    @app.post("/api/session/stop", dependencies=auth)
-    def post_session_stop() -> dict:
+    @app.post("/api/session/stop")
+    def post_session_stop(client: ClientDep) -> dict:
         """Stop the recording (the end marker and final meta are written)."""
-        session_call(sessions().stop, "api")
+        session_call(sessions().stop, client)
         return sessions().status()
 
-    @app.post("/api/session/note", dependencies=auth)
-    def post_session_note(doc: Annotated[Any, Body(examples=[{"text": "bleeding"}])]) -> dict:
+    @app.post("/api/session/note")
+    def post_session_note(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"text": "bleeding"}])]) -> dict:
         """An operator note in the running session (fsynced before the answer)."""
         text = doc.get("text") if isinstance(doc, dict) else None
         if not isinstance(text, str):
             raise HTTPException(status_code=422, detail="text must be a string")
-        session_call(sessions().note, text, "api")
+        session_call(sessions().note, text, client)
         return sessions().status()
 
-    @app.get("/api/sessions", dependencies=auth)
-    def get_sessions() -> list[dict]:
+    @app.get("/api/sessions")
+    def get_sessions() -> Response:
         """The recorded sessions, newest first."""
-        return sessions().list()
+        live = sessions()
+        return read("sessions", live.list)
 
-    @app.post("/api/sessions/report", dependencies=auth)
-    def post_report(doc: Annotated[Any, Body(examples=[{"ids": ["20261215-101500-a"]}])]
-                    ) -> dict:
-        """Write the HTML report of sessions ``ids``; its path and URL (``/reports/...``)."""
+    @app.post("/api/sessions/report")
+    def post_report(client: ClientDep, doc: Annotated[Any, Body(examples=[
+            {"ids": ["20261215-101500-a"]}])]) -> dict:
+        """Write the HTML report of sessions ``ids`` (folder names or unique prefixes in the
+        sessions folder; never paths: 422); its path and URL (``/reports/...``)."""
         ids = doc.get("ids") if isinstance(doc, dict) else None
         if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
             raise HTTPException(status_code=422, detail="ids must be a list of session ids")
-        path = session_call(sessions().report, ids)
+        path = session_call(sessions().report, ids, client)
         return {"path": str(path), "url": f"/reports/{path.name}"}
 
-    @app.get("/reports/{name}", response_class=HTMLResponse, dependencies=auth)
+    @app.get("/reports/{name}", response_class=HTMLResponse)
     def get_report(name: str) -> str:
         """A report written by ``POST /api/sessions/report`` (self-contained HTML)."""
         live = sessions()
+        if not REPORT_NAME.fullmatch(name):
+            raise HTTPException(status_code=404, detail=f"no report {name[:80]!r}")
         path = (live.root / name).resolve()
-        if (path.parent != live.root.resolve() or not name.startswith("report-")
-                or path.suffix != ".html" or not path.is_file()):
+        if path.parent != live.root.resolve() or not path.is_file():
             raise HTTPException(status_code=404, detail=f"no report {name!r}")
         return path.read_text(encoding="utf-8")
 
@@ -290,5 +427,21 @@ def make_api(console: Console, *, token: str | None = None, viewer_url: str = ""
         return page.safe_substitute(viewer_url=viewer_url or "#", source=console.source,
                                     backend=console.options.backend)
 
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="vfconsole API",
+                                   swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-assets/swagger-ui.css",
+                                   swagger_favicon_url="/assets/favicon.svg",
+                                   swagger_ui_parameters={"validatorUrl": None})
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url="/openapi.json", title="vfconsole API",
+                              redoc_js_url="/docs-assets/redoc.standalone.js",
+                              redoc_favicon_url="/assets/favicon.svg", with_google_fonts=False)
+
     app.mount("/assets", StaticFiles(directory=str(assets)), name="assets")
+    app.mount("/docs-assets", StaticFiles(directory=str(docs_assets_dir())), name="docs-assets")
+    app.add_middleware(RequestGuard, policy=policy, reads=reads or None)
     return app

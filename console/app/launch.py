@@ -31,16 +31,28 @@ class ConsoleProcess:
     """One ``vfconsole run`` child process on free ports.
 
     ``args``: extra ``vfconsole run`` arguments. ``env``: extra environment variables.
+    ``host``: the address to bind (``--host``); ``token``: the console's token (``--token``,
+    sent with every request of :meth:`get` and :meth:`send`). ``client_name``: the
+    ``X-Client-Id`` of those requests (the API client that takes control with
+    :meth:`take_control`).
     """
 
     def __init__(self, args: list[str] | None = None, env: dict | None = None,
-                 ready_timeout_s: float = 180.0) -> None:
-        self.port = free_port()
-        self.api_port = free_port()
+                 ready_timeout_s: float = 180.0, host: str = "127.0.0.1",
+                 token: str | None = None, client_name: str = "launcher") -> None:
+        self.host = host
+        self.token = token
+        self.port = free_port(host)
+        self.api_port = free_port(host)
         while self.api_port == self.port:
-            self.api_port = free_port()
+            self.api_port = free_port(host)
+        extra = ["--host", host] if host != "127.0.0.1" else []
+        extra += ["--token", token] if token else []
+        self.headers = {"X-Client-Id": client_name}
+        if token:
+            self.headers["Authorization"] = f"Bearer {token}"
         self.args = ["run", "--port", str(self.port), "--api-port", str(self.api_port),
-                     "--no-open-browser", *(args or [])]
+                     "--no-open-browser", *extra, *(args or [])]
         self.env = {**os.environ, **(env or {})}
         self.ready_timeout_s = ready_timeout_s
         self.proc: subprocess.Popen | None = None
@@ -50,11 +62,11 @@ class ConsoleProcess:
 
     @property
     def viewer_url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"http://{self.host}:{self.port}"
 
     @property
     def api_url(self) -> str:
-        return f"http://127.0.0.1:{self.api_port}"
+        return f"http://{self.host}:{self.api_port}"
 
     @property
     def output(self) -> str:
@@ -87,15 +99,32 @@ class ConsoleProcess:
                 self._ready.set()
 
     def get(self, route: str, timeout_s: float = 5.0):
-        """GET ``route`` of the REST API, parsed JSON."""
-        with urllib.request.urlopen(self.api_url + route, timeout=timeout_s) as r:
-            return json.loads(r.read())
+        """GET ``route`` of the REST API, parsed JSON (waits out a 429: reads are
+        rate-limited per client)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            req = urllib.request.Request(self.api_url + route, headers=self.headers)
+            try:
+                with urllib.request.urlopen(req, timeout=timeout_s) as r:
+                    return json.loads(r.read())
+            except urllib.error.HTTPError as exc:
+                if exc.code != 429 or time.monotonic() > deadline:
+                    raise
+                time.sleep(min(1.0, float(exc.headers.get("Retry-After") or 1.0)))
+
+    def take_control(self) -> dict:
+        """Take control as this launcher's API client (``POST /api/control/take``)."""
+        status, doc = self.send("POST", "/api/control/take", {"confirm": True})
+        if status != 200:
+            raise RuntimeError(f"could not take control: {status} {doc}")
+        return doc
 
     def send(self, method: str, route: str, doc=None, timeout_s: float = 5.0):
         """``method`` (PUT/POST) ``route`` with a JSON body; (status, parsed JSON)."""
         data = None if doc is None else json.dumps(doc).encode()
         req = urllib.request.Request(self.api_url + route, data=data, method=method,
-                                     headers={"Content-Type": "application/json"})
+                                     headers={"Content-Type": "application/json",
+                                              **self.headers})
         try:
             with urllib.request.urlopen(req, timeout=timeout_s) as r:
                 return r.status, json.loads(r.read())

@@ -1,21 +1,48 @@
-"""Networking for the console's servers: loopback checks, binding, free ports, URLs."""
+"""Networking for the console's servers: loopback checks, binding, free ports, URLs, the
+names a ``Host`` header may carry."""
 
 from __future__ import annotations
 
 import ipaddress
 import socket
 
-LOOPBACK_NAMES = ("localhost",)
+#: The binds that need no token (docs/architecture.md, the web console): 127.0.0.1, ::1 and
+#: their name. Every other address does, 127.0.0.2 included: another user of the machine
+#: (or another machine) is then meant to reach the console.
+LOOPBACK_BINDS = ("127.0.0.1", "::1", "localhost")
+WILDCARD_BINDS = ("0.0.0.0", "::", "")
 
 
 def is_loopback(host: str) -> bool:
-    """Whether ``host`` binds only the loopback interface (127.0.0.0/8, ::1, localhost)."""
-    if host in LOOPBACK_NAMES:
+    """Whether ``host`` is one of :data:`LOOPBACK_BINDS` (the binds that need no token)."""
+    if host in LOOPBACK_BINDS:
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host) in (ipaddress.ip_address("127.0.0.1"),
+                                              ipaddress.ip_address("::1"))
     except ValueError:
-        return False  # a host name: assume it reaches the network
+        return False  # another host name: assume it reaches the network
+
+
+def host_names(host: str, extra=()) -> list[str]:
+    """The names a request's ``Host`` header may carry for a server bound to ``host``: the
+    address itself, ``localhost`` for a loopback bind, the machine's names and addresses
+    for a wildcard bind, and ``extra`` (``--allow-host``: e.g. the DNS name of a TLS
+    certificate). IPv6 addresses in brackets, all lower case."""
+    names = {host.lower()}
+    if host in ("127.0.0.1", "::1", "localhost"):
+        names |= {"localhost", "127.0.0.1", "::1"}
+    if host in WILDCARD_BINDS:
+        names.discard(host)
+        names |= {"localhost", "127.0.0.1", "::1"}
+        hostname = socket.gethostname()
+        names |= {hostname.lower(), socket.getfqdn().lower()}
+        try:
+            names |= {str(info[4][0]).lower() for info in socket.getaddrinfo(hostname, None)}
+        except OSError:
+            pass  # no resolvable address: the names above and --allow-host
+    names |= {str(e).strip().lower() for e in extra if str(e).strip()}
+    return sorted(f"[{n}]" if ":" in n and not n.startswith("[") else n for n in names if n)
 
 
 class PortBusyError(OSError):

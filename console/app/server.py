@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 
 from ..rigs import start_point
+from ..surface.access import AccessPolicy
 from ..surface.console import (
     SIM_GROUND_TRUTH_WARNING,
     Console,
@@ -25,7 +26,7 @@ from ..surface.console import (
     build_rig,
     initial_params,
 )
-from .network import PortBusyError, bind_socket, is_loopback, port_free, url_host
+from .network import PortBusyError, bind_socket, host_names, is_loopback, port_free, url_host
 
 
 def compose_console(seg, fields, options: ConsoleOptions, *, source: str = "",
@@ -46,7 +47,18 @@ class ServeOptions:
     host: str = "127.0.0.1"
     port: int = 8080  # viser: the 3D scene and panels (page + WebSocket)
     api_port: int = 8081  # FastAPI: REST API and its docs
-    token: str | None = None  # required by the API on a non-loopback bind
+    #: Required by the page, its websocket and the API; needed on any bind but 127.0.0.1
+    #: and ::1 (docs/architecture.md, the web console). Given on loopback: required too.
+    token: str | None = None
+    #: HTTPS and WSS on both ports (PEM files); without them a bind beyond loopback sends
+    #: the token in clear (``vfconsole run`` warns).
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    #: More names a request's Host may carry (e.g. the DNS name in the TLS certificate).
+    allow_hosts: tuple[str, ...] = ()
+    #: Reads (GET) per second each API client may make, and at once (429 beyond).
+    reads_per_s: float = 20.0
+    reads_burst: float = 40.0
     scene_hz: float = 30.0  # scene updates (poses, arrows, lines)
     panel_hz: float = 5.0  # panels (status, metrics, plots)
     mesh_hz: float = 2.0  # re-meshing of drilled bone
@@ -71,10 +83,16 @@ class ConsoleServer:
         self.options = opt = options or ServeOptions()
         self.log = log
         if not is_loopback(opt.host) and not opt.token:
-            raise ValueError(f"--host {opt.host} is not loopback: the API then needs a token "
-                             "(--token)")
+            raise ValueError(f"--host {opt.host} is not 127.0.0.1 or ::1: the page, its "
+                             "websocket and the API then need a token (--token)")
         if opt.port == opt.api_port:
             raise ValueError(f"--port and --api-port are both {opt.port}: they must differ")
+        if bool(opt.tls_cert) != bool(opt.tls_key):
+            raise ValueError("--tls-cert and --tls-key go together (PEM certificate and key)")
+        self.tls = tls_context(opt.tls_cert, opt.tls_key) if opt.tls_cert else None
+        self.policy = AccessPolicy.for_servers(
+            host_names(opt.host, opt.allow_hosts), (opt.port, opt.api_port), token=opt.token,
+            tls=self.tls is not None, cookie_name=f"vfconsole_{opt.port}")
         self.viser = None
         self.ui = None
         self._uvicorn = None
@@ -84,12 +102,22 @@ class ConsoleServer:
         self.scheduling = "normal"  # of the threads other than the loop
 
     @property
+    def scheme(self) -> str:
+        return "https" if self.tls is not None else "http"
+
+    @property
     def viewer_url(self) -> str:
-        return f"http://{url_host(self.options.host)}:{self.options.port}"
+        return f"{self.scheme}://{url_host(self.options.host)}:{self.options.port}"
 
     @property
     def api_url(self) -> str:
-        return f"http://{url_host(self.options.host)}:{self.options.api_port}"
+        return f"{self.scheme}://{url_host(self.options.host)}:{self.options.api_port}"
+
+    @property
+    def login_url(self) -> str:
+        """The page's URL that logs a browser in (the token once in the query)."""
+        tok = self.options.token
+        return f"{self.viewer_url}/?token={tok}" if tok else self.viewer_url
 
     def start(self) -> None:
         import uvicorn
@@ -104,7 +132,7 @@ class ConsoleServer:
                 raise PortBusyError(f"cannot listen on {opt.host}:{opt.port} (in use): pass "
                                     "--port with a free port")
             t0 = time.perf_counter()
-            self.viser = ui.open_server(opt.host, opt.port)
+            self.viser = ui.open_server(opt.host, opt.port, policy=self.policy, tls=self.tls)
             self.ui = ui.ConsoleUI(self.viser, self.console)
             self.ui.panels.session_tab.api_url = self.api_url  # reports open from the API
             self.log(f"scene ready in {time.perf_counter() - t0:.1f} s")
@@ -113,8 +141,12 @@ class ConsoleServer:
             if self.viser is not None:
                 self.viser.stop()
             raise
-        app = make_api(self.console, token=opt.token, viewer_url=self.viewer_url)
-        config = uvicorn.Config(app, log_level="warning", lifespan="off")
+        from ..surface.access import RateLimiter
+
+        app = make_api(self.console, policy=self.policy, viewer_url=self.viewer_url,
+                       reads=RateLimiter(opt.reads_per_s, opt.reads_burst))
+        tls = {"ssl_certfile": opt.tls_cert, "ssl_keyfile": opt.tls_key} if self.tls else {}
+        config = uvicorn.Config(app, log_level="warning", lifespan="off", **tls)
         self._uvicorn = uvicorn.Server(config)
         self._spawn("vfconsole-api", lambda: self._uvicorn.run(sockets=[api_sock]))
         self.console.start()
@@ -195,6 +227,20 @@ class ConsoleServer:
             self.viser = None
 
 
+def tls_context(cert: str, key: str):
+    """A server TLS context from PEM ``cert`` and ``key`` (ValueError naming the file that
+    cannot be read)."""
+    import ssl
+
+    ctx = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    try:
+        ctx.load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as exc:
+        raise ValueError(f"--tls-cert {cert} / --tls-key {key}: cannot load them ({exc})") \
+            from None
+    return ctx
+
+
 def serve_until_interrupted(server, ready) -> int:
     """Start ``server``, call ``ready()``, block until Ctrl-C or SIGTERM, then stop cleanly
     (robot held, servers closed) — also when the signal comes during start-up."""
@@ -263,12 +309,13 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
 
     def ready() -> None:
         print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s\n"
-              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+              f"  console: {server.login_url}\n  REST API: {server.api_url}/docs\n"
+              "Take control on the page (or POST /api/control/take) to command; "
               "Ctrl-C stops (the robot is held first).", flush=True)
         if open_browser:
             import webbrowser
 
-            webbrowser.open(server.viewer_url)
+            webbrowser.open(server.login_url)
 
     return serve_until_interrupted(server, ready)
 
@@ -291,7 +338,7 @@ def run_replay(session_id: str, sessions_dir, serve: ServeOptions, *, load,
     def ready() -> None:
         print(f"vfconsole ready in {time.perf_counter() - t_start:.1f} s (REPLAY of "
               f"{session.id}: no robot)\n"
-              f"  console: {server.viewer_url}\n  REST API: {server.api_url}/docs\n"
+              f"  console: {server.login_url}\n  REST API: {server.api_url}/docs\n"
               "Ctrl-C stops.", flush=True)
 
     return serve_until_interrupted(server, ready)

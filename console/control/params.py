@@ -5,12 +5,19 @@ through :class:`ParamStore.request`, which validates at once (a bad value is ref
 message, never half-applied) and queues the change; the loop calls :meth:`ParamStore.apply`
 at the start of a tick, which swaps in the new object and returns the events
 ``(time, name, old, new, source)`` for the session record.
+
+A change names only the fields it changes (``fixture={name: {"tau0_mm": 2.0}}``,
+``gains={"translation_gain": 0.5}``), and is merged into the parameters in force when it is
+applied, so two clients changing different fields a millisecond apart both keep their
+change (``docs/architecture.md``, what crosses between threads). It is validated against
+the parameters as they will be after every change queued before it (:attr:`ParamStore.pending`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import queue
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -98,17 +105,34 @@ class ParamStore:
     #: Extra check of a candidate (raises ValueError), e.g. the loop's SDF margin check.
     validator: object = None
     _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    #: The parameters after every queued change (None: nothing queued since ``current``).
+    _pending: LiveParams | None = None
+    _requested: int = 0
+    _applied: int = 0
+
+    @property
+    def pending(self) -> LiveParams:
+        """The parameters as they will be once every queued change is applied."""
+        p = self._pending
+        return p if p is not None and self._applied < self._requested else self.current
 
     def request(self, source: str, **changes) -> LiveParams:
-        """Validate ``changes`` against the current parameters and queue them.
+        """Validate ``changes`` against :attr:`pending` and queue them; the parameters as they
+        will be.
 
         Keys: ``vf_on``, ``mode``, ``burr_radius_mm``, ``drill_on``, ``gains``
-        (:class:`AdmittanceGains`), ``fixture`` (a
-        ``{name: FixtureParams}`` dict) and ``enabled`` (a ``{name: bool}`` dict). Raises
-        ValueError naming the bad field; returns the parameters as they will be.
+        (:class:`AdmittanceGains`, or a dict of the gains that change), ``fixture`` (a
+        ``{name: FixtureParams}`` dict, or ``{name: {field: value}}`` with only the fields
+        that change) and ``enabled`` (a ``{name: bool}`` dict). Raises ValueError naming
+        the bad field. Requests are validated and queued one at a time (a lock), so what
+        was validated is what the loop applies.
         """
-        candidate = self._merge(self.current, changes)
-        self._queue.put((source, changes))
+        with self._lock:
+            candidate = self._merge(self.pending, changes)
+            self._pending = candidate
+            self._requested += 1
+            self._queue.put((source, changes))
         return candidate
 
     def apply(self) -> list[ParamEvent]:
@@ -122,24 +146,32 @@ class ParamStore:
             try:
                 new = self._merge(self.current, changes)
             except ValueError:
+                self._applied += 1
                 continue  # became invalid after an earlier change: refused, not half-applied
             t = self.clock()
             for key in changes:
                 events.append(ParamEvent(t, key, _describe(self.current, key),
                                          _describe(new, key), source))
             self.current = new
+            self._applied += 1  # after current: pending never misses a change in flight
 
     def _merge(self, base: LiveParams, changes: dict) -> LiveParams:
         unknown = set(changes) - set(PARAM_KEYS)
         if unknown:
             raise ValueError(f"unknown parameter(s) {sorted(unknown)}")
         kw = {k: v for k, v in changes.items() if k not in ("fixture", "enabled")}
+        if isinstance(changes.get("gains"), dict):
+            kw["gains"] = _with_fields(base.gains, changes["gains"], "gains")
         if "fixture" in changes:
             fixture = list(base.fixture)
             for name, p in changes["fixture"].items():
+                k = _index(base, name)
+                if isinstance(p, dict):  # only the named fields, over the ones in force
+                    p = _with_fields(fixture[k], p, f"fixture[{name!r}]")
                 if not isinstance(p, FixtureParams):
-                    raise ValueError(f"fixture[{name!r}] must be FixtureParams")
-                fixture[_index(base, name)] = p
+                    raise ValueError(f"fixture[{name!r}] must be FixtureParams or a dict "
+                                     "of its fields")
+                fixture[k] = p
             kw["fixture"] = tuple(fixture)
         if "enabled" in changes:
             enabled = list(base.enabled)
@@ -150,6 +182,16 @@ class ParamStore:
         if self.validator is not None:
             self.validator(candidate)
         return candidate
+
+
+def _with_fields(obj, fields: dict, what: str):
+    """``obj`` (a frozen dataclass) with ``fields`` replaced; ValueError naming ``what`` and
+    the field when one is unknown or refused by the dataclass's own checks."""
+    known = {f.name for f in dataclasses.fields(obj)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {unknown}; known: {sorted(known)}")
+    return replace(obj, **fields)
 
 
 def _index(p: LiveParams, name: str) -> int:

@@ -225,17 +225,45 @@ def list_sessions(root=None) -> list[Path]:
     return sorted(p for p in root.iterdir() if p.is_dir() and (p / META_FILE).is_file())
 
 
-def resolve(session_id: str, root=None) -> Path:
-    """A session folder from its name, a unique prefix of it, or a path to it."""
+#: Longest session id :func:`resolve` looks up (a folder name; the file system's limit).
+ID_MAX = 255
+
+
+def check_session_id(session_id) -> str:
+    """``session_id`` if it can only name a folder directly inside the sessions folder: a
+    non-empty string of at most :data:`ID_MAX` characters, no NUL or other control
+    character, no ``/`` or ``\\``, not ``.`` or ``..``; SessionError giving the reason."""
+    if not isinstance(session_id, str) or not session_id:
+        raise SessionError(f"session id {session_id!r}: a non-empty folder name")
+    if len(session_id) > ID_MAX:
+        raise SessionError(f"session id of {len(session_id)} characters: at most {ID_MAX}")
+    if any(ord(c) < 32 or c == "\x7f" for c in session_id):
+        raise SessionError("session id: control characters (NUL included) are not allowed")
+    if "/" in session_id or "\\" in session_id or session_id in (".", ".."):
+        raise SessionError(f"session id {session_id!r}: a folder name in the sessions "
+                           "folder, not a path")
+    return session_id
+
+
+def resolve(session_id: str, root=None, *, inside: bool = False) -> Path:
+    """A session folder from its name, a unique prefix of it, or (``inside`` False, the
+    command line) a path to it.
+
+    ``inside`` True (the console's API and panels): only a name or prefix of a folder
+    directly inside the sessions folder, checked by :func:`check_session_id`, and the folder
+    found must still be inside it once symbolic links are resolved; SessionError otherwise.
+    """
+    if inside:
+        check_session_id(session_id)
     p = Path(session_id)
-    if (p / META_FILE).is_file():
+    if not inside and (p / META_FILE).is_file():
         return p
     base = sessions_dir(root)
     if not base.is_dir():
         raise SessionError(f"{base}: no sessions folder (set --sessions-dir or "
                            f"VFCONSOLE_SESSIONS)")
     if (base / session_id / META_FILE).is_file():
-        return base / session_id
+        return _inside(base, base / session_id) if inside else base / session_id
     found = [s for s in list_sessions(base) if s.name.startswith(session_id)]
     if not found:
         names = ", ".join(s.name for s in list_sessions(base)[-10:]) or "none"
@@ -243,4 +271,12 @@ def resolve(session_id: str, root=None) -> Path:
     if len(found) > 1:
         raise SessionError(f"{base}: {session_id!r} matches {len(found)} sessions: "
                            f"{', '.join(s.name for s in found)}")
-    return found[0]
+    return _inside(base, found[0]) if inside else found[0]
+
+
+def _inside(base: Path, folder: Path) -> Path:
+    """``folder`` if, with symbolic links resolved, it is directly inside ``base``."""
+    if folder.resolve().parent != base.resolve():
+        raise SessionError(f"{folder.name}: resolves outside the sessions folder {base} "
+                           "(a symbolic link): refused")
+    return folder

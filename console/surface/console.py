@@ -8,6 +8,13 @@ recorded as events); operator buttons set flags the loop reads once per tick; re
 the loop's published :class:`~console.loop.Snapshot` (immutable). It imports no UI, API or
 server module (``docs/architecture.md``, the layer rule).
 
+One operator in control (:class:`~console.surface.access.OperatorControl`, ``console.operator``):
+a command whose ``source`` is a :class:`~console.surface.access.Client` (what both faces
+pass) is refused unless that client holds control, the e-stop excepted; a plain string
+source is an in-process caller (a script, a test, the shutdown). Every decision about a
+client, and every change of holder, is an event of the running session; a change of holder
+releases Enable (``docs/safety.md``).
+
 Frames: the viewer's world frame is the **image** frame (anatomy meshes in image mm); the
 robot frame sits in it at ``T_image_robot`` (from registration; the simulator's ground truth
 until calibration lands).
@@ -31,6 +38,7 @@ from ..frames import apply, invert
 from ..loop import LoopThread, Snapshot
 from ..rigs import sim_rig, start_point
 from ..rigs.calibration_file import NEEDS_CALIBRATION
+from .access import OperatorControl, source_name
 from .parameters import param_changes, params_to_doc
 from .values import CommandError, anatomies_doc, finite_or_none, nearest_doc
 
@@ -173,6 +181,15 @@ class Console:
         self.calibration = ConsoleCalibration(self, calibration_path,
                                               settings=calibration_settings)
         self.status_sections["calibration"] = self.calibration.status
+        #: Who holds control (the pages and the API ask it before every command).
+        self.operator = OperatorControl(record=self.sessions.event)
+        self.operator.subscribe(self._control_changed)
+        self.status_sections["control"] = self.operator.doc
+
+    def _control_changed(self, previous, new) -> None:
+        """A change of holder releases Enable: the robot holds (no fault) and the new
+        holder presses Enable again; nobody inherits a moving robot."""
+        self.loop.operator_enable = False
 
     @property
     def has_virtual_hand(self) -> bool:
@@ -333,14 +350,15 @@ class Console:
         Same schema as :meth:`params_doc` (``preset`` applies a preset's τ0/τf/λ to every
         anatomy first). Raises :class:`CommandError` naming the field that is wrong.
         """
+        self.operator.authorize(source, "params")
         if not isinstance(doc, dict):
             raise CommandError("parameters must be a JSON object")
         with self._lock:
-            changes = param_changes(doc, self.params.current,
+            changes = param_changes(doc, self.params.pending,
                                     self.loop.config.geometry_known)
             try:
-                candidate = self.params.request(source, **changes) if changes else \
-                    self.params.current
+                candidate = self.params.request(source_name(source), **changes) if changes \
+                    else self.params.pending
             except ValueError as exc:
                 raise CommandError(str(exc)) from None
             if "preset" in doc:
@@ -352,8 +370,9 @@ class Console:
         return self.update_params({"preset": name}, source)
 
     # ------------------------------------------------------------------ operator
-    def enable(self, source: str = "ui") -> None:
+    def enable(self, source="ui") -> None:
         """The operator's enable (a press: the safety layer needs a fresh edge while idle)."""
+        self.operator.authorize(source, "enable")
         if self.options.backend == "rems" and \
                 self.backend.operating_state().state.value == "DISABLED":
             # The REMS enables in its own GUI: the backend does not send it, and its notice
@@ -366,21 +385,26 @@ class Console:
             time.sleep(3 * self.loop.dt)
         self.loop.operator_enable = True
 
-    def disable(self, source: str = "ui") -> None:
+    def disable(self, source="ui") -> None:
         """Release enable: the loop holds at once (no fault)."""
+        self.operator.authorize(source, "disable")
         self.loop.operator_enable = False
 
-    def estop(self, source: str = "ui") -> None:
-        """Engage the e-stop: hold at once, latch a fault."""
+    def estop(self, source="ui") -> None:
+        """Engage the e-stop: hold at once, latch a fault. Accepted from every client, in
+        control or not."""
         self.loop.operator_estop = True
         self.loop.operator_enable = False
+        self.operator.authorize(source, "estop")  # (recorded after the robot holds)
 
-    def release_estop(self, source: str = "ui") -> None:
+    def release_estop(self, source="ui") -> None:
         """Release the e-stop button (the fault stays latched until acknowledged)."""
+        self.operator.authorize(source, "release_estop")
         self.loop.operator_estop = False
 
-    def acknowledge(self, source: str = "ui") -> None:
+    def acknowledge(self, source="ui") -> None:
         """Acknowledge the latched fault (then clear the condition and enable again)."""
+        self.operator.authorize(source, "acknowledge")
         self.loop.acknowledge()
 
     # ------------------------------------------------------------------ virtual hand

@@ -35,7 +35,9 @@ def params_to_doc(p: LiveParams, preset_name: str) -> dict:
 
 def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> dict:
     """The :class:`~console.control.params.ParamStore` request of a (partial) parameter
-    document (the :func:`params_to_doc` schema) against the parameters ``cur`` in force.
+    document (the :func:`params_to_doc` schema), checked against ``cur`` (the parameters as
+    they will be: ``ParamStore.pending``). The request names only the fields the document
+    changes (the gains and the τ0/τf/λ it gives), never a whole object copied from ``cur``.
 
     ``preset`` applies a preset's τ0/τf/λ to every anatomy first. ``geometry_known``: False
     while no calibration is applied (turning the fixture on is then refused). Raises
@@ -63,21 +65,22 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
         g = doc["gains"]
         if not isinstance(g, dict) or set(g) - set(GAIN_KEYS):
             raise CommandError(f"gains must be an object with keys among {list(GAIN_KEYS)}")
-        values = dataclasses.asdict(cur.gains)
-        values.update({k: as_number(v, f"gains.{k}") for k, v in g.items()})
+        given = {k: as_number(v, f"gains.{k}") for k, v in g.items()}
         try:
-            changes["gains"] = AdmittanceGains(**values)
+            AdmittanceGains(**{**dataclasses.asdict(cur.gains), **given})  # checked now
         except ValueError as exc:
             raise CommandError(str(exc)) from None
+        changes["gains"] = given  # only these: merged into the gains in force when applied
     fixture = dict(zip(cur.names, cur.fixture, strict=True))
-    touched: set[str] = set()
+    whole: set[str] = set()  # anatomies whose three fields all change (a preset)
+    partial: dict[str, dict] = {}  # anatomy -> only the fields the document gives
     if "preset" in doc:
         try:
             p = preset(doc["preset"])
         except ValueError as exc:
             raise CommandError(str(exc)) from None
         fixture = dict.fromkeys(cur.names, p)
-        touched = set(cur.names)
+        whole = set(cur.names)
     if "anatomies" in doc:
         per = doc["anatomies"]
         if not isinstance(per, dict):
@@ -98,12 +101,16 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
                     for k in ("tau0_mm", "tauf_mm", "lam")}
             if any(k in fields for k in vals):
                 try:
-                    fixture[name] = FixtureParams(**vals)
+                    fixture[name] = FixtureParams(**vals)  # checked now, as it will be
                 except ValueError as exc:
                     raise CommandError(f"anatomies[{name!r}]: {exc}") from None
-                touched.add(name)
+                partial[name] = {k: vals[k] for k in vals if k in fields}
         if enabled:
             changes["enabled"] = enabled
-    if touched:
-        changes["fixture"] = {n: fixture[n] for n in cur.names if n in touched}
+    if whole or partial:
+        # A preset replaces all three fields; otherwise only the given ones travel, merged
+        # into the anatomy's parameters in force when the loop applies them (a concurrent
+        # change of another field is kept: docs/architecture.md).
+        changes["fixture"] = {n: fixture[n] if n in whole else partial[n]
+                              for n in cur.names if n in whole or n in partial}
     return changes

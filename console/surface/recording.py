@@ -10,12 +10,58 @@ is written and fsynced before the call returns.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import threading
 import time
 from pathlib import Path
 
 from ..session.reader import list_sessions, load_session, resolve
 from ..session.recorder import Recorder, SessionError, session_meta, sessions_dir
+from .access import source_name
+
+#: Longest session name and note (characters); longer ones are refused with the reason.
+NAME_MAX = 100
+NOTE_MAX = 10_000
+
+
+class StorageError(SessionError):
+    """The sessions folder cannot take a recording or a report: ``kind`` is
+    ``"not_writable"`` (read-only, no permission) or ``"full"`` (no space left); the message
+    names the folder and what to do."""
+
+    def __init__(self, message: str, kind: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+#: errno values that mean "cannot write here" and "no space".
+_NOT_WRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def storage_error(exc: OSError, root: Path, doing: str) -> SessionError:
+    """The :class:`StorageError` (or a plain SessionError) an OSError while ``doing``
+    something in the sessions folder ``root`` amounts to."""
+    if exc.errno in _NOT_WRITABLE:
+        return StorageError(f"{root}: the sessions folder is not writable ({exc.strerror}): "
+                            f"cannot {doing}; pass a writable --sessions-dir", "not_writable")
+    if exc.errno in _FULL:
+        return StorageError(f"{root}: no space left for the sessions ({exc.strerror}): "
+                            f"cannot {doing}; free space or pass another --sessions-dir",
+                            "full")
+    return SessionError(f"{root}: cannot {doing}: {exc.strerror or exc}")
+
+
+def check_text(value, what: str, limit: int) -> str:
+    """``value`` as a string without control characters and at most ``limit`` characters;
+    SessionError giving the reason otherwise."""
+    text = str(value)
+    if len(text) > limit:
+        raise SessionError(f"{what}: {len(text)} characters; at most {limit}")
+    bad = sorted({f"U+{ord(c):04X}" for c in text if ord(c) < 32 and c not in "\t\n"})
+    if bad:
+        raise SessionError(f"{what}: control characters {', '.join(bad)} are not allowed")
+    return text
 
 
 def calibration_in_force(console) -> dict:
@@ -54,9 +100,21 @@ class LiveSessions:
     def recording(self) -> bool:
         return self.recorder is not None and self.recorder.recording
 
-    def start(self, name: str = "session", notes: str = "", source: str = "ui") -> Path:
-        """Start recording a new session now; its folder. SessionError when one runs."""
-        name = (name or "session").strip() or "session"
+    def event(self, kind: str, **fields) -> bool:
+        """Record an event in the running session (False when none runs): the operator
+        control's commands and changes of holder."""
+        rec = self.recorder
+        if rec is None or not rec.recording:
+            return False
+        return rec.event(kind, **fields)
+
+    def start(self, name: str = "session", notes: str = "", source="ui") -> Path:
+        """Start recording a new session now; its folder. SessionError when one runs, when
+        the name or notes are refused (the reason given), StorageError when the folder
+        cannot take it (read-only, full)."""
+        self._authorize(source, "session_start")
+        name = check_text((name or "session").strip() or "session", "session name", NAME_MAX)
+        notes = check_text(notes or "", "notes", NOTE_MAX)
         with self._lock:
             if self.recording:
                 raise SessionError(f"already recording {self.recorder.folder.name}: stop it "
@@ -81,33 +139,55 @@ class LiveSessions:
                         "safety": dataclasses.asdict(loop.safety.config)})
             rec = Recorder(self.root, name, c.fields.names, loop.config.rate_hz, meta=meta,
                            time_base="clock", clock=loop.clock)
-            folder = rec.start(loop)
-            rec.event("recording_started_by", source=source)
+            try:
+                free = rec.disk_usage(self.root if self.root.is_dir() else
+                                      _existing_parent(self.root)).free
+            except OSError:
+                free = None
+            if free is not None and free < rec.disk_stop_bytes:
+                raise StorageError(f"{self.root}: only {free / 1e6:.0f} MB free, below the "
+                                   f"{rec.disk_stop_bytes / 1e6:.0f} MB a recording needs: "
+                                   "free space or pass another --sessions-dir", "full")
+            try:
+                folder = rec.start(loop)
+            except OSError as exc:
+                raise storage_error(exc, self.root, "start a recording") from None
+            rec.event("recording_started_by", source=source_name(source))
             self.recorder = rec
             self.last_folder = folder
             return folder
 
-    def stop(self, source: str = "ui") -> dict:
+    def stop(self, source="ui") -> dict:
         """Stop the running recording; its final meta. SessionError when none runs."""
+        self._authorize(source, "session_stop")
         with self._lock:
             rec = self.recorder
             if rec is None or rec.folder is None:
                 raise SessionError("not recording")
             if rec.recording:
-                rec.event("recording_stopped_by", source=source)
+                rec.event("recording_stopped_by", source=source_name(source))
             meta = rec.stop()
             self.recorder = None
             return meta
 
-    def note(self, text: str, source: str = "ui") -> None:
+    def note(self, text: str, source="ui") -> None:
         """An operator note in the running session (written and fsynced now)."""
-        text = str(text).strip()
+        self._authorize(source, "session_note")
+        text = check_text(str(text).strip(), "note", NOTE_MAX)
         if not text:
             raise SessionError("an empty note")
         rec = self.recorder
         if rec is None or not rec.recording:
             raise SessionError("not recording: start a session to take notes")
-        rec.event("note", text=text, source=source)
+        try:
+            rec.event("note", text=text, source=source_name(source))
+        except OSError as exc:
+            raise storage_error(exc, self.root, "write the note") from None
+
+    def _authorize(self, source, command: str) -> None:
+        operator = getattr(self.console, "operator", None)
+        if operator is not None:
+            operator.authorize(source, command)
 
     def status(self) -> dict:
         """What the Session tab and ``GET /api/session`` show."""
@@ -137,15 +217,20 @@ class LiveSessions:
                         "start_time": meta.get("start_time")})
         return out
 
-    def report(self, ids: list[str]) -> Path:
-        """Write the HTML report of sessions ``ids`` into the sessions folder; its path."""
+    def report(self, ids: list[str], source="ui") -> Path:
+        """Write the HTML report of sessions ``ids`` (names or unique prefixes of folders in
+        the sessions folder, never paths) into the sessions folder; its path."""
         from ..session.report import render_report
 
+        self._authorize(source, "session_report")
         if not ids:
             raise SessionError("no sessions given for the report")
-        sessions = [load_session(resolve(i, self.root)) for i in ids]
+        sessions = [load_session(resolve(i, self.root, inside=True)) for i in ids]
         out = self.root / f"report-{time.strftime('%Y%m%d-%H%M%S')}-{sessions[0].id}.html"
-        out.write_text(render_report(sessions), encoding="utf-8")
+        try:
+            out.write_text(render_report(sessions), encoding="utf-8")
+        except OSError as exc:
+            raise storage_error(exc, self.root, "write the report") from None
         return out
 
     def close(self) -> None:
@@ -155,3 +240,11 @@ class LiveSessions:
                 self.stop(source="shutdown")
             except SessionError:
                 pass
+
+
+def _existing_parent(path: Path) -> Path:
+    """The nearest folder above ``path`` that exists (where its free space is measured)."""
+    for p in [path, *path.parents]:
+        if p.is_dir():
+            return p
+    return Path(".")

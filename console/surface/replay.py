@@ -28,6 +28,7 @@ from ..control.virtual_fixture import FixtureParams
 from ..loop import Snapshot
 from ..rigs.replay import ReplayRig
 from ..session.reader import Session
+from .access import OperatorControl
 from .parameters import params_to_doc
 from .values import CommandError, anatomies_doc, finite_or_none, nearest_doc
 
@@ -70,6 +71,9 @@ class ReplayConsole:
         self._last_wall: float | None = None
         self._snapshot: Snapshot | None = None
         self._shown = -1
+        #: One operator in control of the player, as in a live console (docs/architecture.md).
+        self.operator = OperatorControl()
+        self.status_sections["control"] = self.operator.doc
 
     @staticmethod
     def _start_params(meta: dict, names) -> LiveParams:

@@ -1,10 +1,14 @@
 """The console's GUI panels: E-STOP, then tabs Live, Virtual fixture, Plots, Calibration, Session.
 
-Every parameter input goes through ``Console.update_params(doc, source="ui")``, the path the
-REST API uses (``source="api"``), so both are validated, queued, applied between ticks and
-recorded alike. Two-way sync: :meth:`Panels.refresh` (a few Hz) reads the live parameters
-and moves the inputs whose value changed in the console since the last refresh (a change
-through the API shows up in the sliders).
+Every parameter input goes through ``Console.update_params(doc, source=<the page>)``, the
+path the REST API uses (``source=<the API client>``), so both are validated, queued, applied
+between ticks and recorded alike, with the client that asked. Under the E-STOP: who holds
+control, this page's name, and *Take control* (``console/ui/control.py``): only the page in
+control can command; the others are observers (inputs disabled, E-STOP works).
+
+Two-way sync: :meth:`Panels.refresh` (a few Hz) reads the live parameters and moves the
+inputs whose value changed in the console since the last refresh (a change through the API
+shows up in the sliders).
 
 Server-side assignments (``handle.value = x``) run viser's ``on_update`` callbacks at once,
 with ``event.client`` None (``_gui_handles._GuiInputHandle.value``); a browser's change
@@ -100,10 +104,14 @@ class Panels:
         buttons: name (``LABELS`` key) → button handle.
     """
 
-    def __init__(self, server: viser.ViserServer, console, scene=None) -> None:
+    def __init__(self, server: viser.ViserServer, console, scene=None, control=None) -> None:
+        from .control import PageControl
+
         self.server = server
         self.console = console
         self.scene = scene
+        #: Who holds control on this server, and the pages' identities.
+        self.control = control if control is not None else PageControl(server, console)
         self.inputs: dict[Key, object] = {}
         self.buttons: dict[str, viser.GuiButtonHandle] = {}
         self._seen: dict[Key, object] = {}  # console value at the last refresh
@@ -125,7 +133,9 @@ class Panels:
         self.buttons["estop"] = gui.add_button(
             LABELS["estop"], color="red", icon="alert-octagon",
             hint="Hold the robot at once and latch a fault (one click)")
-        self.buttons["estop"].on_click(lambda _: console.estop("ui"))
+        self.buttons["estop"].on_click(lambda e: console.estop(self.control.client_of(e)))
+        self.control.allow(self.buttons["estop"])
+        self.control.build(gui)
         self.banner = gui.add_html(self._banner_html(console.status()))
         self.tab_group = gui.add_tab_group()
         self.tabs = {name: self.tab_group.add_tab(name) for name in TAB_NAMES}
@@ -143,6 +153,7 @@ class Panels:
             v = _lookup(doc, key)
             self._seen[key] = self._accepted[key] = v
         self._seen["preset"] = console.preset_name
+        self.control.refresh()  # every input follows control from the start
 
     # ------------------------------------------------------------------ building
     def _button(self, name: str, action, **kw) -> viser.GuiButtonHandle:
@@ -152,9 +163,10 @@ class Panels:
         return b
 
     def _run(self, action, event) -> None:
-        """A button's command; a refusal (e.g. Enable in a replay) is shown, never raised."""
+        """A button's command, as the page that clicked it; a refusal (e.g. Enable in a
+        replay, or from an observer) is shown, never raised."""
         try:
-            action()
+            action(self.control.client_of(event))
         except CommandError as exc:
             self.refused.append(str(exc))
             notify_refusal(event, "Refused", str(exc))
@@ -162,11 +174,11 @@ class Panels:
     def _build_live(self, doc: dict) -> None:
         gui, c = self.server.gui, self.console
         self.status_md = gui.add_markdown("")
-        self._button("enable", lambda: c.enable("ui"), color="green", icon="player-play")
-        self._button("disable", lambda: c.disable("ui"), icon="player-pause")
-        self._button("release_estop", lambda: c.release_estop("ui"))
+        self._button("enable", c.enable, color="green", icon="player-play")
+        self._button("disable", c.disable, icon="player-pause")
+        self._button("release_estop", c.release_estop)
         self.faults_md = gui.add_markdown("")
-        self._button("acknowledge", lambda: c.acknowledge("ui"), icon="check")
+        self._button("acknowledge", c.acknowledge, icon="check")
         self._bind(("drill_on",), gui.add_checkbox(LABELS["drill_on"], doc["drill_on"]))
         self._button("reset_hand", self._reset_hand, icon="hand-stop",
                      hint="Let go of the burr and put the hand back on it")
@@ -183,7 +195,9 @@ class Panels:
                 self.scene.hand.visible = False
         self.legend = gui.add_html(scene_mod.force_legend_html())
 
-    def _reset_hand(self) -> None:
+    def _reset_hand(self, source=None) -> None:
+        if source is not None:
+            self.console.operator.authorize(source, "hand_reset")
         if self.scene is not None:
             self.scene.reset_hand()
         else:
@@ -265,7 +279,8 @@ class Panels:
         handle = self.inputs[key]
         value = handle.value
         try:
-            self.console.update_params(_nest(key, value), source="ui")
+            self.console.update_params(_nest(key, value),
+                                       source=self.control.client_of(event))
         except CommandError as exc:
             self._refuse(key, str(exc), event.client)
             return
@@ -279,9 +294,9 @@ class Panels:
         self.fixture_error.content = f"**Refused:** {message}"
         notify_refusal(client, "Change refused", message)  # the markdown line remains
 
-    def _apply_preset(self) -> None:
+    def _apply_preset(self, source="ui") -> None:
         try:
-            self.console.apply_preset(self.preset.value, "ui")
+            self.console.apply_preset(self.preset.value, source)
         except CommandError as exc:
             self.refused.append(str(exc))
             self.fixture_error.content = f"**Refused:** {exc}"
@@ -318,6 +333,7 @@ class Panels:
         self.calibration_tab.tick()
         self.calibration_tab.refresh()
         self._update_plots()
+        self.control.refresh()
         self.refreshes += 1
 
     def sync_inputs(self) -> None:
@@ -461,6 +477,7 @@ class Panels:
         """Detach the callbacks (the server is the caller's to stop)."""
         for h in self.inputs.values():
             h.remove_update_callback()
+        self.control.close()
 
 
 def _escape(text: str) -> str:
