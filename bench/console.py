@@ -14,17 +14,27 @@ Ratios are against the 0-client phase (the baseline, same process, same run).
 Targets (docs/architecture.md, threads and timing): p99 lateness ≤ 0.5 ms, ≤ 0.1 % missed
 ticks, ≥ 25 updates/s per browser.
 
-    python bench/console.py [--seconds 20] [--json]
+``--flood`` first runs two phases without a browser (``--flood-seconds`` each, 10 s): quiet,
+then a flood of ``GET /api/status`` at ``--flood-hz`` (200 requests/s in all, from 8
+threads, one kept-alive connection each, as a hostile local page or script would). The
+loop's missed ticks in the flood phase must stay within 2× of the quiet phase and no fault
+may latch (docs/safety.md); the flood's answers (200, 429, errors) and its achieved rate
+are printed beside it.
+
+    python bench/console.py [--seconds 20] [--flood] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import http.client
 import json
 import math
 import sys
 import threading
 import time
+import urllib.parse
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -103,15 +113,17 @@ def wait(pages: list, seconds: float) -> None:
 
 
 def phase(proc: ConsoleProcess, pages: list, counters: list[FrameCounter],
-          seconds: float) -> dict:
-    """Measure one phase of ``seconds`` with the pages already open."""
-    s0 = proc.get("/api/status")
+          seconds: float, during: Flood | None = None) -> dict:
+    """Measure one phase of ``seconds`` with the pages already open (``during``: a flood
+    running through the phase, stopped at its end; its counts go in ``flood``)."""
+    s0 = proc.get("/api/status", timeout_s=30.0)
     c0 = cpu_seconds(proc.pid())
     f0 = [c.read() for c in counters]
     t0 = time.monotonic()
     wait(pages, seconds)
+    flood = during.stop() if during is not None else None
     dt = time.monotonic() - t0
-    s1 = proc.get("/api/status")
+    s1 = proc.get("/api/status", timeout_s=30.0)
     c1 = cpu_seconds(proc.pid())
     f1 = [c.read() for c in counters]
     ticks = s1["loop"]["ticks"] - s0["loop"]["ticks"]
@@ -130,7 +142,85 @@ def phase(proc: ConsoleProcess, pages: list, counters: list[FrameCounter],
         "faults": s1["fault_history"],
         "scheduling": s1["loop"]["scheduling"],
         "threads_scheduling": s1["ui"]["threads_scheduling"],
+        "missed": missed,
+        "ticks": ticks,
+        "seconds": dt,
+        "flood": flood,
     }
+
+
+class Flood:
+    """``GET route`` at ``rate_hz`` in all from ``threads`` threads (each on its own absolute
+    schedule, one kept-alive connection each, as a browser's page would) until
+    :meth:`stop`; counts the answers."""
+
+    def __init__(self, url: str, rate_hz: float, threads: int = 8, headers=None) -> None:
+        parts = urllib.parse.urlsplit(url)
+        self.host, self.port, self.path = parts.hostname, parts.port, parts.path
+        self.period_s = threads / rate_hz
+        self.headers = headers or {}
+        self.codes: collections.Counter = collections.Counter()
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._run, args=(k,), daemon=True)
+                         for k in range(threads)]
+        self.t0 = self.t1 = 0.0
+
+    def start(self) -> Flood:
+        self.t0 = time.monotonic()
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _run(self, k: int) -> None:
+        n = 0
+        conn = None
+        start = self.t0 + k * self.period_s / len(self._threads)
+        while not self._stop.is_set():
+            delay = start + n * self.period_s - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                break
+            n += 1
+            try:
+                if conn is None:
+                    conn = http.client.HTTPConnection(self.host, self.port, timeout=5.0)
+                conn.request("GET", self.path, headers=self.headers)
+                r = conn.getresponse()
+                r.read()
+                code = r.status
+            except (OSError, http.client.HTTPException):
+                code = "error"
+                conn.close()
+                conn = None
+            with self.lock:
+                self.codes[code] += 1
+        if conn is not None:
+            conn.close()
+
+    def stop(self) -> dict:
+        self._stop.set()
+        for t in self._threads:
+            t.join(10.0)
+        self.t1 = time.monotonic()
+        sent = sum(self.codes.values())
+        return {"sent": sent, "rate_hz": sent / max(1e-9, self.t1 - self.t0),
+                "answers": {str(k): v for k, v in sorted(self.codes.items(), key=str)}}
+
+
+def flood_phases(proc: ConsoleProcess, seconds: float, rate_hz: float,
+                 repeats: int = 3) -> list[dict]:
+    """``repeats`` pairs of phases, ``seconds`` each: quiet, then flooded (``GET
+    /api/status`` at ``rate_hz``); alternated so that the machine's own load, which drifts,
+    weighs on both alike."""
+    out = []
+    for k in range(repeats):
+        quiet = phase(proc, [], [], seconds)
+        quiet["phase"] = f"quiet {k + 1}"
+        flood = Flood(proc.api_url + "/api/status", rate_hz, headers=proc.headers).start()
+        flooded = phase(proc, [], [], seconds, during=flood)
+        flooded["phase"] = f"flood {k + 1}"
+        out += [quiet, flooded]
+    return out
 
 
 def open_page(browser, url: str) -> tuple:
@@ -147,16 +237,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each phase")
     ap.add_argument("--json", action="store_true", help="print one JSON document")
-    ap.add_argument("--clients", type=int, nargs="+", default=[0, 1, 2],
+    ap.add_argument("--clients", type=int, nargs="*", default=[0, 1, 2],
                     help="browser pages open in each phase, in order (default 0 1 2; pages "
-                         "are opened or closed between phases)")
+                         "are opened or closed between phases; none: no browser phase)")
+    ap.add_argument("--flood", action="store_true",
+                    help="first a quiet and a GET-flood phase (see the module docstring)")
+    ap.add_argument("--flood-hz", type=float, default=200.0, help="flood requests per second")
+    ap.add_argument("--flood-seconds", type=float, default=10.0, help="each flood phase's length")
+    ap.add_argument("--flood-repeats", type=int, default=3,
+                    help="quiet/flood pairs (medians over them)")
     args = ap.parse_args()
-    from playwright.sync_api import sync_playwright
 
     results = []
-    with ConsoleProcess() as proc:
+    floods: list[dict] = []
+    with ConsoleProcess(client_name="bench") as proc:
         print(f"console ready in {proc.ready_s:.1f} s (pid {proc.pid()})", file=sys.stderr)
         time.sleep(1.0)
+        proc.take_control()  # the bench is the operator (an API client)
         proc.send("POST", "/api/enable")
         time.sleep(0.5)
         status = proc.get("/api/status")
@@ -168,25 +265,69 @@ def main() -> int:
         hand = threading.Thread(target=move_hand, args=(proc, stop, centre), daemon=True)
         hand.start()
         try:
-            with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-                pages: list = []
-                for n in args.clients:
-                    while len(pages) < n:
-                        pages.append(open_page(browser, proc.viewer_url))
-                    while len(pages) > n:
-                        pages.pop()[0].close()
-                    wait([p for p, _ in pages], 2.0)  # settle after the page load
-                    results.append(phase(proc, [p for p, _ in pages], [c for _, c in pages],
-                                         args.seconds))
-                    print(f"phase {n} clients done", file=sys.stderr)
-                browser.close()
+            if args.flood:
+                floods = flood_phases(proc, args.flood_seconds, args.flood_hz,
+                                      args.flood_repeats)
+                print("flood phases done", file=sys.stderr)
+            if args.clients:
+                results = browser_phases(proc, args.clients, args.seconds)
         finally:
             stop.set()
             hand.join(2)
             proc.send("POST", "/api/disable")
-    report(results, args.json)
+    if floods:
+        report_flood(floods, args.json)
+    if results:
+        report(results, args.json)
     return 0
+
+
+def browser_phases(proc: ConsoleProcess, clients: list[int], seconds: float) -> list[dict]:
+    """One phase per entry of ``clients``, with that many chromium pages open."""
+    from playwright.sync_api import sync_playwright
+
+    results = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        pages: list = []
+        for n in clients:
+            while len(pages) < n:
+                pages.append(open_page(browser, proc.viewer_url))
+            while len(pages) > n:
+                pages.pop()[0].close()
+            wait([p for p, _ in pages], 2.0)  # settle after the page load
+            results.append(phase(proc, [p for p, _ in pages], [c for _, c in pages],
+                                 seconds))
+            print(f"phase {n} clients done", file=sys.stderr)
+        browser.close()
+    return results
+
+
+def report_flood(floods: list[dict], as_json: bool) -> None:
+    """The quiet and flood phases side by side, and the medians; the target: the median
+    missed ticks of the flood phases ≤ 2× the quiet ones', no fault latched."""
+    import statistics
+
+    quiet = [r for r in floods if r["phase"].startswith("quiet")]
+    flooded = [r for r in floods if r["phase"].startswith("flood")]
+    if as_json:
+        print(json.dumps({"flood_phases": floods}, indent=1))
+        return
+    print(f"{'phase':>8}{'s':>7}{'ticks':>8}{'missed':>8}{'missed %':>10}{'p99 ms':>9}"
+          f"{'max ms':>9}{'CPU %':>7}{'GET/s':>7}{'200':>6}{'429':>6}  faults")
+    for r in floods:
+        f = r["flood"] or {"rate_hz": 0.0, "answers": {}}
+        print(f"{r['phase']:>8}{r['seconds']:>7.1f}{r['ticks']:>8}{r['missed']:>8}"
+              f"{r['missed_pct']:>10.3f}{r['late_p99_ms']:>9.3f}{r['late_max_ms']:>9.2f}"
+              f"{r['cpu_pct']:>7.0f}{f['rate_hz']:>7.0f}{f['answers'].get('200', 0):>6}"
+              f"{f['answers'].get('429', 0):>6}  {r['faults'] or '-'}")
+    mq = statistics.median(r["missed"] for r in quiet)
+    mf = statistics.median(r["missed"] for r in flooded)
+    faults = sorted({f for r in flooded for f in r["faults"]})
+    ok = (mf <= 2 * mq or mf == 0) and not faults and all(r["safety"] == "active"
+                                                          for r in flooded)
+    print(f"median missed ticks flood / quiet: {mf:g} / {mq:g} = {_ratio(mf, mq)}x; "
+          f"faults {faults or 'none'}; target (<= 2x, no fault) {'met' if ok else 'MISSED'}")
 
 
 def report(results: list[dict], as_json: bool) -> None:

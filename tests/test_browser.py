@@ -2,10 +2,14 @@
 driven by Playwright (``executable_path=/usr/bin/chromium``; never ``playwright install``).
 
 One console process and one page serve the whole module, in the order an operator would
-work: connect, see the anatomies, tune τ0 with the slider (seen by the API), change a
-parameter through the API (seen in the slider), drag the virtual hand (a hand force),
-press E-STOP (state changes, the loop holds), then Ctrl-C (clean exit, robot held).
-A screenshot goes to ``test-artifacts/`` (or ``$VFCONSOLE_ARTIFACTS``).
+work: connect, take control (with its confirmation), see the anatomies, tune τ0 with the
+slider (seen by the API), change a parameter through the API (seen in the slider), drag
+the virtual hand (a hand force), press E-STOP (state changes, the loop holds); then a
+second page, an observer (its inputs disabled, Enable and the sliders dead, E-STOP
+working), that takes control over (the first page becomes the observer); the docs load
+with every non-local request blocked; then Ctrl-C (clean exit, robot held). A console on
+127.0.0.2 shows its login page until the token is given once in the URL.
+Screenshots go to ``test-artifacts/`` (or ``$VFCONSOLE_ARTIFACTS``).
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ def console_process(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(console_process):
+def browser():
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -54,14 +58,35 @@ def page(console_process):
     if not Path(CHROMIUM).exists():
         _unavailable(f"{CHROMIUM} is missing (apt-get install chromium)")
     with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        pg = browser.new_page(viewport=VIEWPORT)
-        pg.set_default_timeout(30_000)
-        pg.goto(console_process.viewer_url)
-        pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
-                             "!document.body.innerText.includes('Connecting')", timeout=90_000)
-        yield pg
-        browser.close()
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_console(browser, url: str):
+    """A new page on ``url``, once the console's panel shows (connected)."""
+    pg = browser.new_page(viewport=VIEWPORT)
+    pg.set_default_timeout(30_000)
+    pg.goto(url)
+    pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
+                         "!document.body.innerText.includes('Connecting')", timeout=90_000)
+    return pg
+
+
+def take_control(pg) -> None:
+    """Press Take control and confirm; wait until the page says it is in control."""
+    pg.get_by_role("button", name="Take control", exact=True).click()
+    pg.get_by_role("button", name="Take control now", exact=True).click()
+    assert wait_until(lambda: "you are in control" in pg.inner_text("body"), page=pg,
+                      timeout_s=30.0), pg.inner_text("body")[:2000]
+
+
+@pytest.fixture(scope="module")
+def page(browser, console_process):
+    pg = open_console(browser, console_process.viewer_url)
+    assert "nobody" in pg.inner_text("body")  # nobody holds control at the start
+    take_control(pg)
+    yield pg
 
 
 def wait_until(predicate, timeout_s: float = 10.0, page=None):
@@ -107,6 +132,10 @@ def test_tau0_slider_reaches_the_api(page, console_process):
 
 
 def test_api_change_moves_the_slider(page, console_process):
+    status, _ = console_process.send("PUT", "/api/params",
+                                     {"anatomies": {LAB: {"tau0_mm": 0.5}}})
+    assert status == 409  # the page holds control: the API client is an observer
+    console_process.take_control()
     status, doc = console_process.send("PUT", "/api/params",
                                        {"anatomies": {LAB: {"tau0_mm": 0.5}}})
     assert status == 200 and doc["anatomies"][LAB]["tau0_mm"] == 0.5
@@ -116,7 +145,11 @@ def test_api_change_moves_the_slider(page, console_process):
 
 
 def test_bad_value_from_the_slider_is_refused(page, console_process):
+    page.get_by_role("tab", name="Live").click()
+    take_control(page)  # back from the API client
+    page.get_by_role("tab", name="Virtual fixture").click()
     box = fixture_input(page, LAB, "τ0 (mm)")
+    assert wait_until(lambda: box.is_enabled(), page=page)
     box.fill("6")  # above τf = 4 mm: must be refused, the slider snaps back
     box.press("Enter")
     assert wait_until(lambda: "Refused" in page.inner_text("body"), page=page)
@@ -158,7 +191,9 @@ def test_dragging_the_virtual_hand_makes_a_hand_force(page, console_process):
 
 
 def test_estop_button_holds_the_loop(page, console_process):
-    console_process.send("POST", "/api/enable")
+    page.get_by_role("button", name="Enable", exact=True).click()
+    assert wait_until(lambda: console_process.get("/api/status")["safety"] == "active",
+                      page=page), console_process.get("/api/status")
     page.get_by_role("button", name="E-STOP", exact=True).click()
     doc = wait_until(lambda: (d := console_process.get("/api/status"))["estop"] and d,
                      page=page)
@@ -169,6 +204,102 @@ def test_estop_button_holds_the_loop(page, console_process):
     assert wait_until(lambda: "E-STOP ENGAGED" in page.inner_text("body"), page=page)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "console_estop.png"))
+
+
+def _reset_safety(proc, pg) -> None:
+    proc.take_control()
+    for route in ("/api/estop/release", "/api/faults/ack"):
+        proc.send("POST", route, {})
+    assert wait_until(lambda: proc.get("/api/status")["safety"] == "idle", page=pg)
+
+
+def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(
+        page, browser, console_process):
+    _reset_safety(console_process, page)
+    take_control(page)
+    observer = open_console(browser, console_process.viewer_url)
+    try:
+        text = observer.inner_text("body")
+        assert "observer" in text and "In control: page" in text
+        enable = observer.get_by_role("button", name="Enable", exact=True)
+        assert wait_until(lambda: enable.is_disabled(), page=observer)
+        enable.click(force=True)  # a click on the disabled button
+        observer.get_by_role("tab", name="Virtual fixture").click()
+        box = fixture_input(observer, LAB, "τ0 (mm)")
+        assert wait_until(lambda: box.is_disabled(), page=observer)
+        before = console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"]
+        box.fill("3.5", force=True)  # typed into the disabled box all the same
+        box.press("Enter")
+        observer.wait_for_timeout(1500)
+        assert console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"] == before
+        st = console_process.get("/api/status")
+        assert st["safety"] == "idle" and not st["operator_enable"]
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        observer.screenshot(path=str(ARTIFACTS / "console_observer.png"))
+        observer.get_by_role("tab", name="Live").click()
+        observer.get_by_role("button", name="E-STOP", exact=True).click()  # always works
+        assert wait_until(lambda: console_process.get("/api/status")["estop"], page=observer)
+        # Take control hands over: the observer commands, the first page becomes one.
+        take_control(observer)
+        assert wait_until(lambda: "observer" in page.inner_text("body"), page=page)
+        assert wait_until(lambda: page.get_by_role("button", name="Enable",
+                                                   exact=True).is_disabled(), page=page)
+        observer.get_by_role("button", name="Release emergency stop", exact=True).click()
+        assert wait_until(lambda: not console_process.get("/api/status")["estop"],
+                          page=observer)
+        holder = console_process.get("/api/control")["holder"]
+        assert holder.startswith("page ")
+    finally:
+        observer.close()
+    # The holder's page closed: nobody holds control (and the robot holds).
+    assert wait_until(lambda: console_process.get("/api/control")["holder"] is None,
+                      page=page)
+
+
+def test_the_docs_work_offline(browser, console_process):
+    """/docs and /redoc render with every request to another host blocked."""
+    pg = browser.new_page(viewport=VIEWPORT)
+    foreign: list[str] = []
+    local = (f"127.0.0.1:{console_process.api_port}",)
+
+    def route(r):
+        if any(h in r.request.url for h in local):
+            r.continue_()
+        else:
+            foreign.append(r.request.url)
+            r.abort()
+
+    pg.route("**/*", route)
+    try:
+        pg.goto(console_process.api_url + "/docs")
+        pg.wait_for_selector("text=/api/status", timeout=90_000)
+        assert pg.locator(".opblock").count() > 10  # the operations, rendered
+        pg.goto(console_process.api_url + "/redoc")
+        pg.wait_for_selector("text=/api/control/take", timeout=90_000)
+        assert foreign == [], foreign
+    finally:
+        pg.close()
+
+
+def test_beyond_loopback_the_page_needs_the_token(browser, tmp_path_factory):
+    token = "browser-test-token-0123456789"
+    proc = ConsoleProcess(host="127.0.0.2", token=token)
+    proc.start()
+    try:
+        pg = browser.new_page(viewport=VIEWPORT)
+        pg.goto(proc.viewer_url)
+        assert "needs its token" in pg.inner_text("body") and "E-STOP" not in \
+            pg.inner_text("body")
+        pg.fill("input[name=token]", token)
+        pg.click("button[type=submit]")
+        pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
+                             "!document.body.innerText.includes('Connecting')",
+                             timeout=90_000)
+        assert "token" not in pg.url  # the token left the address bar
+        take_control(pg)
+        pg.close()
+    finally:
+        assert proc.stop() == 0, proc.output[-3000:]
 
 
 def test_ctrl_c_stops_cleanly(page, console_process):

@@ -98,7 +98,7 @@ def post(client, action, body=None, status=200):
 @pytest.fixture(scope="module")
 def full(phantom, tmp_path_factory):
     c = make_console(phantom, tmp_path_factory.mktemp("cal"))
-    client = TestClient(make_api(c))
+    client = _operator_client(c)
     log = {"worst_tick_s": {}, "solving": {}}
     doc, step = current(client)
     assert doc["available"] and doc["simulated"] and not doc["fixture_allowed"]
@@ -246,7 +246,7 @@ def test_fixture_holds_off_the_anatomy_with_the_calibrated_geometry(full):
 
 def test_estop_during_a_sweep_stops_the_robot_and_aborts_it(phantom, tmp_path):
     c = make_console(phantom, tmp_path)
-    client = TestClient(make_api(c))
+    client = _operator_client(c)
     post(client, "start")
     for _ in range(100):
         ui_tick(c)
@@ -288,7 +288,7 @@ def test_enable_during_a_sweep_aborts_it(phantom, tmp_path):
 
 def test_simulate_refused_for_a_robot_step_and_unknown_action(phantom, tmp_path):
     c = make_console(phantom, tmp_path)
-    client = TestClient(make_api(c))
+    client = _operator_client(c)
     r = client.post("/api/calibration/simulate")
     assert r.status_code == 422 and "not performed by a hand" in r.json()["detail"]
     assert client.post("/api/calibration/explode").status_code == 404
@@ -418,3 +418,12 @@ def test_registration_to_the_reference_marker_is_followed_live(full):
     assert "reference marker" in c.loop.decision.fault.message
     tr.set_frozen(False)
     c.disable()
+
+
+def _operator_client(console):
+    """An API client that sends JSON, reads fresh state and holds control (the API's rules:
+    docs/architecture.md, the web console)."""
+    client = TestClient(make_api(console, read_cache_s=0.0),
+                        headers={"Content-Type": "application/json"})
+    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
+    return client

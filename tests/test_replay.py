@@ -111,9 +111,11 @@ def test_replay_has_no_command_path(replay):
 
 def test_replay_through_the_api(replay):
     rc, clock = replay
-    client = TestClient(make_api(rc))
+    client = TestClient(make_api(rc), headers={"Content-Type": "application/json"})
     doc = client.get("/api/status").json()
     assert doc["backend"] == "replay" and doc["replay"]["duration_s"] > 2.9
+    assert client.post("/api/replay", json={"t_s": 2.0}).status_code == 409  # not in control
+    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
     assert client.post("/api/enable").status_code == 422
     assert "replay" in client.post("/api/enable").json()["detail"]
     assert client.put("/api/params", json={"vf_on": False}).status_code == 422

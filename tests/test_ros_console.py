@@ -251,9 +251,6 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
     """With a calibration (a stand-in for the store's file: the ground-truth chain) the
     console refuses the virtual hand (422, the UI hides the gizmo and the reset button) and
     shows no ground-truth warning."""
-    from fastapi.testclient import TestClient
-
-    from console.api import make_api
     from console.rigs import place_anatomy, start_point
     from console.robots.sim_node import make_sim
     from console.surface import Console, ConsoleOptions
@@ -282,7 +279,7 @@ def test_calibrated_rems_has_no_virtual_hand(rosmaster, phantom, monkeypatch):
                                                       calibration="setup.json"))
         assert not console.has_virtual_hand and loaded == [("setup.json", 1.0)]
         np.testing.assert_allclose(console.T_image_robot, np.linalg.inv(T_robot_image))
-        client = TestClient(make_api(console))
+        client = _operator_client(console)
         r = client.post("/api/hand", json={"p_image_mm": [0.0, 0.0, 0.0]})
         assert r.status_code == 422 and "no virtual hand" in r.json()["detail"]
         assert client.post("/api/hand/reset").status_code == 200
@@ -443,3 +440,16 @@ def test_options_that_would_be_ignored_are_refused():
                        fiducials="p.mrk.json", landmark="l.mrk.json",
                        tracker_markers=("drill", "drill"))
     assert ConsoleOptions(registration_frame="ref").registration_frame == "ref"  # simulator
+
+
+def _operator_client(console):
+    """An API client that sends JSON, reads fresh state and holds control (the API's rules:
+    docs/architecture.md, the web console)."""
+    from fastapi.testclient import TestClient
+
+    from console.api import make_api
+
+    client = TestClient(make_api(console, read_cache_s=0.0),
+                        headers={"Content-Type": "application/json"})
+    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
+    return client

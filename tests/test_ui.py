@@ -388,3 +388,61 @@ def test_drill_hidden_where_the_loop_cannot_place_it(ui, console):
     console.loop.tick()
     ui.update()
     assert ui.scene.ee.visible
+
+
+# ---------------------------------------------------------------------- control
+def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(ui, console):
+    """Page 2 is an observer (page 1 holds control): its commands are refused by the command
+    surface, its slider snaps back, its E-STOP works."""
+    observer = FakeClient(2)
+    click(ui.panels.buttons["enable"], observer)
+    assert console.loop.operator_enable is False
+    assert observer.notifications and "page 1" in observer.notifications[-1][1]
+    slider = _slider(ui, "Bony Labyrinth", "tau0_mm")
+    before = slider.value
+    client_set(slider, 2.5, observer)
+    console.loop.tick()
+    assert slider.value == pytest.approx(before) and ui_events(console) == []
+    click(ui.panels.buttons["estop"], observer)
+    assert console.loop.operator_estop is True
+
+
+def test_observers_messages_are_dropped_before_viser_handles_them(ui, console):
+    from viser import _messages as vmsg
+
+    control = ui.panels.control
+    enable = ui.panels.buttons["enable"]._impl.uuid
+    estop = ui.panels.buttons["estop"]._impl.uuid
+    take = control.take_button._impl.uuid
+    press = vmsg.GuiUpdateMessage(enable, {"value": True})
+    assert control.accept(7, press) is False  # page 7: not in control
+    assert control.accept(7, vmsg.GuiUpdateMessage(estop, {"value": True})) is True
+    assert control.accept(7, vmsg.GuiUpdateMessage(take, {"value": True})) is True
+    assert control.accept(7, vmsg.GuiUpdateMessage(estop, {"disabled": False})) is False
+    camera = vmsg.ViewerCameraMessage((1, 0, 0, 0), (0, 0, 1), 1.0, 0.1, 10.0, 8, 8,
+                                      (0, 0, 0), (0, 0, 1))
+    assert control.accept(7, camera) is True
+    hand = vmsg.TransformControlsUpdateMessage("/hand", (1.0, 0, 0, 0), (0.0, 0, 0))
+    assert control.accept(7, hand) is False
+    assert control.dropped == 3
+
+
+def test_inputs_are_shown_disabled_to_every_page_but_the_holder(ui, console, server):
+    from viser import _messages as vmsg
+
+    def disabled_broadcasts(uuid):
+        buf = server._websock_server._broadcast_buffer
+        return [m for m in buf.message_from_id.values() if isinstance(m, vmsg.GuiUpdateMessage)
+                and m.uuid == uuid and "disabled" in m.updates]
+
+    enable = ui.panels.buttons["enable"]._impl.uuid
+    estop = ui.panels.buttons["estop"]._impl.uuid
+    (msg,) = disabled_broadcasts(enable)  # one kept message: the latest
+    assert msg.updates == {"disabled": True}
+    assert msg.excluded_self_client is None  # page 1 has no websocket here: nobody excepted
+    assert disabled_broadcasts(estop) == []  # the E-STOP is never disabled
+    ui.panels.buttons["enable"].disabled = True  # a panel disabling its own button ...
+    (msg,) = disabled_broadcasts(enable)
+    assert msg.updates == {"disabled": True}  # ... still goes out as the control's message
+    assert ui.panels.buttons["enable"]._impl.props.disabled is True
+    assert "page 1" in ui.panels.control.line.content

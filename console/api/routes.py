@@ -17,8 +17,10 @@ One operator in control (:class:`~console.surface.access.OperatorControl`): an A
 ``{"confirm": true}``. Every state-changing route but ``/api/estop`` answers **409** to a
 client that does not hold control, naming who does. ``/api/estop`` is always accepted.
 
-Reads serve a snapshot (JSON encoded once per ``read_cache_s``, shared by every client), so
-a flood of ``GET /api/status`` costs the loop nothing but the budget's refusals.
+Reads serve a snapshot (JSON encoded once per ``read_cache_s``, shared by every client; the
+status, parameters, anatomies and trial are answered on the event loop, without a worker
+thread), so a flood of ``GET /api/status`` costs the loop little beyond the budget's
+refusals.
 
 Routes::
 
@@ -176,7 +178,7 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         return console.status()
 
     @app.get("/api/status")
-    def get_status() -> Response:
+    async def get_status() -> Response:
         """Operating and safety state, faults, loop statistics, stream ages, nearest anatomy,
         who holds control (a snapshot at most ``read_cache_s`` old)."""
         return read("status", console.status)
@@ -207,12 +209,12 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         return operator.doc(client)
 
     @app.get("/api/anatomies")
-    def get_anatomies() -> Response:
+    async def get_anatomies() -> Response:
         """Every segment with its colour and whether it has a distance field (critical)."""
         return read("anatomies", console.anatomies)
 
     @app.get("/api/params")
-    def get_params() -> Response:
+    async def get_params() -> Response:
         """The live parameters (as applied by the loop)."""
         return read("params", console.params_doc)
 
@@ -254,7 +256,7 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         return command(console.acknowledge, client)
 
     @app.get("/api/trial")
-    def get_trial() -> Response:
+    async def get_trial() -> Response:
         """Trial metrics so far."""
         return read("trial", console.trial)
 

@@ -153,6 +153,8 @@ def open_server(host: str, port: int, *, policy: AccessPolicy | None = None,
         GuardNotInstalledError: this viser does not start through the call the gate wraps.
     """
     gate = PageGate(policy or loopback_policy(port))
+    if gate.policy.needs_token:
+        login_page()  # the login form must be installed: fail now, not at a browser's visit
     with _START_LOCK, _guarded_serve(gate, tls) as calls:
         server = viser.ViserServer(host=host, port=port, label=TITLE, verbose=verbose)
     if not calls:
