@@ -74,11 +74,17 @@ def open_console(browser, url: str):
 
 
 def take_control(pg) -> None:
-    """Press Take control and confirm; wait until the page says it is in control."""
-    pg.get_by_role("button", name="Take control", exact=True).click()
-    pg.get_by_role("button", name="Take control now", exact=True).click()
+    """Press Take control and confirm; wait until the page says it is in control.
+
+    The clicks are DOM click events on the buttons (``dispatch_event``): on the loaded
+    2-core machine Playwright's pointer click stalled in its scroll-into-view step on these
+    two buttons (30 s), while the event itself reaches the server at once."""
+    pg.get_by_role("button", name="Take control", exact=True).dispatch_event("click")
+    confirm = pg.get_by_role("button", name="Take control now", exact=True)
+    confirm.wait_for(timeout=60_000)
+    confirm.dispatch_event("click")
     assert wait_until(lambda: "you are in control" in pg.inner_text("body"), page=pg,
-                      timeout_s=30.0), pg.inner_text("body")[:2000]
+                      timeout_s=60.0), pg.inner_text("body")[:2000]
 
 
 @pytest.fixture(scope="module")
