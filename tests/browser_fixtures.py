@@ -30,9 +30,8 @@ def unavailable(reason: str):
 
 
 @contextlib.contextmanager
-def chromium_page(url: str, before_goto=None):
-    """A Chromium page on ``url``, connected (the console's page no longer says
-    "Connecting"); ``before_goto(page)`` runs first (e.g. to route the websocket)."""
+def launch_browser():
+    """Debian's Chromium under Playwright (skips, or fails under CI, when either is missing)."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -42,17 +41,43 @@ def chromium_page(url: str, before_goto=None):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            pg = browser.new_page(viewport=VIEWPORT)
-            pg.set_default_timeout(BROWSER_STEP_S * 1000)
-            if before_goto is not None:
-                before_goto(pg)
-            pg.goto(url)
-            pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
-                                 "!document.body.innerText.includes('Connecting')",
-                                 timeout=180_000)
-            yield pg
+            yield browser
         finally:
             browser.close()
+
+
+def open_console(browser, url: str, before_goto=None):
+    """A new page of ``browser`` on ``url``, once the console's panel shows (connected);
+    ``before_goto(page)`` runs first."""
+    pg = browser.new_page(viewport=VIEWPORT)
+    pg.set_default_timeout(BROWSER_STEP_S * 1000)
+    if before_goto is not None:
+        before_goto(pg)
+    pg.goto(url)
+    pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
+                         "!document.body.innerText.includes('Connecting')", timeout=180_000)
+    return pg
+
+
+@contextlib.contextmanager
+def chromium_page(url: str, before_goto=None):
+    """One Chromium page on the console at ``url`` (see :func:`open_console`)."""
+    with launch_browser() as browser:
+        yield open_console(browser, url, before_goto)
+
+
+def take_control(pg) -> None:
+    """Press Take control and confirm; wait until the page says it is in control.
+
+    The clicks are DOM click events on the buttons (``dispatch_event``): on a loaded 2-core
+    machine Playwright's pointer click stalled in its scroll-into-view step on these two
+    buttons, while the event itself reaches the server at once."""
+    pg.get_by_role("button", name="Take control", exact=True).dispatch_event("click")
+    confirm = pg.get_by_role("button", name="Take control now", exact=True)
+    confirm.wait_for(timeout=BROWSER_STEP_S * 1000)
+    confirm.dispatch_event("click")
+    assert wait_until(lambda: "you are in control" in pg.inner_text("body"), page=pg,
+                      timeout_s=BROWSER_STEP_S), pg.inner_text("body")[:2000]
 
 
 def wait_until(predicate, timeout_s: float = 60.0, page=None):

@@ -38,16 +38,17 @@ def server():
 @pytest.fixture()
 def ui(server, console):
     u = ConsoleUI(server, console)
+    console.operator.take(u.panels.control.client_of(1), confirm=True)  # page 1 commands
     yield u
     u.close()
 
 
 class FakeClient:
-    """Stands in for the browser tab that made a change (records notifications)."""
+    """Stands in for the browser tab that made a change (records notifications); page 1
+    holds control in the ``ui`` fixture, other ids are observers."""
 
-    client_id = 1
-
-    def __init__(self) -> None:
+    def __init__(self, client_id: int = 1) -> None:
+        self.client_id = client_id
         self.notifications: list[tuple[str, str]] = []
 
     def add_notification(self, title, body, **kw):
@@ -64,13 +65,18 @@ def client_set(handle, value, client=None):
     return client
 
 
-def click(button):
+def click(button, client=None):
+    client = client or FakeClient()
     for cb in list(button._impl.update_cb):
-        cb(viser.GuiEvent(client=FakeClient(), client_id=1, target=button))
+        cb(viser.GuiEvent(client=client, client_id=client.client_id, target=button))
+    return client
 
 
-def ui_events(console, source="ui"):
-    return [e for e in console.loop.events if isinstance(e, ParamEvent) and e.source == source]
+def ui_events(console, via="page"):
+    """Parameter events whose source is ``via`` (``page 1 ?``: the page; ``api``: a
+    caller that passed the word)."""
+    return [e for e in console.loop.events if isinstance(e, ParamEvent)
+            and e.source.split()[0] == via]
 
 
 def free_port() -> int:
@@ -258,7 +264,8 @@ def test_preset_button_applies_to_every_anatomy_and_syncs(ui, console):
     for name in console.fields.names:
         assert _slider(ui, name, "tau0_mm").value == pytest.approx(0.5)
         assert _slider(ui, name, "lam").value == pytest.approx(2.0)
-    assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == ["ui"]
+    assert [e.source for e in console.loop.events if isinstance(e, ParamEvent)] == [
+        "page 1 ?"]  # the page that clicked (no websocket here: address unknown)
 
 
 def test_estop_posts_to_the_api_and_latches_a_fault(ui, console):
@@ -450,3 +457,61 @@ def test_drill_hidden_where_the_loop_cannot_place_it(ui, console):
     console.loop.tick()
     ui.update()
     assert ui.scene.ee.visible
+
+
+# ---------------------------------------------------------------------- control
+def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(ui, console):
+    """Page 2 is an observer (page 1 holds control): its commands are refused by the command
+    surface, its slider snaps back, its E-STOP works."""
+    observer = FakeClient(2)
+    click(ui.panels.buttons["enable"], observer)
+    assert console.loop.operator_enable is False
+    assert observer.notifications and "page 1" in observer.notifications[-1][1]
+    slider = _slider(ui, "Bony Labyrinth", "tau0_mm")
+    before = slider.value
+    client_set(slider, 2.5, observer)
+    console.loop.tick()
+    assert slider.value == pytest.approx(before) and ui_events(console) == []
+    # The page's E-STOP is a form to the API (not a websocket message): what it calls takes
+    # the observer's command.
+    console.estop(observer)
+    assert console.loop.operator_estop is True
+
+
+def test_observers_messages_are_dropped_before_viser_handles_them(ui, console):
+    from viser import _messages as vmsg
+
+    control = ui.panels.control
+    enable = ui.panels.buttons["enable"]._impl.uuid
+    take = control.take_button._impl.uuid
+    press = vmsg.GuiUpdateMessage(enable, {"value": True})
+    assert control.accept(7, press) is False  # page 7: not in control
+    assert control.accept(7, vmsg.GuiUpdateMessage(take, {"value": True})) is True
+    assert control.accept(7, vmsg.GuiUpdateMessage(take, {"disabled": True})) is False
+    camera = vmsg.ViewerCameraMessage((1, 0, 0, 0), (0, 0, 1), 1.0, 0.1, 10.0, 8, 8,
+                                      (0, 0, 0), (0, 0, 1))
+    assert control.accept(7, camera) is True
+    hand = vmsg.TransformControlsUpdateMessage("/hand", (1.0, 0, 0, 0), (0.0, 0, 0))
+    assert control.accept(7, hand) is False
+    assert control.dropped == 3
+
+
+def test_inputs_are_shown_disabled_to_every_page_but_the_holder(ui, console, server):
+    from viser import _messages as vmsg
+
+    def disabled_broadcasts(uuid):
+        buf = server._websock_server._broadcast_buffer
+        return [m for m in buf.message_from_id.values() if isinstance(m, vmsg.GuiUpdateMessage)
+                and m.uuid == uuid and "disabled" in m.updates]
+
+    enable = ui.panels.buttons["enable"]._impl.uuid
+    (msg,) = disabled_broadcasts(enable)  # one kept message: the latest
+    assert msg.updates == {"disabled": True}
+    assert msg.excluded_self_client is None  # page 1 has no websocket here: nobody excepted
+    # The E-STOP is an HTML form, never a disabled input (ui/banner.py).
+    assert "disabled" not in ui.panels.estop.content
+    ui.panels.buttons["enable"].disabled = True  # a panel disabling its own button ...
+    (msg,) = disabled_broadcasts(enable)
+    assert msg.updates == {"disabled": True}  # ... still goes out as the control's message
+    assert ui.panels.buttons["enable"]._impl.props.disabled is True
+    assert "page 1" in ui.panels.control.line.content
