@@ -450,15 +450,18 @@ def test_200_pairs_of_concurrent_changes_to_different_fields_lose_none(console):
 def test_reads_serve_a_snapshot_and_are_rate_limited_per_client(console):
     from console.surface.access import RateLimiter
 
-    app = make_api(console, reads=RateLimiter(2.0, 5.0), read_cache_s=60.0)
+    now = [1000.0]  # the limiter's own clock, so a slow machine cannot refill it
+    app = make_api(console, reads=RateLimiter(2.0, 5.0, clock=lambda: now[0]),
+                   read_cache_s=60.0)
     client = TestClient(app)
     codes = [client.get("/api/status").status_code for _ in range(30)]
-    assert codes[:5] == [200] * 5 and codes.count(429) >= 20
+    assert codes == [200] * 5 + [429] * 25
     r = client.get("/api/status")
     assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
     assert app.state.read_cache.computed == 1  # one encoding served every 200
-    time.sleep(0.6)  # 2/s: one more read
+    now[0] += 0.6  # 2/s: one more read
     assert client.get("/api/status").status_code == 200
+    assert client.get("/api/status").status_code == 429
 
 
 # ---------------------------------------------------------------------------- sessions
