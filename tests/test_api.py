@@ -13,6 +13,7 @@ import socket
 
 import numpy as np
 import pytest
+from api_helpers import operator_client as api_client
 from fastapi.testclient import TestClient
 
 from console.api import make_api
@@ -33,15 +34,6 @@ def console(phantom):
     c.backend.state_command("enable")
     yield c
     c.stop()
-
-
-def api_client(console, **kw) -> TestClient:
-    """A TestClient of the API over ``console`` (fresh reads: the tests tick by hand) that
-    sends JSON and holds control, as an operator's script would."""
-    c = TestClient(make_api(console, read_cache_s=0.0, **kw),
-                   headers={"Content-Type": "application/json"})
-    assert c.post("/api/control/take", json={"confirm": True}).status_code == 200
-    return c
 
 
 @pytest.fixture()

@@ -17,9 +17,8 @@ import time
 import numpy as np
 import pytest
 import viser
-from fastapi.testclient import TestClient
+from api_helpers import operator_client as _operator_client
 
-from console.api import make_api
 from console.calibration.wizard import (
     GravitySweepSettings,
     HandEyePlanSettings,
@@ -420,10 +419,3 @@ def test_registration_to_the_reference_marker_is_followed_live(full):
     c.disable()
 
 
-def _operator_client(console):
-    """An API client that sends JSON, reads fresh state and holds control (the API's rules:
-    docs/architecture.md, the web console)."""
-    client = TestClient(make_api(console, read_cache_s=0.0),
-                        headers={"Content-Type": "application/json"})
-    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
-    return client

@@ -10,11 +10,10 @@ import json
 import shutil
 
 import pytest
-from fastapi.testclient import TestClient
+from api_helpers import operator_client
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from console.api import make_api
 from console.calibration.markups import MarkupsError, read_markups
 from console.cli import main
 from console.session import SessionError, load_session
@@ -103,7 +102,9 @@ def test_mutated_sessions_load_or_refuse_clearly(good_session, tmp_path_factory,
 def api(phantom, tmp_path_factory):
     seg, fields = phantom
     console = Console(seg, fields, sessions_dir=tmp_path_factory.mktemp("api-sessions"))
-    client = TestClient(make_api(console))
+    # The parameters are the operator's to change; hundreds of examples read faster than the
+    # read limit allows a client.
+    client = operator_client(console, reads=None)
     yield console, client
     console.stop()
 
@@ -125,7 +126,8 @@ def test_fuzzed_parameter_documents_are_applied_whole_or_refused_whole(api, doc)
     console, client = api
     console.loop.tick()  # (the last example's accepted change applied first)
     before = client.get("/api/params").json()
-    r = client.put("/api/params", json=doc)
+    r = client.put("/api/params", content=json.dumps(doc),  # (json=None sends no body)
+                   headers={"content-type": "application/json"})
     assert r.status_code in (200, 422), (r.status_code, r.text)
     if r.status_code == 422:
         console.loop.tick()

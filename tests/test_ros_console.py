@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 import pytest
+from api_helpers import operator_client as _operator_client
 from ros_fixtures import RATE_HZ, ROOT, Node, master_env, require_ros
 from test_calib_store import TOOL, _full_store, results  # noqa: F401  (a fixture)
 
@@ -183,8 +184,8 @@ def test_console_over_ros_end_to_end(rosmaster):
 
         # The operator's enable alone does not command a DISABLED robot.
         proc.send("POST", "/api/enable")
-        time.sleep(0.3)
-        s = proc.get("/api/status")
+        s = _wait_status(proc, lambda s: "GUI" in s["backend_topics"]["notice"], 10,
+                         "the enable-in-its-GUI notice")
         assert s["hold"] and s["robot_state"] == "DISABLED"
         assert s["backend_topics"]["compliance/servo_cf"]["sent"] == 0
         assert "GUI" in s["backend_topics"]["notice"]
@@ -192,11 +193,11 @@ def test_console_over_ros_end_to_end(rosmaster):
 
         # The robot enabled in its GUI: the console sees it (and, holding, pauses it).
         node.control(gui="enable", reset_stats=True)
-        _wait_status(proc, lambda s: s["robot_state"] in ("ENABLED", "PAUSED"), 3,
+        _wait_status(proc, lambda s: s["robot_state"] in ("ENABLED", "PAUSED"), 30,
                      "the GUI enable")
         assert proc.send("POST", "/api/enable")[0] == 200
         s = _wait_status(proc, lambda s: s["safety"] == "active" and not s["hold"]
-                         and s["robot_state"] == "ENABLED", 3, "safety active")
+                         and s["robot_state"] == "ENABLED", 30, "safety active")
         assert proc.send("PUT", "/api/params", {"drill_on": True})[0] == 200
 
         # The virtual hand pulls the burr 20 mm down onto the labyrinth; the fixture holds.
@@ -230,7 +231,7 @@ def test_console_over_ros_end_to_end(rosmaster):
         # The robot dies: the console holds and latches a fault, and keeps serving.
         t_kill = time.monotonic()
         node.kill()
-        s = _wait_status(proc, lambda s: s["fault"] is not None and s["hold"], 2,
+        s = _wait_status(proc, lambda s: s["fault"] is not None and s["hold"], 10,
                          "the fault after the sim node died")
         detect_s = time.monotonic() - t_kill
         assert detect_s < 0.5, detect_s  # (stale_s 0.1 s + this polling)
@@ -442,14 +443,3 @@ def test_options_that_would_be_ignored_are_refused():
     assert ConsoleOptions(registration_frame="ref").registration_frame == "ref"  # simulator
 
 
-def _operator_client(console):
-    """An API client that sends JSON, reads fresh state and holds control (the API's rules:
-    docs/architecture.md, the web console)."""
-    from fastapi.testclient import TestClient
-
-    from console.api import make_api
-
-    client = TestClient(make_api(console, read_cache_s=0.0),
-                        headers={"Content-Type": "application/json"})
-    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
-    return client

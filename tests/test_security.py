@@ -25,6 +25,7 @@ import msgspec
 import pandas as pd
 import pytest
 import viser
+from api_helpers import operator_client as _controlling
 from fastapi.testclient import TestClient
 from viser import _messages as vmsg
 from websockets.exceptions import InvalidStatus
@@ -465,13 +466,6 @@ def test_reads_serve_a_snapshot_and_are_rate_limited_per_client(console):
 
 
 # ---------------------------------------------------------------------------- sessions
-def _controlling(console, **kw) -> TestClient:
-    c = TestClient(make_api(console, read_cache_s=0.0, **kw),
-                   headers={"Content-Type": "application/json"})
-    assert c.post("/api/control/take", json={"confirm": True}).status_code == 200
-    return c
-
-
 def test_session_ids_resolve_strictly_inside_the_sessions_folder(console, tmp_path):
     client = _controlling(console)
     root = console.sessions.root

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
+from api_helpers import operator_client as controlling_client
 
-from console.api import make_api
 from console.session import SessionError, load_session
 from console.surface import Console
 
@@ -25,14 +24,6 @@ def console(phantom, tmp_path):
 def ticks(console, n):
     for _ in range(n):
         console.loop.tick()
-
-
-def controlling_client(console) -> TestClient:
-    """An API client that sends JSON and holds control."""
-    client = TestClient(make_api(console, read_cache_s=0.0),
-                        headers={"Content-Type": "application/json"})
-    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
-    return client
 
 
 def test_record_note_and_stop_through_the_api(console):

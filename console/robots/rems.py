@@ -342,6 +342,8 @@ class RemsBackend:
                 return OperatingState.DISABLED, False, False
             self._lost_at = None
             self.notice = "robot reconnected (not re-enabled by the console)"
+            if not self.config.remote_enable:  # what the operator must do stays said
+                self.notice += f"; enable {self.config.name} in its own GUI (Research mode)"
         if sm is None:
             return OperatingState.DISABLED, False, False
         return sm[0], sm[1], sm[2]

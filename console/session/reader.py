@@ -190,6 +190,7 @@ def load_session(path) -> Session:
     anatomies = meta.get("anatomies", [])
     try:
         table, sinfo = read_samples(path / SAMPLES_FILE, anatomies)
+        samples = table.to_pandas()  # (decodes the strings: a damaged one fails here)
     except SessionError:
         raise
     except Exception as exc:  # a damaged stream must be refused, never half-read
@@ -197,7 +198,6 @@ def load_session(path) -> Session:
     if sinfo["truncated"]:
         problems.append(f"{SAMPLES_FILE}: read {sinfo['batches']} complete batches; the rest "
                         f"is cut ({sinfo['error']})")
-    samples = table.to_pandas()
     if "nearest_index" in samples:
         names = np.array(list(anatomies) + [None], dtype=object)
         idx = samples["nearest_index"].to_numpy().astype(np.int64)

@@ -310,8 +310,10 @@ class Recorder:
             self._close_files()
             if folder is not None:
                 shutil.rmtree(folder, ignore_errors=True)
+            # The OSError stays the cause: the console maps its errno (read-only, full)
+            # to its own answer (console/surface/recording.py).
             raise SessionError(f"{folder or self.root}: cannot record a session there "
-                               f"({exc.strerror or exc})") from None
+                               f"({exc.strerror or exc})") from exc
 
     def _close_files(self) -> None:
         """Close whatever :meth:`_start` opened (after it failed)."""

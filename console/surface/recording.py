@@ -153,8 +153,10 @@ class LiveSessions:
                                    "free space or pass another --sessions-dir", "full")
             try:
                 folder = rec.start(loop)
-            except OSError as exc:
-                raise storage_error(exc, self.root, "start a recording") from None
+            except SessionError as exc:  # Recorder.start cleaned up; its cause says why
+                if isinstance(exc.__cause__, OSError):
+                    raise storage_error(exc.__cause__, self.root, "start a recording") from None
+                raise
             rec.event("recording_started_by", source=source_name(source))
             self.recorder = rec
             self.last_folder = folder
