@@ -4,6 +4,11 @@ This is app-level wiring (it owns the loop's thread in real-time mode): the anat
 fields, the simulator placed so that the anatomy sits under the drill, the virtual hand
 following a scenario, drilling and metrics. ``fast=True`` steps the same ticks as fast as they
 compute (no thread, no clock): the same seed gives the same result.
+
+The surgeon is either a fixed script (``scenario``: ``novice``, ``expert`` or a CSV path,
+``robots/scenarios.py``; the seed then only varies the sensor noise) or, with ``surgeon``
+set, one drawn from a population (``robots/surgeons.py``, docs/surgeons.md): the seed then
+draws the surgeon too, and the surgeon feels the hand force and sees the drill every tick.
 """
 
 from __future__ import annotations
@@ -16,23 +21,31 @@ from ..anatomy.sdf import SDFSet
 from ..anatomy.segmentation import Segmentation
 from ..control.params import LiveParams
 from ..control.timing import configure_realtime, restore_realtime
-from ..control.virtual_fixture import FixtureParams, preset
+from ..control.virtual_fixture import FixtureParams, preset_params
+from ..frames import invert
 from ..loop import LoopThread
 from ..rigs import SimRig, sim_rig
-from ..robots import scenarios
+from ..robots import scenarios, surgeons
+from ..robots.sim_physics import HandSpring
 
 SCENARIOS = ("novice", "expert")
 
 
 @dataclass(frozen=True)
 class TrialSpec:
-    """What to run. ``scenario`` is ``novice``, ``expert`` or a CSV path (replay)."""
+    """What to run. ``scenario`` is ``novice``, ``expert`` or a CSV path (replay);
+    ``surgeon`` (a population's name, ``novice`` or ``expert``) replaces it by the surgeon
+    that population draws for ``seed``."""
 
     scenario: str = "novice"
     target: str = "Bony Labyrinth"
     vf_on: bool = True
-    preset: str = "dental_stone"
-    fixture: FixtureParams | None = None  # overrides the preset's τ0/τf/λ
+    preset: str = "dental_stone"  # built-in, or a file preset registered in this process
+    fixture: FixtureParams | None = None  # overrides the preset's τ0/τf/λ (every anatomy)
+    #: Per-anatomy overrides ``((name, FixtureParams), ...)``, applied after ``fixture``.
+    anatomy_fixtures: tuple = ()
+    surgeon: str | None = None
+    mode: str = "paper"  # compliance rule (docs/virtual-fixture.md)
     seconds: float | None = None  # default: the scenario's length
     seed: int = 0
     fast: bool = True
@@ -56,13 +69,34 @@ class TrialSpec:
     notes: str = ""
 
 
-def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec) -> scenarios.Scenario:
-    """The scripted surgeon of ``spec``, approaching along the clearest direction."""
+def make_scenario(seg: Segmentation, fields: SDFSet, spec: TrialSpec):
+    """The surgeon of ``spec``: a population's draw for ``spec.seed`` when ``spec.surgeon``
+    is set, else the scripted one, approaching along the clearest direction."""
+    if spec.surgeon is not None:
+        drawn = surgeons.draw(spec.surgeon, spec.seed)
+        return surgeons.make_surgeon(seg, fields, spec.target, drawn)
     if spec.scenario in SCENARIOS:
         approach = scenarios.clear_approach(seg, fields, spec.target)
         make = scenarios.novice if spec.scenario == "novice" else scenarios.expert
         return make(seg, spec.target, approach=approach)
     return scenarios.replay(spec.scenario)
+
+
+def trial_fixtures(names, spec: TrialSpec) -> tuple[FixtureParams, ...]:
+    """τ0/τf/λ per anatomy of ``names``: the preset, ``spec.fixture`` over every anatomy,
+    then ``spec.anatomy_fixtures`` by name (ValueError naming an unknown anatomy)."""
+    names = tuple(names)
+    per = list(preset_params(spec.preset, names))
+    if spec.fixture is not None:
+        per = [spec.fixture] * len(names)
+    for name, params in spec.anatomy_fixtures:
+        if name not in names:
+            raise ValueError(f"fixture parameters for {name!r}: no such field; fields: "
+                             f"{', '.join(names)}")
+        if not isinstance(params, FixtureParams):
+            raise ValueError(f"fixture parameters for {name!r} must be FixtureParams")
+        per[names.index(name)] = params
+    return tuple(per)
 
 
 def start_recording(seg: Segmentation, fields: SDFSet, spec: TrialSpec, rig: SimRig,
@@ -104,23 +138,31 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
         raise ValueError(f"target {spec.target!r} has no distance field; fields: "
                          f"{', '.join(fields.names)}")
     scen = make_scenario(seg, fields, spec)
-    fixture = spec.fixture or preset(spec.preset)
-    params = LiveParams(tuple(fields.names), (fixture,) * len(fields.names),
-                        (True,) * len(fields.names), vf_on=spec.vf_on,
+    params = LiveParams(tuple(fields.names), trial_fixtures(fields.names, spec),
+                        (True,) * len(fields.names), vf_on=spec.vf_on, mode=spec.mode,
                         burr_radius_mm=spec.burr_radius_mm, drill_on=True)
+    drawn = scen.params if isinstance(scen, surgeons.PopulationSurgeon) else None
+    hand_spring = None if drawn is None else HandSpring(k_n_per_mm=drawn.grip_k_n_per_mm)
     rig = sim_rig(seg, fields, params, scen.start_image, seed=spec.seed,
-                  rate_hz=spec.rate_hz, command=spec.command)
+                  rate_hz=spec.rate_hz, command=spec.command, hand=hand_spring)
     sim, loop, metrics, T_robot_image = rig.sim, rig.loop, rig.metrics, rig.T_robot_image
     seconds = spec.seconds if spec.seconds is not None else scen.duration_s
     n_ticks = int(round(seconds * spec.rate_hz))
     sim.reset_hand()
     sim.state_command("enable")
+    T_image_robot = invert(T_robot_image)
+    R_image_robot = T_image_robot[:3, :3]
 
     def hand(tick: int) -> None:
         # The scripted surgeon presses enable after the first tick and holds it throughout
         # (the safety layer needs a fresh press, not a button held at start-up).
         loop.operator_enable = tick >= 1
-        p_image = scen.target(tick * loop.dt)
+        if drawn is None:
+            p_image = scen.target(tick * loop.dt)
+        else:  # the drawn surgeon feels its push and sees the drill (image frame)
+            f_image = R_image_robot @ sim.ground_truth_hand_force()
+            tip_image = R_image_robot @ sim.tip_robot() + T_image_robot[:3, 3]
+            p_image = scen.target(tick * loop.dt, f_image, tip_image)
         sim.set_hand_target(T_robot_image[:3, :3] @ p_image + T_robot_image[:3, 3])
 
     rec = None
@@ -139,6 +181,12 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
             rec.stop()
     out["scenario"] = scen.name
     out["vf_on"] = spec.vf_on
+    if drawn is not None:
+        out["surgeon"] = drawn.as_dict()
+        out["surgeon_state"] = {"reactions": scen.reactions, "trusting": scen.trusting,
+                                "felt_fixture_s": scen.felt_s,
+                                "depth_limit_mm": scen.depth_limit
+                                if scen.depth_limit != float("inf") else None}
     out["ticks"] = loop.tick_index
     out["faults"] = sorted(set(loop.faults))
     if rec is not None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..anatomy.sdf import BURR_RADIUS_MAX_MM
 from .admittance import AdmittanceGains
-from .virtual_fixture import MODES, FixtureParams, params_arrays, preset
+from .virtual_fixture import MODES, FixtureParams, params_arrays, preset_params
 
 
 @dataclass(frozen=True)
@@ -62,9 +62,9 @@ class LiveParams:
 
     @classmethod
     def from_preset(cls, names, preset_name: str = "dental_stone", **kw) -> LiveParams:
-        p = preset(preset_name)
+        fixture = preset_params(preset_name, tuple(names))  # built-in or a preset file
         enabled = tuple(kw.pop("enabled", (True,) * len(names)))
-        return cls(tuple(names), (p,) * len(names), enabled, **kw)
+        return cls(tuple(names), fixture, enabled, **kw)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(τ0, τf, λ) arrays for the kernel; disabled anatomies get τf = 0 → never active."""

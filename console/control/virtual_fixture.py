@@ -85,6 +85,13 @@ from numba import njit
 __all__ = [
     "F_SDF_ZERO_N",
     "MODES",
+    "PRESET_SCHEMA",
+    "FixturePreset",
+    "load_preset_file",
+    "preset_names",
+    "preset_params",
+    "register_preset",
+    "resolve_preset",
     "MODE_PAPER",
     "MODE_PASSIVE",
     "PRESETS",
@@ -174,6 +181,126 @@ def preset(name: str) -> FixtureParams:
     except (KeyError, TypeError):
         valid = ", ".join(sorted(PRESETS))
         raise ValueError(f"unknown fixture preset {name!r}; valid: {valid}") from None
+
+
+# --------------------------------------------------------------------------- preset files
+
+#: ``schema`` of a preset file (docs/formats.md, "Preset files").
+PRESET_SCHEMA = "vfconsole.preset"
+PRESET_SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FixturePreset:
+    """A preset read from a file: τ0/τf/λ per anatomy by name, and a ``default`` for the
+    anatomies it does not name (None: every anatomy used must be named)."""
+
+    name: str
+    anatomies: dict
+    default: FixtureParams | None
+    path: str
+
+    def for_anatomies(self, names: Sequence[str]) -> tuple[FixtureParams, ...]:
+        """One :class:`FixtureParams` per name of ``names``; ValueError naming the file and
+        the anatomy it lacks, or the anatomies it names that ``names`` does not have."""
+        names = list(names)
+        extra = sorted(set(self.anatomies) - set(names))
+        if extra and names:
+            raise ValueError(f"preset {self.path}: anatomies {extra} are not among this "
+                             f"anatomy's fields ({', '.join(names)})")
+        out = []
+        for n in names:
+            p = self.anatomies.get(n, self.default)
+            if p is None:
+                raise ValueError(f"preset {self.path}: no parameters for anatomy {n!r} and "
+                                 "no 'default'")
+            out.append(p)
+        return tuple(out)
+
+
+#: Presets read from files this process was given (``--preset FILE``), by name.
+_FILE_PRESETS: dict[str, FixturePreset] = {}
+
+
+def _fixture_from_doc(doc, where: str) -> FixtureParams:
+    if isinstance(doc, str):
+        try:
+            return preset(doc)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+    if not isinstance(doc, dict) or set(doc) != {"tau0_mm", "tauf_mm", "lam"}:
+        raise ValueError(f"{where}: needs exactly tau0_mm, tauf_mm and lam (or a built-in "
+                         f"preset's name), got {doc!r}")
+    try:
+        return FixtureParams(doc["tau0_mm"], doc["tauf_mm"], doc["lam"])
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+def load_preset_file(path) -> FixturePreset:
+    """Read and validate a preset file (JSON, docs/formats.md); every τ0/τf/λ goes through
+    :class:`FixtureParams`, the validator of the sliders and the API. ValueError naming the
+    file and the field otherwise."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"preset {path}: not a readable JSON file ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != PRESET_SCHEMA:
+        raise ValueError(f"preset {path}: schema must be {PRESET_SCHEMA!r}")
+    if doc.get("schema_version") != PRESET_SCHEMA_VERSION:
+        raise ValueError(f"preset {path}: schema_version must be {PRESET_SCHEMA_VERSION}, "
+                         f"got {doc.get('schema_version')!r}")
+    name = doc.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"preset {path}: name must be a non-empty string")
+    if name in PRESETS:
+        raise ValueError(f"preset {path}: name {name!r} is a built-in preset's")
+    anatomies = doc.get("anatomies", {})
+    if not isinstance(anatomies, dict):
+        raise ValueError(f"preset {path}: anatomies must be an object {{name: {{...}}}}")
+    per = {str(k): _fixture_from_doc(v, f"preset {path}: anatomies[{k!r}]")
+           for k, v in anatomies.items()}
+    default = doc.get("default")
+    default = None if default is None else _fixture_from_doc(default,
+                                                             f"preset {path}: default")
+    if not per and default is None:
+        raise ValueError(f"preset {path}: needs anatomies or a default")
+    return FixturePreset(name, per, default, str(path))
+
+
+def register_preset(p: FixturePreset) -> str:
+    """Make a file preset known by its name (the console's preset list, ``--preset``)."""
+    _FILE_PRESETS[p.name] = p
+    return p.name
+
+
+def resolve_preset(value: str) -> str:
+    """``--preset VALUE``: a built-in preset's name as it is, or a preset file, loaded and
+    registered; its name. ValueError otherwise (listing the built-in names)."""
+    from pathlib import Path
+
+    if value in PRESETS or value in _FILE_PRESETS:
+        return value
+    if Path(value).is_file():
+        return register_preset(load_preset_file(value))
+    raise ValueError(f"unknown fixture preset {value!r}: not a built-in preset "
+                     f"({', '.join(sorted(PRESETS))}) nor a preset file")
+
+
+def preset_names() -> tuple[str, ...]:
+    """The built-in presets, then the file presets this process loaded."""
+    return tuple(PRESETS) + tuple(n for n in _FILE_PRESETS if n not in PRESETS)
+
+
+def preset_params(name: str, anatomy_names: Sequence[str]) -> tuple[FixtureParams, ...]:
+    """Preset ``name`` (built-in or loaded from a file) for each of ``anatomy_names``."""
+    if name in _FILE_PRESETS:
+        return _FILE_PRESETS[name].for_anatomies(anatomy_names)
+    return (preset(name),) * len(anatomy_names)
 
 
 def mode_to_int(mode: str) -> int:

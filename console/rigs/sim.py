@@ -15,7 +15,7 @@ from ..drilling.volume import DrillVolume
 from ..frames import invert
 from ..loop import ControlLoop, LoopConfig
 from ..robots.sim import SimConfig, SimulatedREMS
-from ..robots.sim_physics import ForceSensor
+from ..robots.sim_physics import ForceSensor, HandSpring
 from .placement import ground_truth_compensation, place_anatomy
 from .wiring import wire_loop
 
@@ -38,13 +38,17 @@ class SimRig:
 
 def sim_rig(seg: Segmentation, fields: SDFSet, params: LiveParams, start_image: np.ndarray,
             *, seed: int = 0, rate_hz: float = 1000.0, command: str = "compliance",
-            clock=time.monotonic) -> SimRig:
+            clock=time.monotonic, hand: HandSpring | None = None) -> SimRig:
     """Simulator, placement, load compensation, drilling and metrics around one loop.
 
     ``start_image`` (3,) mm: the image point put at the burr's home position.
     ``params``: the loop's starting :class:`LiveParams` (names = the fields' names).
+    ``hand``: the virtual hand's spring (None: the simulator's default grip).
     """
-    sim = SimulatedREMS(SimConfig(sensor=ForceSensor(seed=seed), rate_hz=rate_hz))
+    config = SimConfig(sensor=ForceSensor(seed=seed), rate_hz=rate_hz)
+    if hand is not None:
+        config.hand = hand
+    sim = SimulatedREMS(config)
     T_robot_image = place_anatomy(sim, start_image)
     config = LoopConfig(T_image_robot=invert(T_robot_image), p_ee_tip=sim.T_ee_tip[:3, 3],
                         gravity=ground_truth_compensation(sim), rate_hz=rate_hz,

@@ -26,7 +26,7 @@ from ..anatomy.sdf import SDFSet
 from ..anatomy.segmentation import Segmentation
 from ..control.params import LiveParams
 from ..control.timing import configure_realtime, restore_realtime
-from ..control.virtual_fixture import preset
+from ..control.virtual_fixture import preset_params
 from ..frames import apply, invert
 from ..loop import LoopThread, Snapshot
 from ..rigs import sim_rig, start_point
@@ -84,7 +84,7 @@ class ConsoleOptions:
                              "tracker or ref")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend {self.backend!r}: valid {', '.join(BACKENDS)}")
-        preset(self.preset)  # ValueError listing the presets
+        preset_params(self.preset, ())  # ValueError listing the presets
         if self.backend != "rems" and (self.sim_ground_truth or self.calibration
                                        or self.calibrate):
             raise ValueError("--sim-ground-truth, --calibration and --calibrate apply to "

@@ -11,7 +11,7 @@ import dataclasses
 
 from ..control.admittance import AdmittanceGains
 from ..control.params import LiveParams
-from ..control.virtual_fixture import MODES, FixtureParams, preset
+from ..control.virtual_fixture import MODES, FixtureParams, preset_params
 from .values import CommandError, as_bool, as_number
 
 #: The gains' names in a parameter document.
@@ -73,10 +73,10 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
     touched: set[str] = set()
     if "preset" in doc:
         try:
-            p = preset(doc["preset"])
+            per = preset_params(doc["preset"], cur.names)  # built-in or a preset file
         except ValueError as exc:
             raise CommandError(str(exc)) from None
-        fixture = dict.fromkeys(cur.names, p)
+        fixture = dict(zip(cur.names, per, strict=True))
         touched = set(cur.names)
     if "anatomies" in doc:
         per = doc["anatomies"]

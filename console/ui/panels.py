@@ -23,7 +23,7 @@ import time
 import numpy as np
 import viser
 
-from ..control.virtual_fixture import MODES, PRESETS
+from ..control.virtual_fixture import MODES, preset_names
 from ..surface.values import PARAM_BOUNDS, CommandError
 from . import scene as scene_mod
 from .calibration_tab import CalibrationTab
@@ -200,7 +200,7 @@ class Panels:
         self._bind(("vf_on",), gui.add_checkbox(LABELS["vf_on"], doc["vf_on"]))
         self._bind(("mode",), gui.add_dropdown(LABELS["mode"], tuple(MODES),
                                                initial_value=doc["mode"]))
-        presets = tuple(PRESETS)
+        presets = preset_names()  # built-in, then any loaded from a file (--preset FILE)
         self.preset = gui.add_dropdown(
             LABELS["preset"], presets,
             initial_value=self.console.preset_name if self.console.preset_name in presets
@@ -339,7 +339,7 @@ class Panels:
         name = self.console.preset_name
         if name != self._seen.get("preset"):
             self._seen["preset"] = name
-            if name in PRESETS:
+            if name in preset_names():
                 self.preset.value = name
 
     def _update_plots(self) -> None:
