@@ -8,6 +8,8 @@ Subcommands::
     vfconsole sdf query      distance/direction to every anatomy at a point (image mm)
     vfconsole sdf export     one anatomy's field as NRRD in the image frame (opens in Slicer)
     vfconsole trial          a headless trial: loop + simulated REMS + scripted surgeon
+    vfconsole sweep          many trials on Ray (a grid of surgeons, parameters, seeds);
+                             ``sweep report`` turns the results into an HTML report
     vfconsole calibrate      pivot, hand-eye, registration from recorded data
     vfconsole sim-node       the simulated REMS as a ROS 1 CRTK node (for --backend rems)
     vfconsole sessions       recorded sessions: list, show, export, report
@@ -21,6 +23,7 @@ the problem.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -204,6 +207,9 @@ def cmd_run(args) -> int:
     from .surface import ConsoleOptions
 
     t_start = time.perf_counter()
+    from .control.virtual_fixture import resolve_preset
+
+    args.preset = resolve_preset(args.preset)  # a preset file: loaded, listed by its name
     token = args.token
     if not is_loopback(args.host):
         import secrets
@@ -332,18 +338,20 @@ def cmd_trial(args) -> int:
     """A headless trial: the loop against the simulator, driven by a scripted surgeon."""
     from .anatomy.sdf import load_or_build
     from .app.trial import TrialSpec, run_trial
-    from .control.virtual_fixture import FixtureParams, preset
+    from .control.virtual_fixture import FixtureParams, preset_params, resolve_preset
 
+    args.preset = resolve_preset(args.preset)  # a preset file: loaded, known by its name
     seg = _load(args)
     fields, _ = load_or_build(seg, None, args.margin)
     fixture = None
     if any(v is not None for v in (args.tau0, args.tauf, args.lam)):
-        base = preset(args.preset)
+        base = preset_params(args.preset, [args.target])[0]
         fixture = FixtureParams(
             args.tau0 if args.tau0 is not None else base.tau0_mm,
             args.tauf if args.tauf is not None else base.tauf_mm,
             args.lam if args.lam is not None else base.lam)
-    spec = TrialSpec(scenario=args.scenario, target=args.target, vf_on=args.vf == "on",
+    spec = TrialSpec(scenario=args.scenario, surgeon=args.surgeon, target=args.target,
+                     vf_on=args.vf == "on",
                      preset=args.preset, fixture=fixture, seconds=args.seconds,
                      seed=args.seed, fast=args.fast, burr_radius_mm=args.burr_radius,
                      record=args.record, sessions_dir=args.sessions_dir,
@@ -359,6 +367,11 @@ def cmd_trial(args) -> int:
     print(f"trial: {doc['scenario']} towards {args.target}, fixture {args.vf}, "
           f"{doc['duration_s']:.1f} s ({doc['ticks']} ticks)")
     print(f"drilled {doc['drilled_mm3']:.2f} mm3")
+    if "surgeon" in doc:
+        s = doc["surgeon"]
+        print(f"surgeon: {s['population']} seed {s['seed']}, reaction {s['reaction']}, "
+              f"aim {s['aim_mm']:+.2f} mm, speed {s['speed_mm_s']:.2f} mm/s, "
+              f"{s['passes']} passes; reacted {doc['surgeon_state']['reactions']} time(s)")
     print(f"{'anatomy':<28}{'damage mm3':>11}{'min d mm':>10}{'t<tau0 s':>10}{'t<tauf s':>10}")
     for name in doc["damage_mm3"]:
         print(f"{name:<28}{doc['damage_mm3'][name]:>11.3f}{doc['min_distance_mm'][name]:>10.2f}"
@@ -371,6 +384,72 @@ def cmd_trial(args) -> int:
         print("faults: " + "; ".join(doc["faults"]))
     if "session" in doc:
         print(f"session: {doc['session']}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """``sweep SPEC``, the quick form (``--anatomy ... --out``), or ``sweep report RESULTS``."""
+    from .app import sweep
+
+    pos = list(args.positional)
+    if pos[:1] == ["report"]:
+        return _sweep_report(args, pos[1:])
+    if len(pos) > 1:
+        raise _InputError(f"sweep: one SPEC file, got {pos}")
+    if pos:
+        quick = [o for o in ("surgeon", "tau0", "tauf", "lam", "vf", "seeds")
+                 if getattr(args, o) is not None]
+        if quick or args.out:
+            raise _InputError(f"sweep SPEC: the grid is in the file; drop --{', --'.join(quick)}"
+                              f"{' --out' if args.out else ''}")
+        spec = sweep.load_spec(pos[0])
+        if args.address:
+            spec = dataclasses.replace(spec, address=args.address)
+    else:
+        if not args.out:
+            raise _InputError("sweep: give a SPEC file, or the quick form with --out "
+                              "RESULTS.parquet (see vfconsole sweep --help)")
+        spacing = tuple(args.spacing) if args.spacing else None
+        spec = sweep.quick_spec(args.source, args.surgeon or "novice,expert",
+                                args.tau0 or "1", args.tauf or "4", args.lam or "1",
+                                args.vf or "on,off", args.seeds or 1, args.out, args.address,
+                                args.labels, spacing, args.header)
+    sweep.import_ray()  # the install hint (exit 2) before the slow steps
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    outcome = sweep.run_sweep(spec, progress=True, log=log)
+    if outcome.interrupted:
+        log(f"interrupted: {outcome.rows} finished row(s) in {outcome.out}; run the same "
+            "command again to resume")
+        return 130
+    if args.json:
+        print(json.dumps(outcome.doc()))
+        return 0
+    print(f"sweep: {outcome.rows} rows ({outcome.failed} failed) in {outcome.out}; ran "
+          f"{outcome.ran} now, {outcome.skipped} finished before, {outcome.retried} retried")
+    print(f"ray: {outcome.ray['address']}, {len(outcome.ray['nodes'])} node(s)")
+    return 0
+
+
+def _sweep_report(args, pos: list[str]) -> int:
+    from .app import sweep_report
+
+    if len(pos) != 1:
+        raise _InputError("sweep report RESULTS: one results file (.parquet)")
+    results = Path(pos[0])
+    out = Path(args.out) if args.out else results.with_suffix(".html")
+    doc = sweep_report.write_report(results, out)
+    if args.export_preset:
+        preset_doc = sweep_report.write_preset(doc, args.export_preset)
+        print(f"preset {preset_doc['name']}: {args.export_preset} "
+              f"({len(preset_doc['anatomies'])} anatomies chosen)", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"report": str(out), "rows": doc["rows"],
+                          "best": doc["best"], "preset": args.export_preset}))
+    else:
+        print(f"report: {out} ({doc['rows']} rows)")
     return 0
 
 
@@ -465,7 +544,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print the pipeline summary (fields, a descent onto a structure) "
                           "and exit without serving")
     run.add_argument("--preset", default="dental_stone",
-                     help="fixture parameters: dental_stone or temporal_bone")
+                     help="fixture parameters: dental_stone, temporal_bone, or a preset file "
+                          "(JSON, e.g. from 'sweep report --export-preset'; then listed "
+                          "with the others)")
     run.add_argument("--mode", default="paper", choices=["paper", "passive"],
                      help="compliance rule (docs/virtual-fixture.md)")
     run.add_argument("--burr-radius", type=float, default=1.0, metavar="MM",
@@ -483,18 +564,24 @@ def build_parser() -> argparse.ArgumentParser:
                     "or a CSV hand path t_s,x_mm,y_mm,z_mm), with drilling; prints the "
                     "trial metrics.")
     _source_args(trial, default="phantom")
-    trial.add_argument("--scenario", default="novice", metavar="novice|expert|FILE")
+    trial.add_argument("--scenario", default="novice", metavar="novice|expert|FILE",
+                       help="the scripted surgeon (the same path for every seed)")
+    trial.add_argument("--surgeon", choices=["novice", "expert"],
+                       help="instead of --scenario: the surgeon this population draws for "
+                            "--seed (docs/surgeons.md)")
     trial.add_argument("--target", default="Bony Labyrinth", metavar="NAME",
                        help="the anatomy the scenario heads for (default Bony Labyrinth)")
     trial.add_argument("--vf", choices=["on", "off"], default="on", help="virtual fixture")
     trial.add_argument("--preset", default="dental_stone",
-                       help="dental_stone or temporal_bone")
+                       help="dental_stone, temporal_bone, or a preset file (JSON, e.g. from "
+                            "'sweep report --export-preset')")
     trial.add_argument("--tau0", type=float, metavar="MM", help="override the preset's tau0")
     trial.add_argument("--tauf", type=float, metavar="MM", help="override the preset's tauf")
     trial.add_argument("--lam", type=float, metavar="X", help="override the preset's lambda")
     trial.add_argument("--seconds", type=float, metavar="S",
                        help="trial length (default: the scenario's)")
-    trial.add_argument("--seed", type=int, default=0, help="sensor-noise seed")
+    trial.add_argument("--seed", type=int, default=0,
+                       help="sensor-noise seed (with --surgeon: also the surgeon's draw)")
     trial.add_argument("--fast", action="store_true",
                        help="step as fast as it computes (same results for the same seed)")
     trial.add_argument("--burr-radius", type=float, default=1.0, metavar="MM")
@@ -508,6 +595,35 @@ def build_parser() -> argparse.ArgumentParser:
     trial.add_argument("--name", metavar="NAME", help="session name (default: trial-...)")
     trial.add_argument("--notes", metavar="TEXT", help="operator notes for the session")
     trial.set_defaults(func=cmd_trial)
+
+    sw = sub.add_parser(
+        "sweep", help="many headless trials on Ray; 'sweep report RESULTS' for the report",
+        description="vfconsole sweep SPEC (a TOML file), or the quick form: --anatomy SOURCE "
+                    "--surgeon novice,expert --tau0 0.5,1 --tauf 4 --lam 1,2 --vf on,off "
+                    "--seeds N --out RESULTS.parquet (lists are comma-separated; the grid is "
+                    "their product). Each trial is a Ray task (--fast); rows stream to the "
+                    "Parquet file; re-running resumes. vfconsole sweep report RESULTS "
+                    "[--out REPORT.html] [--export-preset FILE] writes the HTML report.")
+    sw.add_argument("positional", nargs="*", metavar="SPEC | report RESULTS")
+    _source_args(sw, default="phantom")
+    sw.add_argument("--surgeon", metavar="LIST", help="populations (default novice,expert)")
+    sw.add_argument("--tau0", metavar="LIST", help="tau0 values, mm (default 1)")
+    sw.add_argument("--tauf", metavar="LIST", help="tauf values, mm (default 4)")
+    sw.add_argument("--lam", metavar="LIST", help="lambda values, 1/mm (default 1)")
+    sw.add_argument("--vf", metavar="LIST", help="on, off or on,off (default on,off)")
+    sw.add_argument("--seeds", type=int, metavar="N", help="seeds 0..N-1 (default 1)")
+    sw.add_argument("--out", metavar="FILE",
+                    help="the results (.parquet); with 'report': the HTML file (default "
+                         "RESULTS with .html)")
+    sw.add_argument("--address", metavar="ADDR",
+                    help="join an existing Ray cluster (HOST:PORT, or auto); default: an "
+                         "embedded local Ray")
+    sw.add_argument("--export-preset", metavar="FILE",
+                    help="report: write the chosen parameter set per structure as a preset "
+                         "file (vfconsole run/trial --preset FILE)")
+    sw.add_argument("--json", action="store_true",
+                    help="one JSON document {rows, failed, out, ray: {address, nodes}}")
+    sw.set_defaults(func=cmd_sweep)
 
     anatomy = sub.add_parser("anatomy", help="inspect segmentations").add_subparsers(
         dest="anatomy_command", required=True, metavar="ACTION")

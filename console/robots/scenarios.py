@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,16 +67,34 @@ def structure_entry(seg: Segmentation, name: str, approach=APPROACH_IMAGE) -> np
     one farthest *against* the approach (the first reached), moved half a voxel outwards.
     """
     u = _unit(approach)
-    ijk = np.argwhere(seg.mask(name))
-    if len(ijk) == 0:
-        raise ValueError(f"segment {name!r} is empty")
-    pts = ijk @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3]
+    pts = structure_points(seg, name)
     rel = pts - pts.mean(axis=0)
     off_line = np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)
     h = float(seg.spacing_mm.max())
     near = off_line <= max(2.0 * h, off_line.min() + h)
     first = pts[near][np.argmin(pts[near] @ u)]
     return first - 0.5 * float(seg.spacing_mm.min()) * u
+
+
+#: Voxel centres of each segment, by ``id`` of the segmentation, dropped with it: a trial
+#: plans from them more than a dozen times (:func:`clear_approach`).
+_POINTS: dict[int, dict] = {}
+
+
+def structure_points(seg: Segmentation, name: str) -> np.ndarray:
+    """(N, 3) image mm: the centres of segment ``name``'s voxels (read-only, cached)."""
+    per = _POINTS.get(id(seg))
+    if per is None:
+        per = _POINTS[id(seg)] = {}
+        weakref.finalize(seg, _POINTS.pop, id(seg), None)
+    if name not in per:
+        ijk = np.argwhere(seg.mask(name))
+        if len(ijk) == 0:
+            raise ValueError(f"segment {name!r} is empty")
+        pts = ijk @ seg.T_image_ijk[:3, :3].T + seg.T_image_ijk[:3, 3]
+        pts.setflags(write=False)
+        per[name] = pts
+    return per[name]
 
 
 def _unit(v) -> np.ndarray:
