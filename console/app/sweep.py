@@ -333,9 +333,18 @@ def job_spec(job: dict):
                                             for n, t0, tf, la in job["fixtures"]))
 
 
+def job_columns(job: dict) -> dict:
+    """A row's parameter columns: the job's, with the anatomies' names (JSON list, the
+    fields' order) and their τ0/τf/λ (JSON ``{name: [τ0, τf, λ]}``)."""
+    row = {k: v for k, v in job.items() if k not in ("fixtures", "anatomy")}
+    row["anatomy_names"] = json.dumps([f[0] for f in job["fixtures"]])
+    row["fixtures"] = json.dumps({f[0]: f[1:] for f in job["fixtures"]})
+    return row
+
+
 def result_row(job: dict, result: dict, names) -> dict:
     """One Parquet row: the job's parameters, the trial's metrics, the surgeon's draw."""
-    row = {k: v for k, v in job.items() if k not in ("fixtures", "anatomy")}
+    row = job_columns(job)
     damage = result["damage_mm3"]
     mind = result["min_distance_mm"]
     row["drilled_mm3"] = float(result["drilled_mm3"])
@@ -393,7 +402,7 @@ def trial_task(holder: list, job: dict) -> dict:
 
 def failed_row(job: dict, error: str) -> dict:
     """The row of a trial that failed twice: its parameters and the error, no metrics."""
-    row = {k: v for k, v in job.items() if k not in ("fixtures", "anatomy")}
+    row = job_columns(job)
     row.update(version=__version__, error=error)
     return row
 
