@@ -281,8 +281,10 @@ def quick_spec(anatomy: str, surgeon: str, tau0: str, tauf: str, lam: str, vf: s
 
 # ------------------------------------------------------------------ the trials
 def trial_key(job: dict) -> str:
-    """What identifies a trial across runs (its parameters and the anatomy's content)."""
-    keep = {k: job[k] for k in ("anatomy_hash", "target", "surgeon", "seed", "vf", "mode",
+    """What identifies a trial across runs: its parameters, the anatomy's content and the
+    software version (rows of another version are not taken as finished)."""
+    keep = {"version": __version__}
+    keep |= {k: job[k] for k in ("anatomy_hash", "target", "surgeon", "seed", "vf", "mode",
                                 "param_scope", "tau0_mm", "tauf_mm", "lam", "preset",
                                 "seconds", "burr_radius_mm", "fixtures")}
     return hashlib.sha1(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:20]

@@ -184,6 +184,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
     if drawn is not None:
         out["surgeon"] = drawn.as_dict()
         out["surgeon_state"] = {"reactions": scen.reactions, "trusting": scen.trusting,
+                                "start_back_mm": scen.start_back_mm,
                                 "felt_fixture_s": scen.felt_s,
                                 "depth_limit_mm": scen.depth_limit
                                 if scen.depth_limit != float("inf") else None}

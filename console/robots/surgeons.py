@@ -263,7 +263,8 @@ class PopulationSurgeon:
     tremor phases are drawn once here from the surgeon's seed.
     """
 
-    def __init__(self, params: SurgeonParams, entry, u, gain_mm_s_per_n: float = 1.0) -> None:
+    def __init__(self, params: SurgeonParams, entry, u, gain_mm_s_per_n: float = 1.0,
+                 start_back_mm: float = 0.0) -> None:
         if params.reaction not in REACTIONS:
             raise ValueError(f"reaction {params.reaction!r}: valid {', '.join(REACTIONS)}")
         self.params = p = params
@@ -281,7 +282,10 @@ class PopulationSurgeon:
         self._pauses = rng.uniform(size=n) < p.pause_prob
         self._tremor_f = p.tremor_hz * (1.0 + rng.uniform(-0.05, 0.05, 3))
         self._tremor_phase = rng.uniform(0.0, 2 * math.pi, 3)
-        s0 = -p.start_height_mm
+        #: How much farther back than drawn the strokes start (a start inside an anatomy
+        #: moved out, :func:`make_surgeon`).
+        self.start_back_mm = float(start_back_mm)
+        s0 = -p.start_height_mm - self.start_back_mm
         self._goals = s0 + (p.aim_mm - s0) * np.arange(1, n + 1) / n
         # state
         self.s = s0                     # plan depth along u (mm)
@@ -443,11 +447,33 @@ class PopulationSurgeon:
                 self.lateral = self.lateral + step * (v * dt / dist)
 
 
+#: The burr's centre starts at least this far (mm) from every anatomy's surface.
+START_CLEARANCE_MM = 3.0
+START_STEP_MM = 0.5
+START_MAX_BACK_MM = 20.0
+
+
 def make_surgeon(seg: Segmentation, fields, target: str, params: SurgeonParams,
                  gain_mm_s_per_n: float = 1.0) -> PopulationSurgeon:
     """The drawn surgeon ``params`` heading for ``target``: the clearest approach
-    (:func:`~console.robots.scenarios.clear_approach`) tilted by the drawn angle."""
+    (:func:`~console.robots.scenarios.clear_approach`) tilted by the drawn angle.
+
+    A tilted approach can start inside or against an anatomy (the target's own other lobes
+    included): the start moves back along the approach, ``START_STEP_MM`` at a time, until
+    its centre is ``START_CLEARANCE_MM`` from every anatomy (ValueError beyond
+    ``START_MAX_BACK_MM``)."""
     u0 = clear_approach(seg, fields, target)
     u = tilted(u0, params.approach_tilt_rad, params.approach_azimuth_rad)
     entry = structure_entry(seg, target, u)
-    return PopulationSurgeon(params, entry, u, gain_mm_s_per_n)
+    back = 0.0
+    while True:
+        start = entry - (params.start_height_mm + back) * u
+        d, _, _, _ = fields.query_batch(start[None, :])
+        if float(d.min()) >= START_CLEARANCE_MM:
+            break
+        back += START_STEP_MM
+        if back > START_MAX_BACK_MM:
+            raise ValueError(f"surgeon {params.population}#{params.seed}: no start within "
+                             f"{START_MAX_BACK_MM} mm behind {target!r} along its approach "
+                             f"is {START_CLEARANCE_MM} mm clear of every anatomy")
+    return PopulationSurgeon(params, entry, u, gain_mm_s_per_n, start_back_mm=back)
