@@ -211,6 +211,7 @@ def _table_ii(doc, on, off, sets) -> None:
                      if d_on["mean"] is not None and d_off["mean"] else None)
             doc["table_ii"].append({
                 "anatomy_source": key[0], "surgeon": surgeon, "set": _set_label(key),
+                "key": list(key),
                 "damage_without_mm3": mean_sd_ci(wo["damage_mm3"]),
                 "damage_with_mm3": mean_sd_ci(w["damage_mm3"]),
                 "drilled_without_mm3": d_off, "drilled_with_mm3": d_on,

@@ -15,8 +15,8 @@ standoff) while sweeping sideways, dwelling there, retracting, maybe pausing, an
 new lateral offset for the next stroke. Tremor is added to the hand target throughout.
 
 How it moves the drill: it wants the burr at its plan point and pushes as a person steering
-by sight does, ``F = K_P e + K_I ∫e`` (``e`` the plan point minus the drill, mm), capped at
-its ``max_force_n``; its hand target is the drill plus ``F`` over its grip stiffness, so the
+by sight does, ``F = K_P e + v_plan / G`` (``e`` the plan point minus the drill, mm; the
+second term the push its planned speed needs), capped at its ``max_force_n``; its hand target is the drill plus ``F`` over its grip stiffness, so the
 simulator's virtual hand (``sim_physics.HandSpring``) pushes with that force. While the push
 is at its cap the plan point waits (no one plans far ahead of a drill that does not move).
 
@@ -58,11 +58,10 @@ RESIST_GAP_S = 0.1
 #: Retraction between strokes (mm along −u) and the shortest dwell at a stroke's goal (s).
 STROKE_RETRACT_MM = 2.0
 MIN_DWELL_S = 1.5
-#: The surgeon's steering: proportional (N/mm) and integral (N/(mm·s)) gains. With the
-#: robot's ``G`` = 1 mm/s per N the drill follows the plan point with a 0.5 s time constant
-#: (a visuomotor bandwidth of about 0.3 Hz; chosen, docs/surgeons.md).
+#: The surgeon's steering gain (N/mm). With the robot's ``G`` = 1 mm/s per N the drill
+#: follows the plan point with a 0.5 s time constant (a visuomotor bandwidth of about
+#: 0.3 Hz; chosen, docs/surgeons.md).
 STEER_KP_N_PER_MM = 2.0
-STEER_KI_N_PER_MM_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -114,6 +113,7 @@ class Dist:
     b: float
     lo: float = -math.inf
     hi: float = math.inf
+    deg: bool = False  # an angle in rad, written in degrees (docs/surgeons.md)
 
     def draw(self, rng: np.random.Generator) -> float:
         if self.kind == "uniform":
@@ -159,14 +159,45 @@ def _deg(x: float) -> float:
     return math.radians(x)
 
 
+def _angle(kind: str, a: float, b: float, lo: float = -math.inf, hi: float = math.inf) -> Dist:
+    """A distribution of an angle given in degrees (drawn in rad)."""
+    return Dist(kind, _deg(a), _deg(b), _deg(lo), _deg(hi), deg=True)
+
+
+def _num(x: float, deg: bool) -> str:
+    return f"{math.degrees(x):.4g}°" if deg else f"{x:.4g}"
+
+
+def describe(d: Dist) -> str:
+    """``d`` as written in docs/surgeons.md's table (a test compares the two)."""
+    n = [_num(x, d.deg) for x in (d.a, d.b, d.lo, d.hi)]
+    if d.kind == "uniform":
+        return f"U({n[0]}, {n[1]})"
+    if d.kind == "integers":
+        return f"{int(d.a)}–{int(d.b)}"
+    head = f"N({n[0]}, {n[1]})" if d.kind == "normal" else f"median {n[0]}, σ_log {n[1]}"
+    return f"{head} in [{n[2]}, {n[3]}]"
+
+
+def describe_force(p: Population) -> str:
+    """``max_force_n``'s row: by reaction."""
+    return (f"push_through {describe(p.max_force_push_through)}, others "
+            f"{describe(p.max_force_other)}")
+
+
+def describe_reactions(p: Population) -> str:
+    """``reaction``'s row: the probabilities."""
+    return ", ".join(f"{k} {v:.2g}" for k, v in p.reaction_p.items())
+
+
 # The values and where each comes from: docs/surgeons.md (keep the two the same; a test
 # reads the document's tables against these).
 NOVICE = Population(
     name="novice", code=1,
     reaction_p={"back_off": 1 / 3, "push_through": 1 / 3, "trusting": 1 / 3},
     dists={
-        "approach_tilt_rad": Dist("normal", 0.0, _deg(15.0), 0.0, _deg(35.0)),
-        "approach_azimuth_rad": Dist("uniform", 0.0, 2 * math.pi),
+        "approach_tilt_rad": _angle("normal", 0.0, 15.0, 0.0, 35.0),
+        "approach_azimuth_rad": _angle("uniform", 0.0, 360.0),
         "start_height_mm": Dist("uniform", 4.0, 8.0),
         "aim_mm": Dist("normal", 1.0, 1.5, -2.0, 4.0),
         "passes": Dist("integers", 2, 4),
@@ -193,8 +224,8 @@ EXPERT = Population(
     name="expert", code=2,
     reaction_p={"back_off": 0.6, "push_through": 0.1, "trusting": 0.3},
     dists={
-        "approach_tilt_rad": Dist("normal", 0.0, _deg(8.0), 0.0, _deg(20.0)),
-        "approach_azimuth_rad": Dist("uniform", 0.0, 2 * math.pi),
+        "approach_tilt_rad": _angle("normal", 0.0, 8.0, 0.0, 20.0),
+        "approach_azimuth_rad": _angle("uniform", 0.0, 360.0),
         "start_height_mm": Dist("uniform", 4.0, 8.0),
         "aim_mm": Dist("normal", -1.5, 0.75, -4.0, 0.5),
         "passes": Dist("integers", 3, 6),
@@ -304,7 +335,7 @@ class PopulationSurgeon:
         self._t = None
         self._p_tip = None
         self._v_along = 0.0
-        self._integral = np.zeros(3)  # N
+        self._plan_prev: np.ndarray | None = None
         self._saturated = False
 
     @property
@@ -358,17 +389,16 @@ class PopulationSurgeon:
             + self._tremor(t_s)
 
     def _steer(self, dt: float, plan: np.ndarray) -> np.ndarray:
-        """The push (3,) N towards ``plan``: PI on the drill's error, capped at
-        ``max_force_n`` (no integration while capped)."""
-        e = plan - self._p_tip
-        f = STEER_KP_N_PER_MM * e + self._integral
+        """The push (3,) N towards ``plan``: proportional to the drill's error plus the push
+        the plan's own speed needs on a free robot, capped at ``max_force_n``."""
+        f = STEER_KP_N_PER_MM * (plan - self._p_tip)
+        if self._plan_prev is not None and dt > 0:
+            f = f + (plan - self._plan_prev) / (dt * self.gain)
+        self._plan_prev = plan
         n = math.sqrt(float(f @ f))
         cap = self.params.max_force_n
         self._saturated = n > cap
-        if self._saturated:
-            return f * (cap / n)
-        self._integral = self._integral + (STEER_KI_N_PER_MM_S * dt) * e
-        return f
+        return f * (cap / n) if self._saturated else f
 
     def _react(self, dt: float, resisted: bool) -> None:
         p = self.params
