@@ -16,8 +16,9 @@ new lateral offset for the next stroke. Tremor is added to the hand target throu
 
 How it moves the drill: it wants the burr at its plan point and pushes as a person steering
 by sight does, ``F = K_P e + v_plan / G`` (``e`` the plan point minus the drill, mm; the
-second term the push its planned speed needs), capped at its ``max_force_n``; its hand target is the drill plus ``F`` over its grip stiffness, so the
-simulator's virtual hand (``sim_physics.HandSpring``) pushes with that force. While the push
+second term the push its planned speed needs), capped at its ``max_force_n``; its hand
+target is the drill plus ``F`` over its grip stiffness, so the simulator's virtual hand
+(``sim_physics.HandSpring``) pushes with that force. While the push
 is at its cap the plan point waits (no one plans far ahead of a drill that does not move).
 
 What it feels: every tick it is given the hand force it exerts on the drill and where the
