@@ -9,7 +9,9 @@ The same trials (population novice, seeds 0.., fixture on, ``--seconds`` of simu
    own task (``console.app.sweep.trial_task``, fields put in the object store once);
 3. **Ray, 2 workers**: the same with ``num_cpus=2``.
 
-Each Ray set first runs one task per worker (its imports, the compiled kernels from numba's
+Ray's workers run at the serial loop's priority here (Ray nices them to 15 by default, the
+sweep's setting, so that a sweep yields to the rest of the machine). Each Ray set first
+runs one task per worker (its imports, the compiled kernels from numba's
 cache, the anatomy from the object store: once per worker process, not per trial) and then
 ``--batches`` timed batches of ``--per-worker`` trials per worker; trials/s is the median over
 the batches. Prints trials/s of each, Ray's overhead per trial against the serial median
@@ -71,8 +73,11 @@ def ray_rate(seg, fields, workers: int, per_worker: int, batches: int,
     """(trials/s of each timed batch, wall of each warm-up task) on ``workers`` workers."""
     import ray
 
+    # Ray nices its workers to 15 by default (a sweep yields to the rest of the machine);
+    # here they get the serial loop's priority, so that on a shared machine the comparison
+    # is of the same work at the same priority.
     ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-             configure_logging=False)
+             configure_logging=False, _system_config={"worker_niceness": 0})
     try:
         task = ray.remote(max_retries=0)(sweep.trial_task)
         holder = [seg.content_hash(), ray.put(pickle.dumps((seg, fields), protocol=5))]

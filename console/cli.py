@@ -419,7 +419,11 @@ def cmd_sweep(args) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    outcome = sweep.run_sweep(spec, progress=True, log=log)
+    try:
+        outcome = sweep.run_sweep(spec, progress=True, log=log)
+    except KeyboardInterrupt:  # before the trials started: nothing was written
+        log("interrupted before any trial ran")
+        return 130
     if outcome.interrupted:
         log(f"interrupted: {outcome.rows} finished row(s) in {outcome.out}; run the same "
             "command again to resume")
