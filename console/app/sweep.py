@@ -496,10 +496,14 @@ def connect(address: str | None, num_cpus: int | None):
     ray = import_ray()
     # Workers import the same console as the driver (an editable install, or PYTHONPATH).
     kw = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-    if address:
-        ray.init(address=address, **kw)
-    else:
-        ray.init(num_cpus=num_cpus, **kw)
+    try:
+        if address:
+            ray.init(address=address, **kw)
+        else:
+            ray.init(num_cpus=num_cpus, **kw)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"the Ray cluster at {address}" if address else "a local Ray"
+        raise SweepError(f"cannot start or join {where}: {exc}") from None
     return ray
 
 
