@@ -166,10 +166,28 @@ lam = [1.0]
     return p
 
 
-def sweep_cli(args: list[str], **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "console.cli", "sweep", *args], env=env(),
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **kw)
+class SweepRun:
+    """``vfconsole sweep ARGS`` in a subprocess (stdout and stderr to files in ``folder``)."""
+
+    def __init__(self, args: list[str], folder: Path):
+        folder.mkdir(parents=True, exist_ok=True)
+        self.out_path, self.err_path = folder / "stdout.txt", folder / "stderr.txt"
+        with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-m", "console.cli", "sweep", *args],
+                                         env=env(), cwd=REPO, stdout=out, stderr=err)
+        self.pid = self.proc.pid
+
+    def wait(self, timeout_s: float, watch=None) -> tuple[int, str, str]:
+        """Wait for the exit, calling ``watch()`` every 50 ms meanwhile; (rc, out, err)."""
+        deadline = time.monotonic() + timeout_s
+        while self.proc.poll() is None:
+            if time.monotonic() > deadline:
+                self.proc.kill()
+                raise AssertionError(f"sweep still running after {timeout_s} s")
+            if watch is not None:
+                watch()
+            time.sleep(0.05)
+        return self.proc.returncode, self.out_path.read_text(), self.err_path.read_text()
 
 
 # ------------------------------------------------------------------ tests
@@ -230,25 +248,29 @@ def test_cluster_mode_runs_in_that_clusters_workers(cluster, tmp_path):
     """The quick form with --address: the rows' node id is the cluster's one node and every
     pid is a worker process of the head this test started."""
     out = tmp_path / "c.parquet"
-    p = sweep_cli(["--anatomy", "phantom", "--surgeon", "novice,expert", "--tau0", "1",
-                   "--tauf", "4", "--lam", "1", "--vf", "on", "--seeds", "1", "--out",
-                   str(out), "--address", cluster.address, "--json"])
-    stdout, stderr = p.communicate(timeout=400)
-    assert p.returncode == 0, stderr[-3000:]
+    p = SweepRun(["--anatomy", "phantom", "--surgeon", "novice,expert", "--tau0", "1",
+                  "--tauf", "4", "--lam", "1", "--vf", "on", "--seeds", "1", "--out",
+                  str(out), "--address", cluster.address, "--json"], tmp_path / "run")
+    workers: set[int] = set()  # the head's processes running a trial, seen while it runs
+
+    def watch():
+        workers.update(q for q in cluster.processes()
+                       if cmdline(q).startswith("ray::trial_task"))
+
+    rc, stdout, stderr = p.wait(400, watch)
+    assert rc == 0, stderr[-3000:]
     doc = json.loads(stdout)
     assert doc["rows"] == 2 and doc["failed"] == 0 and doc["out"] == str(out)
     assert doc["ray"]["address"] == cluster.address and len(doc["ray"]["nodes"]) == 1
     got = rows(out)
     assert {r["node_id"] for r in got} == set(doc["ray"]["nodes"])
-    ours = cluster.processes()
-    for r in got:
-        assert r["pid"] in ours, (r["pid"], sorted(ours))
-        assert r["pid"] != p.pid and "ray::" in cmdline(r["pid"])  # a worker, still alive
+    for r in got:  # each ran in a worker process of the head this test started
+        assert r["pid"] in workers and r["pid"] != p.pid, (r["pid"], sorted(workers))
 
 
 def test_worker_killed_mid_sweep_is_retried(cluster, tmp_path):
     spec = spec_file(tmp_path, "k.toml", 2, 5.0)
-    p = sweep_cli([str(spec), "--address", cluster.address, "--json"])
+    p = SweepRun([str(spec), "--address", cluster.address, "--json"], tmp_path / "run")
 
     def running_worker():
         for pid in cluster.processes():
@@ -258,8 +280,8 @@ def test_worker_killed_mid_sweep_is_retried(cluster, tmp_path):
 
     victim = wait_for(running_worker, 240, "a worker running a trial", step_s=0.05)
     os.kill(victim, signal.SIGKILL)
-    stdout, stderr = p.communicate(timeout=400)
-    assert p.returncode == 0, stderr[-3000:]
+    rc, stdout, stderr = p.wait(400)
+    assert rc == 0, stderr[-3000:]
     got = rows(tmp_path / "r.parquet")
     assert len(got) == 4 and len({r["trial_key"] for r in got}) == 4
     retried = [r for r in got if r["attempts"] == 2]
@@ -272,17 +294,17 @@ def test_worker_killed_mid_sweep_is_retried(cluster, tmp_path):
 def test_resume_after_an_interrupt_skips_the_finished_rows(cluster, tmp_path):
     spec = spec_file(tmp_path, "i.toml", 4, 3.0)
     path = tmp_path / "r.parquet"
-    p = sweep_cli([str(spec), "--address", cluster.address])
+    p = SweepRun([str(spec), "--address", cluster.address], tmp_path / "run1")
     wait_for(lambda: path.exists() and len(rows(path)) >= 1, 300, "the first finished row")
-    p.send_signal(signal.SIGINT)
-    _, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130, stderr[-3000:]
+    p.proc.send_signal(signal.SIGINT)
+    rc, _, stderr = p.wait(120)
+    assert rc == 130, stderr[-3000:]
     assert "resume" in stderr
     first = rows(path)
     assert 1 <= len(first) < 8 and all(r["error"] is None for r in first)
-    q = sweep_cli([str(spec), "--address", cluster.address, "--json"])
-    stdout, stderr = q.communicate(timeout=400)
-    assert q.returncode == 0, stderr[-3000:]
+    q = SweepRun([str(spec), "--address", cluster.address, "--json"], tmp_path / "run2")
+    rc, stdout, stderr = q.wait(400)
+    assert rc == 0, stderr[-3000:]
     assert json.loads(stdout)["rows"] == 8
     final = rows(path)
     assert len(final) == 8 and len({r["trial_key"] for r in final}) == 8
