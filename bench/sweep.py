@@ -102,6 +102,7 @@ def main() -> int:
     ap.add_argument("--batches", type=int, default=3, help="timed batches per Ray set")
     args = ap.parse_args()
 
+    sweep.import_ray(local=True)  # the embedded Ray on loopback, as the sweep's own
     print(f"machine: {os.cpu_count()} cores; before: {machine_state()}")
     seg = make_phantom()
     fields, _ = load_or_build(seg, progress=False)

@@ -414,7 +414,7 @@ def cmd_sweep(args) -> int:
                                 args.tau0 or "1", args.tauf or "4", args.lam or "1",
                                 args.vf or "on,off", args.seeds or 1, args.out, args.address,
                                 args.labels, spacing, args.header)
-    sweep.import_ray()  # the install hint (exit 2) before the slow steps
+    sweep.import_ray(local=not spec.address)  # the install hint (exit 2) before the slow steps
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)

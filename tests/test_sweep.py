@@ -23,6 +23,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+# Every Ray of this module (embedded, and the cluster's head and drivers, which inherit the
+# environment) stays on loopback: Ray's one-machine switch, read when ray is imported.
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 ray = pytest.importorskip("ray")
 
 from console.app import sweep  # noqa: E402
@@ -308,6 +311,7 @@ def test_resume_after_an_interrupt_skips_the_finished_rows(cluster, tmp_path):
     assert json.loads(stdout)["rows"] == 8
     final = rows(path)
     assert len(final) == 8 and len({r["trial_key"] for r in final}) == 8
-    kept = {r["trial_key"]: r for r in final if r["run_id"] == first[0]["run_id"]}
-    assert kept == {r["trial_key"]: r for r in first}  # the finished rows, untouched
+    kept = {r["trial_key"]: json.dumps(r, sort_keys=True) for r in final
+            if r["run_id"] == first[0]["run_id"]}  # (JSON: NaN equal to NaN)
+    assert kept == {r["trial_key"]: json.dumps(r, sort_keys=True) for r in first}
     assert len({r["run_id"] for r in final}) == 2

@@ -481,8 +481,19 @@ def _uniform(rows: list[dict]) -> list[dict]:
 
 
 # ------------------------------------------------------------------ Ray
-def import_ray():
-    """``ray``, or SweepError with the install hint (exit 2 on the command line)."""
+#: Ray's switch for a cluster of one machine only: with it off, Ray resolves its own node's
+#: address to loopback (127.0.0.1) instead of the machine's network address. Read once, when
+#: ``ray`` is imported.
+RAY_LOCAL_ONLY_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+def import_ray(local: bool = False):
+    """``ray``, or SweepError with the install hint (exit 2 on the command line).
+
+    ``local``: the sweep starts its own embedded Ray, which then stays on loopback like the
+    console (no port of it on the network), if ``ray`` is not imported yet."""
+    if local and "ray" not in sys.modules:
+        os.environ.setdefault(RAY_LOCAL_ONLY_ENV, "0")
     try:
         import ray
     except ImportError:
