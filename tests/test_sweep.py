@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -150,6 +151,7 @@ def cluster():
                 except ProcessLookupError:
                     pass
         log.close()
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def spec_file(tmp_path, name: str, seeds: int, seconds: float, surgeons=("novice",),
@@ -269,6 +271,9 @@ def test_cluster_mode_runs_in_that_clusters_workers(cluster, tmp_path):
     assert {r["node_id"] for r in got} == set(doc["ray"]["nodes"])
     for r in got:  # each ran in a worker process of the head this test started
         assert r["pid"] in workers and r["pid"] != p.pid, (r["pid"], sorted(workers))
+    print(f"cluster {cluster.address} head pid {cluster.proc.pid}; its trial workers seen: "
+          f"{sorted(workers)}; rows: {[(r['node_id'][:12], r['pid']) for r in got]}; "
+          f"driver pid {p.pid}")
 
 
 def test_worker_killed_mid_sweep_is_retried(cluster, tmp_path):
@@ -292,6 +297,8 @@ def test_worker_killed_mid_sweep_is_retried(cluster, tmp_path):
     for r in retried:
         assert r["first_error"] and r["pid"] != victim
     assert all(r["error"] is None or r["attempts"] == 2 for r in got)
+    print(f"killed worker {victim}; rows (attempts, pid, first_error, error): "
+          f"{[(r['attempts'], r['pid'], r['first_error'], r['error']) for r in got]}")
 
 
 def test_resume_after_an_interrupt_skips_the_finished_rows(cluster, tmp_path):
