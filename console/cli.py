@@ -645,8 +645,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "Parquet file; re-running resumes. vfconsole sweep report RESULTS "
                     "[--out REPORT.html] [--export-preset FILE] writes the HTML report.")
     sw.add_argument("positional", nargs="*", metavar="SPEC | report RESULTS",
-                    help="a sweep spec file (TOML, docs/surgeons.md), or 'report' and a results file; "
-                         "none: the quick form from the options below")
+                    help="a sweep spec file (TOML, docs/surgeons.md), or 'report' and a "
+                         "results file; none: the quick form from the options below")
     _source_args(sw, default="phantom")
     sw.add_argument("--surgeon", metavar="LIST", help="populations (default novice,expert)")
     sw.add_argument("--tau0", metavar="LIST", help="tau0 values, mm (default 1)")
