@@ -46,11 +46,18 @@ def launch_browser():
             browser.close()
 
 
+def new_page(browser):
+    """A new page of ``browser`` at the tests' viewport whose every step may take
+    :data:`BROWSER_STEP_S` (Playwright's own default, 30 s, is too short on a busy machine)."""
+    pg = browser.new_page(viewport=VIEWPORT)
+    pg.set_default_timeout(BROWSER_STEP_S * 1000)
+    return pg
+
+
 def open_console(browser, url: str, before_goto=None):
     """A new page of ``browser`` on ``url``, once the console's panel shows (connected);
     ``before_goto(page)`` runs first."""
-    pg = browser.new_page(viewport=VIEWPORT)
-    pg.set_default_timeout(BROWSER_STEP_S * 1000)
+    pg = new_page(browser)
     if before_goto is not None:
         before_goto(pg)
     pg.goto(url)

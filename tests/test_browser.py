@@ -20,8 +20,10 @@ import numpy as np
 import pytest
 from browser_fixtures import (
     ARTIFACTS,
+    BROWSER_STEP_S,
     VIEWPORT,
     launch_browser,
+    new_page,
     open_console,
     take_control,
     wait_until,
@@ -211,7 +213,7 @@ def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(
 
 def test_the_docs_work_offline(browser, console_process):
     """/docs and /redoc render with every request to another host blocked."""
-    pg = browser.new_page(viewport=VIEWPORT)
+    pg = new_page(browser)
     foreign: list[str] = []
     local = (f"127.0.0.1:{console_process.api_port}",)
 
@@ -225,10 +227,11 @@ def test_the_docs_work_offline(browser, console_process):
     pg.route("**/*", route)
     try:
         pg.goto(console_process.api_url + "/docs")
-        pg.wait_for_selector("text=/api/status", timeout=90_000)
+        # (a "text=/.../" selector is a regular expression: the text is matched literally)
+        pg.get_by_text("/api/status").first.wait_for(timeout=BROWSER_STEP_S * 1000)
         assert pg.locator(".opblock").count() > 10  # the operations, rendered
         pg.goto(console_process.api_url + "/redoc")
-        pg.wait_for_selector("text=/api/control/take", timeout=90_000)
+        pg.get_by_text("/api/control/take").first.wait_for(timeout=BROWSER_STEP_S * 1000)
         assert foreign == [], foreign
     finally:
         pg.close()
@@ -239,7 +242,7 @@ def test_beyond_loopback_the_page_needs_the_token(browser, tmp_path_factory):
     proc = ConsoleProcess(host="127.0.0.2", token=token)
     proc.start()
     try:
-        pg = browser.new_page(viewport=VIEWPORT)
+        pg = new_page(browser)
         pg.goto(proc.viewer_url)
         assert "needs its token" in pg.inner_text("body") and "E-STOP" not in \
             pg.inner_text("body")
@@ -247,7 +250,7 @@ def test_beyond_loopback_the_page_needs_the_token(browser, tmp_path_factory):
         pg.click("button[type=submit]")
         pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
                              "!document.body.innerText.includes('Connecting')",
-                             timeout=90_000)
+                             timeout=BROWSER_STEP_S * 1000)
         assert "token" not in pg.url  # the token left the address bar
         take_control(pg)
         pg.close()

@@ -515,3 +515,36 @@ def test_inputs_are_shown_disabled_to_every_page_but_the_holder(ui, console, ser
     assert msg.updates == {"disabled": True}  # ... still goes out as the control's message
     assert ui.panels.buttons["enable"]._impl.props.disabled is True
     assert "page 1" in ui.panels.control.line.content
+
+
+def test_a_page_that_takes_control_is_told_so_and_gets_its_inputs(ui, console, server,
+                                                                   monkeypatch):
+    """Page 5, with a websocket of its own, takes control: its "this page" line says it is in
+    control, and every input (a display-only one such as the calibration's progress bar is
+    never gated) goes to it with its own ``disabled`` state."""
+    from viser import _messages as vmsg
+
+    from console.surface.access import Client
+
+    control = ui.panels.control
+    control.refresh()  # every input built so far is gated now
+    assert control._gated and all(hasattr(h._impl.props, "disabled")
+                                  for h in control._gated.values())
+    assert ui.panels.calibration_tab.progress._impl.uuid not in control._gated
+    sent: list = []
+
+    class Page:
+        client_id = 5
+        _websock_connection = type("Conn", (), {"queue_message": staticmethod(sent.append)})
+
+    class Line:
+        content = ""
+
+    monkeypatch.setattr(server, "get_clients", lambda: {5: Page})
+    control._clients[5] = me = Client.page(5, "127.0.0.1:5555")
+    control._lines[5] = line = Line()
+    console.operator.take(me, confirm=True)
+    assert "you are in control" in line.content and "page 5" in control.line.content
+    own = {m.uuid: m.updates["disabled"] for m in sent if isinstance(m, vmsg.GuiUpdateMessage)}
+    assert set(own) == set(control._gated)
+    assert own[ui.panels.buttons["enable"]._impl.uuid] is False

@@ -175,6 +175,9 @@ class PageControl:
         for uuid, handle in list(self.server.gui._gui_input_handle_from_uuid.items()):
             if uuid in self.always or uuid in self._gated:
                 continue
+            if not hasattr(handle._impl.props, "disabled"):  # shows only (a progress bar)
+                self.always.add(uuid)
+                continue
             self._gated[uuid] = handle
             original = handle._queue_update
 
@@ -202,8 +205,7 @@ class PageControl:
                     uuid, {"disabled": bool(handle._impl.props.disabled)}))
 
     def _holder_changed(self, previous, new) -> None:
-        for handle in list(self._gated.values()):
-            self._send_disabled(handle)
+        # Every page learns who it is first: what it may do is said even if a later step fails.
         if self.line is not None:
             self.line.content = self._line_md()
         for cid, md in list(self._lines.items()):
@@ -211,6 +213,8 @@ class PageControl:
                 md.content = self._page_md(cid)
             except Exception:  # that page is closing
                 pass
+        for handle in list(self._gated.values()):
+            self._send_disabled(handle)
 
     # ------------------------------------------------------------------ pages
     def _connected(self, client: viser.ClientHandle) -> None:
