@@ -16,7 +16,7 @@ from console.control.safety import SafetyEvent
 from console.loop import Snapshot
 from console.session import Recorder, SessionError, load_session, resolve
 from console.session import schema as sch
-from console.session.reader import read_samples
+from console.session.reader import gaps_in_words, read_samples
 
 NAMES = ("Bony Labyrinth", "Facial Nerve", "Sigmoid Sinus")
 T0 = 100.0
@@ -236,6 +236,57 @@ def test_stream_cut_anywhere_reads_up_to_the_last_complete_batch(tmp_path):
     # Without its end-of-stream marker (killed after the last flush) nothing is lost.
     cut.write_bytes(data[:-8])
     assert read_samples(cut)[0].num_rows == 600
+
+
+def test_a_flipped_byte_is_a_damaged_batch_never_good_data(tmp_path):
+    """Every batch carries its checksum: a byte flipped anywhere in the sample stream leaves
+    out its batch (or cuts the stream there); no row read back differs from what was
+    recorded, and the session says which batch was damaged and where ticks are missing."""
+    loop = FakeLoop()
+    rec = recorder(tmp_path, flush_s=0.05)
+    folder = rec.start(loop)
+    for k, s in enumerate(snapshots(600, seed=3)):
+        loop.emit(s)
+        if k % 150 == 149:
+            time.sleep(0.1)
+    rec.stop()
+    path = folder / "samples.arrows"
+    data = path.read_bytes()
+    full, info = read_samples(path)
+    assert info["unchecked"] == 0 and info["damaged"] == [] and info["batches"] >= 4
+    good = full.to_pandas().set_index("tick")
+    schema_end = len(full.schema.serialize())  # (a flip there is the schema's, no batch's)
+    rng = np.random.default_rng(0)
+    damaged_seen = 0
+    for off in sorted(rng.integers(schema_end, len(data) - 8, 120)):
+        bad = bytearray(data)
+        bad[off] ^= 0x10
+        path.write_bytes(bytes(bad))
+        t, inf = read_samples(path, NAMES)
+        got = t.to_pandas().set_index("tick")
+        # (pandas: NaN equals NaN in the same place)
+        assert got.equals(good.loc[got.index]), off  # never a changed row
+        if inf["damaged"]:
+            damaged_seen += 1
+            assert t.num_rows == 600 - inf["damaged_rows"] and not inf["truncated"]
+    assert damaged_seen > 10  # the checksum, not the decoder, caught most flips
+    # A whole session: its problems name the batch, its gaps say where ticks are missing.
+    n_batches = info["batches"]
+    for off in sorted(rng.integers(schema_end, len(data) - 8, 400)):
+        bad = bytearray(data)
+        bad[off] ^= 0x01
+        path.write_bytes(bytes(bad))
+        damaged = read_samples(path, NAMES)[1]["damaged"]
+        if damaged and 0 < damaged[0] < n_batches - 1:  # (inside: ticks on both sides)
+            break
+    else:
+        pytest.fail("no flip inside the stream that a checksum catches")
+    session = load_session(folder)
+    assert any(f"damaged batch(es) (checksum mismatch: batch {damaged[0]})" in p
+               for p in session.problems), session.problems
+    (gap,) = [g for g in session.gaps if g["kind"] == "damaged"]
+    assert gap["ticks_missing"] == full.to_batches()[damaged[0]].num_rows
+    assert "where the file is damaged" in gaps_in_words(session.gaps)
 
 
 def test_queue_overflow_is_counted_reported_and_a_gap(tmp_path):

@@ -11,6 +11,8 @@ their last complete line. It is then ``complete == False`` and ``truncated == Tr
   sample's wall time (real-time sessions; the data after the last flush is gone, and when
   the process died after that is not recorded anywhere).
 * ``dropped``: tick indices missing inside the stream (the recorder's queue overflowed).
+* ``damaged``: tick indices missing where a samples batch failed its checksum and was left
+  out (``problems`` names the batches).
 * ``late``: consecutive samples further apart than 5 periods (real time: the loop missed its
   slots or stalled).
 """
@@ -35,9 +37,16 @@ def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
     """The complete record batches of an Arrow IPC stream file, and what was wrong.
 
     Returns the table (empty, with the schema of ``anatomies`` when not even the schema
-    survived) and ``{"batches", "truncated", "error", "bytes_read", "bytes"}``.
+    survived) and ``{"batches", "truncated", "error", "bytes", "ended", "damaged",
+    "damaged_rows", "damaged_at_row", "unchecked"}``. A batch whose checksum
+    (:func:`schema.batch_checksum`) does not match what was decoded is left out, never read
+    as good data: ``damaged`` lists
+    its index in the stream (0-based), ``damaged_rows`` counts its rows, ``damaged_at_row``
+    the row of the returned table where it would have been; ``unchecked``
+    counts the batches that carry no checksum (recordings of format 1 have none).
     """
-    info = {"batches": 0, "truncated": False, "error": None, "bytes": 0, "ended": False}
+    info = {"batches": 0, "truncated": False, "error": None, "bytes": 0, "ended": False,
+            "damaged": [], "damaged_rows": 0, "damaged_at_row": [], "unchecked": 0}
     batches: list[pa.RecordBatch] = []
     schema = None
     if not path.is_file():
@@ -49,12 +58,20 @@ def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
             try:
                 reader = pa.ipc.open_stream(f)
                 schema = reader.schema
+                index = 0
                 while True:
                     try:
-                        batches.append(reader.read_next_batch())
+                        got = reader.read_next_batch_with_custom_metadata()
                     except StopIteration:
                         info["ended"] = True
                         break
+                    if _batch_is_good(got.batch, got.custom_metadata, info):
+                        batches.append(got.batch)
+                    else:
+                        info["damaged"].append(index)
+                        info["damaged_rows"] += got.batch.num_rows
+                        info["damaged_at_row"].append(sum(b.num_rows for b in batches))
+                    index += 1
             except (pa.ArrowInvalid, OSError, EOFError, pa.ArrowException) as exc:
                 info["truncated"] = True
                 info["error"] = str(exc)
@@ -63,6 +80,17 @@ def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
         schema = sch.schema(anatomies or [])
     table = pa.Table.from_batches(batches, schema=schema)
     return table, info
+
+
+def _batch_is_good(batch: pa.RecordBatch, metadata, info: dict) -> bool:
+    """Whether ``batch`` matches the checksum in its custom ``metadata`` (a batch without one
+    is counted in ``info["unchecked"]`` and kept: format 1 had none)."""
+    key = sch.BATCH_CHECKSUM_KEY.encode()
+    stored = None if metadata is None else dict(metadata).get(key)
+    if stored is None:
+        info["unchecked"] += 1
+        return True
+    return stored.decode("ascii", "replace") == sch.batch_checksum(batch)
 
 
 def read_events(path: Path) -> tuple[list[dict], dict]:
@@ -198,6 +226,14 @@ def load_session(path) -> Session:
     if sinfo["truncated"]:
         problems.append(f"{SAMPLES_FILE}: read {sinfo['batches']} complete batches; the rest "
                         f"is cut ({sinfo['error']})")
+    if sinfo["damaged"]:
+        problems.append(f"{SAMPLES_FILE}: {len(sinfo['damaged'])} damaged batch(es) (checksum "
+                        f"mismatch: batch {', '.join(map(str, sinfo['damaged']))}); their "
+                        f"{sinfo['damaged_rows']} samples are left out")
+    version = meta.get("format_version")
+    if sinfo["unchecked"] and isinstance(version, int) and version >= 2:
+        problems.append(f"{SAMPLES_FILE}: {sinfo['unchecked']} batch(es) without a checksum "
+                        f"in a format-{version} recording: they could not be verified")
     if "nearest_index" in samples:
         names = np.array(list(anatomies) + [None], dtype=object)
         idx = samples["nearest_index"].to_numpy().astype(np.int64)
@@ -214,7 +250,7 @@ def load_session(path) -> Session:
     has_stop = bool((events["kind"] == "recording_stop").any())
     complete = bool(meta.get("complete")) and has_stop
     truncated = not complete
-    gaps = _gaps(meta, samples, events, complete, path)
+    gaps = _gaps(meta, samples, events, complete, path, set(sinfo["damaged_at_row"]))
     if truncated:
         problems.append("the recording did not end cleanly (no end marker): it was cut "
                         "short, e.g. by a crash")
@@ -222,7 +258,9 @@ def load_session(path) -> Session:
 
 
 def _gaps(meta: dict, samples: pd.DataFrame, events: pd.DataFrame, complete: bool,
-          path: Path) -> list[dict]:
+          path: Path, damaged_at_row: set[int] = frozenset()) -> list[dict]:
+    """The gaps of the module docstring; ticks missing where a damaged batch was left out
+    (rows ``damaged_at_row``) are kind ``damaged``, not ``dropped``."""
     gaps: list[dict] = []
     dt = float(meta.get("dt_s") or 1e-3)
     if len(samples):
@@ -230,7 +268,8 @@ def _gaps(meta: dict, samples: pd.DataFrame, events: pd.DataFrame, complete: boo
         t = samples["t_s"].to_numpy()
         d = np.diff(tick)
         for j in np.flatnonzero(d > 1):
-            gaps.append({"kind": "dropped", "t_s": float(t[j + 1]),
+            gaps.append({"kind": "damaged" if j + 1 in damaged_at_row else "dropped",
+                         "t_s": float(t[j + 1]),
                          "after_tick": int(tick[j]), "ticks_missing": int(d[j] - 1)})
         if meta.get("time_base") == "clock":
             dtt = np.diff(t)
@@ -331,6 +370,11 @@ def gaps_in_words(gaps: list[dict]) -> str:
         where = ", ".join(f"{g['t_s']:.2f} s" for g in dropped[:3])
         more = f" and {len(dropped) - 3} more places" if len(dropped) > 3 else ""
         parts.append(f"{n} tick(s) dropped in {len(dropped)} place(s) (at {where}{more})")
+    damaged = [g for g in gaps if g["kind"] == "damaged"]
+    if damaged:
+        n = sum(g["ticks_missing"] for g in damaged)
+        where = ", ".join(f"{g['t_s']:.2f} s" for g in damaged[:3])
+        parts.append(f"{n} tick(s) left out where the file is damaged (before {where})")
     late = [g for g in gaps if g["kind"] == "late"]
     if late:
         worst = max(late, key=lambda g: g["duration_s"])

@@ -85,7 +85,7 @@ from . import schema as sch
 log = logging.getLogger("vfconsole.session")
 
 FORMAT = "vfconsole-session"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: every samples batch carries its checksum (docs/formats.md)
 SAMPLES_FILE = "samples.arrows"
 EVENTS_FILE = "events.jsonl"
 META_FILE = "meta.json"
@@ -538,9 +538,7 @@ class Recorder:
             records += self._loop_event_records(tick, evs)
         if snaps:
             batch, derived = self._batch(snaps)
-            self._writer.write_batch(batch)
-            self._sink_file.flush()
-            os.fsync(self._sink_file.fileno())
+            self._write_batch(batch)
             self.samples += n
             self.batches += 1
             records += derived
@@ -554,6 +552,13 @@ class Recorder:
         if records:
             records.sort(key=lambda r: r["t_s"])
             self._write_events(records)
+
+    def _write_batch(self, batch: pa.RecordBatch) -> None:
+        """Append ``batch`` to the sample stream with its checksum, and make it durable."""
+        self._writer.write_batch(batch, custom_metadata={
+            sch.BATCH_CHECKSUM_KEY: sch.batch_checksum(batch)})
+        self._sink_file.flush()
+        os.fsync(self._sink_file.fileno())
 
     def _batch(self, S: list) -> tuple[pa.RecordBatch, list[dict]]:
         """Columns of the snapshots ``S``, and the edges they show (state, enable, e-stop)."""

@@ -15,8 +15,19 @@ that anatomy newly damaged this tick.
 from __future__ import annotations
 
 import re
+import zlib
 
 import pyarrow as pa
+
+#: Each samples batch's custom metadata key: the CRC-32 of the batch (docs/formats.md).
+BATCH_CHECKSUM_KEY = "crc32"
+
+
+def batch_checksum(batch: pa.RecordBatch) -> str:
+    """CRC-32 (8 hex digits) of ``batch``'s uncompressed Arrow IPC message: what the recorder
+    stores with the batch and the reader recomputes from what it decoded, so a flipped byte
+    anywhere in the batch (its data, its compression frame or its checksum) shows."""
+    return f"{zlib.crc32(batch.serialize()):08x}"
 
 #: Columns that do not depend on the anatomies: (name, arrow type, unit, description).
 BASE_COLUMNS: list[tuple[str, pa.DataType, str, str]] = [
