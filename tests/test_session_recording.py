@@ -185,15 +185,24 @@ def test_every_field_round_trips(tmp_path):
     assert resolve(folder.name[:10], tmp_path / "sessions") == folder
 
 
-def test_stream_cut_anywhere_reads_up_to_the_last_complete_batch(tmp_path):
+def record_in_batches(tmp_path, seed: int, n: int = 600, per_batch: int = 150):
+    """The folder of a recording of ``n`` snapshots in at least ``n / per_batch`` batches
+    (after each ``per_batch`` snapshots it waits until the recorder has written them)."""
     loop = FakeLoop()
     rec = recorder(tmp_path, flush_s=0.05)
     folder = rec.start(loop)
-    for k, s in enumerate(snapshots(600, seed=1)):
+    for k, s in enumerate(snapshots(n, seed=seed)):
         loop.emit(s)
-        if k % 150 == 149:
-            time.sleep(0.1)
+        if k % per_batch == per_batch - 1:
+            deadline = time.monotonic() + 60
+            while rec.samples < k + 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
     rec.stop()
+    return folder
+
+
+def test_stream_cut_anywhere_reads_up_to_the_last_complete_batch(tmp_path):
+    folder = record_in_batches(tmp_path, seed=1)
     data = (folder / "samples.arrows").read_bytes()
     full, info = read_samples(folder / "samples.arrows")
     assert info["ended"] and not info["truncated"] and full.num_rows == 600
@@ -242,14 +251,7 @@ def test_a_flipped_byte_is_a_damaged_batch_never_good_data(tmp_path):
     """Every batch carries its checksum: a byte flipped anywhere in the sample stream leaves
     out its batch (or cuts the stream there); no row read back differs from what was
     recorded, and the session says which batch was damaged and where ticks are missing."""
-    loop = FakeLoop()
-    rec = recorder(tmp_path, flush_s=0.05)
-    folder = rec.start(loop)
-    for k, s in enumerate(snapshots(600, seed=3)):
-        loop.emit(s)
-        if k % 150 == 149:
-            time.sleep(0.1)
-    rec.stop()
+    folder = record_in_batches(tmp_path, seed=3)
     path = folder / "samples.arrows"
     data = path.read_bytes()
     full, info = read_samples(path)
