@@ -1,17 +1,19 @@
 """Benchmark: distance-field build, ours against scipy's exact EDT, side by side in one run.
 
 1. All critical anatomies of ``stacks/ear3_512`` (512×512×505, 0.096 mm): wall time of the
-   build (loading the PNG stack is timed apart), peak memory, stored bytes.
-   Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored. ``build_sdf`` alone: the segmentation's content
-   hash (the cache key, which :func:`load_or_build` computes before building) is timed apart.
-   Accuracy of the stored two-level field (``--no-accuracy`` skips it): at every voxel centre
-   of every anatomy's crop, against the exact full-resolution field of the same mask (the
-   one-level kernel, :func:`console.anatomy.edt.signed_distance`): the largest error where the
-   fine level is alone (should be the int16 half step, 0.5 µm), the distance up to which every
-   voxel is exact, and over the fixture-relevant rest (exact SDF < τf max + burr max = 10 mm)
-   the largest over- and underestimate and the p99 |error|; per anatomy and the worst. The
-   same for RT143_256 (stride 2). Voxel centres suffice: between them both fields are
-   trilinear in each fine cell, and the blend only weights the coarse error down.
+   build (loading the PNG stack is timed apart), peak memory, stored bytes, side by side with
+   the exact reference (the one-level ``stride=1`` build) and, with ``--baseline-rev REV``,
+   the same build of the code at git revision REV (run from ``git archive`` of its
+   ``console/`` in a temporary folder). Targets: ≤ 3 s on 2 cores, ≤ 0.5 GB stored.
+   ``build_sdf`` alone: the segmentation's content hash (the cache key, which
+   :func:`load_or_build` computes before building) is timed apart.
+   Accuracy of the stored field (``--no-accuracy`` skips it), on ``ear3_512`` and
+   ``labelmaps/jhu_011.seg.nrrd``, every critical anatomy, by
+   :func:`console.anatomy.accuracy.compare_with_exact`: at every voxel centre with exact SDF
+   ≤ 10 mm (τf max + burr max), the signed distance error against the exact signed EDT of
+   the same crop and the angle between the query's direction and the exact field's gradient
+   (away from medial-axis ridges; the points left out are counted). Targets: |error| ≤ 0.02
+   mm, angle p99 ≤ 1°, max ≤ 5°.
 2. One label of a 256³ volume (``stacks/RT143_256``, Facial Nerve by default): the signed
    distance by ``scipy.ndimage.distance_transform_edt`` (outside − inside, the same half-voxel
    convention) on the whole volume, against ours on the same label, both on the whole volume
@@ -22,6 +24,7 @@ median of ``--repeat`` runs. Compilation is not timed: numba's disk cache is fil
 each child loads the kernels on a tiny input before the clock starts.
 
     python bench/sdf_build.py [--data DIR] [--label "Facial Nerve"] [--repeat 3]
+        [--baseline-rev REV]
 """
 
 from __future__ import annotations
@@ -77,19 +80,24 @@ def _child(task: str, data: str, label: str, margin: float, out):
 
     labels = read_label_table(Path(data) / "anatomy/labels.csv")
     if task == "accuracy":
+        from console.anatomy.sources import load_source
+
         ear = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
-        rt = read_png_stack(Path(data) / "anatomy/stacks/RT143_256", labels, 0.192198)
         t = time.perf_counter()
-        rows = {"ear3_512": _accuracy(ear, margin), "RT143_256": _accuracy(rt, margin)}
+        rows = {"ear3_512": _accuracy(ear, margin)}
+        del ear
+        jhu = load_source(Path(data) / "anatomy/labelmaps/jhu_011.seg.nrrd")
+        rows["jhu_011"] = _accuracy(jhu, margin)
         out.put({"wall_s": time.perf_counter() - t, **rows})
         return
-    if task == "ear3_512":
+    if task in ("ear3_512", "ear3_512_exact"):
         t = time.perf_counter()
         seg = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
         load_s = time.perf_counter() - t
         rss0 = _rss_mb()
         t = time.perf_counter()
-        fields = build_sdf(seg, margin_mm=margin, progress=False)
+        fields = build_sdf(seg, margin_mm=margin, progress=False,
+                           stride=1 if task == "ear3_512_exact" else None)
         wall = time.perf_counter() - t
         t = time.perf_counter()
         seg.content_hash()
@@ -119,35 +127,69 @@ def _child(task: str, data: str, label: str, margin: float, out):
 
 
 def _accuracy(seg, margin) -> dict:
-    """Errors of the stored two-level field against the exact field, per anatomy (see above)."""
-    import numpy as np
-
-    from console.anatomy.edt import signed_distance
-    from console.anatomy.sdf import _crop_mask, build_sdf, reconstruct_levels
+    """The stored field against the exact one, per anatomy and pooled (see above)."""
+    from console.anatomy.accuracy import compare_with_exact
+    from console.anatomy.sdf import build_sdf
 
     fields = build_sdf(seg, margin_mm=margin, progress=False)
-    rows = {}
+    rows, pooled = {}, None
     for name in fields.names:
-        lv = fields.levels(name)
-        start = np.asarray(lv["crop_start"])
-        mask = _crop_mask(seg, name, start, start + np.asarray(lv["crop_shape"]))
-        ref = signed_distance(mask, seg.spacing_mm)
-        values, _, weight = reconstruct_levels(fields, name)
-        fine = weight >= 1.0
-        rest = ~fine & (ref < 10.0)
-        err = (values - ref)[rest]
-        rows[name] = {
-            "fine_max_um": float(np.abs(values[fine] - ref[fine]).max() * 1e3) if fine.any()
-            else 0.0,
-            "exact_below_mm": float(ref[~fine].min()) if (~fine).any() else float("inf"),
-            "inside_all_exact": bool(fine[ref < 0].all()),
-            "over_mm": float(err.max()) if err.size else 0.0,
-            "under_mm": float(-err.min()) if err.size else 0.0,
-            "p99_mm": float(np.percentile(np.abs(err), 99)) if err.size else 0.0,
-            "stride": lv["coarse_stride"],
-        }
-        del ref, values, weight, mask
+        c = compare_with_exact(fields, seg, name, zone_mm=margin)
+        rows[name] = {**c.summary(), "stride": fields.levels(name)["coarse_stride"]}
+        pooled = c if pooled is None else pooled.merge(c)
+    rows["all"] = {**pooled.summary(), "stride": rows[fields.names[0]]["stride"]}
     return rows
+
+
+_BASELINE_CHILD = """
+import json, sys, time
+from pathlib import Path
+import numpy as np
+from console.anatomy.labels import read_label_table
+from console.anatomy.png_stack import read_png_stack
+from console.anatomy.sdf import build_sdf
+from console.anatomy.segmentation import Segment, Segmentation
+data, margin = sys.argv[1], float(sys.argv[2])
+lab = np.zeros((24, 24, 24), np.uint8)
+lab[9:14, 9:14, 9:14] = 1
+for stride in (1, 4):
+    seg = Segmentation([lab, lab.copy()], [Segment("x", 1, (0, 1), (1, 1, 1))],
+                       np.diag([0.1] * 3 + [1.0]))
+    build_sdf(seg, margin_mm=0.5, progress=False, stride=stride).query_batch(np.zeros((2, 3)))
+labels = read_label_table(Path(data) / "anatomy/labels.csv")
+seg = read_png_stack(Path(data) / "anatomy/stacks/ear3_512", labels)
+t = time.perf_counter()
+fields = build_sdf(seg, margin_mm=margin, progress=False)
+wall = time.perf_counter() - t
+print(json.dumps({"wall_s": wall, "stored_bytes": fields.stored_bytes,
+                  "anatomies": len(fields.names)}))
+"""
+
+
+def measure_baseline(rev: str, data: str, margin: float, repeat: int) -> dict:
+    """The ear3_512 build of the code at git revision ``rev`` (its ``console/`` extracted to a
+    temporary folder and imported from there), median of ``repeat`` fresh processes after one
+    that fills its numba cache."""
+    import subprocess
+    import tempfile
+
+    root = HERE.parent
+    tmp = Path(tempfile.mkdtemp(prefix="sdf-baseline-"))
+    archive = subprocess.run(["git", "-C", str(root), "archive", rev, "console"],
+                             check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
+    env = {**os.environ, "PYTHONPATH": str(tmp)}
+    runs = []
+    for n in range(repeat + 1):
+        res = subprocess.run([sys.executable, "-c", _BASELINE_CHILD, data, str(margin)],
+                             check=True, capture_output=True, text=True, env=env, cwd=tmp)
+        if n:  # the first run compiles the revision's kernels into its own cache
+            runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    best = dict(runs[0])
+    best["wall_s"] = statistics.median(r["wall_s"] for r in runs)
+    best["runs_s"] = [round(r["wall_s"], 4) for r in runs]
+    best["rev"] = rev
+    return best
 
 
 def measure(task, data, label, margin, repeat):
@@ -175,6 +217,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--scipy-repeat", type=int, default=1)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--baseline-rev", default=None,
+                    help="also build ear3_512 with the code at this git revision (the old build)")
     ap.add_argument("--no-accuracy", action="store_true",
                     help="skip the accuracy check against the exact field (≈1 min, 4 GB)")
     args = ap.parse_args()
@@ -183,12 +227,16 @@ def main() -> int:
     measure("ours_cropped", args.data, args.label, args.margin, 1)
 
     ear = measure("ear3_512", args.data, args.label, args.margin, args.repeat)
+    exact = measure("ear3_512_exact", args.data, args.label, args.margin, args.repeat)
+    old = (None if args.baseline_rev is None else
+           measure_baseline(args.baseline_rev, args.data, args.margin, args.repeat))
     scipy_res = measure("scipy", args.data, args.label, args.margin, args.scipy_repeat)
     full = measure("ours_full", args.data, args.label, args.margin, args.repeat)
     crop = measure("ours_cropped", args.data, args.label, args.margin, args.repeat)
     acc = None if args.no_accuracy else measure("accuracy", args.data, args.label, args.margin,
                                                  1)
-    doc = {"ear3_512": ear, "scipy_256": scipy_res, "ours_full_256": full,
+    doc = {"ear3_512": ear, "ear3_512_exact": exact, "ear3_512_old": old,
+           "scipy_256": scipy_res, "ours_full_256": full,
            "ours_cropped_256": crop, "cpus": os.cpu_count(),
            "ratio_full": scipy_res["wall_s"] / full["wall_s"],
            "ratio_cropped": scipy_res["wall_s"] / crop["wall_s"], "accuracy": acc}
@@ -200,6 +248,16 @@ def main() -> int:
           f"build {ear['wall_s']:.2f} s (median of {ear['runs_s']}; target <= 3 s), "
           f"peak +{ear['peak_extra_mb']:.0f} MB, stored {ear['stored_bytes'] / 1e9:.3f} GB "
           f"(target <= 0.5 GB); PNG load {ear['load_s']:.2f} s (not in the build time)")
+    print(f"  exact reference (stride 1, one level): build {exact['wall_s']:.2f} s (median of "
+          f"{exact['runs_s']}), peak +{exact['peak_extra_mb']:.0f} MB, stored "
+          f"{exact['stored_bytes'] / 1e9:.3f} GB; ours/exact: build "
+          f"{ear['wall_s'] / exact['wall_s']:.2f}x, stored "
+          f"{ear['stored_bytes'] / exact['stored_bytes']:.2f}x")
+    if old:
+        print(f"  old build (git {old['rev']}): {old['wall_s']:.2f} s (median of "
+              f"{old['runs_s']}), stored {old['stored_bytes'] / 1e9:.3f} GB; new/old: build "
+              f"{ear['wall_s'] / old['wall_s']:.2f}x, stored "
+              f"{ear['stored_bytes'] / old['stored_bytes']:.2f}x")
     print(f"  content hash of the segmentation {ear['hash_s']:.2f} s: not in the build time "
           "(build_sdf takes it from its caller; load_or_build computes it first, as the cache "
           "key, so a console start that misses the cache pays build + hash)")
@@ -212,23 +270,18 @@ def main() -> int:
           f"peak +{crop['peak_extra_mb']:.0f} MB   ratio {doc['ratio_cropped']:.0f}x "
           "(target >= 100x)")
     if acc:
-        for source in ("ear3_512", "RT143_256"):
+        for source in ("ear3_512", "jhu_011"):
             rows = acc[source]
-            print(f"{source} accuracy of the stored field vs the exact field (voxel centres; "
-                  f"coarse stride {next(iter(rows.values()))['stride']}):")
+            print(f"{source}: the stored field vs the exact field at every voxel centre with "
+                  f"exact SDF <= {args.margin} mm (coarse stride {rows['all']['stride']}; "
+                  "targets |error| <= 0.02 mm, angle p99 <= 1 deg, max <= 5 deg):")
             for name, r in rows.items():
-                inside = "" if r["inside_all_exact"] else " (NOT every inside voxel)"
-                print(f"  {name:<27} fine level max {r['fine_max_um']:.2f} um, exact below "
-                      f"{r['exact_below_mm']:.3f} mm{inside};"
-                      f" beyond, SDF < 10 mm: over {r['over_mm']:.4f}, under "
-                      f"{r['under_mm']:.4f}, p99 |err| {r['p99_mm']:.4f} mm")
-            worst = {key: max(r[key] for r in rows.values())
-                     for key in ("fine_max_um", "over_mm", "under_mm", "p99_mm")}
-            print(f"  worst: fine level {worst['fine_max_um']:.2f} um; exact below "
-                  f"{min(r['exact_below_mm'] for r in rows.values()):.3f} mm; over "
-                  f"{worst['over_mm']:.4f} mm (unsafe side; h/2 = "
-                  f"{'0.048' if source == 'ear3_512' else '0.096'} mm), under "
-                  f"{worst['under_mm']:.4f} mm, p99 |err| {worst['p99_mm']:.4f} mm")
+                print(f"  {name:<27} {r['points']:>10} pts, ridge {r['ridge_points']:>8} "
+                      f"({100 * r['ridge_fraction']:.2f} %); error {r['error_min_mm']:+.4f}"
+                      f"..{r['error_max_mm']:+.4f} mm (p99 |e| {r['error_abs_p99_mm']:.4f}); "
+                      f"angle p99 {r['angle_p99_deg']:.3f} max {r['angle_max_deg']:.2f} deg "
+                      f"(with ridges: p99 {r['angle_p99_all_deg']:.3f} max "
+                      f"{r['angle_max_all_deg']:.1f})")
     return 0
 
 

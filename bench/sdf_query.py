@@ -8,7 +8,12 @@ at full resolution: ``scipy.ndimage.map_coordinates`` (order 1) of each anatomy'
 point and at the six central-difference points (the same work on one level).
 Both are timed per call at points scattered near the anatomies (cold caches: each call lands
 somewhere else), median and p99 in µs and the ratio; ours also along a drill path (1 kHz
-ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs.
+ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs. Beside it, the
+exact reference: the same query on the one-level fields (``stride=1``, the exact field at
+every voxel), its timing and the largest differences from it along the path.
+Direction continuity along the drill paths: the angle between the directions 0.02 mm apart
+(every second tick), for every anatomy whose burr-surface distance is in the active zone
+(0 < d < τf max) at both ends; p99 and max. Target: p99 ≤ 3°.
 
     python bench/sdf_query.py [--source phantom|rt143|ear3] [--data DIR] [--n 20000]
 """
@@ -42,7 +47,7 @@ def load_fields(args):
         data = Path(args.data)
         seg = load_source(data / "anatomy/stacks/RT143_256", data / "anatomy/labels.csv",
                           [0.192198])
-    return seg, build_sdf(seg, progress=False)
+    return seg, build_sdf(seg, progress=False), build_sdf(seg, progress=False, stride=1)
 
 
 def scipy_query(fields, crops, p, burr_r):
@@ -82,7 +87,7 @@ def main() -> int:
     ap.add_argument("--burr-radius", type=float, default=1.0)
     args = ap.parse_args()
 
-    seg, fields = load_fields(args)
+    seg, fields, exact = load_fields(args)
     A = len(fields.names)
     rng = np.random.default_rng(0)
     # Points within a few mm of the anatomies: centres of random structure voxels + jitter.
@@ -132,6 +137,25 @@ def main() -> int:
     t_smooth = timed(ours_all_smooth, points)
     t_path = timed(ours, path)
     t_scipy = timed(baseline, points[: max(2000, args.n // 10)])
+    kernel_x = exact.kernel_args
+    dist_x, dirs_x, far_x = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
+
+    def reference(p):
+        return query_point(p, r, *kernel_x, dist_x, dirs_x, far_x, cutoff)
+
+    t_exact = timed(reference, points)
+    t_exact_path = timed(reference, path)
+    # Along the path: continuity, and the differences from the exact reference.
+    d_p, v_p, f_p, _ = fields.query_batch(path, r)
+    d_x, v_x, f_x, _ = exact.query_batch(path, r)
+    active = (~f_p) & (d_p > 0) & (d_p < TAU_F_MAX_MM)
+    both = active[2:] & active[:-2]
+    both[1999::2000] = both[1998::2000] = False  # a restart is not a step
+    cosang = np.clip(np.einsum("nai,nai->na", v_p[2:], v_p[:-2]), -1.0, 1.0)
+    step_deg = np.degrees(np.arccos(cosang[both]))
+    cosx = np.clip(np.einsum("nai,nai->na", v_p, v_x), -1.0, 1.0)
+    ref_deg = np.degrees(np.arccos(cosx[active]))
+    ref_err = np.abs(d_p - d_x)[active]
     med_o, p99_o = np.median(t_ours), np.percentile(t_ours, 99)
     med_s, p99_s = np.median(t_scipy), np.percentile(t_scipy, 99)
     print(f"{args.source}: {A} anatomies ({', '.join(fields.names)}), {len(points)} points")
@@ -141,6 +165,16 @@ def main() -> int:
           f"   p99 {np.percentile(t_path, 99):7.2f} us   (the per-tick figure)")
     print(f"  ours, smooth directions at every distance median {np.median(t_smooth):7.2f} us"
           f"   p99 {np.percentile(t_smooth, 99):7.2f} us")
+    print(f"  exact reference (stride 1) query_point median {np.median(t_exact):7.2f} us"
+          f"   p99 {np.percentile(t_exact, 99):7.2f} us; along the path p99 "
+          f"{np.percentile(t_exact_path, 99):7.2f} us; ours/exact p99 on the path "
+          f"{np.percentile(t_path, 99) / np.percentile(t_exact_path, 99):.2f}x")
+    if step_deg.size:
+        print(f"  direction change per 0.02 mm along the paths, active zone (0 < d < "
+              f"{TAU_F_MAX_MM} mm), {step_deg.size} steps: p99 {np.percentile(step_deg, 99):.3f}"
+              f" deg, max {step_deg.max():.2f} deg (target p99 <= 3 deg); against the exact "
+              f"reference on the path: angle p99 {np.percentile(ref_deg, 99):.3f} max "
+              f"{ref_deg.max():.2f} deg, |distance| max {ref_err.max():.4f} mm")
     print(f"  scipy map_coordinates (base) median {med_s:7.2f} us   p99 {p99_s:7.2f} us")
     print(f"  ratio scipy/ours: median {med_s / med_o:.0f}x, p99 {p99_s / p99_o:.0f}x; "
           f"nearest anatomy agrees on {agree * 100:.1f} % of points")

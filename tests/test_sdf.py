@@ -681,7 +681,17 @@ def fine_sphere(request):
     shape = (100, 100, 100)
     T = grid(shape, spacing=FINE, R=GEOMETRIES[request.param])
     seg = analytic_seg(shape, T, lambda p: np.linalg.norm(p, axis=1) <= 2.0)
-    return build_sdf(seg, margin_mm=2.5, progress=False, stride=coarse_stride(FINE))
+    fields = build_sdf(seg, margin_mm=2.5, progress=False, stride=coarse_stride(FINE))
+    _SEGS[id(fields)] = seg
+    return fields
+
+
+_SEGS: dict = {}
+
+
+def fields_seg(fields):
+    """The segmentation a ``fine_sphere`` was built from."""
+    return _SEGS[id(fields)]
 
 
 def test_two_level_direction_and_distance_are_continuous(fine_sphere):
@@ -704,8 +714,13 @@ def test_two_level_direction_and_distance_are_continuous(fine_sphere):
     # (trilinear cells and the blend weight let the slope exceed 1 a little; a jump would not
     # be a little)
     assert np.abs(d2[:, 0] - d1[:, 0]).max() <= 0.02 * 1.25
-    ang = angles_deg(v1[:, 0], u)
-    assert np.median(ang) <= 3.0 and np.percentile(ang, 99) <= 10.0
+    # Against the true normal: no worse than the exact (stride-1) field's direction, which
+    # inherits the mask's faceting (docs/distance-fields.md).
+    exact = build_sdf(fields_seg(fields), margin_mm=2.5, progress=False, stride=1)
+    _, v_exact, _, _ = exact.query_batch(p)
+    ang, ang_exact = angles_deg(v1[:, 0], u), angles_deg(v_exact[:, 0], u)
+    assert np.median(ang) <= np.median(ang_exact) + 0.25
+    assert np.percentile(ang, 99) <= max(np.percentile(ang_exact, 99) + 1.0, 10.0)
     # Points exactly on the blend edges and on coarse-cell faces are no special case.
     edge = 2.0 + DEFAULT_BAND_MM + BLEND_MM
     for radius in (2.0 + DEFAULT_BAND_MM, edge):
@@ -724,12 +739,18 @@ def test_fine_sphere_save_load_validate(fine_sphere, tmp_path):
     for a, b in zip(fields.query_batch(p), back.query_batch(p), strict=True):
         np.testing.assert_array_equal(a, b)
     # A brick the blend needs, removed from the table: refused on load, not read.
+    # (The int32 array holds the brick table, then the feature level: edit the table only.)
+    lv = fields.levels("shape")
+    t0 = int(fields.imeta[0, sdf_module._I_TOFF])
+    table = slice(t0, t0 + int(np.prod(fields.imeta[0, sdf_module._I_NB:sdf_module._I_NB + 3])))
+    assert lv["fine_bricks"] > 0
     bricks = np.load(folder / "bricks.npy")
-    bricks[np.flatnonzero(bricks >= 0)[len(bricks[bricks >= 0]) // 2]] = -1
+    used = t0 + np.flatnonzero(bricks[table] >= 0)
+    bricks[used[len(used) // 2]] = -1
     np.save(folder / "bricks.npy", bricks)
     with pytest.raises(SDFError, match="missing"):
         SDFSet.load(folder)
-    bricks[bricks >= 0] = 10 ** 6
+    bricks[used] = 10 ** 6
     np.save(folder / "bricks.npy", bricks)
     with pytest.raises(SDFError, match="outside its pool"):
         SDFSet.load(folder)

@@ -19,19 +19,16 @@ from numba import njit, prange
 _INF = np.inf
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
-    """Lower envelope of parabolas ``h²(x − q)² + f[q]`` (q = 0..n−1), sampled at
-    ``x = x0 + stride·t`` for t = 0..cnt−1 into ``out[t]``.
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _lower_envelope(f, n, h2, v, z, g, inv):
+    """Felzenszwalb–Huttenlocher's lower envelope of the parabolas ``h²(x − q)² + f[q]``
+    (q = 0..n−1; +inf entries take no part) into ``v`` (vertices), ``z`` (breakpoints) and
+    ``g`` (``f_p + h²p²`` per vertex); returns the last vertex's index, −1 if there is none.
 
-    Felzenszwalb–Huttenlocher's construction, with the intersection of parabolas p < q
-    ``s = ((f_q + h²q²) − (f_p + h²p²)) / (2h²(q − p))`` taken as a product with the
-    precomputed ``inv[q − p] = 1/(2h²(q − p))`` (:func:`reciprocals`; the division dominated
-    the loop) and ``f_p + h²p²`` kept per vertex in ``g``. +inf entries take no part; if all
-    are, ``out`` is +inf. ``v`` (int, n), ``z`` (float, n+1) and ``g`` (float, n) are
-    scratch.
+    The intersection of parabolas p < q, ``s = ((f_q + h²q²) − (f_p + h²p²)) / (2h²(q − p))``,
+    is taken as a product with the precomputed ``inv[q − p] = 1/(2h²(q − p))``
+    (:func:`reciprocals`; the division dominated the loop).
     """
-    h2 = h * h
     k = -1
     for q in range(n):
         fq = f[q]
@@ -54,7 +51,19 @@ def envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
         g[k] = gq
         z[k] = s
         z[k + 1] = _INF
-    if k < 0:
+    return k
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
+    """Lower envelope of parabolas ``h²(x − q)² + f[q]`` (q = 0..n−1), sampled at
+    ``x = x0 + stride·t`` for t = 0..cnt−1 into ``out[t]`` (+inf where every ``f`` is).
+
+    ``v`` (int, n), ``z`` (float, n+1) and ``g`` (float, n) are scratch; ``inv`` is
+    :func:`reciprocals` (see :func:`_lower_envelope`).
+    """
+    h2 = h * h
+    if _lower_envelope(f, n, h2, v, z, g, inv) < 0:
         for t in range(cnt):
             out[t] = _INF
         return
@@ -65,6 +74,27 @@ def envelope_at(f, n, h, v, z, g, inv, out, x0, stride, cnt):
             j += 1
         d = x - v[j]
         out[t] = h2 * d * d + f[v[j]]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def envelope_arg_at(f, n, h, v, z, g, inv, out, arg, x0, stride, cnt):
+    """:func:`envelope_at` that also gives, in ``arg[t]``, the parabola q that wins at each
+    sample (the nearest feature's line: a feature transform); −1 where every ``f`` is +inf."""
+    h2 = h * h
+    if _lower_envelope(f, n, h2, v, z, g, inv) < 0:
+        for t in range(cnt):
+            out[t] = _INF
+            arg[t] = -1
+        return
+    j = 0
+    for t in range(cnt):
+        x = x0 + stride * t
+        while z[j + 1] < x:
+            j += 1
+        q = v[j]
+        d = x - q
+        out[t] = h2 * d * d + f[q]
+        arg[t] = q
 
 
 def reciprocals(h: float, n: int) -> np.ndarray:

@@ -12,56 +12,58 @@ largest τf plus the largest burr radius, see ``DEFAULT_MARGIN_MM``), clipped to
 beyond the scanned grid (outside the CT the field is not stored: a point there gets the far
 lower bound, which only errs towards more fixture force).
 
-Storage: two levels per anatomy (why: the exact field over a 10 mm margin is ~555 M voxels for
-ear3_512's 15 anatomies, 1.1 GB and 10 s to build, although the fixture needs exactness only
-near the surface; the transform is compute-bound, so only doing less work helps):
+Storage: two levels and a feature level per anatomy (why: the exact field over a 10 mm margin
+is ~555 M voxels for ear3_512's 15 anatomies, 1.1 GB and 10 s to build; the fixture needs it
+exact wherever the burr centre can be while a force acts, SDF ≤ τf max + r_burr max: the whole
+margin; docs/distance-fields.md gives the measured alternatives):
 
 1. **Coarse level** over the whole crop: the exact fine-grid signed distance sampled at every
-   k-th voxel (``k`` = ``coarse_stride``: the largest of 4, 2, 1 with ``k·h_max ≤ 0.4 mm``,
-   so the coarse spacing is ≤ 0.4 mm whatever the scan; k = 1 means one exact level, also the
-   default for a small grid, ≤ ``ONE_LEVEL_MAX_VOXELS`` (200³; e.g. the embedded phantom,
-   whose first start then compiles only the one-level kernels), computed
-   by :func:`~console.anatomy.sparse_edt.coarse_squared_edt` (each pass evaluated only where
-   the next needs it). Between the samples it is trilinear.
+   k-th voxel (``k`` = ``coarse_stride``: the largest of 4, 2, 1 with ``k·h_max ≤ 0.4 mm``;
+   k = 1 means one exact level, also the default for a small grid, ≤ ``ONE_LEVEL_MAX_VOXELS``
+   (200³; e.g. the embedded phantom, whose first start then compiles only the one-level
+   kernels)), computed by :func:`~console.anatomy.sparse_edt.coarse_squared_edt`. Between the
+   samples it is trilinear. The query reads it alone only where it puts the burr beyond
+   ``smooth_below_mm + COARSE_UNDER_MM`` (no force acts there); it places the fine band.
 2. **Fine level**: the exact full-resolution field in bricks of 8³ voxels wherever the coarse
    interpolant ``c`` is below ``band_mm + BLEND_MM`` somewhere in a coarse cell (that includes
    every anatomy's whole interior, see below), computed by
    :func:`~console.anatomy.sparse_edt.band_signed_distance_into`, whose windows come from the
-   coarse level (a voxel's nearest feature is within its distance, which the coarse samples
-   bound by Lipschitz continuity). Stored as a brick index table over the crop's brick grid
-   (int32, −1 = none) and a pool of int16 bricks.
+   feature level's distances (a voxel's nearest feature is within its distance, which the
+   lattice samples bound by Lipschitz continuity). Stored as a brick index table over the
+   crop's brick grid (int32, −1 = none) and a pool of int16 bricks.
+3. **Feature level**: at every ``kf``-th voxel (:func:`feature_stride`) the nearest inside voxel
+   (a feature transform, the same passes as the coarse level), packed as an int32 index into
+   the anatomy's box. At a point the query takes the features of the 3×3×3 nearest lattice
+   nodes as candidates: ``F* = min |p − f| − h_min/2`` is a distance to a real inside voxel
+   (never below the exact field) and the exact field wherever a candidate is the nearest
+   feature, at every distance; the central-difference samples use the same candidates.
 
-The field at a point is ``c`` where ``c ≥ band_mm + BLEND_MM``, the fine trilinear value ``F``
-where ``c ≤ band_mm``, and ``c + w·(F − c)``, ``w = (band_mm + BLEND_MM − c)/BLEND_MM``,
+The field at a point is ``F*`` where ``c ≥ band_mm + BLEND_MM``, the fine trilinear value ``F``
+where ``c ≤ band_mm``, and ``F* + w·(F − F*)``, ``w = (band_mm + BLEND_MM − c)/BLEND_MM``,
 between: ``c`` is continuous in position, so the blend weight, the field and its central
 differences (the direction) are continuous across the transition. Every point with
 ``c < band_mm + BLEND_MM`` lies in a coarse cell whose fine bricks are stored (checked at
 build and load).
 
-Accuracy (asserted in tests/test_sdf.py, measured by bench/sdf_build.py):
+Accuracy (asserted in tests/test_sdf.py and tests/test_sdf_exact_zone.py, measured by
+bench/sdf_build.py through :mod:`console.anatomy.accuracy`):
 
-* Where ``c ≤ band_mm`` (default 0.8 mm) the values are those of the exact full-resolution field
-  (the same kernel arithmetic; int16 at 1 µm). Every point inside an anatomy is there: ``c`` at
-  an inside point is below the coarse cell diagonal ``D = k·|h|`` (≤ 0.69 mm < band_mm, by
-  the field's 1-Lipschitz continuity between voxel centres), so interiors, where trilinear
-  interpolation would cut the cusp on the medial axis (overestimate the SDF by up to ≈0.23 mm
-  at k = 4: unsafe), are always exact. Points with exact SDF ≤ band_mm − D are exact too
-  (in practice up to band_mm − 0.23 mm: the coarse error near the surface).
-* Elsewhere (outside, ≥ ≈0.8 mm from the surface) the coarse interpolant of the exact samples
-  *overestimates* the exact field only through the convexity of each nearest-feature cone,
-  ``≤ Σ_a (k·h_a)²/8 · 2/ρ ≈ (k·h)²/(4ρ)`` at distance ρ from the feature; the kinks of a
-  distance field outside an anatomy (medial axes, concave parts) are minima of cones, where
-  interpolation only underestimates (more force: safe). Measured on ear3_512 (k = 4, all 15
-  anatomies) and RT143_256 (k = 2, all anatomies) with the defaults: the stored field
-  overestimates by ≤ 0.031 mm (< h/2 = 0.048 mm; the coarse level alone by ≤ 0.046 mm, in
-  the blend zone where it is weighted down) and underestimates by ≤ 0.20 mm (at ridges of the
-  field), p99 |error| ≤ 0.05 mm; every anatomy is exact up to ≥ 0.75 mm from its surface.
-  ``COARSE_OVER_MM`` and ``COARSE_UNDER_MM`` state the asserted bounds.
+* Where ``c ≤ band_mm`` (default 1.6 mm) the values are those of the exact full-resolution
+  field (the same kernel arithmetic; int16 at 1 µm). Every point inside an anatomy is there:
+  ``c`` at an inside point is below the coarse cell diagonal ``D = k·|h|`` (≤ 0.69 mm <
+  band_mm, by the field's 1-Lipschitz continuity between voxel centres), so interiors are
+  always exact.
+* Elsewhere the feature level: at voxel centres the exact field up to the candidates' rare
+  misses (measured on jhu_011 ≤ +0.018 mm, the direction against the exact field's gradient
+  p99 ≤ 0.3°, max 2.8–7.4° per anatomy away from medial-axis ridges; docs/distance-fields.md).
+* The coarse level alone (read only beyond the force's reach) overestimates the exact field
+  by ≤ ``COARSE_OVER_MM`` and underestimates it by ≤ ``COARSE_UNDER_MM`` (at ridges of the
+  field; asserted bounds, measured 0.031 and 0.20 mm on ear3_512 and RT143_256).
 
 Quantisation: int16 steps of 1 µm (±32.767 mm) per level, or a coarser step only for a level
 whose values span more than that (``steps_mm`` reports the coarser of an anatomy's two).
-All anatomies' levels sit in one flat int16 array and one flat int32 brick table, so one
-compiled function queries every anatomy.
+All anatomies' levels sit in one flat int16 array and one flat int32 array (brick tables and
+feature lattices), so one compiled function queries every anatomy.
 
 Query (``query_point`` / ``SDFSet.query``): at a point in the image frame (LPS mm) — not index
 space, so oblique grids work — per anatomy the distance from the burr surface
@@ -98,6 +100,7 @@ from .sparse_edt import (
     Scratch,
     band_signed_distance_into,
     coarse_squared_edt,
+    feature_bits,
     pool_index,
 )
 
@@ -106,10 +109,11 @@ assert BRICK == 8  # _fine_corner indexes bricks with shifts by 3
 DEFAULT_MARGIN_MM = 10.0  # >= TAU_F_MAX_MM (8) + BURR_RADIUS_MAX_MM (2)
 BURR_RADIUS_MAX_MM = 2.0
 STEP_MM = 1e-3  # int16 quantisation step: 1 µm
-FORMAT_VERSION = 2  # bump when the stored layout or the build algorithm changes
-DEFAULT_BAND_MM = 0.8  # exact (fine level only) where the coarse interpolant is below this
+FORMAT_VERSION = 3  # bump when the stored layout or the build algorithm changes
+DEFAULT_BAND_MM = 1.6  # exact (fine level only) where the coarse interpolant is below this
 BLEND_MM = 0.4  # width of the fine → coarse blend beyond the band
 MAX_COARSE_SPACING_MM = 0.4  # coarse stride k: the largest of 4, 2, 1 with k·h_max ≤ this
+FEATURE_STRIDE = 2  # the feature level's largest stride (see feature_stride)
 #: A segmentation grid of at most this many voxels (200³) gets one exact level by default
 #: (stride 1): it builds in a fraction of a second and stores a few tens of MB, and it needs
 #: only the one-level kernels, whose first-start compile is a third of the two-level ones'
@@ -121,12 +125,13 @@ _NO_FINE = -1.0e30  # blend edge of an anatomy without a fine level (k = 1): nev
 
 _EDGE = 1e-6  # index units
 DELTA = 1.0  # central-difference half-width, voxels (±1 voxel: smoother than ±0.5)
-_GEOM_ROWS = 10  # packed geometry: see _pack_geometry
+_GEOM_ROWS = 11  # packed geometry: see _pack_geometry
 
 # imeta columns (int64), one row per anatomy.
 _I_COFF, _I_POFF, _I_TOFF, _I_NPOOL = 0, 1, 2, 3  # data offsets of coarse level and pool,
 _I_START, _I_N, _I_M, _I_NB, _I_K = 4, 7, 10, 13, 16  # table offset, pool bricks; then 3-vecs
-_IMETA_COLS = 17
+_I_FOFF, _I_KF, _I_MF, _I_BOX, _I_BITS = 17, 18, 19, 22, 25  # the feature level (see SDFSet)
+_IMETA_COLS = 27
 # fmeta columns (float64).
 _F_STEPC, _F_STEPF, _F_BLEND, _F_INVW, _F_LO, _F_HI = 0, 1, 2, 3, 4, 7
 _FMETA_COLS = 10
@@ -176,10 +181,13 @@ class SDFSet:
         T_image_ijk: 4×4 voxel index → image (LPS mm) of the source grid.
         data: flat int16 array: per anatomy its coarse level (m0, m1, m2) C order, then its
             pool of fine bricks (count, 8, 8, 8).
-        bricks: flat int32 array: per anatomy its brick table (nb0, nb1, nb2), −1 = no brick.
-        imeta: (A, 17) int64: data offset of the coarse level, of the pool, table offset, pool
+        bricks: flat int32 array: per anatomy with two levels its brick table (nb0, nb1, nb2),
+            −1 = no brick, then its feature lattice (mf0, mf1, mf2): per node kf·t the
+            nearest inside voxel's index in the feature box, packed (``feature_bits``).
+        imeta: (A, 27) int64: data offset of the coarse level, of the pool, table offset, pool
             bricks, crop start ijk (3), crop shape n (3), coarse shape m (3), brick grid nb (3),
-            coarse stride k.
+            coarse stride k; feature lattice offset, its stride kf (0: none), its shape (3),
+            the feature box's origin in the crop (3), bits of k and of j + k in a code.
         fmeta: (A, 10) float64: coarse step, fine step (mm), blend edge (mm; coarse only at
             and beyond), 1/blend width (1/mm), bbox face box lo ijk (3), hi ijk (3).
         margin_mm: the crop margin M the fields were built with.
@@ -297,7 +305,7 @@ class SDFSet:
         a = self.index(name)
         start, shape = self.imeta[a, _I_START:_I_START + 3], self.imeta[a, _I_N:_I_N + 3]
         values = np.empty(tuple(int(s) for s in shape), np.float32)
-        _reconstruct(self.data, self.bricks, self.imeta, self.fmeta, a, values)
+        _reconstruct(*self.kernel_args, a, values)
         T = self.T_image_ijk.copy()
         T[:3, 3] = self.T_image_ijk[:3, :3] @ start + self.T_image_ijk[:3, 3]
         return values, T
@@ -396,10 +404,18 @@ class SDFSet:
             n, m, nb, k = im[_I_N:_I_N + 3], im[_I_M:_I_M + 3], im[_I_NB:_I_NB + 3], im[_I_K]
             if np.any(n < 2) or k < 1 or np.any(m != (n - 2) // k + 2):
                 return f"{name!r}: bad crop or coarse shape"
-            if np.any(nb != (n + BRICK - 1) // BRICK) and im[_I_NPOOL] > 0:
-                return f"{name!r}: bad brick grid"
-            if im[_I_NPOOL] == 0:
+            if k == 1:
+                if im[_I_NPOOL] or im[_I_KF] or np.any(nb != 0):
+                    return f"{name!r}: a one-level field with a fine or feature level"
                 continue
+            if np.any(nb != (n + BRICK - 1) // BRICK):
+                return f"{name!r}: bad brick grid"
+            if im[_I_KF] != feature_stride(k) or np.any(im[_I_MF:_I_MF + 3] != feature_shape(n, k)):
+                return f"{name!r}: bad feature lattice"
+            f0 = int(im[_I_FOFF])
+            codes = np.asarray(self.bricks[f0:f0 + int(np.prod(im[_I_MF:_I_MF + 3]))])
+            if (not 1 <= im[_I_BITS] < im[_I_BITS + 1] < 31) or codes.min() < 0:
+                return f"{name!r}: bad feature codes"
             t0, t1 = int(im[_I_TOFF]), int(im[_I_TOFF] + np.prod(nb))
             table = np.asarray(self.bricks[t0:t1])
             if table.min() < -1 or table.max() >= im[_I_NPOOL]:
@@ -425,7 +441,10 @@ def _layout_sizes(imeta: np.ndarray) -> tuple[int, int]:
         if im[_I_POFF] != off_d:
             return -1, -1
         off_d += int(im[_I_NPOOL]) * BRICK ** 3
-        off_b += int(np.prod(nb)) if im[_I_NPOOL] > 0 else 0
+        off_b += int(np.prod(nb)) if im[_I_K] > 1 else 0
+        if im[_I_FOFF] != off_b:
+            return -1, -1
+        off_b += int(np.prod(im[_I_MF:_I_MF + 3])) if im[_I_K] > 1 else 0
     return off_d, off_b
 
 
@@ -596,34 +615,76 @@ def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
     """Every anatomy's two levels, laid out in the flat arrays (see :class:`SDFSet`)."""
     scratch = Scratch()
     parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
-    tables = []
-    off_d = off_b = 0
+    # The int32 array's layout is known before the build (per anatomy with two levels its
+    # brick table over the crop's brick grid, then its feature lattice): the kernels write
+    # the feature lattices in place, which saves copying the largest part of the fields.
+    shapes = {}
+    total = 0
+    for name in names:
+        n = boxes[name][3] - boxes[name][2]
+        nb, mf = ((n + BRICK - 1) // BRICK, feature_shape(n, k)) if k > 1 else (None, None)
+        shapes[name] = (nb, mf, total)
+        total += int(np.prod(nb)) + int(np.prod(mf)) if k > 1 else 0
+    bricks = np.empty(total, np.int32)
+    off_d = 0
     for name in _progress(names, progress):
         t = time.perf_counter()
         lo, hi, start, stop = boxes[name]
-        one = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch)
+        nb, mf, off_b = shapes[name]
+        if k > 1:
+            off_f = off_b + int(np.prod(nb))
+            table = bricks[off_b:off_f].reshape(tuple(nb))
+            feats = bricks[off_f:off_f + int(np.prod(mf))].reshape(tuple(mf))
+        else:
+            off_f, table, feats = off_b, None, None
+        one = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch, table,
+                         feats)
         timings[name] = round(time.perf_counter() - t, 4)
-        coarse, pool, table = one["coarse"], one["pool"], one["table"]
+        coarse, pool = one["coarse"], one["pool"]
         npool = 0 if pool is None else len(pool)
+        if k > 1:
+            _, bj, bl = feature_bits(one["box_shape"])
+            feature_cols = [off_f, feature_stride(k), *mf.tolist(), *one["box"].tolist(), bl,
+                            bj + bl]
+        else:
+            feature_cols = [off_f, 0, 0, 0, 0, 0, 0, 0, 0, 0]
         imeta.append([off_d, off_d + coarse.size, off_b, npool, *start.tolist(),
-                      *(stop - start).tolist(), *coarse.shape, *one["nb"], k])
+                      *(stop - start).tolist(), *coarse.shape,
+                      *(nb.tolist() if k > 1 else [0, 0, 0]), k, *feature_cols])
         fmeta.append([one["step_c"], one["step_f"], one["blend_edge"], 1.0 / BLEND_MM,
                       *(lo - 0.5).tolist(), *(hi + 0.5).tolist()])
         parts.append(coarse.reshape(-1))
         off_d += coarse.size
         if npool:
             parts.append(pool.reshape(-1))
-            tables.append(table.reshape(-1))
             off_d += pool.size
-            off_b += table.size
         levels[name] = one["work"]
     data = np.concatenate(parts) if parts else np.zeros(0, np.int16)
-    bricks = np.concatenate(tables) if tables else np.zeros(0, np.int32)
     return data, bricks, imeta, fmeta, timings, levels
 
 
-def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> dict:
-    """Both levels of one anatomy on the crop [start, stop) (see the module docstring)."""
+def feature_stride(k: int) -> int:
+    """The feature level's stride for coarse stride k > 1: ``FEATURE_STRIDE`` or k if smaller
+    (both powers of two: it divides k)."""
+    return min(FEATURE_STRIDE, int(k))
+
+
+def feature_shape(n, k: int) -> np.ndarray:
+    """The feature lattice's shape over a crop of ``n`` voxels (coarse stride ``k`` > 1): its
+    nodes kf·t reach the crop's last voxel and the coarse level's last node (every k/kf-th
+    node is a coarse node), and it has at least 3 nodes along each axis (the query reads the
+    3×3×3 nodes nearest to a point)."""
+    n = np.asarray(n, np.int64)
+    m = (n - 2) // k + 2
+    kf = feature_stride(k)
+    return np.maximum.reduce([(n - 2) // kf + 2, (k // kf) * (m - 1) + 1, np.full(3, 3)])
+
+
+def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch, table,
+               features) -> dict:
+    """Both levels of one anatomy on the crop [start, stop) (see the module docstring); with
+    two levels, its brick table and feature lattice are written into ``table`` and
+    ``features`` (int32 views of the stored array)."""
     n = stop - start
     half = 0.5 * float(min(spacing))
     # The box holding every inside voxel plus one outside layer: the outside transform's
@@ -632,7 +693,18 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     box_lo, box_hi = lo - 1 - start, hi + 2 - start
     mask = np.ascontiguousarray(_crop_mask(seg, name, lo - 1, hi + 2))
     m = (n - 2) // k + 2  # coarse nodes at 0, k, .., (m−1)k ≥ n−1: the last cell covers the end
-    d2o = coarse_squared_edt(mask, box_lo, k, m, spacing)
+    if k > 1:
+        # The feature level: the nearest inside voxel of every kf-th voxel, and with it the
+        # exact squared distances, of which the coarse nodes are every (k/kf)-th.
+        kf = feature_stride(k)
+        r = k // kf
+        d2f = coarse_squared_edt(mask, box_lo, kf, features.shape, spacing,
+                                 features)
+        d2o = d2f[::r, ::r, ::r][:m[0], :m[1], :m[2]].copy()  # d2f becomes d_out_f below
+        # The fine band's outside radii come from this finer lattice: tighter windows.
+        d_out_f = np.sqrt(d2f, out=d2f)
+    else:
+        d2o = coarse_squared_edt(mask, box_lo, k, m, spacing)
     hd = 0.5 * k * float(np.linalg.norm(spacing))  # voxel → nearest coarse node, mm
     # Inside nodes: an upper bound on their depth for now (the coarse cell of the nearest node
     # whose ±k/2 block holds an outside voxel, + that block's half diagonal); their exact value
@@ -662,10 +734,11 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     _quantise(values, 1.0 / step_c, coarse)
     nb = (n + BRICK - 1) // BRICK
     out = {"coarse": coarse, "step_c": step_c, "step_f": STEP_MM, "blend_edge": _NO_FINE,
-           "pool": None, "table": None, "nb": [0, 0, 0],
+           "pool": None, "box": box_lo, "box_shape": mask.shape,
            "work": {"coarse_nodes": int(coarse.size)}}
     if k == 1:
         return out
+    out["work"]["feature_nodes"] = int(features.size)
     blend_edge = float(band_mm) + BLEND_MM
     need = np.zeros(tuple(int(v) for v in nb), np.uint8)
     _needed_bricks(coarse, step_c, blend_edge, k, int(n[0]), int(n[1]), int(n[2]), need)
@@ -674,9 +747,14 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     _brick_classes(mask, box_lo.astype(np.int64), n.astype(np.int64), need, has_in, has_out)
     R_out = np.full(need.shape, -1.0)
     R_in = np.full(need.shape, -1.0)
-    _brick_radii(d_out, d_in, k, hd + 1e-4, need, has_in, has_out, R_out, R_in)
+    kf = feature_stride(k)
+    hf = 0.5 * kf * float(np.linalg.norm(spacing))
+    _brick_radii(d_out_f, kf, hf + 1e-4, d_in, k, hd + 1e-4, need, has_in,
+                 has_out, R_out, R_in)
+    del d_out_f
     idxF, count = pool_index(need)
-    if count == 0:  # no coarse cell comes near the blend edge: the coarse level is all there is
+    table[...] = idxF
+    if count == 0:  # no coarse cell comes near the blend edge: the feature level is all there is
         return out
     span = max(float(R_out.max()), float(R_in.max()), 0.0)
     step_f = max(STEP_MM, span / 32000.0)
@@ -690,8 +768,7 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch) -> 
     missing = _exact_inside_nodes(d_out, k, step_f / step_c, idxF, pool, coarse)
     if missing:  # cannot happen: every inside voxel is a corner of an active coarse cell
         raise SDFError(f"{name!r}: {missing} inside coarse nodes without a fine brick")
-    out.update(pool=pool, table=idxF, step_f=step_f, blend_edge=blend_edge,
-               nb=[int(v) for v in nb], work=work)
+    out.update(pool=pool, step_f=step_f, blend_edge=blend_edge, work=work)
     return out
 
 
@@ -842,31 +919,37 @@ def _brick_classes(mask, off, n, need, has_in, has_out):
 
 
 @njit(cache=True, nogil=True)
-def _brick_radii(d_out, d_in, k, slack, need, has_in, has_out, R_out, R_in):
-    """Upper bounds (mm) on each needed brick's distances to the nearest inside / outside voxel.
+def _brick_radii(d_out, k_out, slack_out, d_in, k_in, slack_in, need, has_in, has_out, R_out,
+                 R_in):
+    """Upper bounds (mm) on each needed brick's distances to the nearest inside / outside voxel,
+    from those of lattice nodes: ``d_out`` at every ``k_out``-th voxel, ``d_in`` at every
+    ``k_in``-th (each a divisor of BRICK).
 
-    Every voxel of a brick is within ``slack`` (half a coarse cell diagonal) of one of the
-    coarse nodes k·[b·BRICK/k, b·BRICK/k + BRICK/k], and distance to a set is 1-Lipschitz.
+    Every voxel of a brick is within ``slack`` (half a lattice cell's diagonal) of one of the
+    nodes k·[b·BRICK/k, b·BRICK/k + BRICK/k], and distance to a set is 1-Lipschitz.
     """
     nb0, nb1, nb2 = need.shape
-    m0, m1, m2 = d_out.shape
-    s = BRICK // k
     for a in range(nb0):
         for b in range(nb1):
             for c in range(nb2):
                 if not need[a, b, c]:
                     continue
-                ro = 0.0
-                ri = 0.0
-                for x in range(a * s, min(a * s + s, m0 - 1) + 1):
-                    for y in range(b * s, min(b * s + s, m1 - 1) + 1):
-                        for z in range(c * s, min(c * s + s, m2 - 1) + 1):
-                            ro = max(ro, d_out[x, y, z])
-                            ri = max(ri, d_in[x, y, z])
                 if has_out[a, b, c]:
-                    R_out[a, b, c] = ro + slack
+                    R_out[a, b, c] = _block_max(d_out, BRICK // k_out, a, b, c) + slack_out
                 if has_in[a, b, c]:
-                    R_in[a, b, c] = ri + slack
+                    R_in[a, b, c] = _block_max(d_in, BRICK // k_in, a, b, c) + slack_in
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _block_max(d, s, a, b, c):
+    """Largest of d over the lattice nodes [s·(a, b, c), s·(a, b, c) + s] (clipped)."""
+    m0, m1, m2 = d.shape
+    r = 0.0
+    for x in range(a * s, min(a * s + s, m0 - 1) + 1):
+        for y in range(b * s, min(b * s + s, m1 - 1) + 1):
+            for z in range(c * s, min(c * s + s, m2 - 1) + 1):
+                r = max(r, d[x, y, z])
+    return r
 
 
 def _crop_mask(seg: Segmentation, name: str, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
@@ -949,9 +1032,11 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
 
 # ====================================================================== query kernel
 def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
-    """(10, 4) float64: rows 0–2 T_ijk_image; rows 3–5 cols 0–2 M⁻ᵀ (index-space gradient →
+    """(11, 4) float64: rows 0–2 T_ijk_image; rows 3–5 cols 0–2 M⁻ᵀ (index-space gradient →
     image gradient); row 6 cols 0–2 plane spacing (mm), col 3 = 1 if the voxel axes are
-    orthogonal; rows 7–9 cols 0–2 M (index displacement → image displacement)."""
+    orthogonal; rows 7–9 cols 0–2 M (index displacement → image displacement); row 10 cols
+    0–2 the voxel size along each axis (mm; the metric of the feature level, whose grids are
+    orthogonal), col 3 the half-voxel correction h_min/2 (mm)."""
     T = np.asarray(T_image_ijk, np.float64)
     geom = np.zeros((_GEOM_ROWS, 4))
     geom[0:3, :] = np.linalg.inv(T)[0:3, :]
@@ -961,6 +1046,9 @@ def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
     gram = cols.T @ cols
     geom[6, 3] = 1.0 if np.allclose(gram, np.eye(3), atol=1e-9) else 0.0
     geom[7:10, 0:3] = T[:3, :3]
+    spacing = np.linalg.norm(T[:3, :3], axis=0)
+    geom[10, 0:3] = spacing
+    geom[10, 3] = 0.5 * spacing.min()
     return geom
 
 
@@ -972,25 +1060,22 @@ def _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sample(data, bricks, imeta, fmeta, a, x, y, z):
-    """The two-level field of anatomy ``a`` at crop index coords (x, y, z) (clamped to the crop).
-
-    Returns (value mm, coarse cell gradient (3, mm per voxel), coarse_only). The cell gradient
-    is discontinuous across coarse cells; it is only used where its direction does not matter
-    and only where the value is the coarse level alone.
-    """
+def _coarse_at(data, imeta, fmeta, a, x, y, z):
+    """The coarse level of anatomy ``a`` at crop index coords (x, y, z) (clamped to the crop):
+    (trilinear value mm, its cell gradient (3, mm per voxel)). The cell gradient is
+    discontinuous across coarse cells: it is only used where the direction does not matter."""
     n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
     m1, m2 = imeta[a, _I_M + 1], imeta[a, _I_M + 2]
     k = imeta[a, _I_K]
     x = min(max(x, 0.0), n0 - 1.0)
     y = min(max(y, 0.0), n1 - 1.0)
     z = min(max(z, 0.0), n2 - 1.0)
-    # The fine cell, and the coarse cell that contains it (so the two always agree).
-    i = min(int(x), n0 - 2)
-    j = min(int(y), n1 - 2)
-    l = min(int(z), n2 - 2)
-    ci, cj, cl = i // k, j // k, l // k
-    fx, fy, fz = (x - ci * k) / k, (y - cj * k) / k, (z - cl * k) / k
+    # The coarse cell of the fine cell (i, j, l), as the fine level uses (the two agree);
+    # k is 1, 2 or 4: a shift, and a product with 1/k (exact: a power of two).
+    sh = 0 if k == 1 else (1 if k == 2 else 2)
+    ik = 1.0 / (1 << sh)
+    ci, cj, cl = min(int(x), n0 - 2) >> sh, min(int(y), n1 - 2) >> sh, min(int(z), n2 - 2) >> sh
+    fx, fy, fz = (x - ci * k) * ik, (y - cj * k) * ik, (z - cl * k) * ik
     s1, s0 = m2, m1 * m2
     base = imeta[a, _I_COFF] + ci * s0 + cj * s1 + cl
     c000 = data[base]
@@ -1011,12 +1096,19 @@ def _sample(data, bricks, imeta, fmeta, a, x, y, z):
     gz1 = (c101 - c100) + ((c111 - c110) - (c101 - c100)) * fy
     gy = (c01 - c00) + ((c11 - c10) - (c01 - c00)) * fx
     sc = fmeta[a, _F_STEPC]
-    g = sc / k
-    c = (c0 + (c1 - c0) * fx) * sc
-    blend_edge = fmeta[a, _F_BLEND]
-    gx, gy, gz = (c1 - c0) * g, gy * g, (gz0 + (gz1 - gz0) * fx) * g
-    if c >= blend_edge:
-        return c, gx, gy, gz, True
+    g = sc * ik
+    return ((c0 + (c1 - c0) * fx) * sc, (c1 - c0) * g, gy * g,
+            (gz0 + (gz1 - gz0) * fx) * g)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fine_at(data, bricks, imeta, fmeta, a, x, y, z):
+    """The fine level's trilinear value (mm) at crop index coords (clamped; bricks needed)."""
+    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+    x = min(max(x, 0.0), n0 - 1.0)
+    y = min(max(y, 0.0), n1 - 1.0)
+    z = min(max(z, 0.0), n2 - 1.0)
+    i, j, l = min(int(x), n0 - 2), min(int(y), n1 - 2), min(int(z), n2 - 2)
     poff, toff = imeta[a, _I_POFF], imeta[a, _I_TOFF]
     nb1, nb2 = imeta[a, _I_NB + 1], imeta[a, _I_NB + 2]
     fx, fy, fz = x - i, y - j, z - l
@@ -1034,16 +1126,155 @@ def _sample(data, bricks, imeta, fmeta, a, x, y, z):
     f11 = f110 + (f111 - f110) * fz
     f0 = f00 + (f01 - f00) * fy
     f1 = f10 + (f11 - f10) * fy
-    fine = (f0 + (f1 - f0) * fx) * fmeta[a, _F_STEPF]
-    w = (blend_edge - c) * fmeta[a, _F_INVW]
-    if w >= 1.0:
-        return fine, gx, gy, gz, False
-    return c + w * (fine - c), gx, gy, gz, False
+    return (f0 + (f1 - f0) * fx) * fmeta[a, _F_STEPF]
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _value(data, bricks, imeta, fmeta, a, x, y, z):
-    return _sample(data, bricks, imeta, fmeta, a, x, y, z)[0]
+def _clamped_shift(x, d, n):
+    """The index shift from x to the sample x + d clamped to the crop [0, n − 1]."""
+    return min(max(x + d, 0.0), n - 1.0) - min(max(x, 0.0), n - 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _far_squares(geom, bricks, imeta, a, x, y, z, all7):
+    """Squared distances (mm²) from (x, y, z) and from its six central-difference samples
+    (±DELTA voxels along each axis, clamped to the crop) to the nearest of the candidate
+    features: those of the 3×3×3 feature-lattice nodes nearest to (x, y, z)
+    (docs/distance-fields.md, "Feature level"). Each is a distance to a real inside voxel
+    centre, so never below the exact one; it is the exact one wherever a candidate is the
+    sample's nearest feature. ``all7`` False: only the first is computed (the others +inf).
+    """
+    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+    kf = imeta[a, _I_KF]
+    mf1, mf2 = imeta[a, _I_MF + 1], imeta[a, _I_MF + 2]
+    foff = imeta[a, _I_FOFF]
+    bl, bjl = imeta[a, _I_BITS], imeta[a, _I_BITS + 1]
+    ml, mj = (1 << bl) - 1, (1 << (bjl - bl)) - 1
+    h0, h1, h2 = geom[10, 0], geom[10, 1], geom[10, 2]
+    x = min(max(x, 0.0), n0 - 1.0)
+    y = min(max(y, 0.0), n1 - 1.0)
+    z = min(max(z, 0.0), n2 - 1.0)
+    # A sample shifted by s (mm) along an axis: |e + s|² = q + 2s·e + s², as q + A·e + B.
+    s = _clamped_shift(x, DELTA, n0) * h0
+    ap0, bp0 = 2.0 * s, s * s
+    s = _clamped_shift(x, -DELTA, n0) * h0
+    am0, bm0 = 2.0 * s, s * s
+    s = _clamped_shift(y, DELTA, n1) * h1
+    ap1, bp1 = 2.0 * s, s * s
+    s = _clamped_shift(y, -DELTA, n1) * h1
+    am1, bm1 = 2.0 * s, s * s
+    s = _clamped_shift(z, DELTA, n2) * h2
+    ap2, bp2 = 2.0 * s, s * s
+    s = _clamped_shift(z, -DELTA, n2) * h2
+    am2, bm2 = 2.0 * s, s * s
+    ikf = 1.0 / kf
+    t0 = min(max(int(x * ikf + 0.5), 1), imeta[a, _I_MF] - 2)
+    t1 = min(max(int(y * ikf + 0.5), 1), mf1 - 2)
+    t2 = min(max(int(z * ikf + 0.5), 1), mf2 - 2)
+    # p − box origin, in voxels: the candidates' box indices are subtracted from it.
+    px = x - imeta[a, _I_BOX]
+    py = y - imeta[a, _I_BOX + 1]
+    pz = z - imeta[a, _I_BOX + 2]
+    q0 = q1 = q2 = q3 = q4 = q5 = q6 = np.inf
+    last = -1
+    for u in range(t0 - 1, t0 + 2):
+        for v in range(t1 - 1, t1 + 2):
+            row = foff + (u * mf1 + v) * mf2
+            for w in range(t2 - 1, t2 + 2):
+                code = bricks[row + w]
+                if code == last:  # neighbouring nodes often share their nearest feature
+                    continue
+                last = code
+                e0 = (px - (code >> bjl)) * h0
+                e1 = (py - ((code >> bl) & mj)) * h1
+                e2 = (pz - (code & ml)) * h2
+                q = e0 * e0 + e1 * e1 + e2 * e2
+                q0 = min(q0, q)
+                if all7:
+                    q1 = min(q1, q + ap0 * e0 + bp0)
+                    q2 = min(q2, q + am0 * e0 + bm0)
+                    q3 = min(q3, q + ap1 * e1 + bp1)
+                    q4 = min(q4, q + am1 * e1 + bm1)
+                    q5 = min(q5, q + ap2 * e2 + bp2)
+                    q6 = min(q6, q + am2 * e2 + bm2)
+    return q0, q1, q2, q3, q4, q5, q6
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _blend_at(data, bricks, imeta, fmeta, a, x, y, z, far_sq, half):
+    """The stored field (mm) at crop index coords (x, y, z): the fine level where the coarse
+    interpolant c ≤ band, the feature level (``far_sq``: its squared distance there) where
+    c ≥ the blend edge, blended linearly in c between (docs/distance-fields.md)."""
+    c = _coarse_at(data, imeta, fmeta, a, x, y, z)[0]
+    w = (fmeta[a, _F_BLEND] - c) * fmeta[a, _F_INVW]
+    if w <= 0.0:
+        return math.sqrt(far_sq) - half
+    fine = _fine_at(data, bricks, imeta, fmeta, a, x, y, z)
+    if w >= 1.0:
+        return fine
+    far = math.sqrt(far_sq) - half
+    return far + w * (fine - far)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _one_level_at(data, imeta, fmeta, a, x, y, z):
+    return _coarse_at(data, imeta, fmeta, a, x, y, z)[0]
+
+
+@njit(cache=True, nogil=True)
+def _anatomy_at(geom, data, bricks, imeta, fmeta, a, x, y, z, cutoff_mm):
+    """SDF (mm, the burr radius not subtracted) of anatomy ``a`` at crop index coords
+    (x, y, z) and its index-space gradient (3; central differences ±DELTA voxels).
+
+    Where the coarse interpolant is at or beyond ``cutoff_mm`` (and beyond the blend edge) the
+    value is the coarse level's and the gradient its cell gradient: cheaper, and exact enough
+    only to say that the point is that far (see :func:`query_point`).
+    """
+    c, g0, g1, g2 = _coarse_at(data, imeta, fmeta, a, x, y, z)
+    if imeta[a, _I_KF] == 0:  # one exact level (stride 1)
+        if c >= cutoff_mm:
+            return c, g0, g1, g2
+        return (c,
+                _one_level_at(data, imeta, fmeta, a, x + DELTA, y, z)
+                - _one_level_at(data, imeta, fmeta, a, x - DELTA, y, z),
+                _one_level_at(data, imeta, fmeta, a, x, y + DELTA, z)
+                - _one_level_at(data, imeta, fmeta, a, x, y - DELTA, z),
+                _one_level_at(data, imeta, fmeta, a, x, y, z + DELTA)
+                - _one_level_at(data, imeta, fmeta, a, x, y, z - DELTA))
+    edge = fmeta[a, _F_BLEND]
+    if c >= cutoff_mm and c >= edge:
+        return c, g0, g1, g2
+    half = geom[10, 3]
+    # Within one voxel of the point c moves by at most that voxel's size (the coarse nodes
+    # are 1-Lipschitz samples): all seven samples are fine-only below band − slack, and
+    # feature-only beyond the blend edge + slack.
+    slack = max(geom[10, 0], geom[10, 1], geom[10, 2]) + 1e-5
+    if c < edge - 1.0 / fmeta[a, _F_INVW] - slack:
+        q0 = q1 = q2 = q3 = q4 = q5 = q6 = 0.0  # unused: every sample has w = 1
+    else:
+        q0, q1, q2, q3, q4, q5, q6 = _far_squares(geom, bricks, imeta, a, x, y, z, True)
+        if c > edge + slack:
+            return (math.sqrt(q0) - half, math.sqrt(q1) - math.sqrt(q2),
+                    math.sqrt(q3) - math.sqrt(q4), math.sqrt(q5) - math.sqrt(q6))
+    d = _blend_at(data, bricks, imeta, fmeta, a, x, y, z, q0, half)
+    g0 = (_blend_at(data, bricks, imeta, fmeta, a, x + DELTA, y, z, q1, half)
+          - _blend_at(data, bricks, imeta, fmeta, a, x - DELTA, y, z, q2, half))
+    g1 = (_blend_at(data, bricks, imeta, fmeta, a, x, y + DELTA, z, q3, half)
+          - _blend_at(data, bricks, imeta, fmeta, a, x, y - DELTA, z, q4, half))
+    g2 = (_blend_at(data, bricks, imeta, fmeta, a, x, y, z + DELTA, q5, half)
+          - _blend_at(data, bricks, imeta, fmeta, a, x, y, z - DELTA, q6, half))
+    return d, g0, g1, g2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _value_at(geom, data, bricks, imeta, fmeta, a, x, y, z):
+    """The stored field (mm) alone at crop index coords: what the query returns there."""
+    if imeta[a, _I_KF] == 0:
+        return _one_level_at(data, imeta, fmeta, a, x, y, z)
+    c = _coarse_at(data, imeta, fmeta, a, x, y, z)[0]
+    w = (fmeta[a, _F_BLEND] - c) * fmeta[a, _F_INVW]
+    q = 0.0 if w >= 1.0 else _far_squares(geom, bricks, imeta, a, x, y, z, False)[0]
+    return _blend_at(data, bricks, imeta, fmeta, a, x, y, z, q, geom[10, 3])
 
 
 @njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
@@ -1055,11 +1286,12 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
         p: (3,) float64 point, image frame (LPS) mm.
         burr_r: burr radius, mm (subtracted from the SDF).
         geom, data, bricks, imeta, fmeta: ``SDFSet.kernel_args``.
-        smooth_below_mm: where the burr-surface distance is below this, the direction is the
-            continuous central-difference gradient; beyond it (and only where the value is the
-            coarse level alone), the cheaper trilinear cell gradient (discontinuous between
-            cells). The loop passes the largest τf: the fixture ignores directions at d ≥ τf,
-            and the query is then ≈4× cheaper.
+        smooth_below_mm: where the burr-surface distance may be below this, the distance and
+            direction are the exact field's (docs/distance-fields.md); where the coarse level
+            puts it beyond ``smooth_below_mm + COARSE_UNDER_MM`` (the coarse level's largest
+            underestimate), the coarse value and its cell gradient, ≈4× cheaper: the exact
+            distance there is ≥ ``smooth_below_mm`` too. The loop passes the largest τf: no
+            force acts beyond it, whatever the value.
         out_dist: (A,) distance from the burr surface, mm (a lower bound where far).
         out_dir: (A, 3) unit direction away from each anatomy, image frame.
         out_far: (A,) True outside an anatomy's crop.
@@ -1070,6 +1302,7 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
     u0 = geom[0, 0] * p[0] + geom[0, 1] * p[1] + geom[0, 2] * p[2] + geom[0, 3]
     u1 = geom[1, 0] * p[0] + geom[1, 1] * p[1] + geom[1, 2] * p[2] + geom[1, 3]
     u2 = geom[2, 0] * p[0] + geom[2, 1] * p[1] + geom[2, 2] * p[2] + geom[2, 3]
+    cutoff = smooth_below_mm + burr_r + COARSE_UNDER_MM
     best = -1
     best_d = np.inf
     for a in range(imeta.shape[0]):
@@ -1081,15 +1314,7 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
         inside = ((-_EDGE <= x <= n0 - 1.0 + _EDGE) and (-_EDGE <= y <= n1 - 1.0 + _EDGE)
                   and (-_EDGE <= z <= n2 - 1.0 + _EDGE))
         if inside:
-            d, g0, g1, g2, coarse_only = _sample(data, bricks, imeta, fmeta, a, x, y, z)
-            if d - burr_r < smooth_below_mm or not coarse_only:
-                # Central differences of the (continuous) field, ±DELTA voxels: continuous in p.
-                g0 = (_value(data, bricks, imeta, fmeta, a, x + DELTA, y, z)
-                      - _value(data, bricks, imeta, fmeta, a, x - DELTA, y, z))
-                g1 = (_value(data, bricks, imeta, fmeta, a, x, y + DELTA, z)
-                      - _value(data, bricks, imeta, fmeta, a, x, y - DELTA, z))
-                g2 = (_value(data, bricks, imeta, fmeta, a, x, y, z + DELTA)
-                      - _value(data, bricks, imeta, fmeta, a, x, y, z - DELTA))
+            d, g0, g1, g2 = _anatomy_at(geom, data, bricks, imeta, fmeta, a, x, y, z, cutoff)
             out_far[a] = False
             # Index-space gradient → image frame: grad_image = M^-T grad_ijk.
             v0 = geom[3, 0] * g0 + geom[3, 1] * g1 + geom[3, 2] * g2
@@ -1144,14 +1369,26 @@ def _query_many(pts, burr_r, geom, data, bricks, imeta, fmeta, dist, dirs, far, 
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _reconstruct(data, bricks, imeta, fmeta, a, out):
+def _at_voxels(geom, data, bricks, imeta, fmeta, a, ijk, sdf, grad):
+    """SDF (mm) and image-frame gradient (not normalised) of anatomy ``a`` at crop voxels
+    ``ijk`` (N, 3), as the query computes them with continuous directions everywhere."""
+    for n in prange(ijk.shape[0]):
+        d, g0, g1, g2 = _anatomy_at(geom, data, bricks, imeta, fmeta, a, float(ijk[n, 0]),
+                                    float(ijk[n, 1]), float(ijk[n, 2]), np.inf)
+        sdf[n] = d
+        for r in range(3):
+            grad[n, r] = geom[3 + r, 0] * g0 + geom[3 + r, 1] * g1 + geom[3 + r, 2] * g2
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _reconstruct(geom, data, bricks, imeta, fmeta, a, out):
     """The field of anatomy ``a`` at every voxel centre of its crop (what the query returns)."""
     n0, n1, n2 = out.shape
     for i in prange(n0):
         for j in range(n1):
             for l in range(n2):
-                out[i, j, l] = _value(data, bricks, imeta, fmeta, a, float(i), float(j),
-                                      float(l))
+                out[i, j, l] = _value_at(geom, data, bricks, imeta, fmeta, a, float(i),
+                                         float(j), float(l))
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -1162,49 +1399,41 @@ def _reconstruct_levels(data, bricks, imeta, fmeta, a, coarse, weight):
     for i in prange(n0):
         for j in range(n1):
             for l in range(n2):
-                coarse[i, j, l] = _coarse_only(data, imeta, fmeta, a, float(i), float(j),
-                                               float(l))
+                coarse[i, j, l] = _coarse_at(data, imeta, fmeta, a, float(i), float(j),
+                                             float(l))[0]
                 w = (edge - coarse[i, j, l]) * invw
                 weight[i, j, l] = min(max(w, 0.0), 1.0)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _coarse_only(data, imeta, fmeta, a, x, y, z):
-    """The coarse level's trilinear value (mm) at crop index coords (as :func:`_sample`; a
-    near-copy of its first half on purpose: sharing it through an inlined helper made the
-    per-tick query 2–3× slower, p99 3.2 → 8.7 µs on RT143)."""
-    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
-    m1, m2 = imeta[a, _I_M + 1], imeta[a, _I_M + 2]
-    k = imeta[a, _I_K]
-    i = min(int(x), n0 - 2)
-    j = min(int(y), n1 - 2)
-    l = min(int(z), n2 - 2)
-    ci, cj, cl = i // k, j // k, l // k
-    fx, fy, fz = (x - ci * k) / k, (y - cj * k) / k, (z - cl * k) / k
-    s1, s0 = m2, m1 * m2
-    base = imeta[a, _I_COFF] + ci * s0 + cj * s1 + cl
-    c00 = data[base] + (data[base + 1] - data[base]) * fz
-    c01 = data[base + s1] + (data[base + s1 + 1] - data[base + s1]) * fz
-    c10 = data[base + s0] + (data[base + s0 + 1] - data[base + s0]) * fz
-    c11 = data[base + s0 + s1] + (data[base + s0 + s1 + 1] - data[base + s0 + s1]) * fz
-    c0 = c00 + (c01 - c00) * fy
-    c1 = c10 + (c11 - c10) * fy
-    return (c0 + (c1 - c0) * fx) * fmeta[a, _F_STEPC]
 
 
 def reconstruct_levels(fields: SDFSet, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stored field, coarse level alone, fine blend weight) at every voxel centre of a crop.
 
     float32 arrays of the crop's shape; the weight is 1 where the field is the fine level
-    alone and 0 where it is the coarse level alone. For accuracy checks (tests, bench).
+    alone and 0 where it is the feature level alone. For accuracy checks (tests, bench).
     """
     a = fields.index(name)
     shape = tuple(int(s) for s in fields.imeta[a, _I_N:_I_N + 3])
     values, coarse, weight = (np.empty(shape, np.float32) for _ in range(3))
-    _reconstruct(fields.data, fields.bricks, fields.imeta, fields.fmeta, a, values)
+    _reconstruct(*fields.kernel_args, a, values)
     _reconstruct_levels(fields.data, fields.bricks, fields.imeta, fields.fmeta, a, coarse,
                         weight)
     return values, coarse, weight
+
+
+def query_voxels(fields: SDFSet, name: str, ijk) -> tuple[np.ndarray, np.ndarray]:
+    """SDF (mm) and unit image-frame direction of ``name`` at voxels ``ijk`` (N, 3) of its
+    crop, computed as :func:`query_point` does with continuous directions everywhere (zero
+    where the gradient vanishes). For accuracy checks (tests, bench)."""
+    a = fields.index(name)
+    ijk = np.ascontiguousarray(ijk, dtype=np.int64).reshape(-1, 3)
+    n = fields.imeta[a, _I_N:_I_N + 3]
+    if ijk.size and (ijk.min() < 0 or np.any(ijk.max(axis=0) >= n)):
+        raise SDFError(f"{name!r}: voxel indices outside its crop {n.tolist()}")
+    sdf = np.empty(len(ijk))
+    grad = np.empty((len(ijk), 3))
+    _at_voxels(*fields.kernel_args, a, ijk, sdf, grad)
+    norm = np.linalg.norm(grad, axis=1, keepdims=True)
+    return sdf, np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
 
 
 def _point(p) -> np.ndarray:

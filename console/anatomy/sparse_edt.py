@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import get_num_threads, njit, prange
 
-from .edt import BLOCK, envelope_at, reciprocals
+from .edt import BLOCK, envelope_arg_at, envelope_at, reciprocals
 
 BRICK = 8  # voxels per brick edge (a power of two: the query indexes bricks with shifts)
 _SHIFT = 3  # log2(BRICK)
@@ -83,15 +83,19 @@ def _squares(h: float) -> np.ndarray:
 
 
 # ====================================================================== coarse lattice
+I16_NONE = -32768  # a pass-1 offset meaning "no feature on this line"
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _c_pass1(mask, o0, k, out):
-    """1-D distance along i (voxels, ``U16_NONE``: no feature on the line) to the nearest True
-    voxel of ``mask``, on the i-planes k·t (t < out.shape[0]) of a domain where ``mask`` sits
-    at i-offset ``o0``; :func:`_squares` turns a count into mm².
+    """Signed 1-D offset along i (voxels; ``I16_NONE``: no feature on the line) from the
+    i-planes k·t (t < out.shape[0]) of a domain, where ``mask`` sits at i-offset ``o0``, to
+    the nearest True voxel of ``mask`` on each line: that voxel is at box index
+    ``k·t − o0 + offset``, its distance ``|offset|`` voxels (:func:`_squares` gives mm²).
 
     ``out`` (m0, B1, B2) covers the box's (j, k) footprint only (other lines hold no feature).
     Every mask voxel is read twice (forward, backward) with branch-free updates; planes outside
-    the box take the distance to the line's first or last feature.
+    the box take the line's first or last feature.
     """
     m0 = out.shape[0]
     b0, b1, b2 = mask.shape
@@ -105,7 +109,7 @@ def _c_pass1(mask, o0, k, out):
             if ia % k == 0 and ia // k < m0:
                 t = ia // k
                 for l in range(b2):
-                    out[t, j, l] = (i - last[l]) if last[l] != _NONE else U16_NONE
+                    out[t, j, l] = (last[l] - i) if last[l] != _NONE else I16_NONE
         nxt = np.full(b2, -_NONE, np.int64)
         for i in range(b0 - 1, -1, -1):
             row = mask[i, j]
@@ -115,7 +119,8 @@ def _c_pass1(mask, o0, k, out):
             if ia % k == 0 and ia // k < m0:
                 t = ia // k
                 for l in range(b2):
-                    if nxt[l] != -_NONE and nxt[l] - i < np.int64(out[t, j, l]):
+                    c = np.int64(out[t, j, l])
+                    if nxt[l] != -_NONE and (c == I16_NONE or nxt[l] - i < -c):
                         out[t, j, l] = nxt[l] - i
         # Planes before the box see the first feature (nxt), planes after it the last.
         for t in range(m0):
@@ -124,20 +129,22 @@ def _c_pass1(mask, o0, k, out):
                 continue
             for l in range(b2):
                 if last[l] == _NONE:
-                    out[t, j, l] = U16_NONE
+                    out[t, j, l] = I16_NONE
                 else:
-                    out[t, j, l] = (nxt[l] + o0 - ia) if ia < o0 else (ia - o0 - last[l])
+                    out[t, j, l] = (nxt[l] + o0 - ia) if ia < o0 else (last[l] + o0 - ia)
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _c_pass2(g, sq0, o1, k, h1, inv, out):
-    """Envelope along j of the pass-1 counts g (m0, B1, B2) (the box's j-range at offset o1;
-    squared through ``sq0``), sampled at the domain's j = k·t into out (m0, m1, B2)."""
+def _c_pass2(g, sq0, o0, o1, k, h1, inv, out, want, bits_j, feat):
+    """Envelope along j of the pass-1 offsets g (m0, B1, B2) (the box's j-range at offset o1;
+    squared through ``sq0``), sampled at the domain's j = k·t into out (m0, m1, B2); with
+    ``want``, the nearest feature's box (i, j) packed as ``i << bits_j | j`` into ``feat``."""
     m0, b1, b2 = g.shape
     m1 = out.shape[1]
     for t0 in prange(m0):
         f = np.empty((BLOCK, b1))
         o = np.empty((BLOCK, m1))
+        w = np.empty((BLOCK, m1), np.int64)
         v = np.empty(b1, np.int64)
         z = np.empty(b1 + 1)
         gs = np.empty(b1)
@@ -145,37 +152,70 @@ def _c_pass2(g, sq0, o1, k, h1, inv, out):
             width = min(BLOCK, b2 - l0)
             for j in range(b1):
                 for b in range(width):
-                    f[b, j] = sq0[g[t0, j, l0 + b]]
+                    c = np.int64(g[t0, j, l0 + b])
+                    f[b, j] = _INF if c == I16_NONE else sq0[abs(c)]
             for b in range(width):
-                envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
+                if want:
+                    envelope_arg_at(f[b], b1, h1, v, z, gs, inv, o[b], w[b], -o1, k, m1)
+                else:
+                    envelope_at(f[b], b1, h1, v, z, gs, inv, o[b], -o1, k, m1)
             for t1 in range(m1):
                 for b in range(width):
                     out[t0, t1, l0 + b] = o[b, t1]
+            if want:
+                for t1 in range(m1):
+                    for b in range(width):
+                        jw = w[b, t1]
+                        if jw < 0:
+                            feat[t0, t1, l0 + b] = -1
+                        else:
+                            fi = t0 * k - o0 + np.int64(g[t0, jw, l0 + b])
+                            feat[t0, t1, l0 + b] = (fi << bits_j) | jw
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _c_pass3(g, o2, k, h2, inv, out):
+def _c_pass3(g, o2, k, h2, inv, out, want, bits_l, gfeat, feat):
     """Envelope along k of g (m0, m1, B2) (the box's k-range at offset o2), sampled at the
-    domain's k = k·t into out (m0, m1, m2)."""
+    domain's k = k·t into out (m0, m1, m2); with ``want``, the nearest feature packed as
+    ``(i << bits_j | j) << bits_l | k`` (box indices) into ``feat``, from pass 2's ``gfeat``."""
     m0, m1, b2 = g.shape
     m2 = out.shape[2]
     for t0 in prange(m0):
         f = np.empty(b2)
         o = np.empty(m2)
+        w = np.empty(m2, np.int64)
         v = np.empty(b2, np.int64)
         z = np.empty(b2 + 1)
         gs = np.empty(b2)
         for t1 in range(m1):
             for l in range(b2):
                 f[l] = g[t0, t1, l]
-            envelope_at(f, b2, h2, v, z, gs, inv, o, -o2, k, m2)
+            if want:
+                envelope_arg_at(f, b2, h2, v, z, gs, inv, o, w, -o2, k, m2)
+                for t2 in range(m2):
+                    lw = w[t2]
+                    feat[t0, t1, t2] = -1 if lw < 0 else (gfeat[t0, t1, lw] << bits_l) | lw
+            else:
+                envelope_at(f, b2, h2, v, z, gs, inv, o, -o2, k, m2)
             for t2 in range(m2):
                 out[t0, t1, t2] = o[t2]
 
 
-def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) -> np.ndarray:
+def feature_bits(box_shape) -> tuple[int, int, int]:
+    """Bits per axis (i, j, k) of a packed feature index ``(i << b_j | j) << b_k | k`` over a
+    box of ``box_shape`` voxels; their sum is ≤ 31 (a non-negative int32), else ValueError."""
+    bits = tuple(max(int(n) - 1, 1).bit_length() for n in box_shape)
+    if sum(bits) > 31:
+        raise ValueError(f"box of {tuple(int(n) for n in box_shape)} voxels: too large for a "
+                         "packed feature index (needs > 31 bits)")
+    return bits  # type: ignore[return-value]
+
+
+def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing,
+                       features: np.ndarray | None = None) -> np.ndarray:
     """Squared distance (mm²) from the sub-lattice voxels ``stride·t`` of a domain to the
-    nearest True voxel of ``mask``.
+    nearest True voxel of ``mask`` and, into ``features`` when given, that voxel (a feature
+    transform).
 
     Args:
         mask: C-contiguous bool box (B0, B1, B2) holding every feature voxel (none outside).
@@ -183,6 +223,9 @@ def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) ->
         stride: k; the sampled voxels are k·(t0, t1, t2), t < shape.
         shape: the sub-lattice's shape (m0, m1, m2).
         spacing: voxel size along i, j, k, mm.
+        features: None, or a C-contiguous int32 array of ``shape`` that receives each
+            sample's nearest feature voxel, its box index packed as by :func:`feature_bits`
+            (−1 if there is none; of equally near ones, any).
     Returns:
         float32 (m0, m1, m2): the exact squared distance from each sampled voxel centre to the
         nearest feature voxel centre (+inf if there is none): the values of
@@ -193,16 +236,34 @@ def coarse_squared_edt(mask: np.ndarray, offset, stride: int, shape, spacing) ->
     k = int(stride)
     h = [float(s) for s in spacing]
     b = mask.shape
-    if max(m[0] * k, b[0]) + max(o[0], 0) >= U16_NONE:
-        raise ValueError(f"grid of {m[0] * k} voxels along i: too long (< {U16_NONE})")
-    g1 = np.empty((m[0], b[1], b[2]), np.uint16)
+    if max(m[0] * k, b[0]) + max(o[0], 0) >= -I16_NONE:
+        raise ValueError(f"grid of {m[0] * k} voxels along i: too long (< {-I16_NONE})")
+    want = features is not None
+    if want and (features.shape != tuple(m) or features.dtype != np.int32
+                 or not features.flags.c_contiguous):
+        raise ValueError(f"features must be a C-contiguous int32 array of shape {tuple(m)}")
+    bits = feature_bits(b) if want else (0, 0, 0)
+    g1 = np.empty((m[0], b[1], b[2]), np.int16)
     _c_pass1(mask, o[0], k, g1)
     g2 = np.empty((m[0], m[1], b[2]), np.float32)
-    _c_pass2(g1, _squares(h[0]), o[1], k, h[1], reciprocals(h[1], b[1]), g2)
+    f2 = np.empty((m[0], m[1], b[2]) if want else (1, 1, 1), np.int32)
+    _c_pass2(g1, _squares(h[0]), o[0], o[1], k, h[1], reciprocals(h[1], b[1]), g2,
+             want, bits[1], f2)
     del g1
     g3 = np.empty((m[0], m[1], m[2]), np.float32)
-    _c_pass3(g2, o[2], k, h[2], reciprocals(h[2], b[2]), g3)
+    f3 = features if want else np.empty((1, 1, 1), np.int32)
+    _c_pass3(g2, o[2], k, h[2], reciprocals(h[2], b[2]), g3, want, bits[2], f2, f3)
     return g3
+
+
+def unpack_features(packed: np.ndarray, box_shape) -> np.ndarray:
+    """(…, 3) int64 box indices of packed features (:func:`feature_bits`); −1 stays −1."""
+    _, bj, bk = feature_bits(box_shape)
+    packed = np.asarray(packed).astype(np.int64)
+    out = np.stack([packed >> (bj + bk), (packed >> bk) & ((1 << bj) - 1),
+                    packed & ((1 << bk) - 1)], axis=-1)
+    out[packed < 0] = -1
+    return out
 
 
 # ====================================================================== band bricks
