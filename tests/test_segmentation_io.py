@@ -287,6 +287,49 @@ def test_duplicate_names_are_refused(slicer_copy):
         read_nrrd_segmentation(slicer_copy)
 
 
+def test_shared_label_value_is_refused_naming_both(slicer_copy):
+    _rewrite_header(slicer_copy, b"Segment1_LabelValue:=2", b"Segment1_LabelValue:=1")
+    with pytest.raises(SegmentationError, match="segments 'ribs' and 'cervical vertebral "
+                                                "column' both have label value 1 on layer 0"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def test_missing_label_value_in_a_multi_segment_file_is_refused(slicer_copy):
+    _rewrite_header(slicer_copy, b"Segment1_LabelValue:=2\n", b"")
+    with pytest.raises(SegmentationError, match=r"Segment1 \('cervical vertebral column'\) has "
+                                                r"no Segment1_LabelValue.*'ribs'"):
+        read_nrrd_segmentation(slicer_copy)
+
+
+def _detached(tmp_path, data_file):
+    """A detached label map (header + raw) whose header names ``data_file``; returns its path."""
+    lab = np.zeros((4, 5, 6), np.uint8)
+    lab[1:3, 1:4, 2:5] = 1
+    header = tmp_path / "h" / "m.nhdr"
+    header.parent.mkdir(parents=True)
+    nrrd.write(str(header), lab, {"space": "left-posterior-superior",
+                                  "space directions": np.eye(3) * 0.5},
+               detached_header=True)
+    raw = next(header.parent.glob("m.raw*"))
+    target = (header.parent / data_file)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    raw.replace(target)
+    text = header.read_text()
+    old = next(line for line in text.splitlines() if line.startswith("data file:"))
+    header.write_text(text.replace(old, f"data file: {data_file}"))
+    return header, lab
+
+
+def test_detached_data_file_must_lie_under_the_header_folder(tmp_path):
+    header, lab = _detached(tmp_path, "sub/m.raw")
+    seg = read_nrrd_segmentation(header)  # in a subfolder: read
+    assert seg.mask(seg.segments[0].name).sum() == lab.sum()
+    for n, bad in enumerate(("../m.raw", str(tmp_path / "elsewhere" / "m.raw"))):
+        header, _ = _detached(tmp_path / f"bad{n}", bad)
+        with pytest.raises(SegmentationError, match="lies outside the header's folder"):
+            read_nrrd_segmentation(header)
+
+
 def test_layer_out_of_range_is_refused(slicer_copy):
     _rewrite_header(slicer_copy, b"Segment0_Layer:=0", b"Segment0_Layer:=3")
     with pytest.raises(SegmentationError, match="layer 3"):
@@ -344,6 +387,12 @@ def test_segmentation_invariants():
         with pytest.raises(SegmentationError, match=f"'a' has label value {label}"):
             Segmentation([np.zeros((2, 2, 2), np.int16)], [Segment("a", label, (0,), (1, 1, 1))],
                          np.eye(4))
+    two = [np.zeros((2, 2, 2), np.uint8)] * 2
+    with pytest.raises(SegmentationError, match="'a' and 'b' both have label value 2 on layer 1"):
+        Segmentation(two, [Segment("a", 2, (0, 1), (1, 1, 1)), Segment("b", 2, (1,), (1, 1, 1))],
+                     np.eye(4))
+    Segmentation(two, [Segment("a", 2, (0,), (1, 1, 1)), Segment("b", 2, (1,), (1, 1, 1))],
+                 np.eye(4))  # the same value on another layer is another segment
 
 
 @settings(max_examples=40, deadline=None)

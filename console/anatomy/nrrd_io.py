@@ -71,6 +71,7 @@ def read_nrrd_segmentation(path: str | Path, labels: LabelTable | None = None) -
 def _read(path: Path) -> tuple[np.ndarray, dict]:
     if not path.is_file():
         raise SegmentationError(f"{path}: no such file")
+    _check_data_file(path)
     try:
         data, header = nrrd.read(str(path))
     except Exception as exc:  # pynrrd raises many types for corrupt input
@@ -79,6 +80,30 @@ def _read(path: Path) -> tuple[np.ndarray, dict]:
             "corrupt or not NRRD"
         ) from exc
     return data, header
+
+
+def _check_data_file(path: Path) -> None:
+    """A detached header's data file (``data file``/``datafile``) must lie in or under the
+    header's folder: a header must not make the console read any file it names elsewhere."""
+    try:
+        header = nrrd.read_header(str(path))
+    except Exception as exc:  # pynrrd raises many types for corrupt input
+        raise SegmentationError(
+            f"{path}: cannot read the NRRD header ({type(exc).__name__}: {exc}); the file is "
+            "truncated, corrupt or not NRRD"
+        ) from exc
+    value = header.get("data file", header.get("datafile"))
+    if value is None:
+        return
+    first = str(value).split()[0] if str(value).split() else ""
+    if first.upper() == "LIST":
+        raise SegmentationError(f"{path}: 'data file: LIST' (a list of data files) is not "
+                                "supported; write one attached or detached data file")
+    folder = path.parent.resolve()
+    target = (folder / first).resolve()
+    if not target.is_relative_to(folder):
+        raise SegmentationError(f"{path}: its data file {first!r} lies outside the header's "
+                                f"folder {folder}; a detached data file must be in or under it")
 
 
 def _segment_metadata(header: dict) -> dict[int, dict[str, str]]:
@@ -199,6 +224,13 @@ def _slicer_segmentation(path: Path, data: np.ndarray, header: dict,
         field = f"Segment{index}"
         name = m.get("Name") or m.get("ID") or field
         if shared:
+            if "LabelValue" not in m and len(meta) > 1:
+                named = [x.get("Name") or x.get("ID") or f"Segment{i}"
+                         for i, x in meta.items() if i != index]
+                raise SegmentationError(
+                    f"{path}: {field} ({name!r}) has no {field}_LabelValue in a file of "
+                    f"{len(meta)} segments: its voxels cannot be told from those of "
+                    f"{', '.join(repr(n) for n in named)}")
             label = _ints(path, f"{field}_LabelValue", m.get("LabelValue", "1"), 1)[0]
             layer = _ints(path, f"{field}_Layer", m.get("Layer", "0"), 1)[0]
         else:

@@ -123,6 +123,15 @@ class Segmentation:
             if seg.label <= 0:
                 raise SegmentationError(f"{where}: segment {seg.name!r} has label value "
                                         f"{seg.label} (label values are > 0; 0 is background)")
+        # Two segments with one (layer, label value) would each get the other's voxels.
+        owner: dict[tuple[int, int], str] = {}
+        for seg in self.segments:
+            for L in seg.layers:
+                other = owner.setdefault((L, seg.label), seg.name)
+                if other != seg.name:
+                    raise SegmentationError(
+                        f"{where}: segments {other!r} and {seg.name!r} both have label value "
+                        f"{seg.label} on layer {L}: their voxels cannot be told apart")
 
     # ---------------------------------------------------------------- geometry
     @property
