@@ -747,13 +747,21 @@ def test_fine_sphere_save_load_validate(fine_sphere, tmp_path):
     bricks = np.load(folder / "bricks.npy")
     used = t0 + np.flatnonzero(bricks[table] >= 0)
     bricks[used[len(used) // 2]] = -1
-    np.save(folder / "bricks.npy", bricks)
+    _save_consistently(folder, bricks)  # (past the checksums: the layout checks themselves)
     with pytest.raises(SDFError, match="missing"):
         SDFSet.load(folder)
     bricks[used] = 10 ** 6
-    np.save(folder / "bricks.npy", bricks)
+    _save_consistently(folder, bricks)
     with pytest.raises(SDFError, match="outside its pool"):
         SDFSet.load(folder)
+
+
+def _save_consistently(folder, bricks):
+    """Write a changed bricks.npy with a manifest that agrees (a consistent tamper)."""
+    np.save(folder / "bricks.npy", bricks)
+    meta = json.loads((folder / "sdf.json").read_text())
+    meta["manifest"] = sdf_module.manifest(folder)
+    (folder / "sdf.json").write_text(json.dumps(meta))
 
 
 def test_band_must_exceed_the_coarse_cell():

@@ -333,8 +333,15 @@ class SDFSet:
         """Write ``sdf.json`` + ``data.npy`` + ``bricks.npy`` into ``folder`` (created)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        np.save(folder / "data.npy", np.asarray(self.data))
-        np.save(folder / "bricks.npy", np.asarray(self.bricks))
+        for name, arr in (("data.npy", self.data), ("bricks.npy", self.bricks)):
+            tmp = folder / f".{name}.tmp{os.getpid()}"
+            try:
+                with open(tmp, "wb") as fh:  # a temporary name, then a rename: never half a file
+                    np.save(fh, np.asarray(arr))
+                tmp.replace(folder / name)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
         meta = {
             "format_version": FORMAT_VERSION, "brick": BRICK,
             "names": list(self.names), "labels": list(self.labels),
@@ -342,6 +349,7 @@ class SDFSet:
             "T_image_ijk": self.T_image_ijk.tolist(),
             "imeta": self.imeta.tolist(), "fmeta": self.fmeta.tolist(),
             "margin_mm": self.margin_mm, "info": self.info,
+            "manifest": manifest(folder),
         }
         tmp = folder / "sdf.json.tmp"
         tmp.write_text(json.dumps(meta, indent=1))
@@ -374,6 +382,20 @@ class SDFSet:
             fmeta = np.asarray(meta["fmeta"], np.float64).reshape(-1, _FMETA_COLS)
         except (KeyError, ValueError) as exc:
             raise SDFError(f"{meta_path}: malformed field table ({exc}); rebuild") from exc
+        tables = [meta.get(key) for key in ("names", "labels", "colors")]
+        if (not all(isinstance(t, list) for t in tables)
+                or len({len(t) for t in tables} | {len(imeta), len(fmeta)}) != 1):
+            raise SDFError(f"{meta_path}: names, labels, colours and field tables disagree in "
+                           f"length ({[len(t) if isinstance(t, list) else None for t in tables]}"
+                           f", {len(imeta)}, {len(fmeta)} rows); rebuild")
+        try:
+            T = np.asarray(meta["T_image_ijk"], np.float64).reshape(4, 4)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise SDFError(f"{meta_path}: malformed T_image_ijk ({exc}); rebuild") from exc
+        if (not np.all(np.isfinite(T)) or np.any(T[3] != [0, 0, 0, 1])
+                or abs(np.linalg.det(T[:3, :3])) < 1e-12):
+            raise SDFError(f"{meta_path}: T_image_ijk is not a finite invertible transform; "
+                           "rebuild")
         need_d, need_b = _layout_sizes(imeta)
         if data.dtype != np.int16 or data.ndim != 1 or data.size != need_d:
             raise SDFError(f"{folder}/data.npy: expected {need_d} int16 values, found "
@@ -381,6 +403,9 @@ class SDFSet:
         if bricks.dtype != np.int32 or bricks.ndim != 1 or bricks.size != need_b:
             raise SDFError(f"{folder}/bricks.npy: expected {need_b} int32 values, found "
                            f"{bricks.size} {bricks.dtype}: the folder is truncated or mixed")
+        problem = check_manifest(folder, meta.get("manifest"))
+        if problem:
+            raise SDFError(f"{problem}; rebuild the fields")
         fields = cls(
             names=tuple(meta["names"]), labels=tuple(meta["labels"]),
             colors=tuple(tuple(c) for c in meta["colors"]),
@@ -427,6 +452,26 @@ class SDFSet:
                            int(n[0]), int(n[1]), int(n[2]), need)
             if np.any(table.reshape(need.shape)[need.astype(bool)] < 0):
                 return f"{name!r}: a fine brick the blend needs is missing"
+        return self._check_values()
+
+    def _check_values(self) -> str | None:
+        """Every stored value within the crop's possible range: no distance in a crop exceeds
+        its diagonal (its features lie in it)."""
+        spacing = np.linalg.norm(self.T_image_ijk[:3, :3], axis=0)
+        for a, name in enumerate(self.names):
+            im, fm = self.imeta[a], self.fmeta[a]
+            reach = float(np.linalg.norm(im[_I_N:_I_N + 3] * spacing)) + 1.0
+            c0 = int(im[_I_COFF])
+            for what, lo, hi, step in (
+                    ("coarse level", c0, c0 + int(np.prod(im[_I_M:_I_M + 3])), fm[_F_STEPC]),
+                    ("fine bricks", int(im[_I_POFF]),
+                     int(im[_I_POFF]) + int(im[_I_NPOOL]) * BRICK ** 3, fm[_F_STEPF])):
+                if not (math.isfinite(step) and step > 0):
+                    return f"{name!r}: bad quantisation step of its {what}"
+                part = np.asarray(self.data[lo:hi])
+                if part.size and max(-int(part.min()), int(part.max())) * step > reach:
+                    return (f"{name!r}: {what} holds distances beyond its crop's reach "
+                            f"({reach:.1f} mm)")
         return None
 
 
@@ -995,6 +1040,67 @@ def _progress(names, enabled):
     return tqdm(names, desc="distance fields", unit="anatomy", file=sys.stderr)
 
 
+_MANIFEST_FILES = ("data.npy", "bricks.npy")
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def manifest(folder: Path) -> dict:
+    """``{file: {"bytes", "sha256"}}`` of a field folder's array files (docs/formats.md)."""
+    return {name: {"bytes": (folder / name).stat().st_size, "sha256": _sha256(folder / name)}
+            for name in _MANIFEST_FILES}
+
+
+def check_manifest(folder: Path, recorded) -> str | None:
+    """None if every array file of ``folder`` has the size and checksum ``recorded``; else
+    the file and the check that failed."""
+    if not isinstance(recorded, dict):
+        return f"{folder}/sdf.json: no manifest (file sizes and checksums)"
+    for name in _MANIFEST_FILES:
+        entry, path = recorded.get(name), folder / name
+        if not isinstance(entry, dict):
+            return f"{folder}/sdf.json: the manifest lists no {name}"
+        if path.stat().st_size != entry.get("bytes"):
+            return f"{path}: size {path.stat().st_size} B, the manifest says {entry.get('bytes')}"
+        if _sha256(path) != entry.get("sha256"):
+            return f"{path}: checksum (sha256) differs from the manifest's"
+    return None
+
+
+def check_covers_critical(fields: SDFSet, seg: Segmentation,
+                          critical: list[str] | None = None) -> None:
+    """Refuse (SDFError, naming them) critical anatomies of ``seg`` (``critical``, default
+    every segment but the drillable bone) that have no field in ``fields``: the console must
+    not start with one unguarded."""
+    wanted = seg.critical_names() if critical is None else list(critical)
+    missing = [n for n in wanted if n not in fields.names]
+    if missing:
+        raise SDFError(f"no distance field for the critical anatom"
+                       f"{'y' if len(missing) == 1 else 'ies'} {', '.join(map(repr, missing))}"
+                       f" (fields: {', '.join(fields.names) or 'none'}); refusing to start")
+
+
+def _remove_leftovers(cache: Path) -> None:
+    """Remove ``<key>.tmp<pid>`` folders of interrupted writes whose process is gone."""
+    import shutil
+
+    for tmp in cache.glob("*.tmp*"):
+        pid = tmp.name.rpartition(".tmp")[2]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # its writer still runs
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def cache_dir() -> Path:
     """Where built fields are cached: ``$VFCONSOLE_CACHE`` or ``~/.cache/vfconsole``."""
     root = os.environ.get("VFCONSOLE_CACHE") or Path.home() / ".cache" / "vfconsole"
@@ -1014,19 +1120,27 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
     seg_hash = seg.content_hash()
     key = build_params_hash(seg_hash, names, margin_mm, band_mm, stride)
     folder = (cache or cache_dir()) / key
-    if (folder / "sdf.json").is_file():
+    if folder.parent.is_dir():
+        _remove_leftovers(folder.parent)
+    if folder.exists():
         try:
             return SDFSet.load(folder), True
-        except SDFError:
-            pass  # a damaged cache entry is rebuilt below
+        except SDFError as exc:  # a damaged cache entry is removed and rebuilt
+            import shutil
+
+            print(f"vfconsole: distance-field cache entry {key} is damaged ({exc}); "
+                  "rebuilding it", file=sys.stderr, flush=True)
+            shutil.rmtree(folder, ignore_errors=True)
     fields = build_sdf(seg, names, margin_mm, progress, seg_hash, band_mm, stride)
     fields.info["cache_key"] = key
     tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
     fields.save(tmp)
     try:
         tmp.replace(folder)
-    except OSError:
-        pass  # another process cached it first; ours is equally valid
+    except OSError:  # another process cached it first; ours is equally valid
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
     return fields, False
 
 

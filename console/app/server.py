@@ -233,7 +233,7 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
     """``vfconsole run``: the anatomy (``load()``), its distance fields (cache or build),
     the rig and console, the servers; serve until Ctrl-C or SIGTERM. The exit status:
     0, 1 when the loop or the UI thread failed, 2 when the backend could not start."""
-    from ..anatomy.sdf import load_or_build
+    from ..anatomy.sdf import check_covers_critical, load_or_build
     from ..warmup import start_if_cold
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -244,6 +244,7 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
     seg = load()
     print(f"[2/4] distance fields ({time.perf_counter() - t_start:.1f} s) ...", flush=True)
     fields, cached = load_or_build(seg, critical, margin)
+    check_covers_critical(fields, seg, critical)  # no critical anatomy without its field
     print(f"      {', '.join(fields.names)}: {'from cache' if cached else 'built'}",
           flush=True)
     print(f"[3/4] loop against the {options.backend} backend "

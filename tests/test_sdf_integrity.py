@@ -1,0 +1,151 @@
+"""Stored distance fields are verified before the loop trusts them (docs/safety.md,
+docs/formats.md): the manifest's sizes and checksums, the tables' lengths, the transform,
+the value range; a damaged cache entry is removed and rebuilt with one line saying why;
+leftovers of interrupted writes are cleaned up; a critical anatomy without a field refuses
+the start."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from console.anatomy.sdf import (
+    SDFError,
+    SDFSet,
+    build_params_hash,
+    build_sdf,
+    check_covers_critical,
+    load_or_build,
+    manifest,
+)
+from console.anatomy.segmentation import Segment, Segmentation
+
+
+def two_balls() -> Segmentation:
+    """Two balls on a small 0.2 mm grid (one exact level)."""
+    shape = (50, 40, 40)
+    T = np.diag([0.2, 0.2, 0.2, 1.0])
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    p = ijk * 0.2
+    lab = np.zeros(shape, np.uint8)
+    lab[np.linalg.norm(p - [3.0, 4.0, 4.0], axis=-1) <= 1.5] = 1
+    lab[np.linalg.norm(p - [7.0, 4.0, 4.0], axis=-1) <= 1.0] = 2
+    return Segmentation([lab], [Segment("a", 1, (0,), (1, 0, 0)),
+                                Segment("b", 2, (0,), (0, 1, 0))], T)
+
+
+@pytest.fixture
+def folder(tmp_path):
+    fields = build_sdf(two_balls(), margin_mm=2.0, progress=False)
+    return fields.save(tmp_path / "f")
+
+
+def _meta(folder):
+    return json.loads((folder / "sdf.json").read_text())
+
+
+def _write_meta(folder, meta, rehash=True):
+    if rehash:
+        meta["manifest"] = manifest(folder)
+    (folder / "sdf.json").write_text(json.dumps(meta))
+
+
+def test_manifest_records_sizes_and_checksums(folder):
+    meta = _meta(folder)
+    for name in ("data.npy", "bricks.npy"):
+        assert meta["manifest"][name]["bytes"] == (folder / name).stat().st_size
+        assert len(meta["manifest"][name]["sha256"]) == 64
+    assert meta["info"]["segmentation_hash"] is None or meta["info"]["segmentation_hash"]
+    assert meta["info"]["margin_mm"] == 2.0
+    assert not list(folder.glob(".*tmp*"))  # the temporary names are gone
+    SDFSet.load(folder)
+
+
+def test_a_flipped_byte_is_refused_naming_the_file(folder):
+    raw = bytearray((folder / "data.npy").read_bytes())
+    raw[-7] ^= 0x10
+    (folder / "data.npy").write_bytes(bytes(raw))
+    with pytest.raises(SDFError, match=r"data\.npy: checksum \(sha256\) differs"):
+        SDFSet.load(folder)
+
+
+def test_no_manifest_is_refused(folder):
+    meta = _meta(folder)
+    del meta["manifest"]
+    _write_meta(folder, meta, rehash=False)
+    with pytest.raises(SDFError, match="no manifest"):
+        SDFSet.load(folder)
+
+
+def test_names_one_short_is_refused(folder):
+    meta = _meta(folder)
+    meta["names"] = meta["names"][:1]
+    _write_meta(folder, meta)
+    with pytest.raises(SDFError, match="disagree in length"):
+        SDFSet.load(folder)
+
+
+@pytest.mark.parametrize("bad", [np.nan, 0.0])
+def test_a_non_finite_or_singular_transform_is_refused(folder, bad):
+    meta = _meta(folder)
+    meta["T_image_ijk"][1][1] = bad
+    (folder / "sdf.json").write_text(json.dumps(meta))  # (NaN: json's extension)
+    with pytest.raises(SDFError, match="finite invertible"):
+        SDFSet.load(folder)
+
+
+def test_values_beyond_the_crop_are_refused_even_with_a_matching_manifest(folder):
+    data = np.load(folder / "data.npy")
+    data[: data.size // 2] = 29000  # "29 mm away" written over the field
+    np.save(folder / "data.npy", data)
+    _write_meta(folder, _meta(folder))  # a consistent tamper: the checksums agree
+    with pytest.raises(SDFError, match="beyond its crop's reach"):
+        SDFSet.load(folder)
+
+
+def test_a_damaged_cache_entry_is_removed_and_rebuilt_saying_why(tmp_path, capfd):
+    seg = two_balls()
+    fields, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert not cached
+    key = fields.info["cache_key"]
+    entry = tmp_path / key
+    raw = bytearray((entry / "data.npy").read_bytes())
+    raw[-3] ^= 0x01
+    (entry / "data.npy").write_bytes(bytes(raw))
+    capfd.readouterr()
+    again, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    err = capfd.readouterr().err.strip().splitlines()
+    assert not cached and len(err) == 1
+    assert key in err[0] and "checksum" in err[0] and "rebuilding" in err[0]
+    np.testing.assert_array_equal(np.asarray(again.data), np.asarray(fields.data))
+    assert SDFSet.load(entry).names == fields.names  # the rebuilt entry is good
+    _, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert cached
+
+
+def test_leftovers_of_an_interrupted_write_are_removed(tmp_path):
+    seg = two_balls()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    key = build_params_hash("x", ["a"], 2.0, 1.0, None)
+    gone = tmp_path / f"{key}.tmp{dead}"
+    alive = tmp_path / f"{key}.tmp{os.getppid()}"  # a running writer's: kept
+    for d in (gone, alive):
+        d.mkdir()
+        (d / "data.npy").write_bytes(b"half")
+    load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert not gone.exists() and alive.exists()
+    assert not [p for p in tmp_path.iterdir() if f".tmp{os.getpid()}" in p.name]
+
+
+def test_a_critical_anatomy_without_a_field_refuses_the_start():
+    seg = two_balls()
+    fields = build_sdf(seg, ["a"], margin_mm=2.0, progress=False)
+    check_covers_critical(fields, seg, ["a"])
+    with pytest.raises(SDFError, match="critical anatomy 'b'.*refusing to start"):
+        check_covers_critical(fields, seg)
