@@ -168,13 +168,12 @@ def cmd_sdf_query(args) -> int:
     q = fields.query([args.x, args.y, args.z], args.burr_radius)
     doc = q.as_dict()
     if args.json:
-        print(json.dumps(doc))
+        print(json.dumps(doc, allow_nan=False))
         return 0
     print(f"at ({args.x}, {args.y}, {args.z}) mm image, burr radius {args.burr_radius} mm:")
-    for a in doc["anatomies"]:
+    for a, d, v in zip(doc["anatomies"], q.distance_mm, q.direction, strict=True):
         flag = "  (far: lower bound)" if a["far"] else ""
-        v = ", ".join(f"{c:+.3f}" for c in a["direction"])
-        print(f"  {a['name']:<28}{a['distance_mm']:>9.3f} mm  away ({v}){flag}")
+        print(f"  {a['name']:<28}{d:>9.3f} mm  away ({', '.join(f'{c:+.3f}' for c in v)}){flag}")
     print(f"nearest: {doc['nearest']}")
     return 0
 

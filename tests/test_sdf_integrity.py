@@ -149,3 +149,29 @@ def test_a_critical_anatomy_without_a_field_refuses_the_start():
     check_covers_critical(fields, seg, ["a"])
     with pytest.raises(SDFError, match="critical anatomy 'b'.*refusing to start"):
         check_covers_critical(fields, seg)
+
+
+def test_sdf_query_json_writes_null_for_a_non_finite_distance(folder, capsys):
+    from console.cli import main
+
+    assert main(["sdf", "query", str(folder), "1e300", "1e300", "0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)  # strict JSON: no Infinity
+    assert all(a["distance_mm"] is None and a["distance_finite"] is False and a["far"]
+               for a in doc["anatomies"])
+    assert main(["sdf", "query", str(folder), "1", "1", "1", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert all(a["distance_finite"] and isinstance(a["distance_mm"], float)
+               for a in doc["anatomies"])
+    assert main(["sdf", "query", str(folder), "1e300", "1e300", "0"]) == 0
+    assert "inf mm" in capsys.readouterr().out
+
+
+def test_a_damaged_out_folder_is_refused_with_exit_2(folder, capsys):
+    from console.cli import main
+
+    raw = bytearray((folder / "data.npy").read_bytes())
+    raw[-1] ^= 0x01
+    (folder / "data.npy").write_bytes(bytes(raw))
+    assert main(["sdf", "query", str(folder), "1", "1", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "data.npy" in err and "checksum" in err

@@ -160,10 +160,14 @@ class SDFQuery:
     nearest: str | None
 
     def as_dict(self) -> dict:
-        """JSON-ready form: ``{"anatomies": [{name, distance_mm, direction, far}], "nearest"}``."""
+        """JSON-ready form: ``{"anatomies": [{name, distance_mm, distance_finite, direction,
+        far}], "nearest"}``; a non-finite distance (a point so far that it overflows) is
+        written ``null`` with ``distance_finite: false`` (JSON has no Infinity)."""
         return {
             "anatomies": [
-                {"name": n, "distance_mm": float(d), "direction": [float(c) for c in v],
+                {"name": n, "distance_mm": float(d) if math.isfinite(d) else None,
+                 "distance_finite": bool(math.isfinite(d)),
+                 "direction": [float(c) if math.isfinite(c) else None for c in v],
                  "far": bool(f)}
                 for n, d, v, f in zip(self.names, self.distance_mm, self.direction, self.far,
                                       strict=True)
