@@ -1406,10 +1406,10 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
         geom, data, bricks, imeta, fmeta: ``SDFSet.kernel_args``.
         smooth_below_mm: where the burr-surface distance may be below this, the distance and
             direction are the exact field's (docs/distance-fields.md); where the coarse level
-            puts it beyond ``smooth_below_mm + COARSE_UNDER_MM`` (the coarse level's largest
-            underestimate), the coarse value and its cell gradient, ≈4× cheaper: the exact
-            distance there is ≥ ``smooth_below_mm`` too. The loop passes the largest τf: no
-            force acts beyond it, whatever the value.
+            puts it beyond ``smooth_below_mm + COARSE_UNDER_MM`` (a margin well above the
+            coarse level's largest overestimate, ``COARSE_OVER_MM``), the coarse value and its
+            cell gradient, ≈4× cheaper: the exact distance there is ≥ ``smooth_below_mm`` too.
+            The loop passes the largest τf: no force acts beyond it, whatever the value.
         out_dist: (A,) distance from the burr surface, mm (a lower bound where far).
         out_dir: (A, 3) unit direction away from each anatomy, image frame.
         out_far: (A,) True outside an anatomy's crop.
