@@ -315,7 +315,7 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
     kernels meanwhile (``console/warmup.py``); it is reaped when it ends and stopped with
     the console, whatever stops it.
     """
-    from ..anatomy.sdf import load_or_build
+    from ..anatomy.sdf import check_covers_critical, load_or_build
     from ..warmup import start_if_cold
     from .startup import Steps, WarmupChild
 
@@ -331,6 +331,7 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
             seg = load()
         with steps.step("distance fields"):
             fields, cached = load_or_build(seg, critical, margin)
+            check_covers_critical(fields, seg, critical)  # no critical anatomy unguarded
             where = (f"loaded from the cache ({fields.info.get('cache_key', '?')[:12]})"
                      if cached else "built and cached")
             steps.say(f"      {', '.join(fields.names)}: {where}")
