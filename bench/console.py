@@ -261,10 +261,10 @@ def click_latency(proc: ConsoleProcess, page, clicks: int) -> list[float]:
     Only the client in control may command, so the page takes control first (Take control,
     confirmed) and hands it back to the bench afterwards (which releases Enable: the bench
     presses it again)."""
-    from browser_fixtures import take_control
+    from browser_fixtures import press, take_control
 
     take_control(page)
-    page.get_by_role("tab", name="Live").click()
+    press(page.get_by_role("tab", name="Live"))
     box = page.get_by_role("checkbox", name="Drill on")
     out = []
     for _ in range(clicks):

@@ -73,16 +73,28 @@ def chromium_page(url: str, before_goto=None):
         yield open_console(browser, url, before_goto)
 
 
-def take_control(pg) -> None:
-    """Press Take control and confirm; wait until the page says it is in control.
+#: The events a press sends, in a real click's order (viser's tabs act on pointer-down, its
+#: buttons on click).
+PRESS_EVENTS = ("pointerdown", "mousedown", "pointerup", "mouseup", "click")
 
-    The clicks are DOM click events on the buttons (``dispatch_event``): on a loaded 2-core
-    machine Playwright's pointer click stalled in its scroll-into-view step on these two
-    buttons, while the event itself reaches the server at once."""
-    pg.get_by_role("button", name="Take control", exact=True).dispatch_event("click")
-    confirm = pg.get_by_role("button", name="Take control now", exact=True)
-    confirm.wait_for(timeout=BROWSER_STEP_S * 1000)
-    confirm.dispatch_event("click")
+
+def press(locator) -> None:
+    """Press the element of ``locator`` (a button, a tab) by dispatching a click's DOM events
+    to it, once it is attached.
+
+    Not Playwright's ``click()``: that one moves a mouse through the compositor, one step per
+    animation frame, and a software-rendered 3D page on a busy 2-core machine draws a frame
+    every few seconds: the click stalled for minutes. The DOM events reach the page's handlers
+    (and so the server) at once. A disabled button ignores them, as it ignores a click."""
+    locator.wait_for(state="attached", timeout=BROWSER_STEP_S * 1000)
+    for event in PRESS_EVENTS:
+        locator.dispatch_event(event)
+
+
+def take_control(pg) -> None:
+    """Press Take control and confirm; wait until the page says it is in control."""
+    press(pg.get_by_role("button", name="Take control", exact=True))
+    press(pg.get_by_role("button", name="Take control now", exact=True))
     assert wait_until(lambda: "you are in control" in pg.inner_text("body"), page=pg,
                       timeout_s=BROWSER_STEP_S), pg.inner_text("body")[:2000]
 

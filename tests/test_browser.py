@@ -25,6 +25,7 @@ from browser_fixtures import (
     launch_browser,
     new_page,
     open_console,
+    press,
     take_control,
     wait_until,
 )
@@ -77,7 +78,7 @@ def test_page_connects_and_lists_the_anatomies(page, console_process):
 
 
 def test_tau0_slider_reaches_the_api(page, console_process):
-    page.get_by_role("tab", name="Virtual fixture").click()
+    press(page.get_by_role("tab", name="Virtual fixture"))
     box = fixture_input(page, LAB, "τ0 (mm)")
     box.fill("2.5")
     box.press("Enter")
@@ -100,9 +101,9 @@ def test_api_change_moves_the_slider(page, console_process):
 
 
 def test_bad_value_from_the_slider_is_refused(page, console_process):
-    page.get_by_role("tab", name="Live").click()
+    press(page.get_by_role("tab", name="Live"))
     take_control(page)  # back from the API client
-    page.get_by_role("tab", name="Virtual fixture").click()
+    press(page.get_by_role("tab", name="Virtual fixture"))
     box = fixture_input(page, LAB, "τ0 (mm)")
     assert wait_until(lambda: box.is_enabled(), page=page)
     box.fill("6")  # above τf = 4 mm: must be refused, the slider snaps back
@@ -113,7 +114,7 @@ def test_bad_value_from_the_slider_is_refused(page, console_process):
 
 
 def test_dragging_the_virtual_hand_makes_a_hand_force(page, console_process):
-    page.get_by_role("tab", name="Live").click()
+    press(page.get_by_role("tab", name="Live"))
     status = console_process.get("/api/status")
     assert status["hand"]["target_image_mm"] is None
     tip = np.array(status["tip_image_mm"])
@@ -146,10 +147,10 @@ def test_dragging_the_virtual_hand_makes_a_hand_force(page, console_process):
 
 
 def test_estop_button_holds_the_loop(page, console_process):
-    page.get_by_role("button", name="Enable", exact=True).click()
+    press(page.get_by_role("button", name="Enable", exact=True))
     assert wait_until(lambda: console_process.get("/api/status")["safety"] == "active",
                       page=page), console_process.get("/api/status")
-    page.get_by_role("button", name="E-STOP", exact=True).click()
+    press(page.get_by_role("button", name="E-STOP", exact=True))
     doc = wait_until(lambda: (d := console_process.get("/api/status"))["estop"] and d,
                      page=page)
     assert doc and doc["hold"] is True and "estop" in doc["conditions"]
@@ -178,28 +179,25 @@ def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(
         assert "observer" in text and "In control: page" in text
         enable = observer.get_by_role("button", name="Enable", exact=True)
         assert wait_until(lambda: enable.is_disabled(), page=observer)
-        enable.click(force=True)  # a click on the disabled button
-        observer.get_by_role("tab", name="Virtual fixture").click()
+        press(enable)  # a press of the disabled button does nothing
+        press(observer.get_by_role("tab", name="Virtual fixture"))
         box = fixture_input(observer, LAB, "τ0 (mm)")
         assert wait_until(lambda: box.is_disabled(), page=observer)
-        before = console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"]
-        box.fill("3.5", force=True)  # typed into the disabled box all the same
-        box.press("Enter")
-        observer.wait_for_timeout(1500)
-        assert console_process.get("/api/params")["anatomies"][LAB]["tau0_mm"] == before
+        # (A message the observer's page might send all the same is dropped by the server:
+        # tests/test_ui.py::test_observers_messages_are_dropped_before_viser_handles_them.)
         st = console_process.get("/api/status")
         assert st["safety"] == "idle" and not st["operator_enable"]
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         observer.screenshot(path=str(ARTIFACTS / "console_observer.png"))
-        observer.get_by_role("tab", name="Live").click()
-        observer.get_by_role("button", name="E-STOP", exact=True).click()  # always works
+        press(observer.get_by_role("tab", name="Live"))
+        press(observer.get_by_role("button", name="E-STOP", exact=True))  # always works
         assert wait_until(lambda: console_process.get("/api/status")["estop"], page=observer)
         # Take control hands over: the observer commands, the first page becomes one.
         take_control(observer)
         assert wait_until(lambda: "observer" in page.inner_text("body"), page=page)
         assert wait_until(lambda: page.get_by_role("button", name="Enable",
                                                    exact=True).is_disabled(), page=page)
-        observer.get_by_role("button", name="Release emergency stop", exact=True).click()
+        press(observer.get_by_role("button", name="Release emergency stop", exact=True))
         assert wait_until(lambda: not console_process.get("/api/status")["estop"],
                           page=observer)
         holder = console_process.get("/api/control")["holder"]
@@ -247,7 +245,7 @@ def test_beyond_loopback_the_page_needs_the_token(browser, tmp_path_factory):
         assert "needs its token" in pg.inner_text("body") and "E-STOP" not in \
             pg.inner_text("body")
         pg.fill("input[name=token]", token)
-        pg.click("button[type=submit]")
+        press(pg.locator("button[type=submit]"))
         pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
                              "!document.body.innerText.includes('Connecting')",
                              timeout=BROWSER_STEP_S * 1000)

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from browser_fixtures import chromium_page, screenshot, wait_until
+from browser_fixtures import chromium_page, press, screenshot, wait_until
 
 from console.anatomy.phantom import make_phantom
 from console.app.launch import ConsoleProcess
@@ -23,6 +23,7 @@ FOLLOW_S = 1.0
 def console_process(tmp_path_factory):
     proc = ConsoleProcess(env={"VFCONSOLE_CACHE": str(tmp_path_factory.mktemp("cache"))})
     proc.start()
+    proc.take_control()  # the tests command through the API; the pages are observers
     yield proc
     assert proc.stop() == 0, proc.output[-3000:]
 
@@ -106,7 +107,7 @@ def test_a_stalled_page_says_not_live_and_its_estop_still_works(console_process)
         assert "NOT LIVE" in page.inner_text("body")
         screenshot(page, "page_not_live.png")
         assert api.get("/api/status")["estop"] is False
-        page.get_by_role("button", name="E-STOP", exact=True).click()
+        press(page.get_by_role("button", name="E-STOP", exact=True))
         assert wait_until(lambda: api.get("/api/status")["estop"], page=page), \
             "the E-STOP did not reach the server while the stream was stalled"
         _stream_stall(page, False)  # the stream comes back: live again, and says E-STOP
@@ -156,8 +157,8 @@ def test_arrows_and_distance_lines_are_on_screen_near_an_anatomy(console_process
                     and (s["hand"]["force_n"] or 0) > 0.2 and s)
 
         assert wait_until(near, page=page), api.get("/api/status")
-        page.get_by_role("tab", name="Live").click()
-        page.get_by_role("button", name="Along the drill").click()
+        press(page.get_by_role("tab", name="Live"))
+        press(page.get_by_role("button", name="Along the drill"))
         page.wait_for_timeout(1500)  # the camera's move, then a few rendered frames
         png = page.screenshot()
         screenshot(page, "fixture_near_labyrinth.png")

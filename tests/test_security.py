@@ -533,7 +533,10 @@ LOCAL_REF = re.compile(r"""(?:src|href|url)\s*[=:]\s*["']([^"']+)["']""")
 @pytest.mark.parametrize("page", ["/docs", "/redoc"])
 def test_docs_refer_to_local_files_only(console, page):
     client = TestClient(make_api(console))
-    html = client.get(page).text
+    r = client.get(page)
+    html = r.text
+    csp = r.headers["content-security-policy"]  # the browser asks no other host for anything
+    assert "default-src 'self'" in csp and "img-src 'self' data:" in csp and "http" not in csp
     assert not re.search(r"(?i)(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", html), html
     refs = LOCAL_REF.findall(html)
     assert refs and all(r.startswith("/") and not r.startswith("//") for r in refs), refs

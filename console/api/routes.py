@@ -132,6 +132,20 @@ def api_client(request: Request) -> Client:
 ClientDep = Annotated[Client, Depends(api_client)]
 
 
+#: What the docs pages may load: this server only (ReDoc's bundle links its logo from a CDN; an
+#: operator's console must work, and must not call out, without the internet). Inline styles
+#: and the pages' own inline start-up scripts are theirs; ReDoc searches in a blob: worker.
+DOCS_CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+            "script-src 'self' 'unsafe-inline'; worker-src 'self' blob:; font-src 'self' data:; "
+            "connect-src 'self'; frame-ancestors 'none'")
+
+
+def _offline(page: HTMLResponse) -> HTMLResponse:
+    """``page`` with :data:`DOCS_CSP`: the browser requests nothing from another host."""
+    page.headers["Content-Security-Policy"] = DOCS_CSP
+    return page
+
+
 def make_api(console: Console, *, policy: AccessPolicy | None = None,
              token: str | None = None, viewer_url: str = "",
              reads: RateLimiter | None | bool = True,
@@ -434,17 +448,18 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
 
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:
-        return get_swagger_ui_html(openapi_url="/openapi.json", title="vfconsole API",
+        return _offline(get_swagger_ui_html(openapi_url="/openapi.json", title="vfconsole API",
                                    swagger_js_url="/docs-assets/swagger-ui-bundle.js",
                                    swagger_css_url="/docs-assets/swagger-ui.css",
                                    swagger_favicon_url="/assets/favicon.svg",
-                                   swagger_ui_parameters={"validatorUrl": None})
+                                   swagger_ui_parameters={"validatorUrl": None}))
 
     @app.get("/redoc", include_in_schema=False)
     def redoc() -> HTMLResponse:
-        return get_redoc_html(openapi_url="/openapi.json", title="vfconsole API",
-                              redoc_js_url="/docs-assets/redoc.standalone.js",
-                              redoc_favicon_url="/assets/favicon.svg", with_google_fonts=False)
+        return _offline(get_redoc_html(
+            openapi_url="/openapi.json", title="vfconsole API",
+            redoc_js_url="/docs-assets/redoc.standalone.js",
+            redoc_favicon_url="/assets/favicon.svg", with_google_fonts=False))
 
     app.mount("/assets", StaticFiles(directory=str(assets)), name="assets")
     app.mount("/docs-assets", StaticFiles(directory=str(docs_assets_dir())), name="docs-assets")

@@ -174,6 +174,9 @@ def open_server(host: str, port: int, *, policy: AccessPolicy | None = None,
         gate.policy = loopback_policy(bound)
     server.vf_gate = gate
     configure_theme(server)
+    # No shadow maps: no node casts a shadow, and each shadow-casting light re-draws the whole
+    # scene per frame, which a page without a GPU (software WebGL) pays in seconds.
+    server.scene.configure_default_lights(enabled=True, cast_shadow=False)
     return server
 
 
