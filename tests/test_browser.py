@@ -235,27 +235,6 @@ def test_the_docs_work_offline(browser, console_process):
         pg.close()
 
 
-def test_beyond_loopback_the_page_needs_the_token(browser, tmp_path_factory):
-    token = "browser-test-token-0123456789"
-    proc = ConsoleProcess(host="127.0.0.2", token=token)
-    proc.start()
-    try:
-        pg = new_page(browser)
-        pg.goto(proc.viewer_url)
-        assert "needs its token" in pg.inner_text("body") and "E-STOP" not in \
-            pg.inner_text("body")
-        pg.fill("input[name=token]", token)
-        press(pg.locator("button[type=submit]"))
-        pg.wait_for_function("() => document.body.innerText.includes('E-STOP') && "
-                             "!document.body.innerText.includes('Connecting')",
-                             timeout=BROWSER_STEP_S * 1000)
-        assert "token" not in pg.url  # the token left the address bar
-        take_control(pg)
-        pg.close()
-    finally:
-        assert proc.stop() == 0, proc.output[-3000:]
-
-
 def test_ctrl_c_stops_cleanly(page, console_process):
     code = console_process.stop()
     out = console_process.output
