@@ -165,6 +165,7 @@ def test_console_over_ros_end_to_end(rosmaster):
                            "--ns", ns], env=rosmaster, ready_timeout_s=90)
     try:
         proc.start()
+        proc.take_control()  # the test commands through the API (docs/architecture.md)
         assert SIM_GROUND_TRUTH_WARNING in proc.output
         # Topics and loop follow the robot's 200 Hz; the robot is DISABLED (its GUI).
         # (Loose bounds: this machine may be shared; test_ros.py checks >= 95 % alone.)
