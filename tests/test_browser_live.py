@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from browser_fixtures import chromium_page, press, screenshot, wait_until
+from browser_fixtures import BROWSER_STEP_S, chromium_page, press, screenshot, wait_until
 
 from console.anatomy.phantom import make_phantom
 from console.app.launch import ConsoleProcess
@@ -98,23 +98,27 @@ def test_a_stalled_page_says_not_live_and_its_estop_still_works(console_process)
     api = console_process
     stale_visible = ("() => { const s = document.querySelector('.vf-stale');"
                      " return s !== null && getComputedStyle(s).visibility === 'visible'; }")
-    with chromium_page(api.viewer_url) as page:
-        assert not page.evaluate(stale_visible)
-        _stream_stall(page, True)
-        # The page's own clock covers the banner 0.5 s after its last copy (CSS, no server);
-        # a busy machine may delay our look at it, never the cover itself.
-        page.wait_for_function(stale_visible, timeout=30_000, polling=50)
-        assert "NOT LIVE" in page.inner_text("body")
-        screenshot(page, "page_not_live.png")
-        assert api.get("/api/status")["estop"] is False
-        press(page.get_by_role("button", name="E-STOP", exact=True))
-        assert wait_until(lambda: api.get("/api/status")["estop"], page=page), \
-            "the E-STOP did not reach the server while the stream was stalled"
-        _stream_stall(page, False)  # the stream comes back: live again, and says E-STOP
-        page.wait_for_function(f"() => !({stale_visible})()", timeout=30_000)
-        assert _wait_banner(page, "E-STOP ENGAGED", 30) is not None
-    api.send("POST", "/api/estop/release")
-    api.send("POST", "/api/faults/ack")
+    try:
+        with chromium_page(api.viewer_url) as page:
+            assert not page.evaluate(stale_visible)
+            _stream_stall(page, True)
+            # The page's own clock covers the banner 0.5 s after its last copy (CSS, no server);
+            # a busy machine may delay our look at it, never the cover itself.
+            page.wait_for_function(stale_visible, timeout=30_000, polling=50)
+            assert "NOT LIVE" in page.inner_text("body")
+            screenshot(page, "page_not_live.png")
+            assert api.get("/api/status")["estop"] is False
+            press(page.get_by_role("button", name="E-STOP", exact=True))
+            assert wait_until(lambda: api.get("/api/status")["estop"], page=page), \
+                "the E-STOP did not reach the server while the stream was stalled"
+            _stream_stall(page, False)  # the stream comes back: live again, and says E-STOP
+            # (how soon a slow page catches up is the banner test's business)
+            page.wait_for_function(f"() => !({stale_visible})()",
+                                   timeout=BROWSER_STEP_S * 1000)
+            assert _wait_banner(page, "E-STOP ENGAGED", BROWSER_STEP_S) is not None
+    finally:  # the next test starts from a released E-STOP, whatever happened here
+        api.send("POST", "/api/estop/release")
+        api.send("POST", "/api/faults/ack")
 
 
 def _hue_pixels(png: bytes) -> dict[str, int]:
