@@ -488,6 +488,8 @@ def test_observers_messages_are_dropped_before_viser_handles_them(ui, console):
     assert control.accept(7, press) is False  # page 7: not in control
     assert control.accept(7, vmsg.GuiUpdateMessage(take, {"value": True})) is True
     assert control.accept(7, vmsg.GuiUpdateMessage(take, {"disabled": True})) is False
+    views = ui.panels.views._impl.uuid  # a view preset moves that page's camera only
+    assert control.accept(7, vmsg.GuiUpdateMessage(views, {"value": "Top"})) is True
     camera = vmsg.ViewerCameraMessage((1, 0, 0, 0), (0, 0, 1), 1.0, 0.1, 10.0, 8, 8,
                                       (0, 0, 0), (0, 0, 1))
     assert control.accept(7, camera) is True

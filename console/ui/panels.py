@@ -187,6 +187,7 @@ class Panels:
             self.views = gui.add_button_group("View", scene_mod.VIEWS)
             self.views.on_click(lambda event: self.scene.apply_view(
                 event.target.value, [event.client] if event.client is not None else None))
+            self.control.allow(self.views)  # moves only that page's own camera
             self.names_on = gui.add_checkbox("Anatomy names", True)
             self.names_on.on_update(lambda _: self.scene.show_name_labels(self.names_on.value))
         self.status_md = gui.add_markdown("")
