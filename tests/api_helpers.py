@@ -5,6 +5,17 @@ from __future__ import annotations
 from fastapi.testclient import TestClient
 
 from console.api import make_api
+from console.surface import Console
+
+
+def enabled_console(phantom, tmp_path) -> Console:
+    """A console on the embedded phantom whose simulated robot is enabled (the hand at rest),
+    recording into ``tmp_path/sessions``; the caller stops it."""
+    seg, fields = phantom
+    c = Console(seg, fields, source="phantom", sessions_dir=tmp_path / "sessions")
+    c.backend.reset_hand()
+    c.backend.state_command("enable")
+    return c
 
 
 def operator_client(console, **kw) -> TestClient:

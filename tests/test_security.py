@@ -25,6 +25,7 @@ import msgspec
 import pandas as pd
 import pytest
 import viser
+from api_helpers import enabled_console
 from api_helpers import operator_client as _controlling
 from fastapi.testclient import TestClient
 from viser import _messages as vmsg
@@ -335,10 +336,7 @@ def test_policy_host_origin_and_token_rules():
 # ---------------------------------------------------------------------------- control
 @pytest.fixture()
 def console(phantom, tmp_path):
-    seg, fields = phantom
-    c = Console(seg, fields, source="phantom", sessions_dir=tmp_path / "sessions")
-    c.backend.reset_hand()
-    c.backend.state_command("enable")
+    c = enabled_console(phantom, tmp_path)
     yield c
     c.stop()
 

@@ -5,18 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from api_helpers import enabled_console
 from api_helpers import operator_client as controlling_client
 
 from console.session import SessionError, load_session
-from console.surface import Console
 
 
 @pytest.fixture()
 def console(phantom, tmp_path):
-    seg, fields = phantom
-    c = Console(seg, fields, source="phantom", sessions_dir=tmp_path / "sessions")
-    c.backend.reset_hand()
-    c.backend.state_command("enable")
+    c = enabled_console(phantom, tmp_path)
     yield c
     c.stop()
 
