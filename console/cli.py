@@ -228,7 +228,7 @@ def cmd_run(args) -> int:
                   file=sys.stderr)
     serve = ServeOptions(host=args.host, port=args.port, api_port=args.api_port, token=token,
                          tls_cert=args.tls_cert, tls_key=args.tls_key,
-                         allow_hosts=tuple(args.allow_host or ()))
+                         allow_hosts=tuple(args.allow_host or ()), scene=args.scene)
     rate = args.rate if args.rate is not None else (200.0 if args.backend == "rems" else 1000.0)
     options = ConsoleOptions(backend=args.backend, preset=args.preset, mode=args.mode,
                              burr_radius_mm=args.burr_radius, rate_hz=rate, seed=args.seed,
@@ -551,6 +551,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "token)")
     run.add_argument("--port", type=int, default=8080, help="console (viser) port")
     run.add_argument("--api-port", type=int, default=8081, help="REST API port")
+    run.add_argument("--scene", choices=["auto", "full", "light"], default="auto",
+                     help="the 3D scene's detail: light (no environment lighting, coarser "
+                          "bone and anatomy meshes, half-resolution canvas) for a page drawn "
+                          "without a GPU; auto (the default) picks light when this machine "
+                          "has no GPU device")
     run.add_argument("--token", help="the token the page, its websocket and the API need "
                                      "(default: generated for a bind beyond 127.0.0.1/::1; "
                                      "given on loopback: required there too)")

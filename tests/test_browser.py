@@ -182,7 +182,14 @@ def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(
         press(enable)  # a press of the disabled button does nothing
         press(observer.get_by_role("tab", name="Virtual fixture"))
         box = fixture_input(observer, LAB, "τ0 (mm)")
-        assert wait_until(lambda: box.is_disabled(), page=observer)
+        # viser disables the slider's track; its number box beside it is made inert
+        # (ui/banner.py): neither takes a pointer.
+        inert = ("b => { const row = b.closest('div:has(.mantine-Slider-root)');"
+                 " const thumb = row && row.querySelector('[role=slider]');"
+                 " return thumb !== null && thumb.getAttribute('aria-disabled') === 'true'"
+                 " && getComputedStyle(b).pointerEvents === 'none'; }")
+        assert wait_until(lambda: box.evaluate(inert), page=observer), box.evaluate(
+            "b => (b.closest('div:has(.mantine-Slider-root)') || b.parentElement).outerHTML")
         # (A message the observer's page might send all the same is dropped by the server:
         # tests/test_ui.py::test_observers_messages_are_dropped_before_viser_handles_them.)
         st = console_process.get("/api/status")

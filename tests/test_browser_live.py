@@ -1,7 +1,7 @@
 """The operator's view never lies, through a real browser (console/ui/banner.py,
 console/ui/viser_patches.py): the banner follows every state change within 1 s for minutes on
 end; a page whose stream stalls says NOT LIVE within a second, and its E-STOP still reaches
-the server; the fixture's arrows and distance lines are on screen near an anatomy."""
+the server; the distance lines are on screen near an anatomy (the arrows: see that test)."""
 
 from __future__ import annotations
 
@@ -121,26 +121,55 @@ def test_a_stalled_page_says_not_live_and_its_estop_still_works(console_process)
         api.send("POST", "/api/faults/ack")
 
 
-def _hue_pixels(png: bytes) -> dict[str, int]:
-    """Pixels of the distance lines' and the fixture arrows' hues in a screenshot. By hue, not
-    exact colour: the arrows are shaded meshes seen through the semi-transparent bone."""
+#: Hue bands (HSV degrees) of scene.FORCES / ZONE_* (magenta 300°, teal 176°, amber 40°,
+#: red 0°), narrow enough to leave out the phantom's facial nerve (51°) and sigmoid sinus
+#: (196°) and the hand gizmo's pink x axis (343°).
+HUES = {"distance line (amber or red)": ((33, 46), (0, 12), (352, 360)),
+        "F_SDF arrow (magenta)": ((285, 325),),
+        "F_C arrow (teal)": ((166, 186),)}
+
+
+def _hue_pixels(png: bytes, box: dict, holes: list[dict]) -> dict[str, int]:
+    """Vivid pixels of each of :data:`HUES` inside the 3D canvas ``box`` (Playwright bounding
+    boxes, CSS px), page elements drawn over it (``holes``: the E-STOP) left out. By hue, not
+    exact colour: the arrows are shaded meshes (a lit face goes towards white)."""
     from io import BytesIO
 
     from PIL import Image
 
-    img = np.asarray(Image.open(BytesIO(png)).convert("RGB"), dtype=int)
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    return {
-        "distance line (amber or red)": int(np.count_nonzero(
-            ((r > 190) & (g > 110) & (g < 200) & (b < 90))  # amber, τ0 ≤ d < τf
-            | ((r > 170) & (g < 60) & (b < 60)))),  # red, d < τ0
-        "F_SDF arrow (magenta)": int(np.count_nonzero((r > g + 50) & (b > g + 40))),
-        "F_C arrow (teal)": int(np.count_nonzero((g > r + 50) & (b > r + 40)
-                                                 & (np.abs(g - b) < 80))),
-    }
+    hsv = np.asarray(Image.open(BytesIO(png)).convert("RGB").convert("HSV"), dtype=float)
+    hue, sat, val = hsv[..., 0] * 360 / 255, hsv[..., 1] / 255, hsv[..., 2] / 255
+    inside = np.zeros(hue.shape, bool)
+
+    def rows_cols(b):
+        return (slice(max(0, int(b["y"])), int(b["y"] + b["height"]) + 1),
+                slice(max(0, int(b["x"])), int(b["x"] + b["width"]) + 1))
+
+    inside[rows_cols(box)] = True
+    for h in holes:
+        inside[rows_cols(h)] = False
+    vivid = inside & (sat > 0.3) & (val > 0.3)
+    return {name: sum(int(np.count_nonzero(vivid & (hue >= lo) & (hue <= hi)))
+                      for lo, hi in bands) for name, bands in HUES.items()}
 
 
-def test_arrows_and_distance_lines_are_on_screen_near_an_anatomy(console_process):
+LINE = "distance line (amber or red)"
+
+
+def _until_on_screen(page, least: int, hue: str) -> dict[str, int]:
+    """Counts of screenshots until ``hue`` has ``least`` pixels in the canvas, or
+    BROWSER_STEP_S (the camera's move and the frames after it take their time without a
+    GPU): the last counts."""
+    t_end = time.monotonic() + BROWSER_STEP_S
+    while True:
+        box = page.locator("canvas").first.bounding_box()
+        holes = [page.get_by_role("button", name="E-STOP", exact=True).bounding_box()]
+        counts = _hue_pixels(page.screenshot(), box, [h for h in holes if h])
+        if counts[hue] >= least or time.monotonic() > t_end:
+            return counts
+
+
+def test_distance_lines_are_on_screen_near_an_anatomy(console_process):
     api = console_process
     lab = next(s for s in make_phantom().stats() if s.name == "Bony Labyrinth")
     lo, hi = (np.asarray(v) for v in lab.bbox_mm)
@@ -162,11 +191,13 @@ def test_arrows_and_distance_lines_are_on_screen_near_an_anatomy(console_process
 
         assert wait_until(near, page=page), api.get("/api/status")
         press(page.get_by_role("tab", name="Live"))
+        # The close view that follows the burr (surgical scale; 19° off the shaft's axis).
         press(page.get_by_role("button", name="Along the drill"))
-        page.wait_for_timeout(1500)  # the camera's move, then a few rendered frames
-        png = page.screenshot()
+        counts = _until_on_screen(page, 40, LINE)
         screenshot(page, "fixture_near_labyrinth.png")
     api.send("POST", "/api/hand/reset")
     api.send("POST", "/api/disable")
-    counts = _hue_pixels(png)
-    assert all(n >= 40 for n in counts.values()), counts
+    # Only the distance line is asserted on screen: the fixture's push on a burr resting on an
+    # anatomy's top points up along the vertical shaft, which hides its arrow (viser's arrows
+    # are depth-tested); the arrows' geometry is tested in tests/test_ui.py.
+    assert counts[LINE] >= 40, counts

@@ -121,7 +121,9 @@ class RawPage:
 # ---------------------------------------------------------------------------- loopback
 @pytest.fixture(scope="module")
 def loopback(tmp_path_factory):
-    proc = ConsoleProcess(env={"VFCONSOLE_SESSIONS": str(tmp_path_factory.mktemp("s"))})
+    # the full scene: its page is served as it is (the light one redirects to a pixel ratio)
+    proc = ConsoleProcess(["--scene", "full"],
+                          env={"VFCONSOLE_SESSIONS": str(tmp_path_factory.mktemp("s"))})
     proc.start()
     yield proc
     assert proc.stop() == 0, proc.output[-3000:]
@@ -237,7 +239,7 @@ TOKEN = "t0ken-for-the-test-" + "x" * 12
 
 @pytest.fixture(scope="module")
 def beyond():
-    proc = ConsoleProcess(host="127.0.0.2", token=TOKEN)
+    proc = ConsoleProcess(["--scene", "full"], host="127.0.0.2", token=TOKEN)
     proc.start()
     yield proc
     assert proc.stop() == 0, proc.output[-3000:]
@@ -289,7 +291,7 @@ def test_tls_serves_https_and_wss(tmp_path):
     ip = "127.0.0.3"
     cert, key = _self_signed(tmp_path, ip)
     proc = ConsoleProcess(host=ip, token=TOKEN,
-                          args=["--tls-cert", str(cert), "--tls-key", str(key)])
+                          args=["--scene", "full", "--tls-cert", str(cert), "--tls-key", str(key)])
     proc.start()
     try:
         assert "travel in CLEAR" not in proc.output

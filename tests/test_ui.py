@@ -16,7 +16,7 @@ import viser
 
 from console.control.params import ParamEvent
 from console.surface import Console
-from console.ui import TAB_NAMES, ConsoleUI, PortInUseError, open_server
+from console.ui import FULL_DETAIL, LIGHT_DETAIL, TAB_NAMES, ConsoleUI, PortInUseError, open_server
 from console.ui import scene as scene_mod
 
 
@@ -156,9 +156,10 @@ def test_force_arrows_scaled_in_image_frame_and_hidden_when_invalid(ui, console)
     assert all(a.visible for a in arrows.values())
     R = console.T_image_robot[:3, :3]
     p = arrows["hand"].points[0]
-    assert np.allclose(p[0], snap.p_image_tip, atol=1e-4)
-    expect = snap.p_image_tip + scene_mod.FORCE_SCALE_MM_PER_N * (R @ snap.f_hand)
-    assert np.allclose(p[1], expect, atol=1e-4)
+    f = R @ snap.f_hand
+    start = snap.p_image_tip + console.params.current.burr_radius_mm * f / np.linalg.norm(f)
+    assert np.allclose(p[0], start, atol=1e-4)  # from the burr's surface
+    assert np.allclose(p[1], start + scene_mod.FORCE_SCALE_MM_PER_N * f, atol=1e-4)
     # An invalid tick (NaN): no arrow at all, never a zero-length one.
     nan = [np.nan] * 3
     ui.scene.update(dataclasses.replace(_snap_with_forces(console, nan, nan, [0, 0, 0]),
@@ -550,3 +551,98 @@ def test_a_page_that_takes_control_is_told_so_and_gets_its_inputs(ui, console, s
     own = {m.uuid: m.updates["disabled"] for m in sent if isinstance(m, vmsg.GuiUpdateMessage)}
     assert set(own) == set(control._gated)
     assert own[ui.panels.buttons["enable"]._impl.uuid] is False
+
+
+def _faces(handles) -> int:
+    return sum(int(h.faces.shape[0]) for h in handles.values())
+
+
+def test_the_light_scene_asks_far_less_of_the_page(server, console, monkeypatch):
+    lighting = []
+    monkeypatch.setattr(server.scene, "configure_environment_map",
+                        lambda **kw: lighting.append(kw))
+    full = ConsoleUI(server, console, detail=FULL_DETAIL)
+    full_crit, full_bone = _faces(full.scene.anatomy), _faces(full.scene.bone)
+    assert server.vf_gate.page_pixel_ratio is None and lighting == []
+    full.close()
+    light = ConsoleUI(server, console, detail=LIGHT_DETAIL)
+    try:
+        assert lighting == [{"hdri": None}]  # no image-based lighting
+        assert server.vf_gate.page_pixel_ratio == LIGHT_DETAIL.page_pixel_ratio
+        assert set(light.scene.anatomy) == set(full.scene.anatomy)  # every anatomy still shown
+        assert _faces(light.scene.anatomy) <= LIGHT_DETAIL.anatomy_faces < full_crit
+        assert light.scene._mesher.step == LIGHT_DETAIL.bone_step
+        assert 0 < _faces(light.scene.bone) < full_bone / 4
+    finally:
+        light.close()
+
+
+def _page_request(path: str, port: int, upgrade: bool = False, host: str = "127.0.0.1"):
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    headers = Headers({"Host": f"{host}:{port}"})
+    if upgrade:
+        headers["Upgrade"] = "websocket"
+        headers["Origin"] = f"http://127.0.0.1:{port}"
+    return Request(path, headers)
+
+
+def test_a_pixel_ratio_is_put_on_the_page_url_only():
+    from console.ui.server import PIXEL_RATIO_PARAM, PageGate, loopback_policy
+
+    gate = PageGate(loopback_policy(8080))
+    assert gate.check(_page_request("/", 8080)) is None  # no ratio: the page as it is
+    gate.page_pixel_ratio = 0.5
+    r = gate.check(_page_request("/", 8080))
+    assert r.status_code == 303 and r.headers["Location"] == f"/?{PIXEL_RATIO_PARAM}=0.5"
+    r = gate.check(_page_request("/?x=1", 8080))
+    assert r.headers["Location"] == f"/?x=1&{PIXEL_RATIO_PARAM}=0.5"  # the query kept
+    assert gate.check(_page_request(f"/?{PIXEL_RATIO_PARAM}=1", 8080)) is None  # one chosen
+    assert gate.check(_page_request("/", 8080, upgrade=True)) is None  # the websocket
+    assert gate.check(_page_request("/favicon.svg", 8080)) is None
+    assert gate.check(_page_request("/", 8080, host="evil.example")).status_code == 421
+
+
+def test_auto_scene_is_light_without_a_gpu_device(tmp_path):
+    from console.app.server import choose_scene_detail
+
+    detail, why = choose_scene_detail("auto", dev=tmp_path)
+    assert detail is LIGHT_DETAIL and "no GPU" in why and "--scene full" in why
+    (tmp_path / "dri").mkdir()
+    (tmp_path / "dri" / "card0").touch()  # a display node only: no rendering for a page
+    assert choose_scene_detail("auto", dev=tmp_path)[0] is LIGHT_DETAIL
+    (tmp_path / "dri" / "renderD128").touch()
+    detail, why = choose_scene_detail("auto", dev=tmp_path)
+    assert detail is FULL_DETAIL and "renderD128" in why
+    assert choose_scene_detail("light", dev=tmp_path)[0] is LIGHT_DETAIL
+    assert choose_scene_detail("full", dev=tmp_path / "none")[0] is FULL_DETAIL
+    with pytest.raises(ValueError, match="--scene 'fast'"):
+        choose_scene_detail("fast")
+
+
+def test_the_banner_is_sent_at_once_when_the_state_changes_only(ui, console):
+    before = ui.panels.banner.content
+    assert ui.refresh_banner() is False and ui.panels.banner.content == before  # no change
+    console.estop()
+    console.loop.tick()
+    assert ui.refresh_banner() is True
+    assert "E-STOP ENGAGED" in ui.panels.banner.content
+    assert ui.refresh_banner() is False  # sent once per change
+    ui.refresh_panels()  # the periodic copy: the same state, a new sequence number
+    assert "E-STOP ENGAGED" in ui.panels.banner.content
+
+
+def test_name_labels_give_way_near_the_burr_and_follow_the_switch(ui, console):
+    names = list(console.fields.names)
+    tauf = console.params.current.fixture[0].tauf_mm
+    labels = ui.scene.name_labels
+    assert set(labels) == set(names) and all(h.visible for h in labels.values())
+    ui.scene.update(_near(console, [0.5, 20.0, 20.0]))  # within τf of the first only
+    assert not labels[names[0]].visible and all(labels[n].visible for n in names[1:])
+    ui.scene.show_name_labels(False)
+    assert not any(h.visible for h in labels.values())
+    ui.scene.update(_near(console, [tauf + 1, 20.0, 20.0], tick_offset=2001))  # none near
+    assert not any(h.visible for h in labels.values())  # the switch still says off
+    ui.scene.show_name_labels(True)
+    assert all(h.visible for h in labels.values())

@@ -16,6 +16,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..rigs import start_point
 from ..surface.access import AccessPolicy
@@ -67,6 +68,42 @@ class ServeOptions:
     #: None (the default) leaves them normal: raised to FIFO 1 they starved a browser on the
     #: same 2-core machine (0.25 frames/s, clicks 10–100 s late; docs/architecture.md).
     threads_priority: int | None = None
+    #: The 3D scene's detail: "full", "light" (for pages drawn without a GPU), or "auto":
+    #: light where this machine has no GPU device (:func:`choose_scene_detail`).
+    scene: str = "auto"
+
+
+#: Device nodes through which a browser on this machine can draw with a GPU (DRM render
+#: nodes: Intel, AMD, Nouveau, virtio; the NVIDIA driver's own nodes).
+GPU_DEVICE_GLOBS = ("dri/renderD*", "nvidia[0-9]*")
+SCENE_CHOICES = ("auto", "full", "light")
+
+
+def gpu_devices(dev: Path = Path("/dev")) -> list[str]:
+    """The GPU device nodes under ``dev`` (:data:`GPU_DEVICE_GLOBS`), sorted."""
+    return sorted(str(p) for g in GPU_DEVICE_GLOBS for p in Path(dev).glob(g))
+
+
+def choose_scene_detail(choice: str, dev: Path = Path("/dev")):
+    """(the :class:`~console.ui.scene.SceneDetail`, why, in words) for ``--scene choice``.
+
+    "auto" judges the machine the console runs on (where its page is opened in the usual
+    set-up, on localhost): without a GPU device node, Chromium draws the page with software
+    WebGL, whose frames of the full scene held the page's main thread for seconds, the
+    banner's updates with them (docs/architecture.md, the web console). A page opened from
+    another machine is judged by this one; ``--scene`` overrides."""
+    from ..ui import FULL_DETAIL, LIGHT_DETAIL, SCENE_DETAILS
+
+    if choice not in SCENE_CHOICES:
+        raise ValueError(f"--scene {choice!r}: use one of {', '.join(SCENE_CHOICES)}")
+    if choice != "auto":
+        return SCENE_DETAILS[choice], f"--scene {choice}"
+    found = gpu_devices(dev)
+    if found:
+        return FULL_DETAIL, f"GPU device {found[0]} on this machine"
+    return LIGHT_DETAIL, (f"no GPU device on this machine (none of /dev/"
+                          f"{', /dev/'.join(GPU_DEVICE_GLOBS)}): a page here draws with "
+                          "software WebGL; --scene full for the full scene")
 
 
 class ConsoleServer:
@@ -134,9 +171,11 @@ class ConsoleServer:
                                     "--port with a free port")
             t0 = time.perf_counter()
             self.viser = ui.open_server(opt.host, opt.port, policy=self.policy, tls=self.tls)
-            self.ui = ui.ConsoleUI(self.viser, self.console)
+            detail, why = choose_scene_detail(opt.scene)
+            self.ui = ui.ConsoleUI(self.viser, self.console, detail=detail)
             self.ui.panels.set_api_url(self.api_url)  # E-STOP posts there, reports open
-            self.log(f"scene ready in {time.perf_counter() - t0:.1f} s")
+            self.log(f"scene ready in {time.perf_counter() - t0:.1f} s: {detail.name} "
+                     f"detail ({why})")
         except BaseException:
             api_sock.close()
             if self.viser is not None:
@@ -201,6 +240,8 @@ class ConsoleServer:
                     self.ui.update()
                 if k % every_panel == 0:
                     self.ui.refresh_panels()
+                else:
+                    self.ui.refresh_banner()  # a state change is shown within one period
                 if viewers and k % every_mesh == 0:
                     self.ui.update_meshes()
                 k += 1

@@ -357,6 +357,15 @@ def without_query_param(target: str, name: str) -> str:
     return path + (f"?{urlencode(rest)}" if rest else "")
 
 
+def with_query_param(target: str, name: str, value: str) -> str:
+    """``target`` with ``name=value`` in its query (replacing any ``name`` there)."""
+    from urllib.parse import parse_qsl, urlencode
+
+    parts = urlsplit(target)
+    rest = [(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True) if k != name]
+    return (parts.path or "/") + "?" + urlencode([*rest, (name, value)])
+
+
 class RateLimiter:
     """A token bucket per key (a client): ``rate_hz`` sustained, ``burst`` at once."""
 

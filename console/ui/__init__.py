@@ -5,6 +5,8 @@ thread calls
 
 - :meth:`ConsoleUI.update` at ≈30 Hz (reads ``console.snapshot``: poses, force arrows,
   proximity lines and label, the hand gizmo; fills the plots' ring buffer),
+- :meth:`ConsoleUI.refresh_banner` at the same rate (the state banner, only when the state
+  changed),
 - :meth:`ConsoleUI.refresh_panels` at a few Hz (status, faults, loop timing, metrics,
   plots, and the inputs following parameter changes made through the API),
 - :meth:`ConsoleUI.update_meshes` at ≈2 Hz (re-meshes the drilled bone chunks),
@@ -25,7 +27,14 @@ from __future__ import annotations
 import viser
 
 from .panels import LABELS, TAB_NAMES, Panels
-from .scene import FORCE_SCALE_MM_PER_N, Scene
+from .scene import (
+    FORCE_SCALE_MM_PER_N,
+    FULL_DETAIL,
+    LIGHT_DETAIL,
+    SCENE_DETAILS,
+    Scene,
+    SceneDetail,
+)
 from .server import PortInUseError, open_server
 
 
@@ -37,12 +46,19 @@ class ConsoleUI:
         console: the :class:`~console.surface.Console`.
         meshes: send the anatomy and bone meshes (False: a scene without them, for tests
             of the rest).
+        detail: the scene's :class:`~console.ui.scene.SceneDetail` (``FULL_DETAIL``, or
+            ``LIGHT_DETAIL`` for pages drawn without a GPU); its pixel ratio is forced on
+            every page through the server's gate.
     """
 
-    def __init__(self, server: viser.ViserServer, console, *, meshes: bool = True) -> None:
+    def __init__(self, server: viser.ViserServer, console, *, meshes: bool = True,
+                 detail: SceneDetail = FULL_DETAIL) -> None:
         self.server = server
         self.console = console
-        self.scene = Scene(server, console, meshes=meshes)
+        gate = getattr(server, "vf_gate", None)
+        if gate is not None:
+            gate.page_pixel_ratio = detail.page_pixel_ratio
+        self.scene = Scene(server, console, meshes=meshes, detail=detail)
         self.panels = Panels(server, console, self.scene)
         self._closed = False
 
@@ -71,6 +87,10 @@ class ConsoleUI:
         if not self._closed:
             self.panels.refresh()
 
+    def refresh_banner(self) -> bool:
+        """The banner at once where the console's state changed (scene rate); True if sent."""
+        return False if self._closed else self.panels.refresh_banner()
+
     def update_meshes(self) -> int:
         """Re-mesh drilled bone chunks (≈2 Hz); the number of chunk nodes changed."""
         return 0 if self._closed else self.scene.update_meshes()
@@ -84,5 +104,6 @@ class ConsoleUI:
         self.scene.close()
 
 
-__all__ = ["ConsoleUI", "FORCE_SCALE_MM_PER_N", "LABELS", "Panels", "PortInUseError",
-           "Scene", "TAB_NAMES", "open_server"]
+__all__ = ["ConsoleUI", "FORCE_SCALE_MM_PER_N", "FULL_DETAIL", "LABELS", "LIGHT_DETAIL",
+           "Panels", "PortInUseError", "SCENE_DETAILS", "Scene", "SceneDetail", "TAB_NAMES",
+           "open_server"]

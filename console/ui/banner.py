@@ -44,6 +44,15 @@ _CSS = f"""<style>
 </style>"""
 
 
+#: viser 1.1's slider disables its track but not the number box beside it: on a page that does
+#: not hold control (its inputs disabled) that box must not look or act editable either (the
+#: server drops such a page's changes all the same: ``ui/control.py``).
+_INERT_CSS = """<style>
+.mantine-Slider-root:has([data-disabled]) ~ * input {
+  pointer-events: none; opacity: 0.6; background: #f1f3f5; }
+</style>"""
+
+
 def _e(text) -> str:
     return html.escape(str(text), quote=True)
 
@@ -76,7 +85,7 @@ def estop_html(api_url: str) -> str:
     """The E-STOP: a form POSTing to ``{api_url}/api/estop`` into a hidden frame, fixed at
     the window's bottom left (independent of the websocket; see the module docstring)."""
     action = _e(f"{api_url.rstrip('/')}/api/estop")
-    return (f"<form method=post action='{action}' target=vfconsole-estop "
+    return (f"{_INERT_CSS}<form method=post action='{action}' target=vfconsole-estop "
             "style='position:fixed;left:12px;bottom:12px;z-index:2147483647;margin:0'>"
             f"<button type=submit aria-label='E-STOP' title='Hold the robot at once and latch "
             f"a fault (works without the 3D stream)' style='width:{ESTOP_WIDTH_PX}px;"

@@ -146,7 +146,9 @@ class Panels:
         self.estop = gui.add_html("")
         self._seq = 0
         self.control.build(gui)
-        self.banner = gui.add_html(self._banner_html(console.status()))
+        self._banner_state: tuple[str, str] | None = None
+        self.banner = gui.add_html("")
+        self._send_banner(console.status())
         self.tab_group = gui.add_tab_group()
         self.tabs = {name: self.tab_group.add_tab(name) for name in TAB_NAMES}
         with self.tabs["Live"]:
@@ -348,10 +350,24 @@ class Panels:
         self._n += 1
 
     # ------------------------------------------------------------------ a few Hz
+    def refresh_banner(self) -> bool:
+        """Re-send the banner at once when the state it shows changed since its last copy
+        (called at the scene's rate, so a change is not held until the next :meth:`refresh`);
+        True when it was sent."""
+        status = self.console.status()
+        if self.state_line(status) == self._banner_state:
+            return False
+        self._send_banner(status)
+        return True
+
+    def _send_banner(self, status: dict) -> None:
+        self._banner_state = self.state_line(status)
+        self.banner.content = self._banner_html(status)
+
     def refresh(self) -> None:
         """Status, faults, loop timing, metrics, plots; inputs changed in the console."""
         status = self.console.status()
-        self.banner.content = self._banner_html(status)
+        self._send_banner(status)  # every refresh: the copy that keeps the page live
         self.status_md.content = self._status_md(status)
         self.faults_md.content = self._faults_md(status)
         self.loop_md.content = self._loop_md(status)

@@ -11,7 +11,7 @@ mirrors the frame tree (docs/architecture.md):
   (hidden where the loop could not place the burr in the image);
   ``/robot/ee/drill`` with its ``shaft`` and ``burr`` (burr centre at the loop's
   ``p_ee_tip`` in the ee frame, live burr radius);
-- ``/forces/{hand,fixture,compliance}``: ``F_H``, ``F_SDF``, ``F_C`` from the burr centre,
+- ``/forces/{hand,fixture,compliance}``: ``F_H``, ``F_SDF``, ``F_C`` from the burr's surface,
   :data:`FORCE_SCALE_MM_PER_N` mm per N, rotated from the robot into the image frame;
 - ``/proximity/lines``: burr centre → nearest point of every anatomy within τf (amber
   between τ0 and τf, red inside τ0); ``/proximity/label``: the nearest anatomy and distance;
@@ -24,6 +24,7 @@ one ``server.atomic()`` block.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -44,10 +45,12 @@ ARROW_HEAD_LENGTH_MM = 1.6
 LINE_WIDTH_PX = 5.0
 #: Arrows shorter than this (mm) are hidden rather than drawn as a stub.
 MIN_ARROW_MM = 0.05
-#: (key, label, Snapshot attribute, colour RGB 0..255) of the force arrows.
+#: (key, label, Snapshot attribute, colour RGB 0..255) of the force arrows: hues far apart
+#: (blue, magenta, teal) and far from the lines' amber and red, so that shading, which lifts
+#: a lit face towards white, keeps each one told apart.
 FORCES = (
     ("hand", "F_H (hand)", "f_hand", (30, 90, 220)),
-    ("fixture", "F_SDF (fixture)", "f_sdf", (200, 40, 160)),
+    ("fixture", "F_SDF (fixture)", "f_sdf", (200, 30, 200)),
     ("compliance", "F_C (compliance)", "f_c", (0, 160, 150)),
 )
 #: Proximity line colours by zone (beyond τf: not drawn).
@@ -73,11 +76,47 @@ DRILL_VIEW_MM = 45.0
 VIEWS = ("Oblique", "Top", "Lateral", "Along the drill")
 #: Burr and shaft look (the halo is a wireframe shell that shows through the hand gizmo).
 BURR_COLOR = (225, 228, 238)  # steel: no hue of the arrows' or lines'
-BURR_HALO_COLOR = (120, 90, 255)
+BURR_HALO_COLOR = (70, 70, 80)  # dark grey: no hue of the arrows' or lines' either
 BURR_HALO_MM = 0.8
 SHAFT_COLOR = (150, 150, 160)
 SHAFT_RADIUS_MM = 0.6
 HAND_SCALE_MM = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneDetail:
+    """How much the 3D scene asks of the page's renderer (docs/architecture.md, the web
+    console: a page without a GPU draws with software WebGL, and the browser's main thread
+    waits for each frame, so the panels, the banner included, follow only as fast as frames).
+
+    Attributes:
+        name: ``"full"`` or ``"light"`` (what start-up prints).
+        environment_map: image-based lighting (viser's default HDRI); off, the default
+            lights alone light the meshes (the costliest per-pixel term in software WebGL).
+        bone_step: the drillable bone's display blocks (``BoneMesher(step=…)``): about
+            ``step``² fewer faces, surfaces up to ``step − 1`` voxels outwards.
+        anatomy_faces: faces of all critical anatomy meshes together (decimated to it);
+            None: the mesher's own budget (``meshes.DEFAULT_MAX_FACES_TOTAL``).
+        page_pixel_ratio: the canvas's pixel ratio forced on every page (viser's
+            ``fixedDpr``), or None for the browser's own (adaptive) one.
+    """
+
+    name: str
+    environment_map: bool
+    bone_step: int
+    anatomy_faces: int | None
+    page_pixel_ratio: float | None
+
+
+#: The scene as built for a page with a GPU.
+FULL_DETAIL = SceneDetail("full", environment_map=True, bone_step=1, anatomy_faces=None,
+                          page_pixel_ratio=None)
+#: The scene for a page drawn without a GPU (software WebGL on a 2-core machine: a frame of
+#: the full scene took 1.5–5 s of the page's main thread, one of this ≈0.3 s;
+#: bench/page_frames.py measures both).
+LIGHT_DETAIL = SceneDetail("light", environment_map=False, bone_step=4, anatomy_faces=30_000,
+                           page_pixel_ratio=0.5)
+SCENE_DETAILS = {d.name: d for d in (FULL_DETAIL, LIGHT_DETAIL)}
 
 
 def force_legend_html() -> str:
@@ -153,11 +192,14 @@ class Scene:
             ``loop.config.p_ee_tip``, ``params.current``, ``rig.drill``; called:
             ``set_hand_image``, ``reset_hand``, ``hand_target_image``, ``tip_image``.
         meshes: build anatomy and bone meshes (False: robot, forces and hand only).
+        detail: :data:`FULL_DETAIL` or :data:`LIGHT_DETAIL` (see :class:`SceneDetail`).
     """
 
-    def __init__(self, server: viser.ViserServer, console, *, meshes: bool = True) -> None:
+    def __init__(self, server: viser.ViserServer, console, *, meshes: bool = True,
+                 detail: SceneDetail = FULL_DETAIL) -> None:
         self.server = server
         self.console = console
+        self.detail = detail
         self.updates_sent = 0
         self.mesh_updates = 0
         self._last_tick = -1
@@ -170,10 +212,14 @@ class Scene:
         self._arrow_pts = {k: np.zeros((1, 2, 3), np.float32) for k, *_ in FORCES}
         self._label_text = ""
         self.dragging = False  # the operator holds the hand gizmo
+        self._names_on = True  # the "Anatomy names" switch
+        self._names_near: frozenset = frozenset()  # anatomies within τf (their names hidden)
         self.center_mm, self.extent_mm = self._anatomy_box()
 
         scene = server.scene
         scene.set_up_direction("+z")
+        if not detail.environment_map:
+            scene.configure_environment_map(hdri=None)
         self.anatomy: dict[str, viser.MeshHandle] = {}
         self.bone: dict[tuple, viser.MeshHandle] = {}
         self.damage: dict[tuple, viser.MeshHandle] = {}
@@ -208,7 +254,9 @@ class Scene:
         from ..anatomy import meshes
 
         names = list(self.console.fields.names)
-        for m in meshes.anatomy_meshes(self.console.seg, names=names):
+        budget = {} if self.detail.anatomy_faces is None else {
+            "max_faces_total": self.detail.anatomy_faces}
+        for m in meshes.anatomy_meshes(self.console.seg, names=names, **budget):
             self.anatomy[m.name] = self.server.scene.add_mesh_simple(
                 f"/anatomy/{m.name}", vertices=m.vertices, faces=m.faces,
                 color=_rgb255(m.color), side="double")
@@ -229,15 +277,25 @@ class Scene:
                 font_screen_scale=0.8)
 
     def show_name_labels(self, on: bool) -> None:
-        for h in getattr(self, "name_labels", {}).values():
-            h.visible = bool(on)
+        """The operator's "Anatomy names" switch (the anatomies the burr is within τf of stay
+        without theirs: :meth:`_sync_name_labels`)."""
+        self._names_on = bool(on)
+        self._sync_name_labels(self._names_near)
+
+    def _sync_name_labels(self, near: frozenset) -> None:
+        """Name labels shown where switched on, except over the anatomies in ``near`` (within
+        τf of the burr): the proximity label names those, and a name drawn over the burr
+        hid the fixture's arrows and distance lines at surgical scale."""
+        self._names_near = near
+        for name, h in getattr(self, "name_labels", {}).items():
+            h.visible = self._names_on and name not in near
 
     def _add_bone(self) -> None:
         """``/anatomy/bone/*`` and ``/anatomy/damage/*``: the drill volume's display chunks."""
         from ..anatomy import meshes
 
         self._bone_rgb = _rgb255(meshes.bone_color(self.console.seg))
-        self._mesher = meshes.BoneMesher(self.console.rig.drill)
+        self._mesher = meshes.BoneMesher(self.console.rig.drill, step=self.detail.bone_step)
         self._apply_chunks(self._mesher.initial())
 
     def _add_robot(self) -> None:
@@ -279,7 +337,9 @@ class Scene:
             "/proximity/lines", points=np.zeros((1, 2, 3), np.float32), colors=ZONE_AMBER,
             thickness=LINE_WIDTH_PX, thickness_units="screen", visible=False)
         self.label = self.server.scene.add_label(
-            "/proximity/label", text="", visible=False, anchor="bottom-left",
+            # Hanging below and right of the burr: the fixture's push on a burr at the top of
+            # an anatomy points up, and a label above the burr covered its arrow.
+            "/proximity/label", text="", visible=False, anchor="top-left",
             font_screen_scale=1.0)
 
     def _add_hand(self) -> None:
@@ -454,9 +514,12 @@ class Scene:
             if math.sqrt(float(v @ v)) < MIN_ARROW_MM:
                 handle.visible = False
                 continue
+            # From the burr's surface, not its centre: a push of a few tenths of a newton
+            # (a millimetre of arrow) would otherwise end inside the burr, unseen.
+            u = v / math.sqrt(float(v @ v))
             pts = self._arrow_pts[key]
-            pts[0, 0] = tip
-            pts[0, 1] = tip + v
+            pts[0, 0] = tip + self._burr_r * u
+            pts[0, 1] = pts[0, 0] + v
             handle.points = pts
             handle.visible = True
 
@@ -464,6 +527,9 @@ class Scene:
         tip, d, n = snap.p_image_tip, snap.distances_mm, snap.directions_image
         ok = np.all(np.isfinite(tip))
         near = ok & np.isfinite(d) & ~snap.far & (d < self._tauf)
+        near_names = frozenset(self.console.fields.names[i] for i in np.flatnonzero(near))
+        if near_names != self._names_near:
+            self._sync_name_labels(near_names)
         if not ok or not near.any():
             self.lines.visible = False
         else:

@@ -29,13 +29,20 @@ import contextlib
 import http
 import ssl
 import threading
+from urllib.parse import urlsplit
 
 import viser
 import websockets.asyncio.server
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 
-from ..surface.access import AccessPolicy, login_page, query_param, without_query_param
+from ..surface.access import (
+    AccessPolicy,
+    login_page,
+    query_param,
+    with_query_param,
+    without_query_param,
+)
 from .viser_patches import apply_viser_patches, quiet_viser_banner
 
 #: Name shown in the browser tab and the title bar.
@@ -46,6 +53,9 @@ BRAND_COLOR = (0, 110, 130)
 FRAME_HEADERS = (("X-Frame-Options", "DENY"),
                  ("Content-Security-Policy", "frame-ancestors 'none'"),
                  ("X-Content-Type-Options", "nosniff"))
+
+#: The page's query parameter that fixes its canvas pixel ratio (viser's dev setting).
+PIXEL_RATIO_PARAM = "fixedDpr"
 
 _START_LOCK = threading.Lock()
 
@@ -68,11 +78,15 @@ class PageGate:
     """``process_request`` for viser's server: ``policy`` first, then viser's own handler.
 
     Counts what it refused (``refused``: status → count) for tests and the status.
+    ``page_pixel_ratio`` (set by the scene, :class:`~console.ui.scene.SceneDetail`): a request
+    for the page without :data:`PIXEL_RATIO_PARAM` is redirected to the same page with it, so
+    every page draws its canvas at that ratio (None: the browser's own).
     """
 
     def __init__(self, policy: AccessPolicy) -> None:
         self.policy = policy
         self.refused: dict[int, int] = {}
+        self.page_pixel_ratio: float | None = None
 
     def wrap(self, viser_handler):
         def process_request(connection, request):
@@ -106,6 +120,10 @@ class PageGate:
             return _response(303, b"", "text/plain", [
                 ("Location", without_query_param(path, "token")),
                 ("Set-Cookie", self.policy.set_cookie_header())])
+        if (self.page_pixel_ratio is not None and not upgrade and urlsplit(path).path == "/"
+                and query_param(path, PIXEL_RATIO_PARAM) is None):
+            return _response(303, b"", "text/plain", [("Location", with_query_param(
+                path, PIXEL_RATIO_PARAM, f"{self.page_pixel_ratio:g}"))])
         return None
 
 
