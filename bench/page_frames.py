@@ -29,7 +29,9 @@ import statistics
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the package, not bench/console.py
+sys.path.insert(0, str(ROOT / "tests"))  # browser_fixtures
 
 from browser_fixtures import launch_browser, open_console  # noqa: E402
 

@@ -155,7 +155,7 @@ def cmd_sdf_build(args) -> int:
           f"{fields.stored_bytes / 1e6:.1f} MB stored, {elapsed:.2f} s ({where})")
     if doc["band_mm"] is not None:
         print(f"  exact within {doc['band_mm']} mm of each surface and inside (fine bricks), "
-              f"blended over {doc['blend_mm']} mm to the coarse level beyond")
+              f"blended over {doc['blend_mm']} mm to the coarse feature level beyond")
     for a in doc["anatomies"]:
         t_a = f"{a['build_s']:.2f} s" if a["build_s"] is not None else ""
         fine = (f"coarse 1/{a['coarse_stride']} {' x '.join(map(str, a['coarse_shape']))}, "
