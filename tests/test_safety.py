@@ -71,6 +71,10 @@ TRIGGERS = [
     ({"pose_age_s": 0.1001}, "pose_invalid"),
     ({"pose_age_s": math.inf}, "pose_invalid"),
     ({"tracker_ok": False, "tracker_problem": "STALE"}, "tracker_invalid"),
+    ({"distance_ok": False, "distance_problem": "Facial Nerve: distance nan"},
+     "distance_invalid"),
+    ({"measured_linear_speed": 25.5}, "overspeed"),
+    ({"measured_angular_speed": 1.2}, "overspeed"),
     ({"loop_late_s": 0.15}, "overrun_stall"),
     ({"loop_late_s": math.nan}, "overrun_stall"),
     ({"cmd_linear_speed": math.nan}, "command_invalid"),
@@ -254,6 +258,24 @@ def test_hard_limit_boundary():
     assert d.tick(cmd_linear_speed=25.0 + 1e-9).fault.code == "velocity_hard"
 
 
+def test_measured_speed_soft_limit_scales_and_hard_limit_latches():
+    """The tip speed measured from the pose: above the soft limit one factor scales the motion
+    (no fault), unknown (NaN) scales nothing, above the hard limit ``overspeed`` latches."""
+    d = Driver()
+    d.activate()
+    dec = d.tick(measured_linear_speed=20.0, measured_angular_speed=0.1)
+    assert not dec.hold and dec.clamped and math.isclose(dec.speed_scale, 0.5)
+    assert dec.velocity_scale == 1.0 and dec.force_scale == 1.0
+    dec = d.tick(measured_linear_speed=12.5, measured_angular_speed=0.7)  # the smaller factor
+    assert math.isclose(dec.speed_scale, 0.5)
+    dec = d.tick(measured_linear_speed=math.nan, measured_angular_speed=math.nan)
+    assert dec.speed_scale == 1.0 and not dec.clamped and dec.ready
+    assert not d.tick(measured_linear_speed=25.0, measured_angular_speed=1.0).hold
+    dec = d.tick(measured_linear_speed=25.0 + 1e-9)
+    assert dec.hold and dec.fault.code == "overspeed" and dec.speed_scale == 0.0
+    assert "measured tip speed 25 mm/s" in dec.fault.message
+
+
 # --------------------------------------------------------------------------- overruns
 
 
@@ -341,6 +363,10 @@ def test_event_queue_is_bounded_and_counts_drops():
         ({"force_hard_n": 10.0}, "force_soft_n"),
         ({"overrun_stall_s": 1e-4}, "overrun_budget_s"),
         ({"event_capacity": -1}, "event_capacity"),
+        ({"linear_speed_hard": 100.0}, "linear_speed_hard 100.0 is beyond its bound"),
+        ({"angular_speed_hard": 1e9}, r"angular_speed_hard .* bound \[0.01, 2\]"),
+        ({"force_hard_n": 1e300}, "force_hard_n"),
+        ({"linear_speed_soft": 0.01}, "linear_speed_soft"),
     ],
 )
 def test_config_validation_names_the_field(kwargs, field):

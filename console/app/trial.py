@@ -12,6 +12,8 @@ import dataclasses
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..anatomy.sdf import SDFSet
 from ..anatomy.segmentation import Segmentation
 from ..control.params import LiveParams
@@ -115,13 +117,11 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
     n_ticks = int(round(seconds * spec.rate_hz))
     sim.reset_hand()
     sim.state_command("enable")
-
-    def hand(tick: int) -> None:
-        # The scripted surgeon presses enable after the first tick and holds it throughout
-        # (the safety layer needs a fresh press, not a button held at start-up).
-        loop.operator_enable = tick >= 1
-        p_image = scen.target(tick * loop.dt)
-        sim.set_hand_target(T_robot_image[:3, :3] @ p_image + T_robot_image[:3, 3])
+    if n_ticks > 0:
+        # The scripted surgeon's hand, one target per tick (robot frame), replayed by the
+        # simulator itself: no Python in the tick (console/loop/tick_kernel.py).
+        sim.set_hand_track(np.array([T_robot_image[:3, :3] @ scen.target(k * loop.dt)
+                                     + T_robot_image[:3, 3] for k in range(n_ticks)]))
 
     rec = None
     if spec.record:
@@ -131,7 +131,7 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
         if announce is not None:
             announce(rec.folder)
     try:
-        out = _run_ticks(spec, rig, hand, n_ticks)
+        out = _run_ticks(spec, rig, n_ticks)
     finally:
         if rec is not None:
             rec.event("trial_stop", ticks=loop.tick_index, faults=sorted(set(loop.faults)),
@@ -148,19 +148,23 @@ def run_trial(seg: Segmentation, fields: SDFSet, spec: TrialSpec, announce=None)
     return out
 
 
-def _run_ticks(spec: TrialSpec, rig: SimRig, hand, n_ticks: int) -> dict:
-    """The trial's ticks (fast or on the loop thread); its metrics and loop statistics."""
+def _run_ticks(spec: TrialSpec, rig: SimRig, n_ticks: int) -> dict:
+    """The trial's ticks (fast or on the loop thread); its metrics and loop statistics.
+
+    The scripted surgeon presses enable after the first tick and holds it throughout (the
+    safety layer needs a fresh press, not a button held at start-up)."""
     sim, loop, metrics = rig.sim, rig.loop, rig.metrics
     loop_stats = {}
+    if n_ticks > 0:
+        loop.operator_enable = False
+        loop.tick()
+        loop.operator_enable = True
     if spec.fast:
-        loop.pre_tick = hand
-        for _ in range(n_ticks):
-            loop.tick()
+        loop.run_ticks(n_ticks - loop.tick_index)
     else:
-        loop.pre_tick = hand
-        thread = LoopThread(loop, realtime_priority=spec.realtime_priority)
-        # 0.1 ms: a busy thread gives the GIL back within 0.1 ms (bench/loop.py: p99
-        # lateness 0.53 ms at 0.2 ms, 0.42 ms at 0.1 ms with a CPU-busy thread beside it).
+        thread = LoopThread(loop, realtime_priority=spec.realtime_priority,
+                            max_ticks=n_ticks, announce=None)
+        # 0.1 ms: a busy thread gives the GIL back within 0.1 ms (bench/loop.py).
         previous = configure_realtime(switch_interval_s=1e-4)
         try:
             thread.start()

@@ -31,6 +31,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+from .compiled import monotonic_s, sleep_until
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -42,6 +45,7 @@ __all__ = [
     "restore_realtime",
     "raise_process_threads",
     "set_thread_realtime_priority",
+    "timer_wait",
 ]
 
 #: Spin this long (s) before each deadline: covers the usual wake-up latency of
@@ -79,7 +83,9 @@ class LoopStats:
 
 class TickHistory:
     """Ring buffers of the last ``history`` ticks' lateness (s) and wake-up time (s), and
-    their :class:`LoopStats` (shared by every loop timer; no allocation per tick)."""
+    their :class:`LoopStats` (shared by every loop timer; no allocation per tick). The tick
+    count is ``count[0]`` (an array, so that the compiled wait :func:`timer_wait` records
+    into the same history)."""
 
     def __init__(self, history: int = DEFAULT_HISTORY) -> None:
         if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
@@ -87,22 +93,28 @@ class TickHistory:
         self.size = int(history)
         self._late = np.zeros(self.size)
         self._time = np.zeros(self.size)
-        self.ticks = 0
+        self.count = np.zeros(1, np.int64)
+
+    @property
+    def ticks(self) -> int:
+        return int(self.count[0])
 
     def reset(self) -> None:
-        self.ticks = 0
+        self.count[0] = 0
 
     def record(self, late_s: float, now_s: float) -> None:
         """One tick: its lateness and wake-up time."""
-        i = self.ticks % self.size
+        n = int(self.count[0])
+        i = n % self.size
         self._late[i] = late_s
         self._time[i] = now_s
-        self.ticks += 1
+        self.count[0] = n + 1
 
     def stats(self, missed: int) -> LoopStats:
         """:class:`LoopStats` of the last ``min(ticks, size)`` ticks (allocates: call it from
         the UI at ≈30 Hz, not per tick); ``missed``: the timer's all-time count."""
-        m = min(self.ticks, self.size)
+        ticks = int(self.count[0])
+        m = min(ticks, self.size)
         if m == 0:
             nan = math.nan
             return LoopStats(nan, nan, nan, nan, missed, 0)
@@ -110,13 +122,20 @@ class TickHistory:
         p50, p99 = np.percentile(late, [50.0, 99.0])
         rate = math.nan
         if m >= 2:
-            first = self._time[(self.ticks - m) % self.size]
-            last = self._time[(self.ticks - 1) % self.size]
+            first = self._time[(ticks - m) % self.size]
+            last = self._time[(ticks - 1) % self.size]
             if last > first:
                 rate = (m - 1) / (last - first)
         return LoopStats(rate_hz=float(rate), late_p50_ms=float(p50) * 1e3,
                          late_p99_ms=float(p99) * 1e3, late_max_ms=float(np.max(late)) * 1e3,
-                         missed=missed, ticks=self.ticks)
+                         missed=missed, ticks=ticks)
+
+
+# LoopTimer state shared with the compiled wait: float64 [t0, period, spin], int64 [index
+# of the next deadline, missed slots, the last slot served (for the missed count a tick
+# sees), started].
+TM_T0, TM_PERIOD, TM_SPIN, TM_SIZE = 0, 1, 2, 3
+TK_NEXT, TK_MISSED, TK_LAST, TK_STARTED, TK_SIZE = 0, 1, 2, 3, 4
 
 
 class LoopTimer:
@@ -134,6 +153,10 @@ class LoopTimer:
         while running:
             k, late_s = timer.wait()     # returns at (or after) deadline k
             ...tick...
+
+    With the default clock and sleep the same wait also runs compiled, outside the GIL
+    (:meth:`wait_nogil`, and inside the loop's compiled tick: :func:`timer_wait` on
+    :attr:`tm`, :attr:`tk` and the history); both keep one state.
     """
 
     def __init__(
@@ -144,33 +167,43 @@ class LoopTimer:
         spin_s: float = DEFAULT_SPIN_S,
         history: int = DEFAULT_HISTORY,
     ) -> None:
-        self._period = _positive(period_s, "period_s")
-        self._spin = _positive(spin_s, "spin_s", allow_zero=True)
+        period = _positive(period_s, "period_s")
+        spin = _positive(spin_s, "spin_s", allow_zero=True)
         if not callable(clock) or not callable(sleep):
             raise ValueError("clock and sleep must be callables")
         self._clock = clock
         self._sleep = sleep
         self._hist = TickHistory(history)
-        self._t0: float | None = None
-        self._k = 1  # index of the next deadline
-        self._missed = 0
+        self.tm = np.array([math.nan, period, spin])
+        self.tk = np.zeros(TK_SIZE, np.int64)
+        self.tk[TK_NEXT] = 1
 
     # ------------------------------------------------------------------ state
 
     @property
+    def compiled(self) -> bool:
+        """Whether the compiled wait keeps this timer's semantics (default clock and
+        sleep: ``time.perf_counter`` is ``CLOCK_MONOTONIC`` on Linux)."""
+        return self._clock is time.perf_counter and self._sleep is time.sleep
+
+    @property
+    def history(self) -> TickHistory:
+        return self._hist
+
+    @property
     def period_s(self) -> float:
         """The period (s)."""
-        return self._period
+        return float(self.tm[TM_PERIOD])
 
     @property
     def t0(self) -> float | None:
         """Start time on the clock (s); ``None`` before :meth:`start`."""
-        return self._t0
+        return float(self.tm[TM_T0]) if self.tk[TK_STARTED] else None
 
     @property
     def next_index(self) -> int:
         """Index ``k`` of the next deadline ``t0 + k · period``."""
-        return self._k
+        return int(self.tk[TK_NEXT])
 
     @property
     def ticks(self) -> int:
@@ -180,13 +213,13 @@ class LoopTimer:
     @property
     def missed(self) -> int:
         """Slots skipped since start."""
-        return self._missed
+        return int(self.tk[TK_MISSED])
 
     def deadline(self, k: int) -> float:
         """Deadline of slot ``k``: ``t0 + k · period`` (s). Requires :meth:`start`."""
-        if self._t0 is None:
+        if not self.tk[TK_STARTED]:
             raise RuntimeError("LoopTimer.deadline: call start() first")
-        return self._t0 + k * self._period
+        return float(self.tm[TM_T0]) + k * float(self.tm[TM_PERIOD])
 
     def start(self, t0: float | None = None) -> None:
         """(Re)start: slot 0 at ``t0`` (default: now), first deadline ``t0 + period``.
@@ -197,10 +230,12 @@ class LoopTimer:
             t0 = self._clock()
         if isinstance(t0, bool) or not isinstance(t0, numbers.Real) or not math.isfinite(t0):
             raise ValueError(f"t0 must be a finite time on the clock (s), got {t0!r}")
-        self._t0 = float(t0)
-        self._k = 1
+        self.tm[TM_T0] = float(t0)
+        self.tk[TK_NEXT] = 1
+        self.tk[TK_MISSED] = 0
+        self.tk[TK_LAST] = 0
+        self.tk[TK_STARTED] = 1
         self._hist.reset()
-        self._missed = 0
 
     # ------------------------------------------------------------------ the tick
 
@@ -212,41 +247,92 @@ class LoopTimer:
         deadline (it exceeds the period when slots were missed). Starts the timer if
         :meth:`start` was not called.
         """
-        if self._t0 is None:
+        if not self.tk[TK_STARTED]:
             self.start()
-        t0, period, clock = self._t0, self._period, self._clock
-        k = self._k
+        t0, period, clock = float(self.tm[TM_T0]), float(self.tm[TM_PERIOD]), self._clock
+        k = int(self.tk[TK_NEXT])
         deadline = t0 + k * period  # absolute: never accumulates jitter
         now = clock()
         if now < deadline:
-            rest = deadline - now - self._spin
+            rest = deadline - now - float(self.tm[TM_SPIN])
             if rest > 0.0:
                 self._sleep(rest)
                 now = clock()
             while now < deadline:  # spin: sleep wakes up too late to trust it closer in
                 now = clock()
         late = now - deadline
-
-        # Next deadline: k + 1, unless it has passed too; then the first slot in the future.
-        nxt = k + 1
-        if now >= t0 + nxt * period:
-            nxt = max(k + 1, int((now - t0) // period) + 1)
-            while t0 + nxt * period <= now:  # guard the division against rounding
-                nxt += 1
-            while nxt - 1 > k and t0 + (nxt - 1) * period > now:
-                nxt -= 1
-            self._missed += nxt - k - 1
-        self._k = nxt
-
+        nxt = _next_slot(t0, period, k, now)
+        self.tk[TK_MISSED] += nxt - k - 1
+        self.tk[TK_NEXT] = nxt
         self._hist.record(late, now)
         return k, late
+
+    def wait_nogil(self) -> tuple[int, float]:
+        """:meth:`wait`, compiled: the sleep and the spin hold no GIL, so a busy Python
+        thread cannot delay the wake-up (:attr:`compiled` timers only)."""
+        if not self.compiled:
+            raise RuntimeError("LoopTimer.wait_nogil: only with the default clock and sleep")
+        if not self.tk[TK_STARTED]:
+            self.start()
+        h = self._hist
+        return _timer_wait_entry(self.tm, self.tk, h._late, h._time, h.count)
 
     # ------------------------------------------------------------------ statistics
 
     def stats(self) -> LoopStats:
         """:class:`LoopStats` of the last ``min(ticks, history)`` ticks (allocates: call it
         from the UI at ≈30 Hz, not per tick)."""
-        return self._hist.stats(self._missed)
+        return self._hist.stats(self.missed)
+
+
+def _next_slot(t0: float, period: float, k: int, now: float) -> int:
+    """The next deadline's index after serving slot ``k`` at ``now``: ``k + 1``, unless it
+    has passed too; then the first slot in the future (the skipped ones are missed)."""
+    nxt = k + 1
+    if now >= t0 + nxt * period:
+        nxt = max(k + 1, int((now - t0) // period) + 1)
+        while t0 + nxt * period <= now:  # guard the division against rounding
+            nxt += 1
+        while nxt - 1 > k and t0 + (nxt - 1) * period > now:
+            nxt -= 1
+    return nxt
+
+
+_next_slot_kernel = njit(cache=True, nogil=True)(_next_slot)
+
+
+@njit(cache=True, nogil=True)
+def timer_wait(tm, tk, late_hist, time_hist, count):
+    """:meth:`LoopTimer.wait` compiled on its state (``tm``, ``tk``, the history's arrays):
+    sleep (absolute, ``clock_nanosleep``) until ``spin`` before the deadline, spin on the
+    monotonic clock, count missed slots, record the tick. Returns ``(k, late_s)``."""
+    t0 = tm[TM_T0]
+    period = tm[TM_PERIOD]
+    k = tk[TK_NEXT]
+    deadline = t0 + k * period
+    now = monotonic_s()
+    if now < deadline:
+        wake = deadline - tm[TM_SPIN]
+        if wake > now:
+            sleep_until(wake)
+            now = monotonic_s()
+        while now < deadline:
+            now = monotonic_s()
+    late = now - deadline
+    nxt = _next_slot_kernel(t0, period, k, now)
+    tk[TK_MISSED] += nxt - k - 1
+    tk[TK_NEXT] = nxt
+    n = count[0]
+    i = n % late_hist.shape[0]
+    late_hist[i] = late
+    time_hist[i] = now
+    count[0] = n + 1
+    return k, late
+
+
+@njit(cache=True, nogil=True)
+def _timer_wait_entry(tm, tk, late_hist, time_hist, count):
+    return timer_wait(tm, tk, late_hist, time_hist, count)
 
 
 # --------------------------------------------------------------------------- interpreter

@@ -61,6 +61,8 @@ class TrialMetrics:
         self._t0 = np.empty(A)
         self._tf = np.empty(A)
         self._vol = np.empty(A + 1)  # [drilled, damage per anatomy], mm³
+        self._acc = np.zeros(1)  # duration (s)
+        self._n = np.zeros(1, np.int64)  # ticks
         self._none = np.zeros(0, np.int64)  # "no counts" for the kernel
         self.reset()
 
@@ -71,7 +73,8 @@ class TrialMetrics:
         t0, tf = _thresholds(tau0, A, "tau0"), _thresholds(tauf, A, "tauf")
         if np.any(t0 >= tf):
             raise MetricsError(f"tau0 {t0.tolist()} must be below tauf {tf.tolist()}")
-        self.tau0, self.tauf = t0, tf
+        self.tau0[:] = t0  # in place: the loop's compiled tick holds these arrays
+        self.tauf[:] = tf
 
     def reset(self) -> None:
         """Start a new trial: everything back to zero (minimum distances to +inf)."""
@@ -79,8 +82,26 @@ class TrialMetrics:
         self._t0[:] = 0.0
         self._tf[:] = 0.0
         self._vol[:] = 0.0
-        self.duration_s = 0.0
-        self.ticks = 0
+        self._acc[:] = 0.0
+        self._n[:] = 0
+
+    @property
+    def duration_s(self) -> float:
+        """Time accounted so far (s)."""
+        return float(self._acc[0])
+
+    @property
+    def ticks(self) -> int:
+        """Ticks accounted so far."""
+        return int(self._n[0])
+
+    @property
+    def kernel_args(self) -> tuple:
+        """The arrays :func:`accumulate` works on after ``(dt, d, counts, vv)``:
+        ``(tau0, tauf, min_d, t0, tf, vol, acc, n)`` (the loop's compiled tick updates
+        them; the thresholds are changed in place)."""
+        return (self.tau0, self.tauf, self._min, self._t0, self._tf, self._vol, self._acc,
+                self._n)
 
     def update(self, dt_s: float, distances_mm, removal=None) -> None:
         """Account one tick: ``dt_s`` (s, ≥ 0), ``distances_mm`` (A,) mm, ``removal`` or None.
@@ -115,10 +136,7 @@ class TrialMetrics:
                 raise MetricsError("voxel counts need voxel_volume_mm3 (give it to "
                                    "TrialMetrics) or pass the RemovalResult")
             vv = self.voxel_volume_mm3
-        _accumulate(dt, d, self.tau0, self.tauf, counts, vv, self._min, self._t0, self._tf,
-                    self._vol)
-        self.duration_s += dt
-        self.ticks += 1
+        accumulate(dt, d, counts, vv, *self.kernel_args)
 
     # ------------------------------------------------------------------ results
     @property
@@ -169,9 +187,10 @@ def _thresholds(tau, A: int, what: str) -> np.ndarray:
     return t.copy()
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
-def _accumulate(dt, d, tau0, tauf, counts, vv, min_d, t0, tf, vol):
-    """One tick, in place: minima, times within τ0/τf, and volumes from voxel counts.
+@njit(cache=True, nogil=True)
+def accumulate(dt, d, counts, vv, tau0, tauf, min_d, t0, tf, vol, acc, n):
+    """One tick, in place: minima, times within τ0/τf, volumes from voxel counts, the
+    duration ``acc[0] += dt`` and the tick count ``n[0] += 1``.
 
     ``counts`` is (A+1,) [bone, damage per anatomy] voxels, or empty for none; ``vv`` the
     voxel volume (mm³). NaN distances compare false everywhere, so they count nowhere.
@@ -184,8 +203,10 @@ def _accumulate(dt, d, tau0, tauf, counts, vv, min_d, t0, tf, vol):
             t0[a] += dt
         if x < tauf[a]:
             tf[a] += dt
-    for n in range(counts.shape[0]):
-        vol[n] += counts[n] * vv
+    for k in range(counts.shape[0]):
+        vol[k] += counts[k] * vv
+    acc[0] += dt
+    n[0] += 1
 
 
-__all__ = ["TrialMetrics", "MetricsError"]
+__all__ = ["TrialMetrics", "MetricsError", "accumulate"]

@@ -56,12 +56,16 @@ switched off (``incremental = False``) to time the full scan.
 
 Dirty chunks
 ------------
-Every changed voxel marks its chunk (``chunk_size``³ voxels, default 16) in a boolean chunk
-grid; ``take_dirty_chunks()`` returns and clears them, so a UI re-meshes only those.
+Every changed voxel stamps its chunk (``chunk_size``³ voxels, default 16) in a chunk grid
+with the number of the call that changed it; ``take_dirty_chunks()`` returns the chunks
+stamped since the last take, so a UI re-meshes only those.
 
-Threads: a ``DrillVolume`` has one owner (the control loop). The kernel releases the GIL, so
-a UI thread must not call ``take_dirty_chunks`` or read masks while ``remove_sphere`` runs;
-let the owner fetch the dirty chunks and hand them over (docs/architecture.md: one writer).
+Threads: a ``DrillVolume`` has one writer (the control loop, whose compiled tick runs the
+kernel without the GIL). A UI thread may take the dirty chunks and read masks meanwhile:
+the stamps only grow and the take never clears them, so a chunk the running call changes
+is taken now or next time (perhaps twice), never lost; a mask read during a call shows
+each voxel before or after it, and its chunk is taken again (docs/architecture.md: drilled
+bone). Everything else (``reset``) belongs to the writer.
 """
 
 from __future__ import annotations
@@ -73,6 +77,7 @@ import numpy as np
 from numba import njit
 
 from console.anatomy.segmentation import Segmentation
+from console.control.compiled import store_release
 
 RADIUS_MAX_MM = 5.0  # largest burr radius accepted (mm)
 DEFAULT_CHUNK_SHIFT = 4  # chunks of 2**4 = 16 voxels per side
@@ -203,7 +208,10 @@ class DrillVolume:
         self._initial_drillable = int(start[0])
         self._initial_critical = start[1:]
         chunks = tuple(-(-n // (1 << self.chunk_shift)) for n in self.shape)
-        self._dirty = np.zeros(chunks, np.bool_)
+        # Per chunk the number of the last call that changed it (0: none); [completed calls'
+        # stamp, the stamp the last take saw].
+        self._dirty = np.zeros(chunks, np.int64)
+        self._marks = np.zeros(2, np.int64)
         self._geom = _pack_geometry(T)
         # Preallocated kernel outputs: per-call counts [bone, damage 1..A], running totals
         # in the same layout, the changed box (i0, j0, k0, i1, j1, k1) and the last sphere
@@ -283,7 +291,7 @@ class DrillVolume:
         r = _radius(radius_mm)
         if not self.incremental:
             self._last[4] = 0.0
-        _remove_sphere_kernel(self._state, self._crit, self._dirty, self._geom,
+        _remove_sphere_kernel(self._state, self._crit, self._dirty, self._marks, self._geom,
                               p[0], p[1], p[2], r, self._last, self._counts, self._totals,
                               self._bbox, self.chunk_shift, self._scratch)
         return self._counts
@@ -328,7 +336,9 @@ class DrillVolume:
         pad = [(0, (-n) % c) for n in self.shape]
         grid = np.pad(changed, pad)
         cs = self._dirty.shape
-        self._dirty |= grid.reshape(cs[0], c, cs[1], c, cs[2], c).any(axis=(1, 3, 5))
+        stamp = int(self._marks[0]) + 1
+        self._dirty[grid.reshape(cs[0], c, cs[1], c, cs[2], c).any(axis=(1, 3, 5))] = stamp
+        self._marks[0] = stamp
 
     # ------------------------------------------------------------------ dirty chunks
     @property
@@ -346,8 +356,9 @@ class DrillVolume:
 
         Chunk ``(ci, cj, ck)`` covers voxels ``chunk_slices(ci, cj, ck)``. Sorted (C order).
         """
-        idx = np.argwhere(self._dirty)
-        self._dirty[:] = False
+        seen = int(self._marks[0])  # first: a chunk stamped later is taken next time
+        idx = np.argwhere(self._dirty > self._marks[1])
+        self._marks[1] = seen
         return idx.astype(np.int64, copy=False)
 
     def chunk_slices(self, ci: int, cj: int, ck: int) -> tuple[slice, slice, slice]:
@@ -532,8 +543,9 @@ def _init_grids(drillable, critical_index, A, state, crit, start):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _process_run(state, crit, dirty, i, j, k0, k1, counts, shift, box):
-    """Remove/damage voxels (i, j, k0..k1); update counts, dirty chunks and the changed box.
+def _process_run(state, crit, dirty, stamp, i, j, k0, k1, counts, shift, box):
+    """Remove/damage voxels (i, j, k0..k1); update counts, dirty chunks (``stamp``) and the
+    changed box.
 
     ``box`` is (6,) i0 j0 k0 i1 j1 k1, widened in place to the voxels that changed.
     """
@@ -548,7 +560,7 @@ def _process_run(state, crit, dirty, i, j, k0, k1, counts, shift, box):
                 counts[crit[i, j, k]] += 1
             # bit 0 → bit 1, bit 2 → bit 3; other bits kept.
             state[i, j, k] = (s & 0xFA) | ((s & 5) << 1)
-            dirty[i >> shift, j >> shift, k >> shift] = True
+            dirty[i >> shift, j >> shift, k >> shift] = stamp
             if first < 0:
                 first = k
             last = k
@@ -561,15 +573,17 @@ def _process_run(state, crit, dirty, i, j, k0, k1, counts, shift, box):
         box[5] = max(box[5], last)
 
 
-@njit(cache=True, error_model="numpy")  # holds the GIL: see console/loop/control_loop.py
-def _remove_sphere_kernel(state, crit, dirty, geom, px, py, pz, r, last, counts, totals,
+@njit(cache=True, nogil=True, error_model="numpy")
+def _remove_sphere_kernel(state, crit, dirty, marks, geom, px, py, pz, r, last, counts, totals,
                           box, shift, scratch):
     """Remove the sphere (p, r) (image mm) from ``state``; allocates nothing.
 
     Args:
         state: (I, J, K) uint8 state bits, modified in place.
         crit: (I, J, K) critical index (0 none, 1..A).
-        dirty: chunk grid, bool, set where a voxel changed.
+        dirty: chunk grid, int64, stamped ``marks[0] + 1`` where a voxel changed.
+        marks: (2,) int64: ``marks[0]`` the stamp of the calls completed, set to this one's
+            at the end (published: another thread may read it meanwhile).
         geom: (8, 4) packed geometry (``_pack_geometry``).
         px, py, pz, r: burr centre (image mm) and radius (mm).
         last: (5,) previous sphere x, y, z, r, valid (> 0.5); read, then set to this one.
@@ -583,6 +597,7 @@ def _remove_sphere_kernel(state, crit, dirty, geom, px, py, pz, r, last, counts,
     """
     for n in range(counts.shape[0]):
         counts[n] = 0
+    stamp = marks[0] + 1
     big = np.iinfo(np.int64).max
     box[0] = big
     box[1] = big
@@ -667,18 +682,23 @@ def _remove_sphere_kernel(state, crit, dirty, geom, px, py, pz, r, last, counts,
             j = j0 + t
             s0, s1 = S0[t], S1[t]
             if s0 > s1:
-                _process_run(state, crit, dirty, i, j, int(k0), int(k1), counts, shift, box)
+                _process_run(state, crit, dirty, stamp, i, j, int(k0), int(k1), counts, shift,
+                             box)
                 continue
             a = min(k1, s0 - 1.0)
             if a >= k0:
-                _process_run(state, crit, dirty, i, j, int(k0), int(a), counts, shift, box)
+                _process_run(state, crit, dirty, stamp, i, j, int(k0), int(a), counts, shift,
+                             box)
             b = max(k0, s1 + 1.0)
             if b <= k1:
-                _process_run(state, crit, dirty, i, j, int(b), int(k1), counts, shift, box)
+                _process_run(state, crit, dirty, stamp, i, j, int(b), int(k1), counts, shift,
+                             box)
     total = 0
     for n in range(counts.shape[0]):
         totals[n] += counts[n]
         total += counts[n]
+    if total > 0:
+        store_release(marks, 0, stamp)
     return total
 
 

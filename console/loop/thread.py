@@ -2,25 +2,44 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import numpy as np
 
 from ..control.timing import LoopTimer, set_thread_realtime_priority
-from .control_loop import ControlLoop
+from .control_loop import TICKS_PER_CALL, ControlLoop
+
+#: How to get real-time scheduling when the OS refused it (the start-up line says so).
+REALTIME_HINT = ("run as root, or give the user an rtprio limit (limits.conf: "
+                 "'<user> - rtprio 10'; or `ulimit -r 10` in its shell)")
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 class LoopThread:
-    """Runs :meth:`ControlLoop.tick` at the loop rate on absolute deadlines, in a thread."""
+    """Runs :meth:`ControlLoop.run` (ticks at the loop rate on absolute deadlines) in a
+    thread.
 
-    def __init__(self, loop: ControlLoop, timer=None, realtime_priority: int | None = None
-                 ) -> None:
+    ``realtime_priority``: SCHED_FIFO priority asked for the loop thread (None: normal
+    scheduling). ``announce``: called once, as the thread starts, with one line saying the
+    scheduling the loop got (and, refused, why and what to do); default: standard error;
+    None: silent. ``max_ticks``: stop by itself after the loop's tick index reaches this
+    (None: run until :meth:`stop`).
+    """
+
+    def __init__(self, loop: ControlLoop, timer=None, realtime_priority: int | None = None,
+                 announce=_stderr, max_ticks: int | None = None) -> None:
         self.loop = loop
         self.timer = timer or LoopTimer(loop.dt)
         #: SCHED_FIFO priority asked for the loop thread (None: normal scheduling), and
         #: what the OS granted (``timing.set_thread_realtime_priority``'s answer).
         self.realtime_priority = realtime_priority
         self.scheduling = "normal"
+        self.announce = announce
+        self.max_ticks = max_ticks
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="vfconsole-loop", daemon=True)
         self.error: BaseException | None = None
@@ -31,6 +50,9 @@ class LoopThread:
     def is_alive(self) -> bool:
         return self._thread.is_alive()
 
+    def join(self, timeout_s: float | None = None) -> None:
+        self._thread.join(timeout_s)
+
     @property
     def native_id(self) -> int | None:
         """The OS thread id (None before start)."""
@@ -38,27 +60,45 @@ class LoopThread:
 
     def stop(self, timeout_s: float = 2.0) -> None:
         self._stop.set()
+        self.loop.wake()
         self._thread.join(timeout_s)
+
+    def scheduling_line(self) -> str:
+        """The start-up line: the scheduling the loop thread got, and what to do if the
+        real-time priority it asked for was refused."""
+        got = self.scheduling
+        if self.realtime_priority is None:
+            return f"control loop: normal scheduling ({got})"
+        if got.startswith("SCHED_FIFO"):
+            return f"control loop: {got} (real time; the console's other threads: normal)"
+        return (f"control loop: normal scheduling — SCHED_FIFO {self.realtime_priority} "
+                f"refused: {got}; {REALTIME_HINT}")
 
     def _run(self) -> None:
         try:
             if self.realtime_priority is not None:
                 self.scheduling = set_thread_realtime_priority(self.realtime_priority)
+            if self.announce is not None:
+                self.announce(self.scheduling_line())
             self.timer.start()
-            last = 0
-            while not self._stop.is_set():
-                k, late_s = self.timer.wait()
-                self.loop.tick(late_s, max(0, k - last - 1))
-                last = k
+            loop, stop = self.loop, self._stop
+            while not stop.is_set():
+                n = TICKS_PER_CALL
+                if self.max_ticks is not None:
+                    n = self.max_ticks - loop.tick_index
+                    if n <= 0:
+                        break
+                    n = min(n, TICKS_PER_CALL)
+                loop.run(self.timer, n)
         except BaseException as exc:  # surfaced to the owner; the robot is left held
             self.error = exc
             self.loop.hold = True
             # On the compliance path a zero wrench is not zero motion (the robot's own
             # admittance follows the hand): pause it as well, whatever else fails.
-            for stop in (lambda: self.loop.backend.servo_cf(np.zeros(6)),
-                         lambda: self.loop.backend.state_command("pause")):
+            for stop_robot in (lambda: self.loop.backend.servo_cf(np.zeros(6)),
+                               lambda: self.loop.backend.state_command("pause")):
                 try:
-                    stop()
+                    stop_robot()
                 except Exception:
                     pass
             raise

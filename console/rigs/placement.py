@@ -39,9 +39,4 @@ def ground_truth_compensation(sim):
     """The load compensation hook ``(T_robot_ee, w_ee) -> w_ee`` of ``sim``'s own model: its
     exact drill load and sensor bias (the simulator until a calibration is applied; never for
     a real robot). The bias is constant: read once here, not every tick."""
-    bias = sim.sensor_bias()
-
-    def compensate(T_robot_ee, w_ee):
-        return w_ee - sim.ground_truth_load(T_robot_ee) - bias
-
-    return compensate
+    return sim.load_compensation()

@@ -105,8 +105,17 @@ class ForceSensor:
         """Per-channel range (6,): N for forces, N·mm for moments."""
         return self._range.copy()
 
+    def fill_noise(self, out: np.ndarray) -> None:
+        """The next ``len(out)`` samples of noise (N, 6) into ``out``, in place: the same
+        numbers :meth:`read` would add, block by block (``standard_normal`` draws what
+        ``normal(0, 1)`` draws; the simulator's compiled step adds them)."""
+        self._rng.standard_normal(out=out)
+        out *= self._sigma
+
     def read(self, true_ee: np.ndarray) -> tuple[np.ndarray, bool]:
-        """(reading (6,) in the ee frame, saturated)."""
+        """(reading (6,) in the ee frame, saturated). The plain-numpy statement of the
+        sensor the simulator's compiled step implements (it draws its own noise blocks
+        with :meth:`fill_noise`)."""
         if self._next >= len(self._noise):
             self._noise = self._rng.normal(0.0, 1.0, (_NOISE_BLOCK, 6)) * self._sigma
             self._next = 0

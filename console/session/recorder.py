@@ -34,14 +34,18 @@ zero-copy, batches are lz4-compressed, and the export command converts to HDF5 o
 
 Timing and the loop
 -------------------
-The loop calls :meth:`Recorder.sink` once per tick (``ControlLoop.sink``): it appends the
-snapshot to a bounded deque and returns (no lock, no I/O, never blocks). When the deque is
-full the snapshot is dropped and counted: the count is written as ``overflow`` events, in
+Nothing of the recording runs in the loop's tick. The loop's compiled tick writes every
+tick's record into its ring (``ControlLoop.records``, ``console/loop/tick_kernel.py``); the
+recorder thread reads the records since its last batch every ``flush_s`` (≤ 0.5 s; default
+0.25 s), builds the columns from them with whole-array operations, writes, flushes and
+fsyncs them, so a ``kill -9`` loses at most the last ``flush_s`` plus one batch's encoding
+time. Records the loop overwrote before the recorder read them (it lagged by more than the
+ring, 8 s at 1 kHz) are dropped and counted: the count is written as ``overflow`` events, in
 ``meta.json`` and as a gap (missing tick indices) that the reader reports — never silent.
-The same call notices new entries in ``loop.events`` (parameter and safety events) and hands
-them over with the tick they happened at. A recorder thread turns the snapshots into record
-batches every ``flush_s`` (≤ 0.5 s; default 0.25 s), writes, flushes and fsyncs them, so a
-``kill -9`` loses at most the last ``flush_s`` plus one batch's encoding time.
+The events of ``loop.events`` (parameter and safety events) are taken with the tick they
+happened at. A loop without a ring (tests' stand-ins) calls :meth:`Recorder.sink` once per
+tick instead (``ControlLoop.sink``): it appends the snapshot to a bounded deque and returns
+(no lock, no I/O, never blocks); a full deque drops and counts the same way.
 
 Time base: ``t_s`` is seconds since the session start. ``time_base="clock"`` (real time):
 the loop's clock minus its value at start; the wall time of a sample is
@@ -296,6 +300,11 @@ class Recorder:
         self._disk_warned = False
         self._schema = sch.schema(self.anatomies)
         self._A = len(self.anatomies)
+        self._records = None  # the loop's record ring (console.loop.Records), when it has one
+        self._next = 0  # the next tick to read from the ring
+        self._ring_end: int | None = None  # the last tick to read (set when detached)
+        self._ev_ticks: list | None = None
+        self._ring_batches: collections.deque = collections.deque()  # (rf, ri) taken
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, loop=None) -> Path:
@@ -364,14 +373,27 @@ class Recorder:
         return folder
 
     def attach(self, loop) -> None:
-        """Take ``loop``'s snapshots (``loop.sink``) and its events from now on."""
+        """Take ``loop``'s records (its ring, or ``loop.sink``) and its events from now on."""
         self._loop = loop
         self._loop_events = loop.events
+        records = getattr(loop, "records", None)
+        if records is not None:
+            self._records = records
+            self._next = records.published + 1
+            self._ev_ticks = loop._event_ticks
+            self._ev_seen = len(self._ev_ticks)
+            if self.lossless:
+                records.consumed = self._next - 1  # the loop waits for us
+            return
         self._ev_seen = len(loop.events)
         loop.sink = self.sink
 
     def _detach(self) -> None:
         loop = self._loop
+        if self._records is not None:
+            if self._ring_end is None:
+                self._ring_end = self._records.published  # the last tick of the session
+            return
         if loop is not None and getattr(loop, "sink", None) == self.sink:
             loop.sink = None
 
@@ -459,9 +481,11 @@ class Recorder:
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
         next_disk = 0.0
+        # A lossless recording (stepped trials) holds the loop back while it lags: read often.
+        period = 0.02 if self.lossless and self._records is not None else self.flush_s
         try:
             while True:
-                stopping = self._stop.wait(self.flush_s)
+                stopping = self._stop.wait(period)
                 self._drain()
                 if stopping:
                     break
@@ -503,8 +527,36 @@ class Recorder:
                                             f"{self.disk_stop_bytes} bytes free"}])
         return False
 
+    def _take_ring(self) -> None:
+        """Copy the loop's records since the last take (and its new events) for the next
+        batch; count the records it overwrote before we read them."""
+        rec = self._records
+        if rec is None:
+            return
+        most = rec.size if self._ring_end is None else self._ring_end - self._next + 1
+        got = rec.read(self._next, most) if most > 0 else None
+        if got is not None:
+            first, rf, ri = got
+            if first > self._next:
+                self.dropped += first - self._next
+            if len(rf):
+                self._ring_batches.append((rf, ri))
+                self._next = int(ri[-1, 0]) + 1
+            else:
+                self._next = first
+            if self.lossless:
+                rec.consumed = self._next - 1
+        ticks = self._ev_ticks
+        n = len(ticks)  # (the loop appends an event's tick after the event)
+        if n > self._ev_seen:
+            evs = self._loop_events[self._ev_seen:n]
+            for tick, e in zip(ticks[self._ev_seen:n], evs, strict=True):
+                self._q_ev.append((tick, [e]))
+            self._ev_seen = n
+
     def _drain(self) -> None:
-        """Write every queued snapshot (one batch) and every queued loop event."""
+        """Write every queued record (one batch) and every queued loop event."""
+        self._take_ring()
         q = self._q
         n = len(q)
         snaps = [q.popleft() for _ in range(n)]
@@ -512,6 +564,17 @@ class Recorder:
         while self._q_ev:
             tick, evs = self._q_ev.popleft()
             records += self._loop_event_records(tick, evs)
+        ring = [self._ring_batches.popleft() for _ in range(len(self._ring_batches))]
+        if ring:
+            rf = np.concatenate([b[0] for b in ring])
+            ri = np.concatenate([b[1] for b in ring])
+            batch, derived = self._batch_from_records(rf, ri)
+            self._writer.write_batch(batch)
+            self._sink_file.flush()
+            os.fsync(self._sink_file.fileno())
+            self.samples += len(rf)
+            self.batches += 1
+            records += derived
         if snaps:
             batch, derived = self._batch(snaps)
             self._writer.write_batch(batch)
@@ -603,11 +666,77 @@ class Recorder:
             cols[acols[name]["far"]] = far[:, k]
         for k, name in enumerate(self.anatomies):
             cols[acols[name]["damaged"]] = rem[:, k + 1]
+        return self._arrow(cols), self._edges(tick, t, states, enable, estop)
+
+    def _arrow(self, cols: dict) -> pa.RecordBatch:
         arrays = [pa.array(np.ascontiguousarray(cols[f.name]) if isinstance(cols[f.name],
                                                                           np.ndarray)
                            else cols[f.name], type=f.type) for f in self._schema]
-        batch = pa.RecordBatch.from_arrays(arrays, schema=self._schema)
-        return batch, self._edges(tick, t, states, enable, estop)
+        return pa.RecordBatch.from_arrays(arrays, schema=self._schema)
+
+    def _batch_from_records(self, rf: np.ndarray, ri: np.ndarray
+                            ) -> tuple[pa.RecordBatch, list[dict]]:
+        """The columns of the loop's records ``rf``/``ri`` (rows of its ring, one per tick;
+        console/loop/tick_kernel.py), the same as :meth:`_batch` of their snapshots gives,
+        by whole-array operations; and the edges they show."""
+        from ..loop import tick_kernel as tk
+
+        rec = self._records
+        n, A = len(rf), self._A
+        tick = ri[:, tk.RI_TICK].copy()
+        if self.time_base == "ticks":
+            t = (tick - self._tick0) * self.dt
+        else:
+            t = rf[:, tk.RF_T] - self._t0
+        cols: dict[str, object] = {"t_s": t, "tick": tick, "lateness_ms": rf[:, tk.RF_LATE_MS]}
+        for r in range(3):
+            for c in range(3):
+                cols[f"R_robot_ee_{r}{c}"] = rf[:, tk.RF_T_EE + 4 * r + c]
+        for i, a in enumerate("xyz"):
+            cols[f"p_robot_ee_{a}_mm"] = rf[:, tk.RF_T_EE + 4 * i + 3]
+        for i, a in enumerate("xyz"):
+            cols[f"p_image_tip_{a}_mm"] = rf[:, tk.RF_P_IMAGE + i]
+        for i, a in enumerate("xyz"):
+            cols[f"f_raw_ee_{a}_n"] = rf[:, tk.RF_W_RAW + i]
+            cols[f"m_raw_ee_{a}_nmm"] = rf[:, tk.RF_W_RAW + 3 + i]
+            cols[f"f_comp_ee_{a}_n"] = rf[:, tk.RF_W_COMP + i]
+            cols[f"m_comp_ee_{a}_nmm"] = rf[:, tk.RF_W_COMP + 3 + i]
+        for key, col in (("f_hand_robot", tk.RF_F_HAND), ("f_sdf_robot", tk.RF_F_SDF),
+                         ("f_c_robot", tk.RF_F_C)):
+            for i, a in enumerate("xyz"):
+                cols[f"{key}_{a}_n"] = rf[:, col + i]
+        cols["nearest_index"] = ri[:, tk.RI_NEAREST].astype(np.int16)
+        states = _lookup(ri[:, tk.RI_ROBOT], lambda c: rec.state_names[c])
+        cols["robot_state"] = states
+        cols["safety"] = _lookup(ri[:, tk.RI_SAFETY], lambda c: rec.safety_names[c])
+        cols["hold"] = ri[:, tk.RI_HOLD].astype(np.bool_)
+        cols["conditions"] = _lookup(ri[:, tk.RI_CONDS], lambda m: ",".join(
+            c for i, c in enumerate(rec.conditions) if (m >> i) & 1))
+        serial = np.where(ri[:, tk.RI_FAULT] >= 0, ri[:, tk.RI_SERIAL], -1)
+        cols["faults"] = _lookup(serial, lambda s: rec.fault_message(s) if s >= 0 else "")
+        enable = ri[:, tk.RI_ENABLE].astype(np.bool_)
+        estop = ri[:, tk.RI_ESTOP].astype(np.bool_)
+        cols["enable"] = enable
+        cols["estop"] = estop
+        versions = ri[:, tk.RI_PARAMS]
+        cols["vf_on"] = _lookup(versions, lambda v: bool(rec.params(v).vf_on), np.bool_)
+        cols["drill_on"] = ri[:, tk.RI_DRILL_ON].astype(np.bool_)
+        cols["burr_radius_mm"] = _lookup(versions, lambda v: rec.params(v).burr_radius_mm,
+                                         np.float64)
+        cols["pose_age_ms"] = rf[:, tk.RF_POSE_AGE]
+        cols["force_age_ms"] = rf[:, tk.RF_FORCE_AGE]
+        removed = np.where(ri[:, tk.RI_REMOVED, None] != 0,
+                           ri[:, tk.RI_FIXED + A:tk.RI_FIXED + 2 * A + 1], 0).astype(np.int32)
+        cols["removed_bone_vox"] = removed[:, 0]
+        acols = sch.anatomy_columns(self.anatomies)
+        for k, name in enumerate(self.anatomies):
+            cols[acols[name]["distance"]] = rf[:, tk.RF_FIXED + k]
+        for k, name in enumerate(self.anatomies):
+            cols[acols[name]["far"]] = ri[:, tk.RI_FIXED + k].astype(np.bool_)
+        for k, name in enumerate(self.anatomies):
+            cols[acols[name]["damaged"]] = removed[:, k + 1]
+        del n
+        return self._arrow(cols), self._edges(tick, t, states, enable, estop)
 
     def _edges(self, tick, t, states, enable, estop) -> list[dict]:
         """Robot-state changes, enable and e-stop edges, and dropped ticks, as events."""
@@ -637,9 +766,11 @@ class Recorder:
         return out
 
     def _gap(self, before: int, after: int, t_s: float) -> None:
+        cause = ("dropped (recorder ring overrun)" if self._records is not None
+                 else "dropped (recorder queue full)")
         self._gaps.append({"after_tick": before, "next_tick": after,
                            "ticks_missing": after - before - 1, "t_s": t_s,
-                           "cause": "dropped (recorder queue full)"})
+                           "cause": cause})
 
     def _finish(self) -> None:
         """Close the stream (end-of-stream marker), write the end marker and final meta."""
@@ -653,6 +784,8 @@ class Recorder:
             log.exception("closing the sample stream")
         late = len(self._q)
         self._q.clear()
+        if self._records is not None and self.lossless:
+            self._records.consumed = None  # the loop no longer waits for us
         end_unix = time.time()
         self.meta.update(jsonable({
             "complete": True,
@@ -676,3 +809,13 @@ class Recorder:
         except Exception:
             log.exception("finishing the session record")
         self._finished.set()
+
+
+def _lookup(codes: np.ndarray, value, dtype=object):
+    """``[value(c) for c in codes]`` computed once per distinct code (a column of states,
+    condition sets or parameter versions has a handful per batch): a list for objects
+    (strings), else an array of ``dtype``."""
+    uniq, inverse = np.unique(codes, return_inverse=True)
+    table = np.array([value(int(c)) for c in uniq], dtype=dtype)
+    out = table[inverse.reshape(-1)]
+    return out.tolist() if dtype is object else out
