@@ -63,7 +63,7 @@ def gains(draw):
     return AdmittanceGains(
         translation_gain=draw(st.floats(0.1, 5.0)),
         rotation_gain=draw(st.floats(1e-5, 5e-3)),
-        damping=draw(st.floats(1e-4, 0.1)),
+        damping=draw(st.floats(1e-3, 0.1)),
     )
 
 
@@ -90,6 +90,25 @@ def dls_tol(J, x):
 def test_gains_validation_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         AdmittanceGains(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"translation_gain": 100.0}, "translation_gain 100.0 is beyond its bound [0, 5]"),
+    ({"translation_gain": 1e9}, "translation_gain"),
+    ({"rotation_gain": 1e9}, "rotation_gain 1000000000.0 is beyond its bound [0, 0.005]"),
+    ({"damping": 1e-300}, "damping 1e-300 is beyond its bound [0.001, 1]"),
+    ({"max_linear_speed": 100.0}, "max_linear_speed 100.0 is beyond its bound [0.5, 20]"),
+    ({"max_angular_speed": 5.0}, "max_angular_speed"),
+])
+def test_gains_beyond_their_hard_bounds_are_refused_naming_the_bound(kwargs, words):
+    """The values the API used to accept (docs/safety.md): refused, the bound named."""
+    with pytest.raises(ValueError) as err:
+        AdmittanceGains(**kwargs)
+    assert words in str(err.value)
+    lo, hi = AdmittanceGains.BOUNDS[next(iter(kwargs))]
+    AdmittanceGains(**{next(iter(kwargs)): hi})  # the bounds themselves are accepted
+    with pytest.raises(ValueError, match="damping"):
+        ad.admittance_qdot(np.eye(6)[:, :5], np.zeros(6), GAINS, damping=0.0)
 
 
 def test_gains_defaults_and_diagonal():
@@ -128,19 +147,19 @@ def test_linear_in_the_wrench(seed, g, w1, w2, a, b):
 @given(seed=SEEDS, w=wrenches())
 def test_exact_tracking_with_a_square_invertible_jacobian(seed, w):
     J, _ = svd_jacobian(seed, n=6, smin=0.5, smax=50.0)
-    g = AdmittanceGains(damping=1e-7)
+    g, mu = GAINS, 1e-7  # (the solver's μ → 0 limit: below the live bound)
     target = g.diagonal() * w
-    qdot = ad.admittance_qdot(J, w, g)
+    qdot = ad.admittance_qdot(J, w, g, damping=mu)
     assert np.allclose(J @ qdot, target, rtol=0, atol=1e-9 * (1 + np.max(np.abs(target))))
 
 
 @given(seed=SEEDS, w=wrenches(), coeffs=st.lists(st.floats(-10, 10), min_size=5, max_size=5))
 def test_exact_tracking_of_a_producible_twist_with_five_joints(seed, w, coeffs):
     J, U = svd_jacobian(seed, smin=0.5, smax=50.0)
-    g = AdmittanceGains(damping=1e-7)
+    g, mu = GAINS, 1e-7  # (the solver's μ → 0 limit: below the live bound)
     target = U[:, :5] @ np.array(coeffs)  # a twist inside range(J)
     wrench = target / g.diagonal()
-    assert np.allclose(J @ ad.admittance_qdot(J, wrench, g), target, rtol=0,
+    assert np.allclose(J @ ad.admittance_qdot(J, wrench, g, damping=mu), target, rtol=0,
                        atol=1e-9 * (1 + np.max(np.abs(target))))
 
 
@@ -163,8 +182,8 @@ def test_normal_equations_hold_for_any_damping(seed, g, w, weighted, data):
 @given(seed=SEEDS, w=wrenches())
 def test_residual_orthogonal_to_range_as_damping_vanishes(seed, w):
     J, U = svd_jacobian(seed, smin=0.5, smax=50.0)
-    g = AdmittanceGains(damping=1e-8)
-    r = g.diagonal() * w - J @ ad.admittance_qdot(J, w, g)
+    g, mu = GAINS, 1e-8  # (the solver's μ → 0 limit: below the live bound)
+    r = g.diagonal() * w - J @ ad.admittance_qdot(J, w, g, damping=mu)
     basis = U[:, :5]  # orthonormal basis of range(J)
     assert np.max(np.abs(basis.T @ r)) <= 1e-9 * (1 + np.max(np.abs(g.diagonal() * w)))
 
@@ -173,9 +192,9 @@ def test_residual_orthogonal_to_range_as_damping_vanishes(seed, w):
 def test_five_dof_drops_exactly_the_null_task_direction(seed, w):
     J, U = svd_jacobian(seed, smin=0.5, smax=50.0)
     n = U[:, 5]  # the one twist direction J cannot produce
-    g = AdmittanceGains(damping=1e-8)
+    g, mu = GAINS, 1e-8  # (the solver's μ → 0 limit: below the live bound)
     target = g.diagonal() * w
-    produced = J @ ad.admittance_qdot(J, w, g)
+    produced = J @ ad.admittance_qdot(J, w, g, damping=mu)
     expected = target - (n @ target) * n  # the projection onto range(J)
     assert np.allclose(produced, expected, rtol=0, atol=1e-9 * (1 + np.max(np.abs(target))))
 
@@ -186,10 +205,10 @@ def test_moment_about_tool_axis_moves_nothing():
     J = np.zeros((6, 5))
     J[:3, :3] = np.eye(3)
     J[3, 3] = J[4, 4] = 1.0
-    g = AdmittanceGains(damping=1e-9)
-    assert np.allclose(ad.admittance_qdot(J, [0, 0, 0, 0, 0, 300.0], g), 0.0, atol=0)
+    g, mu = GAINS, 1e-9  # (the solver's μ → 0 limit: below the live bound)
+    assert np.allclose(ad.admittance_qdot(J, [0, 0, 0, 0, 0, 300.0], g, damping=mu), 0.0, atol=0)
     w = np.array([2.0, -1.0, 3.0, 100.0, -50.0, 300.0])
-    qdot = ad.admittance_qdot(J, w, g)
+    qdot = ad.admittance_qdot(J, w, g, damping=mu)
     expected = g.diagonal() * w
     expected[5] = 0.0  # dropped; everything else tracked
     assert np.allclose(J @ qdot, expected, rtol=1e-12, atol=1e-15)
@@ -236,9 +255,9 @@ def redundant_x_jacobian():
 
 def test_locked_joint_does_not_move_and_others_resolve():
     J = redundant_x_jacobian()
-    g = AdmittanceGains(damping=1e-9)
-    free = ad.admittance_qdot(J, [1.0, 0, 0, 0, 0, 0], g)
-    locked = ad.admittance_qdot(J, [1.0, 0, 0, 0, 0, 0], g,
+    g, mu = GAINS, 1e-9  # (the solver's μ → 0 limit: below the live bound)
+    free = ad.admittance_qdot(J, [1.0, 0, 0, 0, 0, 0], g, damping=mu)
+    locked = ad.admittance_qdot(J, [1.0, 0, 0, 0, 0, 0], g, damping=mu,
                                 locked=np.array([True, False, False, False, False]))
     assert free[0] > 0 and locked[0] == 0.0
     assert np.allclose(J @ free, [1.0, 0, 0, 0, 0, 0], atol=1e-9)
@@ -312,10 +331,10 @@ def test_step_equals_unlimited_solution_below_limits(seed, w):
 def test_position_limit_locks_and_resolves():
     # Joint 0 at its upper limit pushed up; joints 3 and 4 also move along x: they take over.
     J = redundant_x_jacobian()
-    g = AdmittanceGains(damping=1e-9)
+    g, mu = GAINS, 1e-9  # (the solver's μ → 0 limit: below the live bound)
     q = np.array([1.0, 0, 0, 0, 0])
     step = ad.admittance_step(J, [1.0, 0, 0, 0, 0, 0], g, q, -np.ones(5), np.ones(5),
-                              np.full(5, 100.0), 1e-3)
+                              np.full(5, 100.0), 1e-3, damping=mu)
     assert step.locked.tolist() == [True, False, False, False, False]
     assert step.qdot[0] == 0.0 and step.qdot[3] > 0.0
     assert np.allclose(J @ step.qdot, [1.0, 0, 0, 0, 0, 0], atol=1e-9)  # slides on the limit

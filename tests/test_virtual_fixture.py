@@ -62,7 +62,8 @@ def fixture_params(draw):
     if draw(st.booleans()):
         return draw(st.sampled_from(list(vf.PRESETS.values())))
     tau0 = draw(st.floats(0.0, 3.0))
-    tauf = draw(st.floats(tau0 + 0.05, vf.TAU_F_MAX_MM))
+    tauf = draw(st.floats(max(tau0 + 0.05, FixtureParams.BOUNDS["tauf_mm"][0]),
+                          vf.TAU_F_MAX_MM))
     return FixtureParams(tau0, tauf, draw(st.floats(0.1, 5.0)))
 
 
@@ -429,6 +430,8 @@ def test_printed_case_order_fails_these_properties():
         (dict(tau0_mm=1.0, tauf_mm=4.0, lam=-1.0), "lam"),
         (dict(tau0_mm="1", tauf_mm=4.0, lam=1.0), "tau0_mm"),
         (dict(tau0_mm=1.0, tauf_mm=True, lam=1.0), "tauf_mm"),
+        (dict(tau0_mm=1.0, tauf_mm=4.0, lam=1e300), r"lam 1e\+300 is beyond its bound \[0.05, 10\]"),
+        (dict(tau0_mm=0.0, tauf_mm=0.05, lam=1.0), r"tauf_mm 0.05 is beyond its bound"),
     ],
 )
 def test_fixture_params_validation_names_the_field(kwargs, field):

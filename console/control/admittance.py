@@ -87,6 +87,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from .bounds import check_bounds
+
 __all__ = [
     "N_JOINTS",
     "AdmittanceGains",
@@ -126,7 +128,14 @@ class AdmittanceGains:
     ``max_angular_speed`` (rad/s, ``> 0``), default 0.35 (20°/s): the Cartesian clamp of
     :func:`cartesian_velocity`.
 
-    Raises ValueError naming the field that is wrong.
+    Hard bounds (:attr:`BOUNDS`, the console's sliders and API share them): translation gain
+    [0, 5] mm/s per N (a 15 N pull at 5 reaches 75 mm/s, the safety layer's limits clamp
+    and latch long before), rotation gain [0, 5e-3] rad/s per N·mm, damping [1e-3, 1] (the
+    response near a singularity is capped at ``1/(2μ)`` ≤ 500; the DLS math itself takes any
+    μ > 0, :func:`admittance_qdot`'s ``damping``), linear speed clamp [0.5, 20] mm/s,
+    angular [0.05, 1] rad/s (the hard limits are 25 mm/s, 1 rad/s).
+
+    Raises ValueError naming the field that is wrong (and the bound it is beyond).
     """
 
     translation_gain: float = 1.0
@@ -134,6 +143,15 @@ class AdmittanceGains:
     damping: float = 0.01
     max_linear_speed: float = 10.0
     max_angular_speed: float = 0.35
+
+    #: ``field: (lowest, highest)`` accepted (inclusive).
+    BOUNDS = {
+        "translation_gain": (0.0, 5.0),
+        "rotation_gain": (0.0, 5e-3),
+        "damping": (1e-3, 1.0),
+        "max_linear_speed": (0.5, 20.0),
+        "max_angular_speed": (0.05, 1.0),
+    }
 
     def __post_init__(self) -> None:
         for name in (
@@ -155,6 +173,7 @@ class AdmittanceGains:
         for name in ("damping", "max_linear_speed", "max_angular_speed"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"AdmittanceGains.{name} must be > 0, got {getattr(self, name)}")
+        check_bounds(self, "AdmittanceGains", self.BOUNDS)
 
     def diagonal(self) -> np.ndarray:
         """``G`` (6,): ``[g_t, g_t, g_t, g_r, g_r, g_r]`` (mm/s/N, rad/s/(N·mm)) for the kernel."""
@@ -242,14 +261,27 @@ def _weights_sqrt(weights) -> np.ndarray:
     return np.sqrt(w)
 
 
-def admittance_qdot(J, wrench, gains: AdmittanceGains, *, weights=None, locked=None) -> np.ndarray:
+def _as_damping(damping, gains: AdmittanceGains) -> float:
+    """μ for a solve: ``damping`` (any finite μ > 0: the math's own range, beyond the live
+    parameter's bound) or the gains'."""
+    if damping is None:
+        return gains.damping
+    if isinstance(damping, bool) or not isinstance(damping, numbers.Real) or not (
+            math.isfinite(damping) and damping > 0.0):
+        raise ValueError(f"damping must be a finite number > 0, got {damping!r}")
+    return float(damping)
+
+
+def admittance_qdot(J, wrench, gains: AdmittanceGains, *, weights=None, locked=None,
+                    damping: float | None = None) -> np.ndarray:
     """Joint velocity ``q̇ = (JᵀWJ + μ²I)⁻¹ JᵀW G w`` (n,), mm/s and rad/s; no limits.
 
     ``J`` (6, n), 1 ≤ n ≤ 6: tool-point Jacobian in the robot frame (``J q̇`` = [v mm/s,
     ω rad/s]). ``wrench`` (6,): ``[f (N), m (N·mm)]`` at the tool point, robot frame
     (``F_H + F_C``). ``gains``: ``G`` and ``μ``. ``weights`` (6,) > 0: the diagonal of ``W``
     (default ones). ``locked`` (n,) bool: joints held still (their columns removed,
-    ``q̇ = 0`` there; the others re-solve the problem without them).
+    ``q̇ = 0`` there; the others re-solve the problem without them). ``damping``: μ instead
+    of the gains' (the solver's μ → 0 behaviour, below the live parameter's bound).
     """
     J = _as_jacobian(J)
     n = J.shape[1]
@@ -263,7 +295,7 @@ def admittance_qdot(J, wrench, gains: AdmittanceGains, *, weights=None, locked=N
             raise ValueError(f"locked must be a bool array of shape ({n},), got {locked!r}")
     sw = _weights_sqrt(weights)
     # (√W J)ᵀ(√W J) = JᵀWJ and (√W J)ᵀ(√W G w) = JᵀW G w: the weighted problem unweighted.
-    return _dls(J * sw[:, None], sw * gains.diagonal() * w, gains.damping, locked)
+    return _dls(J * sw[:, None], sw * gains.diagonal() * w, _as_damping(damping, gains), locked)
 
 
 def _velocity_scale(qdot, qdot_max) -> float:
@@ -324,13 +356,15 @@ class AdmittanceStep(NamedTuple):
 
 
 def admittance_step(
-    J, wrench, gains: AdmittanceGains, q, q_min, q_max, qdot_max, dt, *, weights=None
+    J, wrench, gains: AdmittanceGains, q, q_min, q_max, qdot_max, dt, *, weights=None,
+    damping: float | None = None
 ) -> AdmittanceStep:
     """One limited admittance step: solve, limit velocity, lock joints at limits, integrate.
 
     ``J`` (6, n), ``wrench`` (6,), ``gains``, ``weights`` as in :func:`admittance_qdot`;
     ``q`` (n,) joint positions, ``q_min``/``q_max`` (n,) limits (mm / rad, may be ±inf),
-    ``qdot_max`` (n,) > 0 (mm/s / rad/s), ``dt`` (s). Each pass solves with the locked
+    ``qdot_max`` (n,) > 0 (mm/s / rad/s), ``dt`` (s); ``damping`` as in
+    :func:`admittance_qdot`. Each pass solves with the locked
     joints removed and scales to the velocity limit; joints whose step would cross a limit
     outward are locked and the problem re-solved (module docstring). The numpy reference of
     :func:`admittance_step_into`.
@@ -345,10 +379,11 @@ def admittance_step(
     dt = _as_dt(dt)
     sw = _weights_sqrt(weights)
     Jw, twist = J * sw[:, None], sw * gains.diagonal() * w
+    mu = _as_damping(damping, gains)
 
     locked = np.zeros(n, dtype=bool)
     for _ in range(n + 1):  # every pass but the last locks ≥ 1 more joint
-        qdot = _scale_and_clip(_dls(Jw, twist, gains.damping, locked), qdot_max)
+        qdot = _scale_and_clip(_dls(Jw, twist, mu, locked), qdot_max)
         new = _crossing(q, qdot, q_min, q_max, dt) & ~locked
         if not np.any(new):
             break

@@ -10,6 +10,8 @@ at the start of a tick, which swaps in the new object and returns the events
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import queue
 import time
 from dataclasses import dataclass, field, replace
@@ -18,6 +20,7 @@ import numpy as np
 
 from ..anatomy.sdf import BURR_RADIUS_MAX_MM
 from .admittance import AdmittanceGains
+from .bounds import check_bounds
 from .virtual_fixture import MODES, FixtureParams, params_arrays, preset
 
 
@@ -35,6 +38,10 @@ class LiveParams:
         drill_on: whether the burr removes material.
         gains: admittance gains (the robot's own law on the compliance path, the console's
             on the velocity path).
+
+    Hard bounds (:attr:`BOUNDS`, the console's sliders and API share them): the burr
+    radius within [0.1, ``BURR_RADIUS_MAX_MM``] mm; the gains' and the fixture's are their
+    validators'.
     """
 
     names: tuple[str, ...]
@@ -46,6 +53,9 @@ class LiveParams:
     drill_on: bool = False
     gains: AdmittanceGains = field(default_factory=AdmittanceGains)
 
+    #: ``field: (lowest, highest)`` accepted (inclusive).
+    BOUNDS = {"burr_radius_mm": (0.1, BURR_RADIUS_MAX_MM)}
+
     def __post_init__(self) -> None:
         A = len(self.names)
         if len(self.fixture) != A or len(self.enabled) != A:
@@ -54,9 +64,9 @@ class LiveParams:
         if self.mode not in MODES:
             raise ValueError(f"LiveParams.mode {self.mode!r}: valid {', '.join(MODES)}")
         r = self.burr_radius_mm
-        if not (np.isfinite(r) and 0.0 < r <= BURR_RADIUS_MAX_MM):
-            raise ValueError(f"LiveParams.burr_radius_mm {r}: must be in (0, "
-                             f"{BURR_RADIUS_MAX_MM}] mm")
+        if isinstance(r, bool) or not isinstance(r, numbers.Real) or not math.isfinite(r):
+            raise ValueError(f"LiveParams.burr_radius_mm must be a finite number, got {r!r}")
+        check_bounds(self, "LiveParams", self.BOUNDS)
         if not isinstance(self.gains, AdmittanceGains):
             raise ValueError("LiveParams.gains must be AdmittanceGains")
 

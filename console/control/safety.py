@@ -96,6 +96,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numba import njit
 
+from .bounds import check_bounds
+
 __all__ = [
     "CONDITIONS",
     "FAULT",
@@ -222,15 +224,6 @@ class SafetyConfig:
                          self.overrun_stall_s, self.linear_speed_soft, self.linear_speed_hard,
                          self.angular_speed_soft, self.angular_speed_hard, self.force_soft_n,
                          self.force_hard_n])
-
-
-def check_bounds(obj, owner: str, bounds: dict) -> None:
-    """ValueError naming the field and its bound for the first field of ``obj`` outside
-    ``bounds`` (``field: (lo, hi)``, inclusive); fields already checked to be numbers."""
-    for name, (lo, hi) in bounds.items():
-        value = getattr(obj, name)
-        if not lo <= value <= hi:
-            raise ValueError(f"{owner}.{name} {value!r} is beyond its bound [{lo:g}, {hi:g}]")
 
 
 # --------------------------------------------------------------------------- records

@@ -82,6 +82,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .bounds import check_bounds
+
 __all__ = [
     "F_SDF_ZERO_N",
     "MODES",
@@ -130,12 +132,22 @@ class FixtureParams:
     ``tau0_mm``: distance (mm, from the burr surface) below which the approach is fully
     constrained, ``≥ 0``. ``tauf_mm``: distance (mm) from which the fixture is off,
     ``tau0_mm < tauf_mm ≤ TAU_F_MAX_MM``. ``lam``: decay λ (1/mm) of the force between them,
-    ``> 0``. Raises ValueError naming the field that is wrong.
+    ``> 0``. Hard bounds (:attr:`BOUNDS`, the console's sliders and API share them): τ0
+    within [0, 7.9] mm, τf within [0.1, 8] mm, λ within [0.05, 10] 1/mm (beyond 10 the
+    force falls to 0.005 % of ``F_max`` within 1 mm of τ0: a wall, not a fixture). Raises
+    ValueError naming the field that is wrong (and the bound it is beyond).
     """
 
     tau0_mm: float
     tauf_mm: float
     lam: float
+
+    #: ``field: (lowest, highest)`` accepted (inclusive).
+    BOUNDS = {
+        "tau0_mm": (0.0, TAU_F_MAX_MM - 0.1),
+        "tauf_mm": (0.1, TAU_F_MAX_MM),
+        "lam": (0.05, 10.0),
+    }
 
     def __post_init__(self) -> None:
         for name in ("tau0_mm", "tauf_mm", "lam"):
@@ -158,6 +170,7 @@ class FixtureParams:
             )
         if not self.lam > 0.0:
             raise ValueError(f"FixtureParams.lam must be > 0 (1/mm), got {self.lam}")
+        check_bounds(self, "FixtureParams", self.BOUNDS)
 
 
 #: The paper's parameters (docs/virtual-fixture.md).

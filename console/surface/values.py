@@ -11,19 +11,13 @@ import math
 
 import numpy as np
 
-from ..anatomy.sdf import BURR_RADIUS_MAX_MM
-from ..control.virtual_fixture import TAU_F_MAX_MM
+from ..control.admittance import AdmittanceGains
+from ..control.params import LiveParams
+from ..control.virtual_fixture import FixtureParams
 
-#: Slider bounds the panels and the API share (the validators enforce the hard ones).
-PARAM_BOUNDS = {
-    "tau0_mm": (0.0, TAU_F_MAX_MM - 0.1),
-    "tauf_mm": (0.1, TAU_F_MAX_MM),
-    "lam": (0.05, 10.0),
-    "burr_radius_mm": (0.1, BURR_RADIUS_MAX_MM),
-    "translation_gain": (0.0, 5.0),
-    "rotation_gain": (0.0, 5e-3),
-    "max_linear_speed": (0.5, 20.0),
-}
+#: Slider bounds the panels and the API share: the validators' hard bounds themselves (one
+#: source: a value beyond them is refused by the validator, a 422 naming the bound).
+PARAM_BOUNDS = {**FixtureParams.BOUNDS, **LiveParams.BOUNDS, **AdmittanceGains.BOUNDS}
 
 
 class CommandError(ValueError):
