@@ -430,7 +430,8 @@ def test_printed_case_order_fails_these_properties():
         (dict(tau0_mm=1.0, tauf_mm=4.0, lam=-1.0), "lam"),
         (dict(tau0_mm="1", tauf_mm=4.0, lam=1.0), "tau0_mm"),
         (dict(tau0_mm=1.0, tauf_mm=True, lam=1.0), "tauf_mm"),
-        (dict(tau0_mm=1.0, tauf_mm=4.0, lam=1e300), r"lam 1e\+300 is beyond its bound \[0.05, 10\]"),
+        (dict(tau0_mm=1.0, tauf_mm=4.0, lam=1e300),
+         r"lam 1e\+300 is beyond its bound \[0.05, 10\]"),
         (dict(tau0_mm=0.0, tauf_mm=0.05, lam=1.0), r"tauf_mm 0.05 is beyond its bound"),
     ],
 )
