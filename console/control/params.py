@@ -107,6 +107,9 @@ class ParamStore:
     clock: object = time.monotonic
     #: Extra check of a candidate (raises ValueError), e.g. the loop's SDF margin check.
     validator: object = None
+    #: Called after a change is queued (the loop's wake-up: its compiled ticks come back to
+    #: apply it at the next tick).
+    notify: object = None
     _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
 
     def request(self, source: str, **changes) -> LiveParams:
@@ -119,6 +122,8 @@ class ParamStore:
         """
         candidate = self._merge(self.current, changes)
         self._queue.put((source, changes))
+        if self.notify is not None:
+            self.notify()
         return candidate
 
     def apply(self) -> list[ParamEvent]:

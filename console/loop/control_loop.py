@@ -107,9 +107,10 @@ RESUME_GRACE_S = 0.5
 #: crosses the 25 mm/s hard limit within ≈10 ms; a 1 µm pose jitter at 200 Hz reads as
 #: ≈0.1 mm/s.
 SPEED_FILTER_S = 0.01
-#: Ticks one compiled call of the loop thread runs at most before Python looks in (≈0.1 s
-#: at 1 kHz); anything that needs Python earlier wakes it (``tick_kernel.run_fused``).
-TICKS_PER_CALL = 100
+#: Ticks one compiled call of the loop thread runs at most before Python looks in (1 s at
+#: 1 kHz: a thread holding the GIL for less delays no tick); anything that needs Python
+#: earlier wakes it (``tick_kernel.run_fused``).
+TICKS_PER_CALL = 1000
 #: Ticks the record ring holds (8 s at 1 kHz): what a reader (the recorder) may lag behind.
 RING_TICKS = 8192
 
@@ -301,6 +302,7 @@ class ControlLoop:
         if tuple(params.current.names) != tuple(fields.names):
             raise ValueError("parameter names must be the distance fields' names, in order")
         params.validator = self._check_margin
+        params.notify = self.wake
         self._check_margin(params.current)
         self._k = k = tk.TickArrays(A, RING_TICKS)
         self._cmd = k.cmd
@@ -343,17 +345,24 @@ class ControlLoop:
         self._calib_lock = threading.Lock()
         self._pending_calibration: tuple | None = None
         self._snapshot: Snapshot | None = None
-        # Called with the tick index before each tick (a scripted hand in trials).
-        self.pre_tick: Callable[[int], None] | None = None
-        #: Called with each tick's snapshot once it is published. It must return at once
-        #: (queue, never block); an exception it raises is counted in ``sink_errors`` and
-        #: never reaches the loop. (The session recorder reads :attr:`records` instead: a
-        #: sink makes every tick come back to Python.)
-        self.sink: Callable[[Snapshot], None] | None = None
+        self._pre_tick: Callable[[int], None] | None = None
+        self._sink: Callable[[Snapshot], None] | None = None
         self.sink_errors = 0
         #: The record ring, for readers in other threads (the session recorder).
         self.records = Records(self)
         self._last_slot = 0  # the loop timer's last slot served (for the missed count)
+        self._load_kernels()
+
+    def _load_kernels(self) -> None:
+        """Load (the first time: compile, then cache) the compiled tick for this loop's
+        arrays now, not at the first tick of the loop thread (no tick runs)."""
+        k = self._k
+        if self._fused():
+            tk.run_fused(self.backend.kernel_args, k.L, self._comp, self._sdf, self._drill,
+                         self._met, self._saf, k.ring, self._no_timer, True, 0)
+        else:
+            tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring,
+                        0)
 
     def _check_margin(self, p) -> None:
         """Refuse parameters whose τf + burr radius the distance fields do not cover."""
@@ -461,6 +470,30 @@ class ControlLoop:
     def acknowledge(self) -> None:
         """The operator acknowledges the latched fault (applied at the next tick)."""
         self._k.shared[tk.SH_ACK] = 1
+
+    @property
+    def pre_tick(self) -> Callable[[int], None] | None:
+        """Called with the tick index before each tick (a scripted hand); while set, every
+        tick comes back to Python."""
+        return self._pre_tick
+
+    @pre_tick.setter
+    def pre_tick(self, hook) -> None:
+        self._pre_tick = hook
+        self.wake()
+
+    @property
+    def sink(self) -> Callable[[Snapshot], None] | None:
+        """Called with each tick's snapshot once it is published. It must return at once
+        (queue, never block); an exception it raises is counted in ``sink_errors`` and never
+        reaches the loop. While set, every tick comes back to Python (the session recorder
+        reads :attr:`records` instead)."""
+        return self._sink
+
+    @sink.setter
+    def sink(self, hook) -> None:
+        self._sink = hook
+        self.wake()
 
     def wake(self) -> None:
         """Make the loop thread's compiled call come back to Python after its current tick
@@ -588,13 +621,13 @@ class ControlLoop:
         if self._fused():
             sim = self.backend
             with sim._data:
-                n = tk.fused_tick(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
-                                  self._met, self._saf, k.ring)
+                tk.run_fused(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
+                             self._met, self._saf, k.ring, self._no_timer, False, 1)
                 sim.refill_noise()
                 sim._data.notify_all()
         else:
-            n = self._generic_tick()
-        self._after(n)
+            self._generic_tick()
+        self._after(int(k.li[tk.LI_LEV]) + int(self.safety.st[ST_EVENTS]))
         snap = self._build_snapshot(self.tick_index)
         self._snapshot = snap
         sink = self.sink
@@ -615,8 +648,8 @@ class ControlLoop:
                 self.tick()
                 continue
             self._before()
-            run, _ = self._call_fused(False, end - self.tick_index)
-            if run == 0:
+            _, why = self._call_fused(False, end - self.tick_index)
+            if why == tk.RET_LIMIT:
                 time.sleep(0.001)  # a lossless reader is behind: wait for it
         return self.tick_index
 
@@ -703,7 +736,7 @@ class ControlLoop:
             self._enter_calibration_motion()
         self._sync_config()
 
-    def _generic_tick(self) -> int:
+    def _generic_tick(self) -> None:
         """One tick on a backend read and commanded through Python (the REMS over ROS, a
         simulator whose methods are overridden, a Python gravity hook or a followed
         reference marker): read, the compiled core, command."""
@@ -741,7 +774,7 @@ class ControlLoop:
             else:
                 self.config.T_image_robot = T
                 np.copyto(k.T_image_robot, T)
-        n = tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring)
+        tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring, 1)
         for i in range(int(k.act[tk.ACT_N])):
             self.backend.state_command(_CMD_NAMES[int(k.act[tk.ACT_CMD + i])])
         servo = int(k.act[tk.ACT_SERVO])
@@ -749,7 +782,6 @@ class ControlLoop:
             self.backend.servo_cf(k.cmd)
         elif servo == tk.SERVO_CV:
             self.backend.servo_cv(k.cmd)
-        return n
 
     def _after(self, n_events: int) -> None:
         """Python's part after a tick (or a run of ticks that ended with the one needing

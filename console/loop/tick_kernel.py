@@ -10,15 +10,17 @@ docs/virtual-fixture.md) happens here, on preallocated arrays, without the GIL:
   trial metrics, and one record in the ring (what a :class:`~console.loop.Snapshot` is
   built from). Its outputs for the robot are actions (state commands, then one servo
   command) that the caller sends.
+* :func:`run_core` — :func:`core_tick` alone, for a backend Python reads and commands.
 * :func:`fused_tick` — the simulated REMS in the same call: its step
   (:func:`~console.robots.sim.sim_advance`), its readings, :func:`core_tick`, and the
   actions applied to the simulator's arrays.
 * :func:`run_fused` — up to ``n`` fused ticks in one call, either back to back (``--fast``
   trials) or each at its deadline (:func:`~console.control.timing.timer_wait`: an absolute
   sleep and a spin on the monotonic clock, so a thread that holds the GIL cannot delay the
-  wake-up). It returns after the tick that needs Python: an event to convert, a noise block
-  to draw, a thread waiting for the simulator's lock, a wake-up request (a parameter
-  change, a calibration, a stop), the record ring's limit.
+  wake-up). It returns after the tick that needs Python: an event to convert, a thread
+  waiting for the simulator's lock, a wake-up request (a parameter change, a calibration,
+  a stop), the record ring's limit; or before a tick whose sensor noise Python has not
+  drawn yet (three blocks, three seconds at 1 kHz, after the last return).
 
 The arrays are grouped in tuples (``L`` the loop's own, ``comp`` the load compensation,
 ``sdf`` the fields' ``kernel_args``, ``drill``, ``met``, ``saf`` the safety step's, ``ring``,
@@ -671,9 +673,11 @@ def run_fused(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max):
     :class:`~console.control.timing.LoopTimer`'s ``(tm, tk, late, time, count)``), else
     back to back with lateness 0. Returns ``(ticks run, why it returned: RET_*)``."""
     lf, li, shared = L[0], L[1], L[28]
-    si = sim[1]
+    si, noise = sim[1], sim[25]
     tk = timer[1]
     for n in range(n_max):
+        if rsim.noise_starved(si, noise):
+            return n, RET_REFILL  # (Python draws it: the stream stays in order)
         if timed:
             k, late = timer_wait(timer[0], tk, timer[2], timer[3], timer[4])
             li[LI_MISSED] = max(0, k - tk[TK_LAST] - 1)
@@ -684,8 +688,6 @@ def run_fused(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max):
         events = fused_tick(sim, L, comp, sdf, drill, met, saf, ring)
         if events:
             return n + 1, RET_EVENT
-        if si[rsim.SI_NOISE_REFILL] >= 0:
-            return n + 1, RET_REFILL
         if rsim.waiters(si) > 0:
             return n + 1, RET_WAITER
         if load_acquire(shared, SH_WAKE) != 0:
@@ -696,7 +698,11 @@ def run_fused(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max):
 
 
 @njit(cache=True, nogil=True)
-def run_core(L, comp, sdf, drill, met, saf, ring):
-    """:func:`core_tick` as a call of its own (a backend other than the in-process
-    simulator: Python reads it before and sends the actions after)."""
-    return core_tick(L, comp, sdf, drill, met, saf, ring)
+def run_core(L, comp, sdf, drill, met, saf, ring, n):
+    """:func:`core_tick` as a call of its own, ``n`` times (1; 0 loads the kernel): a
+    backend other than the in-process simulator, which Python reads before and commands
+    after. Returns the events of the last tick."""
+    events = 0
+    for _ in range(n):
+        events = core_tick(L, comp, sdf, drill, met, saf, ring)
+    return events

@@ -32,7 +32,8 @@ counts itself in ``si[SI_WAITERS]``: the kernel returns at the end of its curren
 the loop lets it in before the next one (docs/architecture.md, what crosses between
 threads). The sensor noise is drawn in Python (numpy's seeded generator, so trials repeat
 exactly) into a ring of two blocks; the compiled step marks a block it has used up in
-``si[SI_NOISE_REFILL]`` and :meth:`SimulatedREMS.refill_noise` draws it anew.
+``si[SI_NOISE_REFILL]`` and :meth:`SimulatedREMS.refill_noise` draws it anew
+(:func:`noise_starved`: the next sample's block is not drawn yet).
 """
 
 from __future__ import annotations
@@ -65,8 +66,10 @@ OVERRUN_STALL_S = 0.002  # the "overrun" fault stalls every step this long (2 co
 #: The "runaway" fault: the carriages drive the tip straight down at this speed (mm/s),
 #: beyond the 25 mm/s hard limit, whatever the admittance law commands.
 RUNAWAY_SPEED_MM_S = 40.0
-#: Sensor samples per noise block (one numpy draw each: about a second at 1 kHz).
+#: Sensor samples per noise block (one numpy draw each: about a second at 1 kHz), and the
+#: blocks in the ring (the compiled step runs three blocks ahead of a refill).
 NOISE_BLOCK = 1024
+NOISE_BLOCKS = 4
 
 #: Operating states by their code in ``si[SI_STATE]``.
 STATE_CODES = (OperatingState.DISABLED, OperatingState.ENABLED, OperatingState.PAUSED,
@@ -83,7 +86,7 @@ SF_T, SF_MU, SF_MOVE_DURATION, SF_MOVE_ELAPSED, SF_CF_T, SF_SIZE = 0, 1, 2, 3, 4
 # Int64 scalars (si): operating state, homed, fault (1 + index in FAULT_KINDS, 0 none), a
 # hand target set, a servo_cv twist in force, a move in progress, the sensor sample's valid
 # and saturated flags, the step count (seq) and the count the last measured_cf saw, the
-# noise rows used (mod two blocks) and the block to refill (−1: none), the hand track's
+# noise rows used (mod the ring) and the blocks to refill (bit b: block b), the hand track's
 # length and position, threads waiting for the lock, teleports so far (``pose_epoch``).
 SI_STATE, SI_HOMED, SI_FAULT, SI_HAS_TARGET, SI_TWIST, SI_MOVE = 0, 1, 2, 3, 4, 5
 SI_CF_VALID, SI_CF_SATURATED, SI_SEQ, SI_SEEN, SI_NOISE_POS, SI_NOISE_REFILL = 6, 7, 8, 9, 10, 11
@@ -119,15 +122,14 @@ class SimulatedREMS:
         self.sf[SF_MU] = cfg.gains.damping
         self.si[SI_STATE] = S_DISABLED
         self.si[SI_HOMED] = 1
-        self.si[SI_NOISE_REFILL] = -1
         self._q = np.array(cfg.q_home if cfg.q_home is not None else np.zeros(5),
                            dtype=np.float64)
         q_min, q_max = (np.array(v, dtype=np.float64) for v in g.limits())
         self._T_ee_tip = g.T_ee_tip()
         h, ld = cfg.hand, cfg.load
         sensor = cfg.sensor
-        self._noise = np.empty((2, NOISE_BLOCK, 6))
-        for b in range(2):
+        self._noise = np.empty((NOISE_BLOCKS, NOISE_BLOCK, 6))
+        for b in range(NOISE_BLOCKS):
             sensor.fill_noise(self._noise[b])
         self._T_tip = np.eye(4)
         self._T_ee = np.eye(4)
@@ -186,12 +188,21 @@ class SimulatedREMS:
         return self._lock
 
     def refill_noise(self) -> None:
-        """Draw the noise block the compiled step used up (lock held, or from the thread
-        that runs the steps)."""
-        b = int(self.si[SI_NOISE_REFILL])
-        if b >= 0:
-            self.config.sensor.fill_noise(self._noise[b])
-            self.si[SI_NOISE_REFILL] = -1
+        """Draw the noise blocks the compiled step used up, oldest first (the generator's
+        stream stays in the order the samples are used; lock held, or from the thread that
+        runs the steps)."""
+        used = int(self.si[SI_NOISE_REFILL])
+        if not used:
+            return
+        nb = self._noise.shape[0]
+        # Used in ring order from the block of the next sample (used up itself only when
+        # the step stopped, starved, at its start: then it is the oldest).
+        current = int(self.si[SI_NOISE_POS]) // self._noise.shape[1]
+        for j in range(nb):
+            b = (current + j) % nb
+            if used & (1 << b):
+                self.config.sensor.fill_noise(self._noise[b])
+        self.si[SI_NOISE_REFILL] = 0
 
     # ------------------------------------------------------------------ simulation
     def advance(self, dt_s: float) -> None:
@@ -556,11 +567,11 @@ def _readings(sf, si, T_tip, T_ee, p_ee_tip, true_ee, bias, srange, noise, cf):
     b = pos // noise.shape[1]
     r = pos % noise.shape[1]
     nxt = pos + 1
-    if nxt == 2 * noise.shape[1]:
+    if nxt == noise.shape[0] * noise.shape[1]:
         nxt = 0
     si[SI_NOISE_POS] = nxt
     if nxt % noise.shape[1] == 0:
-        si[SI_NOISE_REFILL] = b  # this block is used up: draw it anew
+        si[SI_NOISE_REFILL] |= 1 << b  # this block is used up: draw it anew
     fault = si[SI_FAULT]
     if fault == _F_FREEZE:
         return  # the last sample (and its time) stays: the reading goes stale
@@ -721,6 +732,12 @@ def _force_at(R, x, y, z, F0, F1, F2):
     r1 = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
     r2 = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
     return F0, F1, F2, r1 * F2 - r2 * F1, r2 * F0 - r0 * F2, r0 * F1 - r1 * F0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def noise_starved(si, noise):
+    """Whether the next sensor sample's noise block is used up and not drawn anew yet."""
+    return (si[SI_NOISE_REFILL] >> (si[SI_NOISE_POS] // noise.shape[1])) & 1 != 0
 
 
 @njit(cache=True, nogil=True, inline="always")
