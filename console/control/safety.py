@@ -304,8 +304,10 @@ class SafetyDecision:
     ``state``: the state after this tick. ``fault``: the latched :class:`Fault` or ``None``.
     ``conditions``: the codes present this tick (priority order). ``ready``: no condition
     (enable would be accepted). ``clamped``: a soft clamp is active. ``overruns``: overrun
-    ticks counted since start. ``speed_scale`` in [0, 1]: the measured tip speed's soft
-    clamp — scale the motion the command produces by this (docs/safety.md).
+    ticks counted since start. ``speed_scale`` in [0, 1]: ``soft / measured`` for a
+    measured tip speed above the soft limit (1 below it, 0 on hold) — the loop regulates the
+    scale of the motion it commands with it until the measured speed is the soft limit
+    (docs/safety.md; the measured speed is the scaled motion's, so not a plain clamp).
     """
 
     t_s: float
@@ -680,6 +682,8 @@ def _is_real(x) -> bool:
 # Config (SafetyConfig.array).
 _C_STALE, _C_FSAT, _C_MSAT, _C_BUDGET, _C_CONSEC, _C_STALL = 0, 1, 2, 3, 4, 5
 _C_VSOFT, _C_VHARD, _C_WSOFT, _C_WHARD, _C_FSOFT, _C_FHARD = 6, 7, 8, 9, 10, 11
+#: The soft speed limits' slots in :meth:`SafetyConfig.array` (linear, angular).
+C_VSOFT, C_WSOFT = _C_VSOFT, _C_WSOFT
 
 #: Inputs, float64 (SX_*): force values (6), ages, lateness, commanded and measured speeds.
 SX_FORCE, SX_FORCE_AGE, SX_POSE_AGE, SX_LATE = 0, 6, 7, 8

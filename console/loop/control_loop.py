@@ -107,6 +107,9 @@ RESUME_GRACE_S = 0.5
 #: crosses the 25 mm/s hard limit within ≈10 ms; a 1 µm pose jitter at 200 Hz reads as
 #: ≈0.1 mm/s.
 SPEED_FILTER_S = 0.01
+#: Time constant of the measured-speed regulation (s): above the soft limit the motion is
+#: scaled down to it within ≈3× this (``tick_kernel._speed_scale``).
+SPEED_SCALE_S = 0.02
 #: Ticks one compiled call of the loop thread runs at most before Python looks in (1 s at
 #: 1 kHz: a thread holding the GIL for less delays no tick); anything that needs Python
 #: earlier wakes it (``tick_kernel.run_fused``).
@@ -316,6 +319,7 @@ class ControlLoop:
         self._bind_parts()
         k.lf[tk.LF_DT] = self.dt
         k.lf[tk.LF_SPEED_TAU] = SPEED_FILTER_S
+        k.lf[tk.LF_SPEED_BETA] = self.dt / SPEED_SCALE_S
         k.lf[tk.LF_FSAT] = scfg.force_saturation_n
         k.lf[tk.LF_MSAT] = scfg.torque_saturation_nmm
         k.lf[tk.LF_GRACE] = RESUME_GRACE_S
@@ -513,6 +517,12 @@ class ControlLoop:
     @hold.setter
     def hold(self, on: bool) -> None:
         self._k.li[tk.LI_HOLD] = bool(on)
+
+    @property
+    def speed_scale(self) -> float:
+        """The factor the measured-speed regulation scales the commanded motion by now (1:
+        the tip is within the soft limit; docs/safety.md)."""
+        return float(self._k.lf[tk.LF_SPEED_S])
 
     @property
     def calibration_motion(self) -> bool:

@@ -57,7 +57,7 @@ from ..robots import sim as rsim
 # L[0]: float64 scalars.
 LF_DT, LF_NOW, LF_LATE, LF_BURR, LF_MAXV, LF_MAXW, LF_RESUME_UNTIL = 0, 1, 2, 3, 4, 5, 6
 LF_SPEED_TAU, LF_SPD_T, LF_MEAS_V, LF_MEAS_W, LF_CMD_V, LF_CMD_W, LF_VOXEL = 7, 8, 9, 10, 11, 12, 13
-LF_FSAT, LF_MSAT, LF_GRACE, LF_SIZE = 14, 15, 16, 17
+LF_FSAT, LF_MSAT, LF_GRACE, LF_SPEED_S, LF_SPEED_BETA, LF_SIZE = 14, 15, 16, 17, 18, 19
 # L[1]: int64 scalars.
 LI_MODE, LI_VF_ON, LI_DRILL_ON, LI_COMMAND, LI_GEOMETRY, LI_COMP = 0, 1, 2, 3, 4, 5
 LI_HAS_DRILL, LI_HAS_METRICS, LI_MISSED, LI_TICK, LI_CM, LI_SPARE = 6, 7, 8, 9, 10, 11
@@ -142,6 +142,7 @@ class TickArrays:
         self.rec_f = np.full((ring, RF_FIXED + 4 * A), np.nan)
         self.rec_i = np.zeros((ring, RI_FIXED + 2 * A + 1), np.int64)
         self.lf[LF_RESUME_UNTIL] = -math.inf
+        self.lf[LF_SPEED_S] = 1.0
         self.li[LI_TRACKER_OK] = 1
         self.li[LI_DIST_BAD] = -1
         self.li[LI_COMP_LAST_OK] = 1
@@ -278,6 +279,32 @@ def _measure_speed(L, T, ok, t, epoch):
                                    spd[SP_V], spd[SP_V + 1], spd[SP_V + 2]))
     lf[LF_MEAS_W] = math.sqrt(dot3(spd[SP_W], spd[SP_W + 1], spd[SP_W + 2],
                                    spd[SP_W], spd[SP_W + 1], spd[SP_W + 2]))
+
+
+@njit(cache=True, nogil=True)
+def _speed_scale(L, c):
+    """The factor the motion is scaled by this tick for the measured tip speed: regulated,
+    not a clamp (the speed measured is already the scaled motion's). ``s ← min(1, s ·
+    r^β)`` with ``r = soft / measured`` (linear and angular, the smaller) and ``β = dt /
+    SPEED_SCALE_S``: at the soft limit ``r = 1`` holds ``s``; above it ``s`` falls, below
+    it ``s`` climbs back to 1, with the time constant ``SPEED_SCALE_S`` (well inside the
+    speed filter's loop: no overshoot). Unknown speed (NaN) changes nothing."""
+    lf = L[0]
+    v = lf[LF_MEAS_V]
+    w = lf[LF_MEAS_W]
+    s = lf[LF_SPEED_S]
+    if not (math.isfinite(v) and math.isfinite(w)):
+        return s
+    r = math.inf
+    if v > 0.0:
+        r = c[sfy.C_VSOFT] / v
+    if w > 0.0:
+        r = min(r, c[sfy.C_WSOFT] / w)
+    if r >= 1.0 and s >= 1.0:
+        return 1.0
+    s = min(1.0, s * r ** lf[LF_SPEED_BETA])
+    lf[LF_SPEED_S] = s
+    return s
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -529,20 +556,24 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
         hold = (safe_hold or not usable or not li[LI_TRACKER_OK] or state != _S_ENABLED)
         if hold:
             _fill(cmd, 0.0)
-        elif not velocity:
-            for a in range(6):
-                cmd[a] *= sf[sfy.SF_FS]
-            ss = sf[sfy.SF_SS]
-            if ss < 1.0:
-                # The measured tip speed above the soft limit: scale the motion, G (F_H + F_C),
-                # by sending F_C' = s (F_H + F_C) − F_H (the robot adds F_H itself).
-                for a in range(3):
-                    cmd[a] = ss * (f_hand[a] + cmd[a]) - f_hand[a]
         else:
-            s = min(sf[sfy.SF_VS], sf[sfy.SF_SS])
-            for a in range(6):
-                cmd[a] *= s
+            ss = _speed_scale(L, c)
+            if not velocity:
+                for a in range(6):
+                    cmd[a] *= sf[sfy.SF_FS]
+                if ss < 1.0:
+                    # The measured tip speed above the soft limit: scale the motion,
+                    # G (F_H + F_C), by sending F_C' = s (F_H + F_C) − F_H (the robot adds
+                    # F_H itself).
+                    for a in range(3):
+                        cmd[a] = ss * (f_hand[a] + cmd[a]) - f_hand[a]
+            else:
+                s = min(sf[sfy.SF_VS], ss)
+                for a in range(6):
+                    cmd[a] *= s
         act[ACT_SERVO] = SERVO_CV if velocity else SERVO_CF
+    if hold:
+        lf[LF_SPEED_S] = 1.0  # a new enable starts unscaled
     li[LI_HOLD] = 1 if hold else 0
 
     drilled = False

@@ -16,8 +16,8 @@ gives the exact model until calibration lands).
 Time: the simulator advances only when told (``advance(dt)``), so a trial runs the same in
 real time and as fast as it computes. Fault injection hooks (``inject``) freeze the sensor,
 make it NaN, drop it out, or saturate it, stall every step (``overrun``), or make the robot
-run away (``runaway``: the carriages drive the tip down at ``RUNAWAY_SPEED_MM_S`` whatever
-the law says, while ENABLED), for the safety tests.
+run away (``runaway``: the carriages drive the tip down, by default at
+``RUNAWAY_SPEED_MM_S``, on top of what the law says, while ENABLED), for the safety tests.
 
 State and the compiled step
 ---------------------------
@@ -63,8 +63,8 @@ from .sim_physics import DrillLoad, ForceSensor, HandSpring
 
 FAULT_KINDS = ("freeze", "nan", "dropout", "saturate", "overrun", "runaway")
 OVERRUN_STALL_S = 0.002  # the "overrun" fault stalls every step this long (2 control periods)
-#: The "runaway" fault: the carriages drive the tip straight down at this speed (mm/s),
-#: beyond the 25 mm/s hard limit, whatever the admittance law commands.
+#: The "runaway" fault's default: the carriages drive the tip straight down at this speed
+#: (mm/s), beyond the 25 mm/s hard limit, on top of what the admittance law commands.
 RUNAWAY_SPEED_MM_S = 40.0
 #: Sensor samples per noise block (one numpy draw each: about a second at 1 kHz), and the
 #: blocks in the ring (the compiled step runs three blocks ahead of a refill).
@@ -81,8 +81,8 @@ _COMMANDS = {"enable": CMD_ENABLE, "disable": CMD_DISABLE, "pause": CMD_PAUSE,
              "resume": CMD_RESUME, "home": CMD_HOME}
 
 # Float64 scalars (sf): the robot's time (s), the damping μ, the move's duration and
-# elapsed time (s), the sensor sample's time (s).
-SF_T, SF_MU, SF_MOVE_DURATION, SF_MOVE_ELAPSED, SF_CF_T, SF_SIZE = 0, 1, 2, 3, 4, 5
+# elapsed time (s), the sensor sample's time (s), the runaway fault's speed (mm/s).
+SF_T, SF_MU, SF_MOVE_DURATION, SF_MOVE_ELAPSED, SF_CF_T, SF_RUNAWAY, SF_SIZE = 0, 1, 2, 3, 4, 5, 6
 # Int64 scalars (si): operating state, homed, fault (1 + index in FAULT_KINDS, 0 none), a
 # hand target set, a servo_cv twist in force, a move in progress, the sensor sample's valid
 # and saturated flags, the step count (seq) and the count the last measured_cf saw, the
@@ -120,6 +120,7 @@ class SimulatedREMS:
         self.si = np.zeros(SI_SIZE, np.int64)
         self.sf[SF_T] = 1.0  # s; 0 would read as "invalid" to CRTK clients
         self.sf[SF_MU] = cfg.gains.damping
+        self.sf[SF_RUNAWAY] = RUNAWAY_SPEED_MM_S
         self.si[SI_STATE] = S_DISABLED
         self.si[SI_HOMED] = 1
         self._q = np.array(cfg.q_home if cfg.q_home is not None else np.zeros(5),
@@ -293,14 +294,18 @@ class SimulatedREMS:
     def sensor_bias(self) -> np.ndarray:
         return self.config.sensor.bias.copy()
 
-    def inject(self, fault: str | None) -> None:
+    def inject(self, fault: str | None, runaway_speed_mm_s: float = RUNAWAY_SPEED_MM_S) -> None:
         """Fault injection: 'freeze', 'nan', 'dropout', 'saturate' (sensor), 'overrun' (each
         step stalls ``OVERRUN_STALL_S``), 'runaway' (the tip driven down at
-        ``RUNAWAY_SPEED_MM_S`` while ENABLED), or None to clear."""
+        ``runaway_speed_mm_s`` on top of the law while ENABLED), or None to clear."""
         if fault is not None and fault not in FAULT_KINDS:
             raise ValueError(f"unknown fault {fault!r}; valid: {', '.join(FAULT_KINDS)}")
+        v = float(runaway_speed_mm_s)
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"runaway_speed_mm_s {runaway_speed_mm_s!r}: a finite speed > 0")
         with self._access():
             self.si[SI_FAULT] = 0 if fault is None else 1 + FAULT_KINDS.index(fault)
+            self.sf[SF_RUNAWAY] = v
 
     @property
     def fault(self) -> str | None:
@@ -510,7 +515,7 @@ def sim_advance(sf, si, q, qdot, q_new, qdot_new, kp, G, qdot_max, q_min, q_max,
         else:
             cmd = f_c
             in_law = True
-        drift = RUNAWAY_SPEED_MM_S if si[SI_FAULT] == _F_RUNAWAY else 0.0
+        drift = sf[SF_RUNAWAY] if si[SI_FAULT] == _F_RUNAWAY else 0.0
         status = _sim_step(q, qdot, kp, G, sf[SF_MU], qdot_max, q_min, q_max, dt, target,
                            si[SI_HAS_TARGET] != 0, hand_k, enabled, in_law, cmd, load, T_tip,
                            J, f_hand, true_ee, q_new, qdot_new, w, T_scratch, drift)

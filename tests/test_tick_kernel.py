@@ -1,0 +1,420 @@
+"""The compiled tick (console/loop/tick_kernel.py): the same state machine as the reference
+safety monitor, the same ticks whichever way they run (one per call, many per call, the
+simulator fused or called through Python), no allocation, no GIL while it ticks; and the
+runtime guards it carries: ``distance_invalid`` and ``overspeed`` on both command paths
+(docs/safety.md)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from console.control.params import LiveParams, ParamStore
+from console.control.safety import (
+    CompiledSafety,
+    SafetyConfig,
+    SafetyInputs,
+    SafetyMonitor,
+)
+from console.loop import ControlLoop, LoopConfig, LoopThread
+from console.loop import tick_kernel as tk
+from console.robots.base import OperatingState
+from console.robots.sim import RUNAWAY_SPEED_MM_S, SimulatedREMS
+from console.session import Recorder, load_session
+
+# ----------------------------------------------------------------- safety: compiled == reference
+
+CFG = SafetyConfig(overrun_consecutive=3)
+_F = (1.0, -2.0, 3.0, 10.0, 0.0, -5.0)
+
+
+def _pick(p_true, a, b):
+    return st.sampled_from([a] * int(100 * p_true) + [b] * int(100 * (1 - p_true)))
+
+
+ticks = st.fixed_dictionaries({
+    "enable": _pick(0.8, True, False),
+    "estop": _pick(0.03, True, False),
+    "force": st.sampled_from([_F] * 20 + [None, (math.nan,) * 6, (0, 0, 60.0, 0, 0, 0),
+                                          (1.0, 2.0), (0, 0, 0, 0, 600.0, 0)]),
+    "force_valid": _pick(0.95, True, False),
+    "force_age_s": st.sampled_from([0.001] * 20 + [0.2, math.nan, -0.01]),
+    "pose_valid": _pick(0.95, True, False),
+    "pose_age_s": st.sampled_from([0.01] * 20 + [0.5, math.inf]),
+    "loop_late_s": st.sampled_from([0.0] * 6 + [1e-3, 1e-3, 0.2, math.nan]),
+    "loop_missed": st.sampled_from([0] * 8 + [1, 3]),
+    "cmd_linear_speed": st.sampled_from([0.0, 5.0, 15.0, 8.0, 30.0, math.nan]),
+    "cmd_angular_speed": st.sampled_from([0.0, 0.1, 0.5, 0.2, 1.5]),
+    "cmd_force": st.sampled_from([0.0, 10.0, 40.0, 5.0, 70.0, math.inf]),
+    "acknowledge": _pick(0.15, True, False),
+    "tracker_ok": _pick(0.95, True, False),
+    "tracker_problem": st.just("STALE (120 ms)"),
+    "distance_ok": _pick(0.95, True, False),
+    "distance_problem": st.just("Facial Nerve: distance nan"),
+    "measured_linear_speed": st.sampled_from([0.5] * 10 + [12.0, 30.0, math.nan]),
+    "measured_angular_speed": st.sampled_from([0.01] * 10 + [0.5, 1.5, math.nan]),
+})
+
+
+@settings(max_examples=300, deadline=None)
+@given(seq=st.lists(ticks, min_size=1, max_size=60))
+def test_compiled_safety_step_equals_the_reference_monitor(seq):
+    """The same decisions (every field, scales bit for bit) and the same events (kinds,
+    values, messages, times) as SafetyMonitor, for random input sequences."""
+    ref, comp = SafetyMonitor(CFG), CompiledSafety(CFG)
+    for i, kw in enumerate(seq):
+        x = SafetyInputs(**kw)
+        a, b = ref.evaluate(i * 1e-3, x), comp.evaluate(i * 1e-3, x)
+        assert a == b, (i, a, b)
+    assert ref.drain_events() == comp.drain_events()
+    assert (ref.state, ref.fault, ref.overruns) == (comp.state, comp.fault, comp.overruns)
+
+
+# ----------------------------------------------------------------- the same ticks, every way
+
+
+def _loop(fields, backend=None, command="compliance", drill=None, metrics=None):
+    sim = backend or SimulatedREMS()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3],
+                                  gravity=sim.load_compensation(), command=command),
+                       drill=drill, metrics=metrics)
+    sim.state_command("enable")
+    sim.reset_hand()
+    return sim, loop
+
+
+def _press_enable(loop):
+    """The operator presses enable (a fresh edge); two ticks: the first resumes the robot
+    the idle loop had paused."""
+    loop.operator_enable = False
+    loop.tick()
+    loop.operator_enable = True
+    loop.tick()
+    loop.tick()
+
+
+def _hand_track(sim, n):
+    """A hand that pulls down and sideways, then back: a few seconds of real motion."""
+    p0 = sim.tip_robot()
+    k = np.arange(n)[:, None]
+    return p0 + np.hstack([3.0 * np.sin(k / 700.0), 2.0 * np.cos(k / 900.0) - 2.0,
+                           -6.0 * np.sin(np.pi * k / n)])
+
+
+class _Through(SimulatedREMS):
+    """The simulator called through its Python methods (not fused into the tick)."""
+
+
+def _state(loop, sim):
+    s = loop.snapshot
+    return (s.tick, s.T_robot_ee.tobytes(), s.f_hand.tobytes(), s.f_c.tobytes(),
+            s.distances_mm.tobytes(), s.hold, s.safety, sim.tip_robot().tobytes())
+
+
+@pytest.mark.parametrize("command", ["compliance", "velocity"])
+def test_one_tick_per_call_many_per_call_and_through_python_are_the_same_ticks(phantom,
+                                                                                command):
+    """tick() N times, run_ticks(N), and the simulator through its Python methods give
+    bit-identical states at every checkpoint (the sensor noise crosses several blocks)."""
+    _, fields = phantom
+    n, every = 5000, 500
+    runs = []
+    for mode in ("tick", "run_ticks", "through"):
+        sim, loop = _loop(fields, _Through() if mode == "through" else None, command)
+        sim.set_hand_track(_hand_track(sim, n))
+        loop.tick()
+        loop.operator_enable = True
+        states = []
+        for _ in range(n // every):
+            if mode == "run_ticks":
+                loop.run_ticks(every)
+            else:
+                for _ in range(every):
+                    loop.tick()
+            states.append(_state(loop, sim))
+        assert loop._fused() == (mode != "through")
+        assert not loop.hold and loop.faults == []
+        runs.append(states)
+    assert runs[0] == runs[1] == runs[2]
+
+
+def test_a_run_of_ticks_allocates_nothing(phantom):
+    from numba.core.runtime import _nrt_python, rtsys
+
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    sim.set_hand_track(_hand_track(sim, 3000))
+    loop.tick()
+    loop.operator_enable = True
+    loop.run_ticks(200)  # warm (events: the enable edge)
+    was = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()
+
+    def allocations(n):
+        before = rtsys.get_allocation_stats()
+        loop.run_ticks(n)
+        after = rtsys.get_allocation_stats()
+        return after.alloc - before.alloc, after.mi_alloc - before.mi_alloc
+
+    try:
+        short, long = allocations(10), allocations(2000)
+    finally:
+        if not was:
+            _nrt_python.memsys_disable_stats()
+    assert loop.tick_index == 2211
+    # One call each (its arguments' wrappers are all it allocates): 2000 ticks, no more.
+    assert short == long
+
+
+# --------------------------------------------------------------------------- no GIL while ticking
+
+
+def test_a_thread_holding_the_gil_does_not_stop_the_ticks(phantom, monkeypatch):
+    """Another thread holds the GIL for a few hundred ms inside one C call (sorting a big
+    list): the loop thread keeps ticking at its deadlines meanwhile (the records' times
+    say so); a loop that needed the GIL per tick would record none in that interval. (The
+    loop thread's calls are made long enough here that none ends during the sort: at its
+    end a call needs the GIL, and waits for it like any thread.)"""
+    from console.loop import thread as lt
+
+    monkeypatch.setattr(lt, "TICKS_PER_CALL", 100_000)
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    thread = LoopThread(loop, realtime_priority=10, announce=None)
+    rng = np.random.default_rng(0)
+    probe = rng.integers(0, 2**62, 200_000).tolist()
+    t = time.perf_counter()
+    probe.sort()
+    n = int(200_000 * min(0.4 / max(time.perf_counter() - t, 1e-4), 40.0))  # ≈0.4 s of sort
+    big = rng.integers(0, 2**62, n).tolist()
+    span = {}
+
+    def hog():
+        time.sleep(0.3)  # let the loop run first
+        span["t0"] = time.monotonic()
+        big.sort()  # one C call: the GIL is held throughout
+        span["t1"] = time.monotonic()
+
+    thread.start()
+    try:
+        h = threading.Thread(target=hog)
+        h.start()
+        h.join()
+        deadline = time.monotonic() + 5.0
+        while loop.tick_index < 10 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        thread.stop()
+    assert thread.error is None
+    t0, t1 = span["t0"], span["t1"]
+    assert 0.1 < t1 - t0 < 2.5, "the sort was too quick (or slow) to tell"
+    k = loop._k
+    n = loop.tick_index
+    times = k.rec_f[:min(n, k.rec_f.shape[0]), tk.RF_T]
+    inside = np.count_nonzero((times > t0) & (times < t1))
+    assert inside >= 0.5 * (t1 - t0) * 1000, (inside, t1 - t0)
+
+
+def test_the_loop_thread_says_which_scheduling_it_got(phantom, monkeypatch):
+    from console.loop import thread as lt
+
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    lines = []
+    monkeypatch.setattr(lt, "set_thread_realtime_priority",
+                        lambda p: "not permitted (needs CAP_SYS_NICE or an rtprio limit)")
+    th = LoopThread(loop, realtime_priority=10, announce=lines.append, max_ticks=5)
+    th.start()
+    th.join(5.0)
+    assert len(lines) == 1 and "normal scheduling" in lines[0]
+    assert "SCHED_FIFO 10 refused: not permitted" in lines[0] and "rtprio" in lines[0]
+    monkeypatch.setattr(lt, "set_thread_realtime_priority", lambda p: f"SCHED_FIFO {p}")
+    th = LoopThread(loop, realtime_priority=10, announce=lines.append, max_ticks=10)
+    th.start()
+    th.join(5.0)
+    assert lines[1].startswith("control loop: SCHED_FIFO 10")
+    assert th.error is None and loop.tick_index >= 10
+
+
+# --------------------------------------------------------------------------- distance_invalid
+
+
+@pytest.mark.parametrize("command", ["compliance", "velocity"])
+@pytest.mark.parametrize("fault", ["distance_nan", "direction_nan"])
+def test_a_non_finite_distance_holds_and_latches_distance_invalid(phantom, command, fault):
+    _, fields = phantom
+    sim, loop = _loop(fields, command=command)
+    sim.set_hand_track(_hand_track(sim, 400))
+    _press_enable(loop)
+    for _ in range(50):
+        assert not loop.tick().hold
+    loop.inject(fault)
+    snap = loop.tick()
+    assert snap.hold and snap.safety == "fault"  # the same tick
+    assert loop.decision.fault.code == "distance_invalid"
+    assert fields.names[0] in loop.decision.fault.message
+    assert np.all(loop._cmd == 0.0)
+    assert sim.operating_state().state is OperatingState.PAUSED
+    # Latched: the distances come back, an acknowledge and a fresh enable are needed.
+    loop.inject(None)
+    for _ in range(5):
+        assert loop.tick().hold
+    loop.acknowledge()
+    _press_enable(loop)
+    assert not loop.tick().hold
+
+
+def test_a_disabled_anatomy_with_a_non_finite_distance_is_not_a_fault(phantom):
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    loop.params.request("test", enabled=dict.fromkeys(fields.names, False))
+    _press_enable(loop)
+    loop.inject("distance_nan")
+    assert not loop.tick().hold and loop.decision.fault is None
+
+
+# --------------------------------------------------------------------------- overspeed
+
+
+@pytest.mark.parametrize("command", ["compliance", "velocity"])
+def test_a_runaway_robot_latches_overspeed_and_is_stopped(phantom, command):
+    _, fields = phantom
+    sim, loop = _loop(fields, command=command)
+    _press_enable(loop)
+    for _ in range(20):
+        assert not loop.tick().hold
+    sim.inject("runaway")
+    snaps = [loop.tick() for _ in range(100)]
+    first = next(i for i, s in enumerate(snaps) if s.hold)
+    assert first <= 15  # the filtered speed crosses 25 mm/s within ≈10 ms
+    assert loop.decision.fault.code == "overspeed"
+    assert snaps[first].speed_mm_s > 25.0
+    assert sim.operating_state().state is OperatingState.PAUSED
+    p = sim.tip_robot()
+    for _ in range(50):
+        loop.tick()
+    np.testing.assert_allclose(sim.tip_robot(), p, atol=1e-9)  # paused: it stays
+    assert snaps[-1].speed_mm_s < RUNAWAY_SPEED_MM_S
+
+
+def test_a_measured_speed_above_the_soft_limit_is_scaled_down_on_the_compliance_path(phantom):
+    """A gain that moves the tip at ≈25 mm/s on the robot's own compliance (the path the
+    API could once push to 47 mm/s, unsupervised): the loop scales that motion down to
+    about the 10 mm/s soft limit (F_C' = s (F_H + F_C) − F_H), no fault."""
+    from console.control.admittance import AdmittanceGains
+
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    fast = AdmittanceGains(translation_gain=5.0, max_linear_speed=20.0)
+    loop.params.request("test", gains=fast, vf_on=False)
+    _press_enable(loop)
+    sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -20.0])  # a 6 N pull: 30 mm/s at gain 5
+    speeds = [loop.tick().speed_mm_s for _ in range(800)]
+    assert loop.decision.fault is None and not loop.hold
+    assert max(speeds) > 10.0  # it went beyond the soft limit before the scaling caught it
+    assert max(speeds[400:]) <= 10.0 * 1.1 and min(speeds[400:]) > 5.0
+    assert loop.speed_scale < 0.8  # the motion is scaled (by the regulation, not a clamp)
+    assert any(getattr(e, "kind", None) == "clamp" and e.new for e in loop.events)
+
+
+def test_a_measured_speed_above_the_soft_limit_scales_the_velocity_command(phantom):
+    """On the velocity path the console's twist is clamped to the soft limit already; a
+    robot that moves faster than commanded (a slow runaway, 15 mm/s) makes the loop scale
+    the twist it sends by soft / measured as well (no fault: below the hard limit)."""
+    _, fields = phantom
+    sim, loop = _loop(fields, command="velocity")
+    _press_enable(loop)
+    sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -40.0])  # 12 N: clamped to 10 mm/s
+    for _ in range(100):
+        loop.tick()
+    assert np.linalg.norm(loop._cmd[:3]) == pytest.approx(10.0, rel=1e-9)
+    sim.inject("runaway", runaway_speed_mm_s=15.0)
+    for _ in range(200):
+        loop.tick()
+    d = loop.decision
+    assert d.fault is None and not loop.hold and d.speed_scale < 0.8
+    assert np.linalg.norm(loop._cmd[:3]) <= 10.0 * d.speed_scale * (1 + 1e-9)
+
+
+def test_calibration_motion_does_not_supervise_the_tip_speed(phantom):
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    for _ in range(3):
+        loop.tick()
+    sim.set_hand_target(None)  # hands off, as the wizard asks
+    loop.begin_calibration_motion()
+    loop.tick()
+    assert loop.calibration_motion
+    sim.move_jp(np.array([0.0, 0.0, 0.0, 0.3, 0.0]), speed=1.0)  # a wrist turn at 1 rad/s
+    for _ in range(200):
+        snap = loop.tick()
+    assert loop.calibration_motion and loop.calibration_motion_aborted is None
+    assert "overspeed" not in snap.conditions
+
+
+def test_a_teleport_is_no_speed(phantom):
+    from console.robots import kinematics as kin
+
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    for _ in range(5):
+        loop.tick()
+    sim.teleport(kin.inverse_tip(sim.tip_robot() + [0.0, 0.0, 5.0], 0.0, 0.0,
+                                 sim.config.geometry))
+    snap = loop.tick()
+    assert snap.speed_mm_s == 0.0 and "overspeed" not in snap.conditions
+
+
+# ----------------------------------------------------------------- the recorder reads the ring
+
+
+def test_the_recorder_builds_the_same_columns_from_the_ring_as_from_snapshots(phantom,
+                                                                            tmp_path):
+    """Recorded from the loop's ring (off the tick) and from the same ticks' snapshots
+    through the per-tick sink: the same samples, column by column, bit for bit."""
+    from console.rigs import sim_rig, start_point
+
+    seg, fields = phantom
+    rig = sim_rig(seg, fields, LiveParams.from_preset(fields.names, drill_on=True),
+                  start_point(seg) - [0.0, 0.0, 5.5])  # the burr on the bone
+    sim, loop = rig.sim, rig.loop
+    sim.state_command("enable")
+    sim.set_hand_track(_hand_track(sim, 1200) - [0.0, 0.0, 10.0])
+    ring = Recorder(tmp_path, "ring", fields.names, 1000.0, time_base="ticks")
+    ring.start(loop)
+    snaps = [loop.tick()]
+    loop.operator_enable = True
+    for i in range(1200):
+        snaps.append(loop.tick())
+        if i == 600:
+            loop.params.request("test", burr_radius_mm=1.5)
+        if i == 900:
+            loop.operator_estop = True
+    ring.stop()
+
+    class Sinkless:
+        events: list = []
+        tick_index = snaps[0].tick - 1
+        sink = None
+        sink_errors = 0
+
+    fake = Sinkless()
+    via_sink = Recorder(tmp_path, "sink", fields.names, 1000.0, time_base="ticks")
+    via_sink.start(fake)
+    for s in snaps:
+        fake.sink(s)
+    via_sink.stop()
+    a, b = load_session(ring.folder).samples, load_session(via_sink.folder).samples
+    assert len(a) == len(b) == 1201 and list(a.columns) == list(b.columns)
+    assert a["removed_bone_vox"].sum() > 0 and a["faults"].str.contains("estop").any()
+    for col in a.columns:
+        if col == "t_s":
+            continue  # (the time bases start at their own first tick)
+        assert a[col].equals(b[col]), col
