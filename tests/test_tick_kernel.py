@@ -418,3 +418,40 @@ def test_the_recorder_builds_the_same_columns_from_the_ring_as_from_snapshots(ph
         if col == "t_s":
             continue  # (the time bases start at their own first tick)
         assert a[col].equals(b[col]), col
+
+
+# --------------------------------------------------------------------------- the cache
+
+
+def test_a_cached_kernel_is_recompiled_when_code_it_inlines_changes(tmp_path):
+    """numba's cache looks only at the file defining a function; the compiled tick inlines
+    a dozen modules' code (another owner's field query among them). With
+    ``track_dependencies`` a change of an inlined module recompiles the caller: shown on a
+    two-file example, with the untracked twin beside it that keeps running the old code."""
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "inlined.py").write_text("from numba import njit\n\n@njit(cache=True)\n"
+                                         "def value():\n    return 1\n")
+    for name, tracked in (("tracked", True), ("untracked", False)):
+        track = ("from console.control.compiled import track_dependencies\n"
+                 f"track_dependencies(__file__, [inlined.__file__])\n" if tracked else "")
+        (tmp_path / f"{name}.py").write_text(
+            "from numba import njit\nimport inlined\n" + track +
+            "@njit(cache=True)\ndef caller():\n    return inlined.value()\n")
+    import console
+
+    root = os.path.dirname(os.path.dirname(console.__file__))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), root])}
+
+    def call(name):
+        out = subprocess.run([sys.executable, "-c", f"import {name}; print({name}.caller())"],
+                             env=env, cwd=tmp_path, capture_output=True, text=True, check=True)
+        return int(out.stdout.strip())
+
+    assert call("tracked") == 1 and call("untracked") == 1  # compiled and cached
+    (tmp_path / "inlined.py").write_text("from numba import njit\n\n@njit(cache=True)\n"
+                                         "def value():\n    return 2\n")
+    assert call("tracked") == 2
+    assert call("untracked") == 1  # numba's own cache: the stale inlined code

@@ -25,6 +25,13 @@ numba intrinsics that compile to a few machine instructions and keep the kernels
   :func:`sleep_until` is ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)``, an absolute
   sleep that a thread holding the GIL cannot delay.
 
+* **A cache that knows what it inlined.** numba's on-disk cache (``cache=True``) is stale
+  only when the file that *defines* a function changes; the compiled tick inlines the code
+  of a dozen modules (the field query of ``console/anatomy/sdf.py`` among them), so after a
+  change of one of those a cached tick would run the old code on the new data.
+  :func:`track_dependencies` makes the cache stamp of a module's functions cover the files
+  they inline as well.
+
 Linux only (the console's platform); the numpy-rounding claims hold for the OpenBLAS x86-64
 FMA kernels numpy ships with (``bench/loop.py`` checks the trial's bits against the code
 these replaced).
@@ -32,13 +39,17 @@ these replaced).
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import os
+
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["atomic_add", "dot3", "exchange", "fma", "gemm3", "gemv3", "load_acquire", "monotonic_s",
-           "sleep_until", "store_release"]
+__all__ = ["atomic_add", "dependency_stamp", "dot3", "exchange", "fma", "gemm3", "gemv3",
+           "load_acquire", "monotonic_s", "sleep_until", "store_release", "track_dependencies"]
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -196,3 +207,73 @@ def gemm3(a0, a1, a2, b0, b1, b2):
 def dot3(x0, x1, x2, y0, y1, y2):
     """``x · y`` of 3-vectors as numpy's ``dot`` rounds it: ``(x0 y0 + x1 y1) + x2 y2``."""
     return x0 * y0 + x1 * y1 + x2 * y2
+
+
+# --------------------------------------------------------------------------- the cache
+
+
+@functools.lru_cache(maxsize=256)
+def _file_digest(path: str, mtime_ns: int, size: int) -> bytes:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).digest()
+
+
+def dependency_stamp(files) -> bytes:
+    """One digest of the contents of ``files`` (source paths, in order)."""
+    h = hashlib.sha256()
+    for path in files:
+        st = os.stat(path)
+        h.update(_file_digest(os.path.abspath(path), st.st_mtime_ns, st.st_size))
+    return h.digest()
+
+
+_DEPENDENCIES: dict[str, tuple[str, ...]] = {}
+
+
+def _dependency_locators() -> bool:
+    """Put cache locators first that stamp a tracked module with its dependencies too
+    (numba's own locators, subclassed; False when this numba has none of the known names)."""
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    bases = [getattr(caching, n, None) for n in ("UserProvidedCacheLocator",
+                                                  "_UserProvidedCacheLocator",
+                                                  "InTreeCacheLocator", "_InTreeCacheLocator")]
+    bases = [b for b in bases if b is not None]
+    if impl is None or not bases or not hasattr(impl, "_locator_classes"):
+        return False
+    if any(getattr(c, "_vfconsole_dependencies", False) for c in impl._locator_classes):
+        return True
+
+    def make(base):
+        class DependencyLocator(base):
+            _vfconsole_dependencies = True
+
+            @classmethod
+            def from_function(cls, py_func, py_file):
+                if os.path.abspath(py_file) not in _DEPENDENCIES:
+                    return None
+                return super().from_function(py_func, py_file)
+
+            def get_source_stamp(self):
+                path = os.path.abspath(self._py_file)
+                return dependency_stamp((path,) + _DEPENDENCIES[path])
+
+        DependencyLocator.__name__ = f"Dependency{base.__name__}"
+        return DependencyLocator
+
+    impl._locator_classes[:0] = [make(b) for b in bases]
+    return True
+
+
+def track_dependencies(module_file: str, dependencies) -> bool:
+    """From now on, numba's cache of the functions decorated in ``module_file`` (call this
+    before they are) is stale whenever ``module_file`` or one of ``dependencies`` (the
+    source files whose functions they call and so inline) changes. True when installed;
+    False when this numba's cache internals are not the known ones (then only the
+    defining file counts, numba's default)."""
+    if not _dependency_locators():
+        return False
+    _DEPENDENCIES[os.path.abspath(module_file)] = tuple(
+        os.path.abspath(f) for f in dependencies)
+    return True

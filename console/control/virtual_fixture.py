@@ -64,9 +64,10 @@ Known discontinuities (of the paper's law, kept on purpose)
 
 Hot path
 --------
-:func:`vf_force_into` is the same law as one ``nogil`` numba kernel that writes into
-caller-owned arrays and allocates nothing; the 1 kHz loop calls it with parameters prepared
-once by :func:`params_arrays` and a mode from :func:`mode_to_int`. The numpy functions
+:func:`vf_force_into` is the same law as one numba kernel that writes into caller-owned
+arrays and allocates nothing; the loop's compiled tick (``console/loop/tick_kernel.py``,
+without the GIL) calls it with parameters prepared once by :func:`params_arrays` and a mode
+from :func:`mode_to_int`. The numpy functions
 validate their inputs (this is the module's API boundary); the kernel does not
 (docs/architecture.md:
 not inside the 1 kHz path) — the loop validates the force sensor and SDF query itself.
@@ -340,7 +341,9 @@ def virtual_fixture_force(
 # --------------------------------------------------------------------------- numba kernel
 
 
-@njit(cache=True)  # holds the GIL: see the note in console/loop/control_loop.py
+# (No ``nogil``: the loop's compiled tick calls it without the GIL already; a microsecond
+# call from Python that released the GIL would only hand it to a busy thread.)
+@njit(cache=True)
 def vf_force_into(f_hand, dist, dirs, tau0, tauf, lam, mode_int, out_f_sdf, out_f_c):
     """The law of :func:`virtual_fixture_force` for the 1 kHz loop; allocates nothing.
 

@@ -35,9 +35,15 @@ import math
 import numpy as np
 from numba import njit
 
+from ..anatomy import sdf as _sdf
 from ..anatomy.sdf import query_point
+from ..calibration import gravity as _gravity
 from ..calibration.gravity import _compensate_kernel
+from ..control import admittance as _admittance
+from ..control import compiled as _compiled
 from ..control import safety as sfy
+from ..control import timing as _timing
+from ..control import virtual_fixture as _vf
 from ..control.compiled import (
     dot3,
     exchange,
@@ -46,12 +52,22 @@ from ..control.compiled import (
     load_acquire,
     monotonic_s,
     store_release,
+    track_dependencies,
 )
 from ..control.timing import TK_LAST, timer_wait
 from ..control.virtual_fixture import TAU_F_MAX_MM, vf_force_into
+from ..drilling import metrics as _metrics
+from ..drilling import volume as _volume
 from ..drilling.metrics import accumulate
 from ..drilling.volume import _remove_sphere_kernel
+from ..robots import kinematics as _kinematics
 from ..robots import sim as rsim
+
+# The compiled tick inlines the code of all these modules: its cache is stale when any
+# changes (numba alone would only look at this file).
+track_dependencies(__file__, [m.__file__ for m in (
+    _sdf, _gravity, _admittance, _compiled, sfy, _timing, _vf, _metrics, _volume,
+    _kinematics, rsim)])
 
 # ----------------------------------------------------------------------------- layout
 # L[0]: float64 scalars.

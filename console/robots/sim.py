@@ -46,8 +46,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from ..control import admittance as _admittance
+from ..control import compiled as _compiled
 from ..control.admittance import AdmittanceGains, admittance_step_into
-from ..control.compiled import atomic_add, gemv3, load_acquire, monotonic_s, sleep_until
+from ..control.compiled import (
+    atomic_add,
+    gemv3,
+    load_acquire,
+    monotonic_s,
+    sleep_until,
+    track_dependencies,
+)
 from . import kinematics as kin
 from .base import (
     INVALID_WRENCH,
@@ -60,6 +69,9 @@ from .base import (
     check_state_command,
 )
 from .sim_physics import DrillLoad, ForceSensor, HandSpring
+
+# The compiled step inlines the kinematics and the admittance law (docs: control/compiled.py).
+track_dependencies(__file__, [kin.__file__, _admittance.__file__, _compiled.__file__])
 
 FAULT_KINDS = ("freeze", "nan", "dropout", "saturate", "overrun", "runaway")
 OVERRUN_STALL_S = 0.002  # the "overrun" fault stalls every step this long (2 control periods)
