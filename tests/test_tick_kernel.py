@@ -436,7 +436,7 @@ def test_a_cached_kernel_is_recompiled_when_code_it_inlines_changes(tmp_path):
                                          "def value():\n    return 1\n")
     for name, tracked in (("tracked", True), ("untracked", False)):
         track = ("from console.control.compiled import track_dependencies\n"
-                 f"track_dependencies(__file__, [inlined.__file__])\n" if tracked else "")
+                 "track_dependencies(__file__, [inlined.__file__])\n" if tracked else "")
         (tmp_path / f"{name}.py").write_text(
             "from numba import njit\nimport inlined\n" + track +
             "@njit(cache=True)\ndef caller():\n    return inlined.value()\n")
