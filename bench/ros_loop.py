@@ -80,6 +80,7 @@ def run_rate(rate_hz: float, seconds: float, seg, fields, env) -> dict:
         for _ in range(5):  # load every compiled kernel before the timed thread runs
             backend.wait_for_data(0.1)
             loop.tick()
+        gil = time_python_and_compiled(loop)
         send(gui="enable", reset_hand=True)
         th = LoopThread(loop, timer=RobotPacedTimer(backend, 1.0 / rate_hz))
         th.start()
@@ -96,6 +97,7 @@ def run_rate(rate_hz: float, seconds: float, seg, fields, env) -> dict:
         out["loop"] = th.timer.stats()
         out["faults"] = list(loop.faults)
         th.stop()
+        out["gil"] = gil.result()
         send(gui="disable")
         backend.close()
         return out
@@ -107,6 +109,43 @@ def run_rate(rate_hz: float, seconds: float, seg, fields, env) -> dict:
             node.wait(5)
         except subprocess.TimeoutExpired:
             node.kill()
+
+
+class time_python_and_compiled:  # noqa: N801 (a context of two patches)
+    """Per tick of ``loop``: its wall time in ``ControlLoop.tick`` (Python: reading the
+    backend's latest messages, publishing the command; it holds the GIL or waits for it)
+    and within it the compiled core (``tick_kernel.run_core``, without the GIL)."""
+
+    def __init__(self, loop) -> None:
+        from console.loop import tick_kernel as tk
+
+        self.tk, self.loop = tk, loop
+        self.acc = {"tick": 0.0, "core": 0.0, "n": 0}
+        self._core, self._tick = tk.run_core, loop.tick
+        acc = self.acc
+
+        def core(*a):
+            t = time.perf_counter()
+            out = self._core(*a)
+            acc["core"] += time.perf_counter() - t
+            return out
+
+        def tick(*a, **k):
+            t = time.perf_counter()
+            snap = self._tick(*a, **k)
+            acc["tick"] += time.perf_counter() - t
+            acc["n"] += 1
+            return snap
+
+        tk.run_core = core
+        loop.tick = tick
+
+    def result(self) -> dict:
+        self.tk.run_core = self._core
+        del self.loop.tick
+        n = max(1, self.acc["n"])
+        return {"python_us": 1e6 * (self.acc["tick"] - self.acc["core"]) / n,
+                "compiled_us": 1e6 * self.acc["core"] / n, "ticks": self.acc["n"]}
 
 
 def main() -> int:
@@ -151,6 +190,10 @@ def main() -> int:
                   f"loop {s['loop'].rate_hz:.1f} Hz, "
                   f"missed {s['loop'].missed}; node late max {s['node_late_max_ms']:.1f} ms, "
                   f"missed {s['node_missed']}; faults {s['faults'] or 'none'}")
+            g = s["gil"]
+            print(f"       loop thread per tick: Python (ROS reads and publish, holding the "
+                  f"GIL or waiting for it) {g['python_us']:.0f} µs, compiled core without "
+                  f"the GIL {g['compiled_us']:.0f} µs ({g['ticks']} ticks)")
         print("target: >= 0.95x the rate; p99 latency < 1x the period")
     finally:
         master.send_signal(signal.SIGINT)

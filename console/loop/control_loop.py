@@ -359,14 +359,14 @@ class ControlLoop:
 
     def _load_kernels(self) -> None:
         """Load (the first time: compile, then cache) the compiled tick for this loop's
-        arrays now, not at the first tick of the loop thread (no tick runs)."""
+        arrays now, not at the first tick of the loop thread (no tick runs): the core, and
+        the fused one on the simulator (``console/warmup.py`` compiles both at a first
+        start, beside the field build)."""
         k = self._k
         if self._fused():
             tk.run_fused(self.backend.kernel_args, k.L, self._comp, self._sdf, self._drill,
                          self._met, self._saf, k.ring, self._no_timer, True, 0)
-        else:
-            tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring,
-                        0)
+        tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring, 0)
 
     def _check_margin(self, p) -> None:
         """Refuse parameters whose τf + burr radius the distance fields do not cover."""
