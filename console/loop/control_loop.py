@@ -696,7 +696,6 @@ class ControlLoop:
         if limit is not None and self.tick_index >= limit:
             return 0, tk.RET_LIMIT
         k.shared[tk.SH_LIMIT] = limit if limit is not None else np.iinfo(np.int64).max
-        k.shared[tk.SH_WAKE] = 0
         if not timed:
             k.lf[tk.LF_LATE] = 0.0
             k.li[tk.LI_MISSED] = 0
@@ -731,7 +730,9 @@ class ControlLoop:
     # ------------------------------------------------------------------ the edges
     def _before(self) -> None:
         """Python's part before a tick: parameters, calibration, calibration motion, the
-        config in force."""
+        config in force. The wake-up flag is cleared first: what another thread queues
+        from now on is either taken here or wakes the next compiled call again."""
+        self._k.shared[tk.SH_WAKE] = 0
         if self.records.consumed is not None:
             limit = self._ring_limit()
             while self.tick_index >= limit:  # a lossless reader is behind: wait for it
