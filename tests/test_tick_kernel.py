@@ -455,3 +455,37 @@ def test_a_cached_kernel_is_recompiled_when_code_it_inlines_changes(tmp_path):
                                          "def value():\n    return 2\n")
     assert call("tracked") == 2
     assert call("untracked") == 1  # numba's own cache: the stale inlined code
+
+
+def test_the_loop_thread_takes_requests_and_lets_other_threads_at_the_simulator(phantom):
+    """While the loop thread runs its compiled calls (1000 ticks each), a parameter request
+    is applied within a few ticks (the request wakes it), and another thread's calls of the
+    simulator go through within a few ticks too (the call returns at the end of its tick
+    and lets the waiting thread take the simulator's lock)."""
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    thread = LoopThread(loop, announce=None)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while loop.tick_index < 200 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        lags = []
+        for vf in (False, True, False):
+            k0 = loop.tick_index
+            loop.params.request("test", vf_on=vf)
+            while loop.params.current.vf_on is not vf and time.monotonic() < deadline:
+                time.sleep(0.001)
+            event = next(t for e, t in zip(reversed(loop.events), reversed(loop._event_ticks),
+                                           strict=False) if getattr(e, "name", "") == "vf_on")
+            lags.append(event - k0)
+        waits = []
+        for _ in range(5):
+            k0 = loop.tick_index
+            sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -1.0])
+            waits.append(loop.tick_index - k0)
+    finally:
+        thread.stop()
+    assert thread.error is None
+    assert max(lags) < 50, lags  # not the 1000 ticks of a call
+    assert max(waits) < 50, waits
