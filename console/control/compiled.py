@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import math
 import os
 
 from llvmlite import ir
@@ -48,8 +49,9 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["atomic_add", "dependency_stamp", "dot3", "exchange", "fma", "gemm3", "gemv3",
-           "load_acquire", "monotonic_s", "sleep_until", "store_release", "track_dependencies"]
+__all__ = ["all_finite", "atomic_add", "dependency_stamp", "dot3", "exchange", "fma", "gemm3",
+           "gemv3", "load_acquire", "monotonic_s", "sleep_until", "store_release",
+           "track_dependencies"]
 
 _CLOCK_MONOTONIC = 1
 _TIMER_ABSTIME = 1
@@ -188,6 +190,15 @@ def sleep_until(t_s):
     if nsec > 999_999_999:
         nsec = 999_999_999
     _nanosleep_abs(sec, nsec)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def all_finite(a, n):
+    """Whether the first ``n`` entries of the 1-D array ``a`` are finite."""
+    for i in range(n):
+        if not math.isfinite(a[i]):
+            return False
+    return True
 
 
 @njit(cache=True, nogil=True, inline="always")

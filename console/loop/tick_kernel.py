@@ -45,6 +45,7 @@ from ..control import safety as sfy
 from ..control import timing as _timing
 from ..control import virtual_fixture as _vf
 from ..control.compiled import (
+    all_finite,
     dot3,
     exchange,
     gemm3,
@@ -172,14 +173,6 @@ class TickArrays:
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _finite6(w):
-    for a in range(6):
-        if not math.isfinite(w[a]):
-            return False
-    return True
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -388,7 +381,7 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
     cp_ok = rdi[RDI_CP_VALID] != 0 and rd[RD_CP_T] > 0.0 and _finite_pose(T)
     cf_w = rd[RD_CF_W:RD_CF_W + 6]
     cf_ok = (rdi[RDI_CF_VALID] != 0 and rdi[RDI_CF_SAT] == 0 and rd[RD_CF_T] > 0.0
-             and _finite6(cf_w))
+             and all_finite(cf_w, 6))
     usable = cp_ok and cf_ok
     nearest = -1
     compensated_ok = True
@@ -413,7 +406,7 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
             w_comp[a] = w_ee[a]
         # A model that refuses answers NaN: the hand force is unknown — an invalid force
         # sample, never a guess.
-        if not ok or not _finite6(w_ee):
+        if not ok or not all_finite(w_ee, 6):
             compensated_ok = False
             usable = False
     located = usable and li[LI_GEOMETRY] != 0

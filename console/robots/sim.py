@@ -50,6 +50,7 @@ from ..control import admittance as _admittance
 from ..control import compiled as _compiled
 from ..control.admittance import AdmittanceGains, admittance_step_into
 from ..control.compiled import (
+    all_finite,
     atomic_add,
     gemv3,
     load_acquire,
@@ -465,11 +466,7 @@ def sim_state_command(si, f_c, cmd):
 @njit(cache=True, nogil=True)
 def sim_servo_cf(si, f_c, w):
     """``servo_cf``: the compliance wrench ``w`` (6,) while ENABLED and finite, else 0."""
-    finite = True
-    for a in range(6):
-        if not math.isfinite(w[a]):
-            finite = False
-    if si[SI_STATE] == S_ENABLED and finite:
+    if si[SI_STATE] == S_ENABLED and all_finite(w, 6):
         for a in range(6):
             f_c[a] = w[a]
         si[SI_TWIST] = 0
@@ -481,11 +478,7 @@ def sim_servo_cf(si, f_c, w):
 @njit(cache=True, nogil=True)
 def sim_servo_cv(si, twist, v):
     """``servo_cv``: the tip twist ``v`` (6,) while ENABLED and finite, else none."""
-    finite = True
-    for a in range(6):
-        if not math.isfinite(v[a]):
-            finite = False
-    if si[SI_STATE] == S_ENABLED and finite:
+    if si[SI_STATE] == S_ENABLED and all_finite(v, 6):
         for a in range(6):
             twist[a] = v[a]
         si[SI_TWIST] = 1
