@@ -10,7 +10,9 @@ on, for ``--seconds`` (default 30) per phase, ``--runs`` times (default 3), each
 4. the same with the loop thread SCHED_FIFO 10: **the console's scheduling** (its other
    threads stay normal; docs/architecture.md);
 5. the same with the trial recorded (``--record``: the session recorder's thread writing);
-6. the same as 4 with the busy thread SCHED_FIFO 1 too (what the console once did).
+6. the same as 4 with the busy thread SCHED_FIFO 1 too (what the console once did);
+7. the same as 4 with one compiled call per tick (the wait compiled too, but Python between
+   every two ticks): what running many ticks per call adds (this tree only).
 
 Prints per run each phase's rate, lateness p50/p99/max and missed ticks beside that run's
 floor (the ratio of missed ticks to the floor's), then the medians over the runs, and the
@@ -58,7 +60,9 @@ PHASES = [
     ("busy, loop FIFO 10 (console)", True, 10, None, False),
     ("busy, loop FIFO 10, recording", True, 10, None, True),
     ("busy, both FIFO", True, 10, 1, False),
+    ("busy, FIFO 10, 1 tick per call", True, 10, None, False),
 ]
+PER_TICK = "busy, FIFO 10, 1 tick per call"
 TARGET_PHASES = ("busy, loop FIFO 10 (console)", "busy, loop FIFO 10, recording")
 
 
@@ -98,7 +102,14 @@ def floor(seconds: float, realtime_priority=10) -> dict:
 
 
 def run(seconds: float, seg, fields, with_busy: bool, realtime_priority=None,
-        busy_priority=None, record=False, sessions=None) -> dict:
+        busy_priority=None, record=False, sessions=None, per_tick=False) -> dict:
+    """One phase: a real-time novice trial of ``seconds``; ``per_tick``: the loop thread
+    makes one compiled call per tick (Python between every two)."""
+    from console.loop import ControlLoop
+
+    saved = getattr(ControlLoop, "_run_in_kernel", None)
+    if per_tick:
+        ControlLoop._run_in_kernel = lambda self: False
     stop = threading.Event()
     counter = [0]
     worker = threading.Thread(target=busy, args=(stop, counter, busy_priority), daemon=True)
@@ -110,6 +121,8 @@ def run(seconds: float, seg, fields, with_busy: bool, realtime_priority=None,
                                                sessions_dir=sessions,
                                                realtime_priority=realtime_priority))
     finally:
+        if saved is not None:
+            ControlLoop._run_in_kernel = saved
         stop.set()
         if with_busy:
             worker.join()
@@ -218,6 +231,8 @@ def gil_held_per_tick(seconds: float, seg, fields) -> dict:
 def measure(args) -> dict:
     """Every run's floor and phases (and the GIL figures): the document this script prints
     with ``--json`` (what ``--base`` reads from the other tree)."""
+    from console.loop import ControlLoop
+
     seg = make_phantom()
     fields, _ = load_or_build(seg, progress=False)
     run_trial(seg, fields, TrialSpec(seconds=0.5))  # load every kernel before timing
@@ -227,7 +242,10 @@ def measure(args) -> dict:
         for r in range(args.runs):
             doc = {"floor": floor(args.seconds)}
             for name, b, lp, bp, rec in PHASES:
-                doc[name] = run(args.seconds, seg, fields, b, lp, bp, rec, sessions)
+                if name == PER_TICK and not hasattr(ControlLoop, "_run_in_kernel"):
+                    continue  # (a tree whose ticks are Python: nothing to compare)
+                doc[name] = run(args.seconds, seg, fields, b, lp, bp, rec, sessions,
+                                per_tick=name == PER_TICK)
                 print(f"  [{args.label}] run {r + 1}: {name} done", file=sys.stderr, flush=True)
             out["runs"].append(doc)
     if args.gil:
@@ -282,9 +300,10 @@ def report(doc: dict, label: str) -> dict:
               f"({fl['missed_pct']:.3f} %), p99 {fl['late_p99_ms']:.3f} ms, max "
               f"{fl['late_max_ms']:.2f} ms")
         for name, *_ in PHASES:
-            print(_row(name, run_doc[name], fl))
+            if name in run_doc:
+                print(_row(name, run_doc[name], fl))
     med: dict = {}
-    for name in ["floor"] + [p[0] for p in PHASES]:
+    for name in ["floor"] + [p[0] for p in PHASES if p[0] in doc["runs"][0]]:
         rs = [d[name] for d in doc["runs"]]
         med[name] = {k: statistics.median(r[k] for r in rs)
                      for k in ("missed", "missed_pct", "late_p99_ms", "late_max_ms")}
@@ -349,7 +368,7 @@ def main() -> int:
     if tree is not None:
         bmed = report(base, f"base {args.base}")
         print("\nthis tree / base (medians): missed, p99 lateness")
-        for name in ["floor"] + [p[0] for p in PHASES]:
+        for name in ["floor"] + [p[0] for p in PHASES if p[0] in bmed]:
             a, b = med[name], bmed[name]
             print(f"{name:>30}: missed {a['missed']:.0f} / {b['missed']:.0f}, p99 "
                   f"{a['late_p99_ms']:.3f} / {b['late_p99_ms']:.3f} ms")
