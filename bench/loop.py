@@ -141,7 +141,7 @@ def gil_held_per_tick(seconds: float, seg, fields) -> dict:
     """Python time per tick on the loop thread (it holds the GIL, or waits for it) and the
     compiled time without it, busy thread beside, the console's scheduling. The loop
     thread's Python is measured around what it calls: this tree's compiled runs of ticks
-    (``tick_kernel.run_fused``) or, in a tree that ticks in Python, the whole tick plus the
+    (``tick_kernel.run_ticks``) or, in a tree that ticks in Python, the whole tick plus the
     timer's spin (its sleep excluded)."""
     from console.loop import ControlLoop
 
@@ -176,7 +176,7 @@ def gil_held_per_tick(seconds: float, seg, fields) -> dict:
             return kernel
 
         patch(ControlLoop, "run", timed_run)
-        patch(tk, "run_fused", timed_kernel)
+        patch(tk, "run_ticks" if hasattr(tk, "run_ticks") else "run_fused", timed_kernel)
     else:  # a tick in Python: all of it holds the GIL, and so does the timer's spin
         def timed_tick(orig):
             def tick(self, *a, **k):

@@ -114,14 +114,14 @@ def run_rate(rate_hz: float, seconds: float, seg, fields, env) -> dict:
 class time_python_and_compiled:  # noqa: N801 (a context of two patches)
     """Per tick of ``loop``: its wall time in ``ControlLoop.tick`` (Python: reading the
     backend's latest messages, publishing the command; it holds the GIL or waits for it)
-    and within it the compiled core (``tick_kernel.run_core``, without the GIL)."""
+    and within it the compiled core (``tick_kernel.run_ticks``, without the GIL)."""
 
     def __init__(self, loop) -> None:
         from console.loop import tick_kernel as tk
 
         self.tk, self.loop = tk, loop
         self.acc = {"tick": 0.0, "core": 0.0, "n": 0}
-        self._core, self._tick = tk.run_core, loop.tick
+        self._core, self._tick = tk.run_ticks, loop.tick
         acc = self.acc
 
         def core(*a):
@@ -137,11 +137,11 @@ class time_python_and_compiled:  # noqa: N801 (a context of two patches)
             acc["n"] += 1
             return snap
 
-        tk.run_core = core
+        tk.run_ticks = core
         loop.tick = tick
 
     def result(self) -> dict:
-        self.tk.run_core = self._core
+        self.tk.run_ticks = self._core
         del self.loop.tick
         n = max(1, self.acc["n"])
         return {"python_us": 1e6 * (self.acc["tick"] - self.acc["core"]) / n,

@@ -23,7 +23,7 @@ and, for a backend other than the in-process simulator, reading the robot (and a
 hook or a reference marker the kernel cannot run); after it the robot's commands (other
 backends), the events and faults the kernel recorded, and the ``sink``. On the simulator the
 loop thread runs many ticks per call, each at its deadline (:meth:`ControlLoop.run`), and
-comes back to Python only when something needs it (see ``tick_kernel.run_fused``), so a
+comes back to Python only when something needs it (see ``tick_kernel.run_ticks``), so a
 busy Python thread neither delays the wake-up nor takes the GIL from the tick. The
 operator's enable and e-stop are flags the kernel reads every tick; acknowledge is one it
 takes (an atomic exchange). ``--fast`` trials call :meth:`ControlLoop.tick` or
@@ -112,7 +112,7 @@ SPEED_FILTER_S = 0.01
 SPEED_SCALE_S = 0.02
 #: Ticks one compiled call of the loop thread runs at most before Python looks in (1 s at
 #: 1 kHz: a thread holding the GIL for less delays no tick); anything that needs Python
-#: earlier wakes it (``tick_kernel.run_fused``).
+#: earlier wakes it (``tick_kernel.run_ticks``).
 TICKS_PER_CALL = 1000
 #: Ticks the record ring holds (8 s at 1 kHz): what a reader (the recorder) may lag behind.
 RING_TICKS = 8192
@@ -359,14 +359,21 @@ class ControlLoop:
 
     def _load_kernels(self) -> None:
         """Load (the first time: compile, then cache) the compiled tick for this loop's
-        arrays now, not at the first tick of the loop thread (no tick runs): the core, and
-        the fused one on the simulator (``console/warmup.py`` compiles both at a first
-        start, beside the field build)."""
+        arrays now, not at the first tick of the loop thread (no tick runs; one entry point
+        serves every way the loop ticks)."""
         k = self._k
-        if self._fused():
-            tk.run_fused(self.backend.kernel_args, k.L, self._comp, self._sdf, self._drill,
-                         self._met, self._saf, k.ring, self._no_timer, True, 0)
-        tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring, 0)
+        tk.run_ticks(self._sim_args(), k.L, self._comp, self._sdf, self._drill, self._met,
+                     self._saf, k.ring, self._no_timer, True, 0, self._fused())
+
+    def _sim_args(self) -> tuple:
+        """The simulator's arrays for :func:`~console.loop.tick_kernel.run_ticks`: this
+        backend's when it is the in-process simulator, else a stand-in's (never touched)."""
+        if type(self.backend) is rsim.SimulatedREMS:
+            return self.backend.kernel_args
+        global _STAND_IN
+        if _STAND_IN is None:
+            _STAND_IN = rsim.SimulatedREMS()
+        return _STAND_IN.kernel_args
 
     def _check_margin(self, p) -> None:
         """Refuse parameters whose τf + burr radius the distance fields do not cover."""
@@ -631,8 +638,8 @@ class ControlLoop:
         if self._fused():
             sim = self.backend
             with sim._data:
-                tk.run_fused(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
-                             self._met, self._saf, k.ring, self._no_timer, False, 1)
+                tk.run_ticks(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
+                             self._met, self._saf, k.ring, self._no_timer, False, 1, True)
                 sim.refill_noise()
                 sim._data.notify_all()
         else:
@@ -666,7 +673,7 @@ class ControlLoop:
     def run(self, timer, n_max: int = TICKS_PER_CALL) -> int:
         """The loop thread's step: up to ``n_max`` ticks, each at its deadline on ``timer``
         (a :class:`~console.control.timing.LoopTimer`), in one compiled call where the
-        ticks allow it (:func:`~console.loop.tick_kernel.run_fused`), else one Python tick
+        ticks allow it (:func:`~console.loop.tick_kernel.run_ticks`), else one Python tick
         after the (compiled, where possible) wait. Returns the ticks run."""
         if timer.ticks == 0:
             self._last_slot = 0  # a timer just (re)started: slot 0 was its start
@@ -703,8 +710,8 @@ class ControlLoop:
         t = (timer.tm, timer.tk, timer.history._late, timer.history._time,
              timer.history.count) if timer is not None else self._no_timer
         with sim._data:
-            run, why = tk.run_fused(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
-                                    self._met, self._saf, k.ring, t, timed, n_max)
+            run, why = tk.run_ticks(sim.kernel_args, k.L, self._comp, self._sdf, self._drill,
+                                    self._met, self._saf, k.ring, t, timed, n_max, True)
             sim.refill_noise()
             sim._data.notify_all()
         self._after(int(k.li[tk.LI_LEV]) + int(self.safety.st[ST_EVENTS]))
@@ -785,7 +792,10 @@ class ControlLoop:
             else:
                 self.config.T_image_robot = T
                 np.copyto(k.T_image_robot, T)
-        tk.run_core(k.L, self._comp, self._sdf, self._drill, self._met, self._saf, k.ring, 1)
+        k.li[tk.LI_CLOCK] = 0  # (this tick's time is the edge's clock reading)
+        tk.run_ticks(self._sim_args(), k.L, self._comp, self._sdf, self._drill, self._met,
+                     self._saf, k.ring, self._no_timer, False, 1, False)
+        k.li[tk.LI_CLOCK] = self.clock is time.monotonic
         for i in range(int(k.act[tk.ACT_N])):
             self.backend.state_command(_CMD_NAMES[int(k.act[tk.ACT_CMD + i])])
         servo = int(k.act[tk.ACT_SERVO])
@@ -954,6 +964,9 @@ class ControlLoop:
         setter = getattr(self.backend, "set_admittance_gains", None)
         if setter is not None:
             setter(gains)
+
+
+_STAND_IN: rsim.SimulatedREMS | None = None  # (see ControlLoop._sim_args)
 
 
 def _codes(mask: int) -> tuple[str, ...]:

@@ -10,11 +10,11 @@ docs/virtual-fixture.md) happens here, on preallocated arrays, without the GIL:
   trial metrics, and one record in the ring (what a :class:`~console.loop.Snapshot` is
   built from). Its outputs for the robot are actions (state commands, then one servo
   command) that the caller sends.
-* :func:`run_core` — :func:`core_tick` alone, for a backend Python reads and commands.
 * :func:`fused_tick` — the simulated REMS in the same call: its step
   (:func:`~console.robots.sim.sim_advance`), its readings, :func:`core_tick`, and the
   actions applied to the simulator's arrays.
-* :func:`run_fused` — up to ``n`` fused ticks in one call, either back to back (``--fast``
+* :func:`run_ticks` — the one entry point: up to ``n`` fused ticks in one call (or one
+  :func:`core_tick` for a backend Python reads and commands), either back to back (``--fast``
   trials) or each at its deadline (:func:`~console.control.timing.timer_wait`: an absolute
   sleep and a spin on the monotonic clock, so a thread that holds the GIL cannot delay the
   wake-up). It returns after the tick that needs Python: an event to convert, a thread
@@ -109,7 +109,7 @@ RF_VS, RF_FS, RF_SS, RF_FAULT_T, RF_FIXED = 46, 47, 48, 49, 50
 RI_TICK, RI_ROBOT, RI_SAFETY, RI_HOLD, RI_CONDS, RI_FAULT, RI_SERIAL = 0, 1, 2, 3, 4, 5, 6
 RI_NEAREST, RI_DRILL_ON, RI_REMOVED, RI_ENABLE, RI_ESTOP, RI_PARAMS = 7, 8, 9, 10, 11, 12
 RI_CLAMPED, RI_OVERRUNS, RI_CM, RI_FIXED = 13, 14, 15, 16
-# Why run_fused returned.
+# Why run_ticks returned.
 RET_COUNT, RET_EVENT, RET_REFILL, RET_WAITER, RET_WAKE, RET_LIMIT = 0, 1, 2, 3, 4, 5
 
 _S_ENABLED, _S_PAUSED = rsim.S_ENABLED, rsim.S_PAUSED
@@ -708,15 +708,19 @@ def fused_tick(sim, L, comp, sdf, drill, met, saf, ring):
 
 
 @njit(cache=True, nogil=True)
-def run_fused(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max):
-    """Up to ``n_max`` fused ticks; ``timed``: each at its deadline on ``timer`` (a
-    :class:`~console.control.timing.LoopTimer`'s ``(tm, tk, late, time, count)``), else
-    back to back with lateness 0. Returns ``(ticks run, why it returned: RET_*)``."""
+def run_ticks(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max, fused):
+    """Up to ``n_max`` ticks; ``fused``: the simulator's step in each (:func:`fused_tick`),
+    else :func:`core_tick` alone on the readings Python wrote (a backend it reads and
+    commands itself; ``n_max`` 1, ``sim`` any simulator's arrays, untouched). ``timed``:
+    each tick at its deadline on ``timer`` (a :class:`~console.control.timing.LoopTimer`'s
+    ``(tm, tk, late, time, count)``), else back to back with lateness 0. Returns ``(ticks
+    run, why it returned: RET_*)``. One entry point for every way the loop ticks: one
+    compilation (and one cache entry) for all."""
     lf, li, shared = L[0], L[1], L[28]
     si, noise = sim[1], sim[25]
     tk = timer[1]
     for n in range(n_max):
-        if rsim.noise_starved(si, noise):
+        if fused and rsim.noise_starved(si, noise):
             return n, RET_REFILL  # (Python draws it: the stream stays in order)
         if timed:
             k, late = timer_wait(timer[0], tk, timer[2], timer[3], timer[4])
@@ -725,24 +729,16 @@ def run_fused(sim, L, comp, sdf, drill, met, saf, ring, timer, timed, n_max):
             lf[LF_LATE] = late
         if li[LI_CLOCK]:
             lf[LF_NOW] = monotonic_s()  # the loop's clock is time.monotonic
-        events = fused_tick(sim, L, comp, sdf, drill, met, saf, ring)
+        if fused:
+            events = fused_tick(sim, L, comp, sdf, drill, met, saf, ring)
+        else:
+            events = core_tick(L, comp, sdf, drill, met, saf, ring)
         if events:
             return n + 1, RET_EVENT
-        if rsim.waiters(si) > 0:
+        if fused and rsim.waiters(si) > 0:
             return n + 1, RET_WAITER
         if load_acquire(shared, SH_WAKE) != 0:
             return n + 1, RET_WAKE
         if li[LI_TICK] >= load_acquire(shared, SH_LIMIT):
             return n + 1, RET_LIMIT
     return n_max, RET_COUNT
-
-
-@njit(cache=True, nogil=True)
-def run_core(L, comp, sdf, drill, met, saf, ring, n):
-    """:func:`core_tick` as a call of its own, ``n`` times (1; 0 loads the kernel): a
-    backend other than the in-process simulator, which Python reads before and commands
-    after. Returns the events of the last tick."""
-    events = 0
-    for _ in range(n):
-        events = core_tick(L, comp, sdf, drill, met, saf, ring)
-    return events
