@@ -20,7 +20,11 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 from console.anatomy.phantom import make_phantom  # noqa: E402
 from console.anatomy.sdf import load_or_build  # noqa: E402
-from console.app.trial import TrialSpec, run_trial  # noqa: E402
+
+try:
+    from console.app.trial import TrialSpec, run_trial  # noqa: E402
+except ImportError:  # a tree from before the layers (console/trial.py)
+    from console.trial import TrialSpec, run_trial  # noqa: E402
 
 #: (scenario, vf_on, command, seed, seconds, preset): the fixture on and off, both command
 #: paths, both scenarios, another seed, the other preset.

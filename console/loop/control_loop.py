@@ -212,8 +212,11 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.rate_hz {self.rate_hz}: must be within 1..10000")
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    """A read-only view (one compiled signature whether the field was built or loaded)."""
+def _readonly(a):
+    """A read-only view of an array (one compiled signature whether the field was built or
+    loaded); anything else in the fields' ``kernel_args`` as it is."""
+    if not isinstance(a, np.ndarray):
+        return a
     v = a.view()
     v.setflags(write=False)
     return v

@@ -428,8 +428,7 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
             w[i] = pr + T[i, 3]  # p_robot_tip (w: scratch)
         for i in range(3):
             p_image[i] = gemv3(Ti[i, 0], Ti[i, 1], Ti[i, 2], w[0], w[1], w[2]) + Ti[i, 3]
-        nearest = query_point(p_image, lf[LF_BURR], sdf[0], sdf[1], sdf[2], sdf[3], sdf[4],
-                              dist, dirs_image, far, TAU_F_MAX_MM)
+        nearest = query_point(p_image, lf[LF_BURR], *sdf, dist, dirs_image, far, TAU_F_MAX_MM)
         A = dist.shape[0]
         inject = li[LI_INJECT]
         for a in range(A):
