@@ -14,10 +14,11 @@ on, for ``--seconds`` (default 30) per phase, ``--runs`` times (default 3), each
 7. the same as 4 with one compiled call per tick (the wait compiled too, but Python between
    every two ticks): what running many ticks per call adds (this tree only).
 
-Prints per run each phase's rate, lateness p50/p99/max and missed ticks beside that run's
-floor (the ratio of missed ticks to the floor's), then the medians over the runs, and the
-targets: with the busy thread under the console's scheduling, missed ≤ 2× the floor and p99
-lateness ≤ 0.5 ms, the same with recording on, and recording on/off within 1.2× missed.
+Prints per run each phase's rate, lateness p50/p99/max (over the whole phase) and missed
+ticks beside that run's floor (the ratio of missed ticks to the floor's), then the medians
+over the runs, and the targets: with the busy thread under the console's scheduling,
+missed ≤ 2× the floor and p99 lateness ≤ 0.5 ms, the same with recording on, and
+recording on/off within 1.2× missed.
 
 ``--gil``: the time per tick the loop thread runs Python (holds, or waits for, the GIL),
 beside the time it runs compiled code without it, with the busy thread, for ``--gil-seconds``.
@@ -106,10 +107,15 @@ def run(seconds: float, seg, fields, with_busy: bool, realtime_priority=None,
     """One phase: a real-time novice trial of ``seconds``; ``per_tick``: the loop thread
     makes one compiled call per tick (Python between every two)."""
     from console.loop import ControlLoop
+    from console.loop import thread as loop_thread
 
     saved = getattr(ControlLoop, "_run_in_kernel", None)
     if per_tick:
         ControlLoop._run_in_kernel = lambda self: False
+    # The whole phase in the lateness statistics (the loop thread's timer keeps the last
+    # 10 s by default; the missed count is the whole phase's either way).
+    whole_phase = int(seconds * 1000) + 1000
+    loop_thread.LoopTimer = lambda period_s: LoopTimer(period_s, history=whole_phase)
     stop = threading.Event()
     counter = [0]
     worker = threading.Thread(target=busy, args=(stop, counter, busy_priority), daemon=True)
@@ -121,6 +127,7 @@ def run(seconds: float, seg, fields, with_busy: bool, realtime_priority=None,
                                                sessions_dir=sessions,
                                                realtime_priority=realtime_priority))
     finally:
+        loop_thread.LoopTimer = LoopTimer
         if saved is not None:
             ControlLoop._run_in_kernel = saved
         stop.set()
