@@ -16,6 +16,8 @@ the parameters as they will be after every change queued before it (:attr:`Param
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import queue
 import threading
 import time
@@ -25,6 +27,7 @@ import numpy as np
 
 from ..anatomy.sdf import BURR_RADIUS_MAX_MM
 from .admittance import AdmittanceGains
+from .bounds import check_bounds
 from .virtual_fixture import MODES, FixtureParams, params_arrays, preset_params
 
 
@@ -42,6 +45,10 @@ class LiveParams:
         drill_on: whether the burr removes material.
         gains: admittance gains (the robot's own law on the compliance path, the console's
             on the velocity path).
+
+    Hard bounds (:attr:`BOUNDS`, the console's sliders and API share them): the burr
+    radius within [0.1, ``BURR_RADIUS_MAX_MM``] mm; the gains' and the fixture's are their
+    validators'.
     """
 
     names: tuple[str, ...]
@@ -53,6 +60,9 @@ class LiveParams:
     drill_on: bool = False
     gains: AdmittanceGains = field(default_factory=AdmittanceGains)
 
+    #: ``field: (lowest, highest)`` accepted (inclusive).
+    BOUNDS = {"burr_radius_mm": (0.1, BURR_RADIUS_MAX_MM)}
+
     def __post_init__(self) -> None:
         A = len(self.names)
         if len(self.fixture) != A or len(self.enabled) != A:
@@ -61,9 +71,9 @@ class LiveParams:
         if self.mode not in MODES:
             raise ValueError(f"LiveParams.mode {self.mode!r}: valid {', '.join(MODES)}")
         r = self.burr_radius_mm
-        if not (np.isfinite(r) and 0.0 < r <= BURR_RADIUS_MAX_MM):
-            raise ValueError(f"LiveParams.burr_radius_mm {r}: must be in (0, "
-                             f"{BURR_RADIUS_MAX_MM}] mm")
+        if isinstance(r, bool) or not isinstance(r, numbers.Real) or not math.isfinite(r):
+            raise ValueError(f"LiveParams.burr_radius_mm must be a finite number, got {r!r}")
+        check_bounds(self, "LiveParams", self.BOUNDS)
         if not isinstance(self.gains, AdmittanceGains):
             raise ValueError("LiveParams.gains must be AdmittanceGains")
 
@@ -104,6 +114,9 @@ class ParamStore:
     clock: object = time.monotonic
     #: Extra check of a candidate (raises ValueError), e.g. the loop's SDF margin check.
     validator: object = None
+    #: Called after a change is queued (the loop's wake-up: its compiled ticks come back to
+    #: apply it at the next tick).
+    notify: object = None
     _queue: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     #: The parameters after every queued change (None: nothing queued since ``current``).
@@ -133,6 +146,8 @@ class ParamStore:
             self._pending = candidate
             self._requested += 1
             self._queue.put((source, changes))
+        if self.notify is not None:
+            self.notify()  # outside the lock: the wake-up never waits on another request
         return candidate
 
     def apply(self) -> list[ParamEvent]:

@@ -8,6 +8,7 @@ in the :class:`~console.control.params.ParamStore` and applied by the loop betwe
 from __future__ import annotations
 
 import dataclasses
+import re
 
 from ..control.admittance import AdmittanceGains
 from ..control.params import LiveParams
@@ -88,7 +89,7 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
         try:
             AdmittanceGains(**{**dataclasses.asdict(cur.gains), **given})  # checked now
         except ValueError as exc:
-            raise CommandError(plain_words(str(exc))) from None
+            raise CommandError(_gain_words(plain_words(str(exc)), named)) from None
         changes["gains"] = given  # only these: merged into the gains in force when applied
     fixture = dict(zip(cur.names, cur.fixture, strict=True))
     whole: set[str] = set()  # anatomies whose three fields all change (a preset)
@@ -136,3 +137,11 @@ def param_changes(doc: dict, cur: LiveParams, geometry_known: bool = True) -> di
         changes["fixture"] = {n: fixture[n] if n in whole else partial[n]
                               for n in cur.names if n in whole or n in partial}
     return changes
+
+
+def _gain_words(message: str, named: dict[str, str]) -> str:
+    """``message`` of :class:`AdmittanceGains` with each gain called as the document calls
+    it: the name the client sent (``named``: field → key), else its name with units."""
+    for field, doc_name in {**GAIN_NAMES, **named}.items():
+        message = re.sub(rf"\b{field}\b", doc_name, message)
+    return message
