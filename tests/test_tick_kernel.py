@@ -28,6 +28,7 @@ from console.loop import tick_kernel as tk
 from console.robots.base import OperatingState
 from console.robots.sim import RUNAWAY_SPEED_MM_S, SimulatedREMS
 from console.session import Recorder, load_session
+from console.session.reader import read_samples
 
 # ----------------------------------------------------------------- safety: compiled == reference
 
@@ -417,8 +418,14 @@ def test_the_recorder_builds_the_same_columns_from_the_ring_as_from_snapshots(ph
     for s in snaps:
         fake.sink(s)
     via_sink.stop()
-    a, b = load_session(ring.folder).samples, load_session(via_sink.folder).samples
+    sa, sb = load_session(ring.folder), load_session(via_sink.folder)
+    a, b = sa.samples, sb.samples
     assert len(a) == len(b) == 1201 and list(a.columns) == list(b.columns)
+    # Every batch of both paths carries its checksum (session format 2, docs/formats.md).
+    for folder in (ring.folder, via_sink.folder):
+        info = read_samples(folder / "samples.arrows")[1]
+        assert info["batches"] >= 1 and info["unchecked"] == 0 and info["damaged"] == []
+    assert sa.problems == [] and sb.problems == []
     assert a["removed_bone_vox"].sum() > 0 and a["faults"].str.contains("estop").any()
     for col in a.columns:
         if col == "t_s":
