@@ -115,7 +115,8 @@ def run(seconds: float, seg, fields, with_busy: bool, realtime_priority=None,
     # The whole phase in the lateness statistics (the loop thread's timer keeps the last
     # 10 s by default; the missed count is the whole phase's either way).
     whole_phase = int(seconds * 1000) + 1000
-    loop_thread.LoopTimer = lambda period_s: LoopTimer(period_s, history=whole_phase)
+    loop_thread.LoopTimer = lambda period_s, **kw: LoopTimer(period_s, history=whole_phase,
+                                                             **kw)
     stop = threading.Event()
     counter = [0]
     worker = threading.Thread(target=busy, args=(stop, counter, busy_priority), daemon=True)

@@ -250,6 +250,30 @@ def test_the_loop_thread_says_which_scheduling_it_got(phantom, monkeypatch):
     assert th.error is None and loop.tick_index >= 10
 
 
+def test_a_real_time_loop_thread_spins_less_before_each_deadline(phantom, monkeypatch):
+    """Granted SCHED_FIFO, the loop thread's own compiled wait spins REALTIME_SPIN_S (its
+    absolute sleep wakes in time: bench/loop_cpu.py); refused, or with a timer given to it,
+    the spin stays what it was. Ticks run either way."""
+    from console.control.timing import DEFAULT_SPIN_S, REALTIME_SPIN_S, LoopTimer
+    from console.loop import thread as lt
+
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    spins = {}
+    for got in ("SCHED_FIFO 10", "not permitted (needs CAP_SYS_NICE or an rtprio limit)"):
+        monkeypatch.setattr(lt, "set_thread_realtime_priority", lambda p, got=got: got)
+        for timer in (None, LoopTimer(loop.dt)):
+            end = loop.tick_index + 5
+            th = LoopThread(loop, timer=timer, realtime_priority=10, max_ticks=end)
+            th.start()
+            th.join(5.0)
+            assert th.error is None and loop.tick_index >= end
+            spins[got.split()[0], timer is None] = th.timer.spin_s
+    assert REALTIME_SPIN_S < DEFAULT_SPIN_S
+    assert spins == {("SCHED_FIFO", True): REALTIME_SPIN_S, ("SCHED_FIFO", False): DEFAULT_SPIN_S,
+                     ("not", True): DEFAULT_SPIN_S, ("not", False): DEFAULT_SPIN_S}
+
+
 # --------------------------------------------------------------------------- distance_invalid
 
 

@@ -146,6 +146,18 @@ def test_spin_phase_used():
     assert 0.0 <= late < 10e-6 + 1e-12
 
 
+def test_a_changed_spin_is_the_next_waits_spin():
+    ft, timer = make(period=1e-3, spin=0.3e-3, poll_s=10e-6)
+    timer.spin_s = 0.1e-3
+    assert timer.spin_s == 0.1e-3
+    timer.wait()
+    assert len(ft.sleeps) == 1 and math.isclose(ft.sleeps[0], 0.9e-3 - 10e-6, rel_tol=1e-9)
+    for bad in (-1e-4, math.nan, "0.1"):
+        with pytest.raises(ValueError, match="spin_s"):
+            timer.spin_s = bad
+    assert timer.spin_s == 0.1e-3
+
+
 def test_no_spin_when_the_sleep_overshoots():
     ft, timer = make(period=1e-3, spin=0.3e-3, extra=lambda: 0.5e-3)
     calls = ft.clock_calls

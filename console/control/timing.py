@@ -6,7 +6,8 @@ What held ≈990 Hz with p99 lateness ≈0.12 ms on 2 cores with a CPU-bound nei
 * **Absolute deadlines** ``t0 + k · period``: each deadline is computed from the start, never
   from the previous wake-up, so sleep jitter and work time never accumulate into drift.
 * **Sleep, then spin**: ``time.sleep`` wakes up late by up to a scheduler quantum, so the
-  timer sleeps until ``spin_s`` (≈0.3 ms) before the deadline and then polls the clock.
+  timer sleeps until ``spin_s`` (≈0.3 ms; the loop thread's compiled wait under SCHED_FIFO
+  0.1 ms, :data:`REALTIME_SPIN_S`) before the deadline and then polls the clock.
 * **Skip missed slots, never catch up**: a tick that arrives after the *next* deadline has
   also passed is served at once, late; the slots that passed meanwhile are counted as
   missed, and the next deadline is the first slot in the future. Catching up would run
@@ -38,6 +39,7 @@ from .compiled import monotonic_s, sleep_until
 __all__ = [
     "DEFAULT_HISTORY",
     "DEFAULT_SPIN_S",
+    "REALTIME_SPIN_S",
     "LoopStats",
     "LoopTimer",
     "RealtimeSettings",
@@ -51,6 +53,11 @@ __all__ = [
 #: Spin this long (s) before each deadline: covers the usual wake-up latency of
 #: ``time.sleep`` on Linux (≈0.05–0.2 ms) and costs ≤ 30 % of one core at 1 kHz.
 DEFAULT_SPIN_S = 0.3e-3
+#: The spin of the loop thread's compiled wait once it runs SCHED_FIFO: an absolute
+#: ``clock_nanosleep`` of a real-time thread wakes 0.01–0.04 ms late here (p50–p99 with no
+#: spin at all), so 0.1 ms covers it and the thread takes ≈10 % of a core instead of ≈30 %
+#: (the wait is most of what the thread does; docs/architecture.md, threads and timing).
+REALTIME_SPIN_S = 0.1e-3
 #: Ticks kept for the statistics: 10 s at 1 kHz (two float64 ring buffers, 160 kB).
 DEFAULT_HISTORY = 10_000
 
@@ -185,6 +192,15 @@ class LoopTimer:
         """Whether the compiled wait keeps this timer's semantics (default clock and
         sleep: ``time.perf_counter`` is ``CLOCK_MONOTONIC`` on Linux)."""
         return self._clock is time.perf_counter and self._sleep is time.sleep
+
+    @property
+    def spin_s(self) -> float:
+        """How long before a deadline sleeping stops and spinning starts (s)."""
+        return float(self.tm[TM_SPIN])
+
+    @spin_s.setter
+    def spin_s(self, value: float) -> None:
+        self.tm[TM_SPIN] = _positive(value, "spin_s", allow_zero=True)
 
     @property
     def history(self) -> TickHistory:

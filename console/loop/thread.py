@@ -6,7 +6,7 @@ import threading
 
 import numpy as np
 
-from ..control.timing import LoopTimer, set_thread_realtime_priority
+from ..control.timing import REALTIME_SPIN_S, LoopTimer, set_thread_realtime_priority
 from .control_loop import TICKS_PER_CALL, ControlLoop
 
 
@@ -24,6 +24,7 @@ class LoopThread:
     def __init__(self, loop: ControlLoop, timer=None, realtime_priority: int | None = None,
                  max_ticks: int | None = None) -> None:
         self.loop = loop
+        self._own_timer = timer is None
         self.timer = timer or LoopTimer(loop.dt)
         #: SCHED_FIFO priority asked for the loop thread (None: normal scheduling), and
         #: what the OS granted (``timing.set_thread_realtime_priority``'s answer).
@@ -62,6 +63,11 @@ class LoopThread:
                     self.scheduling = set_thread_realtime_priority(self.realtime_priority)
             finally:
                 self.scheduled.set()
+            if self._own_timer and self.timer.compiled and \
+                    self.scheduling.startswith("SCHED_FIFO"):
+                # A real-time thread's absolute sleep wakes within ≈0.04 ms: a shorter spin
+                # keeps the lateness and frees two thirds of the wait's CPU (timing.py).
+                self.timer.spin_s = min(self.timer.spin_s, REALTIME_SPIN_S)
             self.timer.start()
             loop, stop = self.loop, self._stop
             while not stop.is_set():
