@@ -73,16 +73,10 @@ def window(proc: ConsoleProcess, seconds: float) -> dict:
 
 
 def run_once(tree: Path, cache: str, seconds: float) -> dict:
-    """Both phases on one console of ``tree`` (the child started in ``tree``: ``python -m``
-    puts the working folder first on ``sys.path``, so that is the code it runs)."""
+    """Both phases on one console of ``tree``."""
     env = {"PYTHONPATH": str(tree), "VFCONSOLE_CACHE": cache}
-    here = os.getcwd()
-    os.chdir(tree)
-    try:
-        with ConsoleProcess(env=env, ready_timeout_s=300) as proc:
-            return _phases(proc, tree, seconds)
-    finally:
-        os.chdir(here)
+    with ConsoleProcess(env=env, ready_timeout_s=300) as proc:
+        return _phases(proc, tree, seconds)
 
 
 def _phases(proc: ConsoleProcess, tree: Path, seconds: float) -> dict:
@@ -93,9 +87,11 @@ def _phases(proc: ConsoleProcess, tree: Path, seconds: float) -> dict:
     if status != 200:
         raise SystemExit(f"{tree}: enable refused: {status} {doc}")
     deadline = time.monotonic() + 10
-    while proc.get("/api/status")["safety"] != "active":
+    while (st := proc.get("/api/status"))["safety"] != "active":
         if time.monotonic() > deadline:
-            raise SystemExit(f"{tree}: the safety layer never read active")
+            raise SystemExit(f"{tree}: the safety layer never read active: safety "
+                             f"{st['safety']!r}, conditions {st['conditions']}, fault "
+                             f"{st['fault']}, robot {st['robot_state']!r}")
         time.sleep(0.05)
     active = window(proc, seconds)
     if proc.get("/api/status")["safety"] != "active":
@@ -115,6 +111,9 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cache = os.environ.get("VFCONSOLE_CACHE", "/tmp/vfcache-bench")
+    # The child starts in this checkout (ConsoleProcess): -P keeps its working folder off
+    # sys.path, so PYTHONPATH alone says which tree's console it runs.
+    os.environ["VFCONSOLE_LAUNCH"] = "-P -m console.cli"
     trees = {"this": (HERE.parent, cache)}
     if args.base is not None:
         trees["base"] = (args.base.resolve(), cache + "-base")
