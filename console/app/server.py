@@ -207,9 +207,7 @@ class ConsoleServer:
         loop = self.console.thread
         if self.options.threads_priority is None or loop is None:
             return "normal"
-        deadline = time.monotonic() + 1.0
-        while loop.scheduling == "normal" and time.monotonic() < deadline:
-            time.sleep(0.01)  # the loop thread sets its own scheduling as it starts
+        loop.scheduled.wait(5.0)  # the loop thread sets its own scheduling as it starts
         if not loop.scheduling.startswith("SCHED_FIFO"):
             return "normal"
         outcomes = raise_process_threads(self.options.threads_priority,
@@ -326,10 +324,8 @@ def scheduling_line(console) -> str:
     thread = console.thread
     if thread is None:
         return "loop scheduling: no loop thread"
-    deadline = time.monotonic() + 1.0
-    while thread.scheduling == "normal" and thread.realtime_priority is not None \
-            and time.monotonic() < deadline:
-        time.sleep(0.01)  # the thread sets its own scheduling as it starts
+    if not thread.scheduled.wait(5.0):  # the thread sets its own scheduling as it starts
+        return "loop scheduling: not known yet (the loop thread has not started)"
     got = thread.scheduling
     if got.startswith("SCHED_FIFO") or thread.realtime_priority is None:
         return f"loop scheduling: {got} (other threads normal)"
