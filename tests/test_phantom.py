@@ -301,3 +301,25 @@ def test_structures_below_top_face(seg, grid):
         # For every column holding the structure, the voxels above its highest one are stone
         # (or other structures), right up to the top face.
         assert np.all(L[..., top][cols] == 1)
+
+
+def test_a_phantom_too_large_for_memory_is_refused_naming_the_spacing_that_fits():
+    from console.anatomy.phantom import BYTES_PER_VOXEL, check_phantom_fits
+
+    grid = phantom_grid(0.1)
+    need = math.prod(grid.shape) * BYTES_PER_VOXEL
+    check_phantom_fits(grid, available=need)  # just fits: no error
+    with pytest.raises(SegmentationError, match=r"spacing 0\.1 mm: .* at least 0\.2 mm"):
+        check_phantom_fits(grid, available=need // 8)  # 8x less memory: 2x the spacing
+    finer = phantom_grid(0.05)
+    with pytest.raises(SegmentationError) as info:
+        check_phantom_fits(finer, available=need)
+    assert "0.1 mm" in str(info.value)  # 0.05 mm needs 8x: the 0.1 mm grid fits
+
+
+def test_vfconsole_says_so_instead_of_a_memory_error(capsys):
+    from console.cli import main
+
+    assert main(["anatomy", "info", "phantom", "--spacing", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "need about" in err and "--spacing" in err and "Traceback" not in err

@@ -175,3 +175,46 @@ def test_a_damaged_out_folder_is_refused_with_exit_2(folder, capsys):
     assert main(["sdf", "query", str(folder), "1", "1", "1"]) == 2
     err = capsys.readouterr().err
     assert "data.npy" in err and "checksum" in err
+
+
+@pytest.mark.parametrize("name", ["data.npy", "bricks.npy"])
+def test_an_empty_array_file_is_refused_naming_it(folder, name):
+    (folder / name).write_bytes(b"")
+    with pytest.raises(SDFError, match=rf"{name}: unreadable .*rebuild"):
+        SDFSet.load(folder)
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "{not json", b"\xff\xfe{}"])
+def test_an_sdf_json_that_is_no_object_is_refused_naming_it(folder, text):
+    path = folder / "sdf.json"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(SDFError, match=r"sdf\.json: (unreadable|not a JSON object)"):
+        SDFSet.load(folder)
+
+
+def test_a_full_disk_leaves_nothing_and_says_so(tmp_path, monkeypatch):
+    import errno
+
+    fields = build_sdf(two_balls(), margin_mm=2.0, progress=False)
+    real_save = np.save
+    calls = []
+
+    def full_disk(fh, arr, *a, **kw):  # the second array does not fit
+        calls.append(1)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(fh, arr, *a, **kw)
+
+    monkeypatch.setattr(np, "save", full_disk)
+    with pytest.raises(SDFError, match="could not write .*No space left on device"):
+        fields.save(tmp_path / "new")
+    assert not (tmp_path / "new").exists()  # the folder this save created is gone
+    monkeypatch.setattr(np, "save", real_save)
+    old = fields.save(tmp_path / "old")
+    before = {p.name: p.read_bytes() for p in old.iterdir()}
+    calls.clear()
+    monkeypatch.setattr(np, "save", full_disk)
+    with pytest.raises(SDFError):
+        fields.save(old)
+    assert {p.name: p.read_bytes() for p in old.iterdir()} == before  # as it was
+    SDFSet.load(old)

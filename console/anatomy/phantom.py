@@ -503,14 +503,52 @@ def rasterize_part(part, grid: PhantomGrid) -> tuple[tuple[slice, slice, slice],
     return box, mask  # type: ignore[return-value]
 
 
+#: Peak memory per phantom voxel of building its fields (bytes): ``vfconsole sdf build phantom
+#: --spacing 0.1`` (43 M voxels) peaked at 467 MB resident (≈11 B/voxel), with room for the
+#: drill volume and the meshes a console builds beside them.
+BYTES_PER_VOXEL = 16
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the kernel says can be allocated without swapping (``MemAvailable`` of
+    ``/proc/meminfo``), or None where that is not known."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_phantom_fits(grid: PhantomGrid, available: int | None = None) -> None:
+    """SegmentationError when the phantom on ``grid`` needs more memory than is available
+    (``available`` bytes; None: :func:`available_memory_bytes`), naming its grid, the need and
+    the finest spacing that fits — rather than a MemoryError, or the kernel's OOM killer."""
+    available = available_memory_bytes() if available is None else available
+    voxels = math.prod(grid.shape)
+    need = voxels * BYTES_PER_VOXEL
+    if available is None or need <= available:
+        return
+    finest = math.ceil(grid.spacing_mm * (need / available) ** (1 / 3) * 100 - 1e-9) / 100
+    raise SegmentationError(
+        f"phantom at spacing {grid.spacing_mm:g} mm: {voxels / 1e6:.0f} M voxels "
+        f"({' x '.join(map(str, grid.shape))}) need about {need / 1e9:.1f} GB to build, this "
+        f"machine has {available / 1e9:.1f} GB available: use a spacing of at least "
+        f"{finest:g} mm (--spacing)")
+
+
 def make_phantom(spacing_mm: float = 0.2) -> Segmentation:
     """The dental-stone phantom on an isotropic ``spacing_mm`` grid (see the module docstring).
 
     One uint8 label layer: 0 air, 1 Dental stone (drillable), 2 Bony Labyrinth, 3 Facial
     Nerve, 4 Sigmoid Sinus. ``T_image_ijk = diag(s, s, s, 1)`` plus the origin that centres
     the block on (0, 0, 0) mm; the top (drilled) face is +z. Deterministic; ≈0.02 s at 0.2 mm.
+    SegmentationError when the grid would not fit in memory (:func:`check_phantom_fits`).
     """
     grid = phantom_grid(spacing_mm)
+    check_phantom_fits(grid)
     geo = PHANTOM_STRUCTURES
     labels = np.zeros(grid.shape, dtype=np.uint8)
     labels[grid.block] = 1

@@ -83,6 +83,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import threading
 import time
@@ -334,30 +335,46 @@ class SDFSet:
 
     # ------------------------------------------------------------------ storage
     def save(self, folder: str | Path) -> Path:
-        """Write ``sdf.json`` + ``data.npy`` + ``bricks.npy`` into ``folder`` (created)."""
+        """Write ``sdf.json`` + ``data.npy`` + ``bricks.npy`` into ``folder`` (created).
+
+        Every file goes to a temporary name first; only once all are written are they renamed,
+        ``sdf.json`` last (a folder with ``sdf.json`` is complete). A failure (a full or
+        read-only disk) leaves the folder as it was — a folder this call created is removed —
+        and raises :class:`SDFError` naming the folder and the reason.
+        """
         folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        for name, arr in (("data.npy", self.data), ("bricks.npy", self.bricks)):
-            tmp = folder / f".{name}.tmp{os.getpid()}"
-            try:
-                with open(tmp, "wb") as fh:  # a temporary name, then a rename: never half a file
+        created = not folder.exists()
+        temps: list[tuple[Path, Path]] = []
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            for name, arr in (("data.npy", self.data), ("bricks.npy", self.bricks)):
+                tmp = folder / f".{name}.tmp{os.getpid()}"
+                temps.append((tmp, folder / name))
+                with open(tmp, "wb") as fh:
                     np.save(fh, np.asarray(arr))
-                tmp.replace(folder / name)
-            except BaseException:
+            meta = {
+                "format_version": FORMAT_VERSION, "brick": BRICK,
+                "names": list(self.names), "labels": list(self.labels),
+                "colors": [list(c) for c in self.colors],
+                "T_image_ijk": self.T_image_ijk.tolist(),
+                "imeta": self.imeta.tolist(), "fmeta": self.fmeta.tolist(),
+                "margin_mm": self.margin_mm, "info": self.info,
+                "manifest": {final.name: _file_entry(tmp) for tmp, final in temps},
+            }
+            tmp = folder / f".sdf.json.tmp{os.getpid()}"
+            temps.append((tmp, folder / "sdf.json"))
+            tmp.write_text(json.dumps(meta, indent=1))
+        except BaseException as exc:
+            for tmp, _ in temps:
                 tmp.unlink(missing_ok=True)
-                raise
-        meta = {
-            "format_version": FORMAT_VERSION, "brick": BRICK,
-            "names": list(self.names), "labels": list(self.labels),
-            "colors": [list(c) for c in self.colors],
-            "T_image_ijk": self.T_image_ijk.tolist(),
-            "imeta": self.imeta.tolist(), "fmeta": self.fmeta.tolist(),
-            "margin_mm": self.margin_mm, "info": self.info,
-            "manifest": manifest(folder),
-        }
-        tmp = folder / "sdf.json.tmp"
-        tmp.write_text(json.dumps(meta, indent=1))
-        tmp.replace(folder / "sdf.json")  # written last: a folder with sdf.json is complete
+            if created:
+                shutil.rmtree(folder, ignore_errors=True)
+            if isinstance(exc, OSError):
+                raise SDFError(f"{folder}: could not write the distance fields "
+                               f"({exc.strerror or exc}); nothing was left there") from exc
+            raise
+        for tmp, final in temps:  # sdf.json last
+            tmp.replace(final)
         return folder
 
     @classmethod
@@ -374,10 +391,19 @@ class SDFSet:
                            "with 'vfconsole sdf build SOURCE --out DIR'")
         try:
             meta = json.loads(meta_path.read_text())
-            data = np.load(folder / "data.npy", mmap_mode="r")
-            bricks = np.load(folder / "bricks.npy", mmap_mode="r")
-        except (OSError, ValueError) as exc:
-            raise SDFError(f"{folder}: unreadable distance fields ({exc})") from exc
+        except (OSError, ValueError) as exc:  # (invalid UTF-8 is a ValueError too)
+            raise SDFError(f"{meta_path}: unreadable ({exc}); rebuild the fields") from exc
+        if not isinstance(meta, dict):
+            raise SDFError(f"{meta_path}: not a JSON object ({type(meta).__name__}); rebuild "
+                           "the fields")
+        arrays = {}
+        for name in ("data.npy", "bricks.npy"):
+            try:
+                arrays[name] = np.load(folder / name, mmap_mode="r")
+            except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
+                raise SDFError(f"{folder / name}: unreadable ({exc or type(exc).__name__}); "
+                               "rebuild the fields") from exc
+        data, bricks = arrays["data.npy"], arrays["bricks.npy"]
         if meta.get("format_version") != FORMAT_VERSION or meta.get("brick") != BRICK:
             raise SDFError(f"{meta_path}: format version {meta.get('format_version')}, this "
                            f"vfconsole reads {FORMAT_VERSION}; rebuild the fields")
@@ -1052,9 +1078,14 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
+def _file_entry(path: Path) -> dict:
+    """A manifest entry: ``{"bytes", "sha256"}`` of ``path``."""
+    return {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+
+
 def manifest(folder: Path) -> dict:
     """``{file: {"bytes", "sha256"}}`` of a field folder's array files (docs/formats.md)."""
-    return {name: {"bytes": (folder / name).stat().st_size, "sha256": _sha256(folder / name)}
+    return {name: _file_entry(folder / name)
             for name in _MANIFEST_FILES}
 
 
