@@ -1,5 +1,5 @@
-"""Fuzzing the inputs people hand the console (hypothesis): 3D Slicer markups, session
-folders and API payloads. Each mutated input ends in a clear error of the module's own kind
+"""Fuzzing the inputs people hand the console (hypothesis): 3D Slicer markups and
+segmentation headers, distance-field folders, session folders and API payloads. Each mutated input ends in a clear error of the module's own kind
 (naming the file or field) or in a correct result — never another exception, a 500, or a
 change that was refused and still applied. Bounded: a few seconds each (≤ 60 s in all).
 """
@@ -144,3 +144,70 @@ def test_fuzzed_command_bodies_never_break_the_api(api, route, doc):
     r = client.post(route, content=json.dumps(doc), headers={"content-type":
                                                              "application/json"})
     assert r.status_code < 500, (route, doc, r.status_code, r.text)
+
+
+# --------------------------------------------------------------------------- anatomy
+@pytest.fixture(scope="module")
+def seg_files(shared_data):
+    files = sorted(f for f in (shared_data / "slicer" / "seg").rglob("*.seg.nrrd")
+                   if f.stat().st_size < 3_000_000)
+    assert files, "no small .seg.nrrd files in the shared data"
+    return files
+
+
+def _header_end(raw: bytes) -> int:
+    """Bytes of an NRRD header (up to and with its blank line)."""
+    i = raw.find(b"\n\n")
+    return len(raw) if i < 0 else i + 2
+
+
+@FUZZ
+@given(pick=st.integers(0, 100), ops=OPS)
+def test_mutated_segmentation_headers_load_or_refuse_clearly(seg_files, tmp_path_factory,
+                                                            pick, ops):
+    import numpy as np
+
+    from console.anatomy.segmentation import SegmentationError
+    from console.anatomy.sources import load_source
+
+    src = seg_files[pick % len(seg_files)]
+    raw = src.read_bytes()
+    end = _header_end(raw)
+    path = tmp_path_factory.mktemp("seg") / src.name
+    path.write_bytes(_mutate(raw[:end], ops) + raw[end:])  # the header only: keys and values
+    try:
+        seg = load_source(path)
+    except SegmentationError as exc:
+        assert path.name in str(exc), exc
+        return
+    T = np.asarray(seg.T_image_ijk)
+    assert np.all(np.isfinite(T)) and abs(np.linalg.det(T[:3, :3])) > 0  # a real geometry
+
+
+@pytest.fixture(scope="module")
+def field_folder(tmp_path_factory):
+    from console.anatomy.phantom import make_phantom
+    from console.anatomy.sdf import build_sdf
+
+    return build_sdf(make_phantom(1.0), margin_mm=3.0, progress=False).save(
+        tmp_path_factory.mktemp("sdf") / "f")
+
+
+@FUZZ
+@given(which=st.sampled_from(["sdf.json", "bricks.npy", "data.npy"]), ops=OPS)
+def test_mutated_field_folders_load_or_refuse_clearly(field_folder, tmp_path_factory, which,
+                                                      ops):
+    import numpy as np
+
+    from console.anatomy.sdf import SDFError, SDFSet
+
+    folder = tmp_path_factory.mktemp("sdfm") / "f"
+    shutil.copytree(field_folder, folder)
+    (folder / which).write_bytes(_mutate((folder / which).read_bytes(), ops))
+    try:
+        fields = SDFSet.load(folder)
+    except SDFError as exc:
+        assert str(folder) in str(exc), exc
+        return
+    q = fields.query(np.zeros(3), 1.0)  # a folder that loads answers (and never crashes)
+    assert q.distance_mm.shape == (len(fields.names),)
