@@ -1,7 +1,8 @@
 """Fuzzing the inputs people hand the console (hypothesis): 3D Slicer markups and
-segmentation headers, distance-field folders, session folders and API payloads. Each mutated input ends in a clear error of the module's own kind
-(naming the file or field) or in a correct result — never another exception, a 500, or a
-change that was refused and still applied. Bounded: a few seconds each (≤ 60 s in all).
+segmentation headers, distance-field folders, session folders and API payloads. Each mutated
+input ends in a clear error of the module's own kind (naming the file or field) or in a
+correct result — never another exception, a 500, or a change that was refused and still
+applied. Bounded: a few seconds each (≤ 60 s in all).
 """
 
 from __future__ import annotations
