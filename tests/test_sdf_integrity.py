@@ -218,3 +218,24 @@ def test_a_full_disk_leaves_nothing_and_says_so(tmp_path, monkeypatch):
         fields.save(old)
     assert {p.name: p.read_bytes() for p in old.iterdir()} == before  # as it was
     SDFSet.load(old)
+
+
+def _sheared(seg: Segmentation, k: float) -> Segmentation:
+    T = seg.T_image_ijk.copy()
+    T[0, 1] = k * T[1, 1]  # i axis leans into j by atan(k)
+    return Segmentation(seg.layers, seg.segments, T)
+
+
+def test_a_sheared_grid_is_refused_naming_the_angle():
+    seg = two_balls()
+    with pytest.raises(SDFError, match=r"5\.71° from orthogonal .*Resample"):
+        build_sdf(_sheared(seg, 0.1), margin_mm=2.0, progress=False)
+    build_sdf(_sheared(seg, 1e-4), margin_mm=2.0, progress=False)  # 0.006°: rounding, accepted
+
+
+def test_stored_fields_on_a_sheared_grid_are_refused(folder):
+    meta = _meta(folder)
+    meta["T_image_ijk"][0][1] = 0.02  # 5.7° on the 0.2 mm grid
+    _write_meta(folder, meta)
+    with pytest.raises(SDFError, match="from orthogonal"):
+        SDFSet.load(folder)

@@ -426,6 +426,7 @@ class SDFSet:
                 or abs(np.linalg.det(T[:3, :3])) < 1e-12):
             raise SDFError(f"{meta_path}: T_image_ijk is not a finite invertible transform; "
                            "rebuild")
+        check_orthogonal(T, str(meta_path))
         need_d, need_b = _layout_sizes(imeta)
         if data.dtype != np.int16 or data.ndim != 1 or data.size != need_d:
             raise SDFError(f"{folder}/data.npy: expected {need_d} int16 values, found "
@@ -534,6 +535,32 @@ def plane_spacing(T_image_ijk: np.ndarray) -> np.ndarray:
     return 1.0 / np.linalg.norm(Minv, axis=1)
 
 
+#: Largest angle (degrees) by which two image axes may miss 90° for the fields to be built or
+#: loaded: the distance transform treats the grid as orthogonal (anisotropic spacing, any
+#: rotation); on a sheared grid (a gantry-tilted CT) its distances came out 2.5–4.8 mm too
+#: large, the unsafe side (docs/safety.md). 0.05° moves a point 0.1 mm over a 115 mm grid.
+MAX_SHEAR_DEG = 0.05
+
+
+def shear_deg(T_image_ijk) -> float:
+    """The largest angle (degrees) by which two of the grid's index axes miss 90°."""
+    A = np.asarray(T_image_ijk, np.float64)[:3, :3]
+    U = A / np.linalg.norm(A, axis=0)
+    cos = max(abs(float(U[:, i] @ U[:, j])) for i, j in ((0, 1), (0, 2), (1, 2)))
+    return math.degrees(math.asin(min(1.0, cos)))
+
+
+def check_orthogonal(T_image_ijk, where: str) -> None:
+    """SDFError naming ``where`` when the grid is sheared beyond :data:`MAX_SHEAR_DEG`."""
+    angle = shear_deg(T_image_ijk)
+    if angle > MAX_SHEAR_DEG:
+        raise SDFError(
+            f"{where}: the image grid's axes are {angle:.2f}° from orthogonal (a gantry-tilted "
+            "or sheared scan); the distance fields need an orthogonal grid. Resample the "
+            "image onto one (3D Slicer: Resample Scalar/Vector/DWI Volume, or harden the "
+            "transform onto an orthogonal reference volume) and segment on that")
+
+
 def coarse_stride(spacing_mm) -> int:
     """The coarse level's stride k for a grid: the largest of 4, 2, 1 with k·h_max ≤ 0.4 mm."""
     h = float(np.max(spacing_mm))
@@ -580,6 +607,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         seg.segment(n)  # KeyError with the list of names
     if not names:
         raise SDFError(f"{seg.source}: no critical anatomies to build fields for")
+    check_orthogonal(seg.T_image_ijk, str(seg.source))
     spacing = seg.spacing_mm
     if stride is not None and int(stride) not in (1, 2, 4):
         raise SDFError(f"coarse stride {stride!r}: must be 1, 2 or 4")
