@@ -129,7 +129,7 @@ def test_a_signal_at_any_point_stops_cleanly(tmp_path, at, sig):
         assert proc.wait_for_line(at, timeout_s=300), proc.output[-3000:]
         kids = _children(proc.pid())
         os.kill(proc.pid(), sig)
-        code = proc.proc.wait(60)
+        code = proc.proc.wait(180)  # a signal during [1/4] or [2/4] waits for the step
     finally:
         proc.kill()
     out = proc.output
@@ -141,3 +141,20 @@ def test_a_signal_at_any_point_stops_cleanly(tmp_path, at, sig):
         assert code in (130, 0), out[-3000:]
         assert "start-up interrupted" in out or "vfconsole stopped." in out
     assert _all_gone(kids), "a child process outlived the console"
+
+
+def test_a_stop_signal_inside_deferred_work_is_raised_when_the_work_ends():
+    from console.app.startup import StopSignals
+
+    signals = StopSignals().install()
+    finished = False
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with signals.deferred():
+                os.kill(os.getpid(), signal.SIGTERM)
+                for _ in range(100):  # the handler has run by now (main thread, bytecodes)
+                    time.sleep(0.001)
+                finished = True  # the work was not interrupted
+        assert finished and signals.received == signal.SIGTERM
+    finally:
+        signals.restore()

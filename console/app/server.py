@@ -364,9 +364,9 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
         if warmup.running:
             steps.say("first start of this installation: compiling the numba kernels in a "
                       "second process (cached for later starts)")
-        with steps.step(f"loading anatomy {source}"):
+        with steps.step(f"loading anatomy {source}"), signals.deferred():
             seg = load()
-        with steps.step("distance fields"):
+        with steps.step("distance fields"), signals.deferred():
             fields, cached = load_or_build(seg, critical, margin)
             check_covers_critical(fields, seg, critical)  # no critical anatomy unguarded
             where = (f"loaded from the cache ({fields.info.get('cache_key', '?')[:12]})"

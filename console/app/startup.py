@@ -121,13 +121,15 @@ class StopSignals:
     def __init__(self) -> None:
         self.received: int | None = None
         self._previous: dict = {}
+        self._deferring = 0
 
     def install(self) -> StopSignals:
         import signal
 
         def handler(signum, frame):
             self.received = signum
-            raise KeyboardInterrupt
+            if not self._deferring:
+                raise KeyboardInterrupt
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, handler)
@@ -139,6 +141,20 @@ class StopSignals:
         for sig, previous in self._previous.items():
             signal.signal(sig, previous)
         self._previous.clear()
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """Inside the block a stop signal is only remembered; it is raised (KeyboardInterrupt)
+        as the block ends. For native work that an exception raised into it at a random point
+        can crash: a SIGTERM during the distance-field build (numba kernels on several
+        threads) once ended the process with SIGSEGV instead of a clean stop."""
+        self._deferring += 1
+        try:
+            yield
+        finally:
+            self._deferring -= 1
+        if self.received is not None and not self._deferring:
+            raise KeyboardInterrupt
 
     def caused(self, exc: BaseException) -> bool:
         """Whether ``exc`` is (or came from) a stop signal."""
