@@ -397,7 +397,7 @@ class SDFSet:
             raise SDFError(f"{meta_path}: not a JSON object ({type(meta).__name__}); rebuild "
                            "the fields")
         arrays = {}
-        for name in ("data.npy", "bricks.npy"):
+        for name in _MANIFEST_FILES:
             try:
                 arrays[name] = np.load(folder / name, mmap_mode="r")
             except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file

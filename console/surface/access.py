@@ -359,11 +359,10 @@ def without_query_param(target: str, name: str) -> str:
 
 def with_query_param(target: str, name: str, value: str) -> str:
     """``target`` with ``name=value`` in its query (replacing any ``name`` there)."""
-    from urllib.parse import parse_qsl, urlencode
+    from urllib.parse import urlencode
 
-    parts = urlsplit(target)
-    rest = [(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True) if k != name]
-    return (parts.path or "/") + "?" + urlencode([*rest, (name, value)])
+    rest = without_query_param(target, name)
+    return rest + ("&" if "?" in rest else "?") + urlencode([(name, value)])
 
 
 class RateLimiter:

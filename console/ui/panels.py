@@ -355,14 +355,15 @@ class Panels:
         (called at the scene's rate, so a change is not held until the next :meth:`refresh`);
         True when it was sent."""
         status = self.console.status()
-        if self.state_line(status) == self._banner_state:
+        line = self.state_line(status)
+        if line == self._banner_state:
             return False
-        self._send_banner(status)
+        self._send_banner(status, line)
         return True
 
-    def _send_banner(self, status: dict) -> None:
-        self._banner_state = self.state_line(status)
-        self.banner.content = self._banner_html(status)
+    def _send_banner(self, status: dict, line: tuple[str, str] | None = None) -> None:
+        self._banner_state = line or self.state_line(status)
+        self.banner.content = self._banner_html(status, self._banner_state)
 
     def refresh(self) -> None:
         """Status, faults, loop timing, metrics, plots; inputs changed in the console."""
@@ -429,11 +430,11 @@ class Panels:
         self.session_tab.api_url = api_url
         self.estop.content = banner_mod.estop_html(api_url)
 
-    def _banner_html(self, status: dict) -> str:
+    def _banner_html(self, status: dict, line: tuple[str, str]) -> str:
         """The state banner (replay / loop stopped / e-stop / fault / hold / active), with the
         state's time and the page's own staleness clock (``ui/banner.py``)."""
         self._seq += 1
-        text, color = self.state_line(status)
+        text, color = line
         snap_age = (status.get("streams") or {}).get("snapshot_age_ms")
         state_time = (time.time() - snap_age / 1e3) if snap_age is not None else None
         return banner_mod.banner_html(text, color, self._seq, state_time,

@@ -511,14 +511,14 @@ class Scene:
                 continue
             v = self._R_image_robot @ f
             v *= FORCE_SCALE_MM_PER_N
-            if math.sqrt(float(v @ v)) < MIN_ARROW_MM:
+            length = math.sqrt(float(v @ v))
+            if length < MIN_ARROW_MM:
                 handle.visible = False
                 continue
             # From the burr's surface, not its centre: a push of a few tenths of a newton
             # (a millimetre of arrow) would otherwise end inside the burr, unseen.
-            u = v / math.sqrt(float(v @ v))
             pts = self._arrow_pts[key]
-            pts[0, 0] = tip + self._burr_r * u
+            pts[0, 0] = tip + (self._burr_r / length) * v
             pts[0, 1] = pts[0, 0] + v
             handle.points = pts
             handle.visible = True
