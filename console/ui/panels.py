@@ -362,8 +362,8 @@ class Panels:
         return True
 
     def _send_banner(self, status: dict, line: tuple[str, str] | None = None) -> None:
-        self._banner_state = line or self.state_line(status)
-        self.banner.content = self._banner_html(status, self._banner_state)
+        self._banner_state = line = line or self.state_line(status)
+        self.banner.content = self._banner_html(status, line)
 
     def refresh(self) -> None:
         """Status, faults, loop timing, metrics, plots; inputs changed in the console."""
@@ -430,11 +430,12 @@ class Panels:
         self.session_tab.api_url = api_url
         self.estop.content = banner_mod.estop_html(api_url)
 
-    def _banner_html(self, status: dict, line: tuple[str, str]) -> str:
+    def _banner_html(self, status: dict, line: tuple[str, str] | None = None) -> str:
         """The state banner (replay / loop stopped / e-stop / fault / hold / active), with the
-        state's time and the page's own staleness clock (``ui/banner.py``)."""
+        state's time and the page's own staleness clock (``ui/banner.py``); ``line`` is
+        :meth:`state_line` of ``status`` where the caller has it already."""
         self._seq += 1
-        text, color = line
+        text, color = line or self.state_line(status)
         snap_age = (status.get("streams") or {}).get("snapshot_age_ms")
         state_time = (time.time() - snap_age / 1e3) if snap_age is not None else None
         return banner_mod.banner_html(text, color, self._seq, state_time,
