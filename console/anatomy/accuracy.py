@@ -241,7 +241,7 @@ def _compare_kernel(geom, data, bricks, imeta, fmeta, a, ref, ridge, zone, slabs
         counts[s, 0], counts[s, 1] = pts, rid
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _angle(geom, g0, g1, g2, x0, x1, x2):
     """Degrees between two index-space gradients once mapped to the image frame (M⁻ᵀ);
     180 where one of them vanishes (no direction: the worst case)."""

@@ -19,7 +19,7 @@ from numba import njit, prange
 _INF = np.inf
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _lower_envelope(f, n, h2, v, z, g, inv):
     """Felzenszwalb–Huttenlocher's lower envelope of the parabolas ``h²(x − q)² + f[q]``
     (q = 0..n−1; +inf entries take no part) into ``v`` (vertices), ``z`` (breakpoints) and

@@ -633,7 +633,7 @@ def _mesh_region(state, crit, bit, anatomy, g0, g1, step, T, flip, tri_count, tr
     return verts, faces
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _block_any(state, crit, bit, anatomy, i0, j0, k0, step, ni, nj, nk):
     """1 when any voxel of the block at (i0, j0, k0) (clipped to the grid) is set."""
     for i in range(max(i0, 0), min(i0 + step, ni)):

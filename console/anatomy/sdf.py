@@ -1043,7 +1043,7 @@ def _brick_radii(d_out, k_out, slack_out, d_in, k_in, slack_in, need, has_in, ha
                     R_in[a, b, c] = _block_max(d_in, BRICK // k_in, a, b, c) + slack_in
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _block_max(d, s, a, b, c):
     """Largest of d over the lattice nodes [s·(a, b, c), s·(a, b, c) + s] (clipped)."""
     m0, m1, m2 = d.shape
@@ -1229,14 +1229,14 @@ def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
     return geom
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l):
     """Stored fine value of voxel (i, j, l) of the crop (its brick must exist)."""
     b = bricks[toff + ((i >> 3) * nb1 + (j >> 3)) * nb2 + (l >> 3)]
     return data[poff + b * 512 + ((i & 7) << 6) + ((j & 7) << 3) + (l & 7)]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _coarse_at(data, imeta, fmeta, a, x, y, z):
     """The coarse level of anatomy ``a`` at crop index coords (x, y, z) (clamped to the crop):
     (trilinear value mm, its cell gradient (3, mm per voxel)). The cell gradient is
@@ -1278,7 +1278,7 @@ def _coarse_at(data, imeta, fmeta, a, x, y, z):
             (gz0 + (gz1 - gz0) * fx) * g)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _fine_at(data, bricks, imeta, fmeta, a, x, y, z):
     """The fine level's trilinear value (mm) at crop index coords (clamped; bricks needed)."""
     n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
@@ -1306,7 +1306,7 @@ def _fine_at(data, bricks, imeta, fmeta, a, x, y, z):
     return (f0 + (f1 - f0) * fx) * fmeta[a, _F_STEPF]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _clamped_shift(x, d, n):
     """The index shift from x to the sample x + d clamped to the crop [0, n − 1]."""
     return min(max(x + d, 0.0), n - 1.0) - min(max(x, 0.0), n - 1.0)
@@ -1377,7 +1377,7 @@ def _far_squares(geom, bricks, imeta, a, x, y, z, all7):
     return q0, q1, q2, q3, q4, q5, q6
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _blend_at(data, bricks, imeta, fmeta, a, x, y, z, far_sq, half):
     """The stored field (mm) at crop index coords (x, y, z): the fine level where the coarse
     interpolant c ≤ band, the feature level (``far_sq``: its squared distance there) where
@@ -1393,7 +1393,7 @@ def _blend_at(data, bricks, imeta, fmeta, a, x, y, z, far_sq, half):
     return far + w * (fine - far)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _one_level_at(data, imeta, fmeta, a, x, y, z):
     return _coarse_at(data, imeta, fmeta, a, x, y, z)[0]
 
@@ -1443,7 +1443,7 @@ def _anatomy_at(geom, data, bricks, imeta, fmeta, a, x, y, z, cutoff_mm):
     return d, g0, g1, g2
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _value_at(geom, data, bricks, imeta, fmeta, a, x, y, z):
     """The stored field (mm) alone at crop index coords: what the query returns there."""
     if imeta[a, _I_KF] == 0:
@@ -1527,7 +1527,7 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
     return best
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _excess(u, lo, hi):
     """Signed index distance of u beyond [lo, hi] (0 inside)."""
     if u < lo:

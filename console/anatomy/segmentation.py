@@ -264,7 +264,7 @@ def _layer_counts_and_boxes(layer: np.ndarray, labels: np.ndarray) -> dict:
     return out
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _stats_update(row, i, j, top, wanted, counts, lo, hi):
     """Count and box-grow the wanted labels of one row (voxels (i, j, k))."""
     for k in range(row.shape[0]):

@@ -267,7 +267,7 @@ def unpack_features(packed: np.ndarray, box_shape) -> np.ndarray:
 
 
 # ====================================================================== band bricks
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _window(R, s, e, n, h):
     """Voxel window [lo, hi] along a row that serves the run of bricks s..e of radii R[s..e]."""
     lo = 1 << 62
@@ -279,7 +279,7 @@ def _window(R, s, e, n, h):
     return max(lo, 0), min(hi, n - 1)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _next_run(R, start):
     """The first run s..e of needed bricks (R ≥ 0) along a line at or after brick ``start``;
     e < s if there is none."""
@@ -319,7 +319,7 @@ def _plan_axis(Rin, n, h, Rout):
                         Rout[a, b, c2] = q
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _is_feature(mask, o0, o1, o2, invert, i, j, l):
     b0, b1, b2 = mask.shape
     if o0 <= i < o0 + b0 and o1 <= j < o1 + b1 and o2 <= l < o2 + b2:

@@ -179,7 +179,7 @@ def _nanosleep_abs(typingctx, sec, nsec):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def sleep_until(t_s):
     """Sleep until ``t_s`` on the monotonic clock (s); at once when it has passed. A signal
     may end the sleep early (the caller re-checks the clock)."""
@@ -192,7 +192,7 @@ def sleep_until(t_s):
     _nanosleep_abs(sec, nsec)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def all_finite(a, n):
     """Whether the first ``n`` entries of the 1-D array ``a`` are finite."""
     for i in range(n):
@@ -201,20 +201,20 @@ def all_finite(a, n):
     return True
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def gemv3(a00, a01, a02, x0, x1, x2):
     """One row of a 3×3 matrix-vector product, rounded as OpenBLAS's ``dgemv``."""
     return fma(a02, x2, fma(a00, x0, a01 * x1))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def gemm3(a0, a1, a2, b0, b1, b2):
     """One entry of a (≥ 2)-row matrix product with inner size 3, rounded as OpenBLAS's
     ``dgemm``: ``Σ a_j b_j``."""
     return fma(a2, b2, fma(a1, b1, a0 * b0))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def dot3(x0, x1, x2, y0, y1, y2):
     """``x · y`` of 3-vectors as numpy's ``dot`` rounds it: ``(x0 y0 + x1 y1) + x2 y2``."""
     return x0 * y0 + x1 * y1 + x2 * y2

@@ -542,7 +542,7 @@ def _init_grids(drillable, critical_index, A, state, crit, start):
     return bad
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _process_run(state, crit, dirty, stamp, i, j, k0, k1, counts, shift, box):
     """Remove/damage voxels (i, j, k0..k1); update counts, dirty chunks (``stamp``) and the
     changed box.

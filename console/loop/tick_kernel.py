@@ -175,7 +175,7 @@ class TickArrays:
 # ----------------------------------------------------------------------------- helpers
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _finite_pose(T):
     for i in range(4):
         for j in range(4):
@@ -184,20 +184,20 @@ def _finite_pose(T):
     return True
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _fill(a, v):
     for i in range(a.shape[0]):
         a[i] = v
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _fill2(a, v):
     for i in range(a.shape[0]):
         for j in range(a.shape[1]):
             a[i, j] = v
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _rotate(R, x, out):
     """``out = R[:3, :3] @ x[:3]`` rounded as numpy's ``@`` (``gemv3``)."""
     for i in range(3):
@@ -316,14 +316,14 @@ def _speed_scale(L, c):
     return s
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _act(act, cmd):
     n = act[ACT_N]
     act[ACT_CMD + n] = cmd
     act[ACT_N] = n + 1
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _loop_event(L, saf, kind, reason):
     lf, li, lev_i, lev_f = L[0], L[1], L[26], L[27]
     n = li[LI_LEV]

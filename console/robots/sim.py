@@ -734,7 +734,7 @@ def _wrench_ee(T_ee, load, f_hand, hand_at_ee, out):
         out[3 + a] = T_ee[0, a] * m0 + T_ee[1, a] * m1 + T_ee[2, a] * m2
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _force_at(R, x, y, z, F0, F1, F2):
     """A force ``F`` applied at ``(x, y, z)`` of the ee frame: ``(F, (R p) × F)`` (robot
     axes, about the ee origin; ``R`` the upper-left 3×3 of the pose)."""
@@ -744,13 +744,13 @@ def _force_at(R, x, y, z, F0, F1, F2):
     return F0, F1, F2, r1 * F2 - r2 * F1, r2 * F0 - r0 * F2, r0 * F1 - r1 * F0
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def noise_starved(si, noise):
     """Whether the next sensor sample's noise block is used up and not drawn anew yet."""
     return (si[SI_NOISE_REFILL] >> (si[SI_NOISE_POS] // noise.shape[1])) & 1 != 0
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def waiters(si):
     """Threads waiting for the simulator's lock (read by the loop's compiled tick)."""
     return load_acquire(si, SI_WAITERS)
