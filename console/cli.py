@@ -403,6 +403,15 @@ def cmd_trial(args) -> int:
     return code
 
 
+def cmd_prepare(args) -> int:
+    """Compile the kernels and cache the phantom's fields and meshes, once after install
+    (``console/app/prepare.py``)."""
+    from .app.prepare import prepare
+
+    prepare(lambda: _load(args), args.source, args.margin)
+    return 0
+
+
 def cmd_sweep(args) -> int:
     """``sweep SPEC``, the quick form (``--anatomy ... --out``), or ``sweep report RESULTS``."""
     from .app import sweep
@@ -639,6 +648,17 @@ def build_parser() -> argparse.ArgumentParser:
                        help="who drilled, for the report's per-subject rows (default: the "
                             "scenario's name)")
     trial.set_defaults(func=cmd_trial)
+
+    prep = sub.add_parser(
+        "prepare", help="once after install: compile the kernels, cache the phantom's fields",
+        description="Compile the console's numba kernels (about a minute on 2 cores) and "
+                    "build and cache the distance fields and meshes of SOURCE, so that the "
+                    "first `vfconsole run` starts in seconds instead of compiling first.")
+    _source_args(prep, "phantom")
+    prep.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
+                      help=f"distance-field crop margin (default {DEFAULT_MARGIN_MM}, as "
+                           "`vfconsole run`)")
+    prep.set_defaults(func=cmd_prepare)
 
     sw = sub.add_parser(
         "sweep", help="many headless trials on Ray; 'sweep report RESULTS' for the report",

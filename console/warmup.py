@@ -81,11 +81,16 @@ def compile_kernels() -> None:
         console.loop.tick()
 
 
-def main() -> int:
-    compile_kernels()
+def mark_warm() -> None:
+    """Write :func:`marker_path`: the kernels of this installation are compiled."""
     path = marker_path()
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("numba kernels compiled\n")
+
+
+def main() -> int:
+    compile_kernels()
+    mark_warm()
     return 0
 
 

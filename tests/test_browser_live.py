@@ -154,18 +154,20 @@ def _hue_pixels(png: bytes, box: dict, holes: list[dict]) -> dict[str, int]:
 
 
 LINE = "distance line (amber or red)"
+FIXTURE_ARROW = "F_SDF arrow (magenta)"
+COMPLIANCE_ARROW = "F_C arrow (teal)"
 
 
-def _until_on_screen(page, least: int, hue: str) -> dict[str, int]:
-    """Counts of screenshots until ``hue`` has ``least`` pixels in the canvas, or
-    BROWSER_STEP_S (the camera's move and the frames after it take their time without a
-    GPU): the last counts."""
+def _until_on_screen(page, least: dict[str, int]) -> dict[str, int]:
+    """Counts of screenshots until every hue of ``least`` has at least that many pixels in
+    the canvas, or BROWSER_STEP_S (the camera's move and the frames after it take their time
+    without a GPU): the last counts."""
     t_end = time.monotonic() + BROWSER_STEP_S
     while True:
         box = page.locator("canvas").first.bounding_box()
         holes = [page.get_by_role("button", name="E-STOP", exact=True).bounding_box()]
         counts = _hue_pixels(page.screenshot(), box, [h for h in holes if h])
-        if counts[hue] >= least or time.monotonic() > t_end:
+        if all(counts[h] >= n for h, n in least.items()) or time.monotonic() > t_end:
             return counts
 
 
@@ -193,11 +195,12 @@ def test_distance_lines_are_on_screen_near_an_anatomy(console_process):
         press(page.get_by_role("tab", name="Live"))
         # The close view that follows the burr (surgical scale; 19° off the shaft's axis).
         press(page.get_by_role("button", name="Along the drill"))
-        counts = _until_on_screen(page, 40, LINE)
+        least = {LINE: 40, FIXTURE_ARROW: 40, COMPLIANCE_ARROW: 40}
+        counts = _until_on_screen(page, least)
         screenshot(page, "fixture_near_labyrinth.png")
     api.send("POST", "/api/hand/reset")
     api.send("POST", "/api/disable")
-    # Only the distance line is asserted on screen: the fixture's push on a burr resting on an
-    # anatomy's top points up along the vertical shaft, which hides its arrow (viser's arrows
-    # are depth-tested); the arrows' geometry is tested in tests/test_ui.py.
-    assert counts[LINE] >= 40, counts
+    # The fixture's push on a burr resting on the labyrinth's top points up the shaft: its
+    # arrow shows through the see-through shaft (scene.SHAFT_OPACITY), and F_C, equal to it
+    # here, beside it (scene.ARROW_SIDE_MM).
+    assert all(counts[h] >= n for h, n in least.items()), counts

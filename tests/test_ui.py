@@ -160,10 +160,19 @@ def test_force_arrows_scaled_in_image_frame_and_hidden_when_invalid(ui, console)
     start = snap.p_image_tip + console.params.current.burr_radius_mm * f / np.linalg.norm(f)
     assert np.allclose(p[0], start, atol=1e-4)  # from the burr's surface
     assert np.allclose(p[1], start + scene_mod.FORCE_SCALE_MM_PER_N * f, atol=1e-4)
+    # F_C equal to F_SDF (the usual case with the fixture pushing): drawn beside it, parallel,
+    # as long, never on top of it (one colour would hide the other).
+    ui.scene.update(dataclasses.replace(_snap_with_forces(console, [0, 0, -3.0], [0.3, 0, 1.0],
+                                                          [0.3, 0, 1.0]), tick=snap.tick + 1))
+    fix, comp = arrows["fixture"].points[0], arrows["compliance"].points[0]
+    assert np.allclose(comp[1] - comp[0], fix[1] - fix[0], atol=1e-5)
+    gap = comp[0] - fix[0]
+    assert abs(gap @ (fix[1] - fix[0])) < 1e-4  # sideways, not along the push
+    assert np.linalg.norm(gap) >= 2 * scene_mod.ARROW_HEAD_RADIUS_MM - 1e-4
     # An invalid tick (NaN): no arrow at all, never a zero-length one.
     nan = [np.nan] * 3
     ui.scene.update(dataclasses.replace(_snap_with_forces(console, nan, nan, [0, 0, 0]),
-                                        tick=snap.tick + 1))
+                                        tick=snap.tick + 2))
     assert not any(a.visible for a in arrows.values())
 
 

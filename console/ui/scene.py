@@ -43,6 +43,10 @@ ARROW_HEAD_RADIUS_MM = 0.9
 ARROW_HEAD_LENGTH_MM = 1.6
 #: Proximity lines: width on screen (px), drawn over the meshes.
 LINE_WIDTH_PX = 5.0
+#: Sideways shift (mm) of an arrow's start, by force key (others 0): F_C often equals F_SDF
+#: (the fixture's push is then all the compliance command holds), and two coincident arrows
+#: showed one colour, or flickered between the two. F_C is drawn beside F_SDF instead.
+ARROW_SIDE_MM = {"compliance": 2.0 * ARROW_HEAD_RADIUS_MM}
 #: Arrows shorter than this (mm) are hidden rather than drawn as a stub.
 MIN_ARROW_MM = 0.05
 #: (key, label, Snapshot attribute, colour RGB 0..255) of the force arrows: hues far apart
@@ -80,6 +84,9 @@ BURR_HALO_COLOR = (70, 70, 80)  # dark grey: no hue of the arrows' or lines' eit
 BURR_HALO_MM = 0.8
 SHAFT_COLOR = (150, 150, 160)
 SHAFT_RADIUS_MM = 0.6
+#: The shaft is see-through: the fixture's push on a burr resting on an anatomy's top points
+#: up the shaft, and an opaque shaft hid that arrow inside it.
+SHAFT_OPACITY = 0.35
 HAND_SCALE_MM = 10.0
 
 
@@ -176,6 +183,15 @@ def _same_mesh(handle, mesh) -> bool:
     v, f = handle.vertices, handle.faces
     return (v.shape == mesh.vertices.shape and f.shape == mesh.faces.shape
             and np.array_equal(v, mesh.vertices) and np.array_equal(f, mesh.faces))
+
+
+def _perpendicular(u: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to the unit vector ``u`` (3,): ``u`` × the image axis
+    least parallel to it, so the same ``u`` always gives the same side."""
+    axis = np.zeros(3)
+    axis[int(np.argmin(np.abs(u)))] = 1.0
+    w = np.cross(u, axis)
+    return w / np.linalg.norm(w)
 
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -312,7 +328,8 @@ class Scene:
                                               sections=16)
             self.shaft = scene.add_mesh_simple(
                 "/robot/ee/drill/shaft", vertices=np.asarray(shaft.vertices, np.float32),
-                faces=np.asarray(shaft.faces, np.int32), color=SHAFT_COLOR)
+                faces=np.asarray(shaft.faces, np.int32), color=SHAFT_COLOR,
+                opacity=SHAFT_OPACITY, cast_shadow=False)
         self.burr = scene.add_icosphere("/robot/ee/drill/burr", radius=self._burr_r,
                                         color=BURR_COLOR, subdivisions=3, position=tip)
         # A wireframe shell round the burr: it shows through the hand gizmo and the bone.
@@ -519,6 +536,9 @@ class Scene:
             # (a millimetre of arrow) would otherwise end inside the burr, unseen.
             pts = self._arrow_pts[key]
             pts[0, 0] = tip + (self._burr_r / length) * v
+            side = ARROW_SIDE_MM.get(key, 0.0)
+            if side:
+                pts[0, 0] += side * _perpendicular(v / length)
             pts[0, 1] = pts[0, 0] + v
             handle.points = pts
             handle.visible = True
