@@ -519,10 +519,68 @@ def test_the_loop_thread_takes_requests_and_lets_other_threads_at_the_simulator(
         waits = []
         for _ in range(5):
             k0 = loop.tick_index
-            sim.set_hand_target(sim.tip_robot() + [0.0, 0.0, -1.0])
+            sim.tip_robot()  # under the simulator's lock
             waits.append(loop.tick_index - k0)
     finally:
         thread.stop()
     assert thread.error is None
     assert max(lags) < 50, lags  # not the 1000 ticks of a call
     assert max(waits) < 50, waits
+
+
+def test_a_posted_hand_target_reaches_the_simulator_without_stopping_the_compiled_run(
+        phantom, monkeypatch):
+    """A hand dragged on the page posts tens of targets a second: each is taken up by the
+    next step or two, and none makes the loop's compiled call return for the lock (which
+    a locked call of the simulator does)."""
+    _, fields = phantom
+    sim, loop = _loop(fields)
+    p0 = sim.tip_robot()
+    let_in = []
+    let_waiters_in = loop._let_waiters_in
+    monkeypatch.setattr(loop, "_let_waiters_in",
+                        lambda timer: (let_in.append(loop.tick_index), let_waiters_in(timer)))
+    thread = LoopThread(loop)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while loop.tick_index < 200 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        lags = []
+        for i in range(20):
+            p = p0 + [0.1 * i, 0.0, -1.0]
+            k0 = loop.tick_index
+            sim.set_hand_target(p)
+            while not np.array_equal(sim._target, p) and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            lags.append(loop.tick_index - k0)
+            time.sleep(0.02)
+        posted_let_in = list(let_in)
+        sim.reset_hand()  # a locked call: the compiled run returns for it
+        while not let_in and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        thread.stop()
+    assert thread.error is None
+    assert posted_let_in == [], posted_let_in
+    assert max(lags) <= 5, lags
+    assert let_in, "the locked call never made the compiled run return (the check is void)"
+
+
+def test_a_locked_hand_change_after_a_post_wins_and_a_post_ends_a_track():
+    sim = SimulatedREMS()
+    sim.state_command("enable")
+    p = sim.tip_robot()
+    sim.set_hand_track(np.array([p + [0.0, 0.0, -1.0]] * 3))
+    sim.set_hand_target(p + [5.0, 0.0, 0.0])  # posted: ends the track at the next step
+    sim.advance(1e-3)
+    assert np.array_equal(sim._target, p + [5.0, 0.0, 0.0])
+    sim.set_hand_target(p + [6.0, 0.0, 0.0])
+    sim.set_hand_track(np.array([p + [0.0, 0.0, -2.0]] * 3))  # later, locked: it wins
+    sim.advance(1e-3)
+    assert np.array_equal(sim._target, p + [0.0, 0.0, -2.0])
+    sim.set_hand_target(p + [7.0, 0.0, 0.0])
+    sim.set_hand_target(None)  # lets go, the post before it dropped
+    sim.advance(1e-3)
+    sim.advance(1e-3)
+    assert np.allclose(sim.ground_truth_hand_force(), 0.0)

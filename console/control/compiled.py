@@ -115,6 +115,20 @@ def exchange(typingctx, arr, index, value):
 
 
 @intrinsic
+def fence(typingctx):
+    """A full memory fence (``seq_cst``): no load or store moves across it, in the compiler
+    or the CPU (a seqlock's writer between its odd count and the data, its reader between
+    the data and the second read of the count)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.fence("seq_cst")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
 def _fetch_add(typingctx, arr, index, value):
     sig = types.int64(arr, types.intp, types.int64)
 

@@ -52,10 +52,12 @@ from ..control.admittance import AdmittanceGains, admittance_step_into
 from ..control.compiled import (
     all_finite,
     atomic_add,
+    fence,
     gemv3,
     load_acquire,
     monotonic_s,
     sleep_until,
+    store_release,
     track_dependencies,
 )
 from . import kinematics as kin
@@ -95,15 +97,21 @@ _COMMANDS = {"enable": CMD_ENABLE, "disable": CMD_DISABLE, "pause": CMD_PAUSE,
 
 # Float64 scalars (sf): the robot's time (s), the damping μ, the move's duration and
 # elapsed time (s), the sensor sample's time (s), the runaway fault's speed (mm/s).
-SF_T, SF_MU, SF_MOVE_DURATION, SF_MOVE_ELAPSED, SF_CF_T, SF_RUNAWAY, SF_SIZE = 0, 1, 2, 3, 4, 5, 6
+# Then the hand target posted without the lock (robot frame, mm; :meth:`SimulatedREMS.
+# set_hand_target`, taken up by the next step).
+SF_T, SF_MU, SF_MOVE_DURATION, SF_MOVE_ELAPSED, SF_CF_T, SF_RUNAWAY = 0, 1, 2, 3, 4, 5
+SF_HAND_POST, SF_SIZE = 6, 9
 # Int64 scalars (si): operating state, homed, fault (1 + index in FAULT_KINDS, 0 none), a
 # hand target set, a servo_cv twist in force, a move in progress, the sensor sample's valid
 # and saturated flags, the step count (seq) and the count the last measured_cf saw, the
 # noise rows used (mod the ring) and the blocks to refill (bit b: block b), the hand track's
-# length and position, threads waiting for the lock, teleports so far (``pose_epoch``).
+# length and position, threads waiting for the lock, teleports so far (``pose_epoch``), the
+# posted hand target's count (odd while it is written) and the count the steps took up.
 SI_STATE, SI_HOMED, SI_FAULT, SI_HAS_TARGET, SI_TWIST, SI_MOVE = 0, 1, 2, 3, 4, 5
 SI_CF_VALID, SI_CF_SATURATED, SI_SEQ, SI_SEEN, SI_NOISE_POS, SI_NOISE_REFILL = 6, 7, 8, 9, 10, 11
-SI_TRACK_LEN, SI_TRACK_POS, SI_WAITERS, SI_EPOCH, SI_SIZE = 12, 13, 14, 15, 16
+SI_TRACK_LEN, SI_TRACK_POS, SI_WAITERS, SI_EPOCH, SI_HAND_POSTS, SI_HAND_TAKEN = (
+    12, 13, 14, 15, 16, 17)
+SI_SIZE = 18
 _F_FREEZE, _F_NAN, _F_DROPOUT, _F_SATURATE, _F_OVERRUN, _F_RUNAWAY = 1, 2, 3, 4, 5, 6
 
 
@@ -167,6 +175,7 @@ class SimulatedREMS:
         self._pack()
         self._lock = threading.Lock()
         self._data = threading.Condition(self._lock)
+        self._posting = threading.Lock()  # writers of the hand post (see set_hand_target)
         sim_refresh(*self.kernel_args)  # pose and the sensor's true load at the initial q
 
     def _pack(self) -> None:
@@ -229,14 +238,26 @@ class SimulatedREMS:
     # ------------------------------------------------------------------ the hand
     def set_hand_target(self, p_robot: np.ndarray | None) -> None:
         """Where the virtual hand pulls the burr to (robot frame, mm); None lets go. Ends
-        a hand track."""
-        with self._access():
-            self.si[SI_TRACK_LEN] = 0
-            if p_robot is None:
+        a hand track.
+
+        A target is *posted*, not written under the lock: the next step takes it up
+        (:func:`_take_hand_post`), so a hand dragged on the page (tens of targets a second)
+        never makes the loop's compiled tick return to Python for the lock, and wait for the
+        GIL there (docs/architecture.md, what crosses between threads)."""
+        if p_robot is None:
+            with self._access(), self._posting:
+                self._drop_hand_post()
+                self.si[SI_TRACK_LEN] = 0
                 self.si[SI_HAS_TARGET] = 0
-            else:
-                self._target[:] = np.asarray(p_robot, dtype=np.float64).reshape(3)
-                self.si[SI_HAS_TARGET] = 1
+            return
+        p = np.asarray(p_robot, dtype=np.float64).reshape(3)
+        with self._posting:  # one writer at a time (the API's and the UI's threads)
+            post_hand_target(self.sf, self.si, float(p[0]), float(p[1]), float(p[2]))
+
+    def _drop_hand_post(self) -> None:
+        """A target posted and not yet taken up is dropped (the simulator's lock and
+        :attr:`_posting` held): the locked change that follows comes later, and wins."""
+        self.si[SI_HAND_TAKEN] = self.si[SI_HAND_POSTS]
 
     def set_hand_track(self, targets_robot: np.ndarray) -> None:
         """A scripted hand: the target of each of the next steps, (N, 3) robot frame mm
@@ -245,7 +266,8 @@ class SimulatedREMS:
         if track.ndim != 2 or track.shape[1] != 3 or len(track) == 0 or \
                 not np.all(np.isfinite(track)):
             raise ValueError("set_hand_track: a finite (N, 3) array of targets, N ≥ 1")
-        with self._access():
+        with self._access(), self._posting:
+            self._drop_hand_post()
             self._track = track
             self._pack()
             self.si[SI_TRACK_LEN] = len(track)
@@ -253,7 +275,8 @@ class SimulatedREMS:
 
     def reset_hand(self) -> None:
         """Put the hand target on the burr (no pull)."""
-        with self._access():
+        with self._access(), self._posting:
+            self._drop_hand_post()
             self.si[SI_TRACK_LEN] = 0
             self._target[:] = self._T_tip[:3, 3]
             self.si[SI_HAS_TARGET] = 1
@@ -486,6 +509,42 @@ def sim_servo_cv(si, twist, v):
         si[SI_TWIST] = 0
 
 
+@njit(cache=True)
+def post_hand_target(sf, si, x, y, z):
+    """Post the hand target (x, y, z) robot frame mm for the next step, without the lock: a
+    seqlock's writer (the count odd while the three values are written, even again after).
+    One writer at a time (the caller's lock)."""
+    n = si[SI_HAND_POSTS] + 1
+    store_release(si, SI_HAND_POSTS, n)
+    fence()
+    sf[SF_HAND_POST] = x
+    sf[SF_HAND_POST + 1] = y
+    sf[SF_HAND_POST + 2] = z
+    store_release(si, SI_HAND_POSTS, n + 1)
+
+
+@njit(cache=True, nogil=True)
+def _take_hand_post(sf, si, target):
+    """At a step's start: a hand target posted since the last one taken becomes the target
+    (and ends a hand track). One being written, or rewritten while read, is taken up by a
+    later step instead (a seqlock's reader)."""
+    n = load_acquire(si, SI_HAND_POSTS)
+    if n == si[SI_HAND_TAKEN] or n & 1:
+        return
+    x = sf[SF_HAND_POST]
+    y = sf[SF_HAND_POST + 1]
+    z = sf[SF_HAND_POST + 2]
+    fence()
+    if load_acquire(si, SI_HAND_POSTS) != n:
+        return
+    target[0] = x
+    target[1] = y
+    target[2] = z
+    si[SI_HAS_TARGET] = 1
+    si[SI_TRACK_LEN] = 0
+    si[SI_HAND_TAKEN] = n
+
+
 @njit(cache=True, nogil=True)
 def sim_advance(sf, si, q, qdot, q_new, qdot_new, kp, G, qdot_max, q_min, q_max, target,
                 hand_k, load, T_tip, J, f_hand, true_ee, w, f_c, twist, T_ee, p_ee_tip, bias,
@@ -497,6 +556,7 @@ def sim_advance(sf, si, q, qdot, q_new, qdot_new, kp, G, qdot_max, q_min, q_max,
     fail put the robot in FAULT)."""
     if si[SI_FAULT] == _F_OVERRUN:
         sleep_until(monotonic_s() + OVERRUN_STALL_S)  # makes a real-time loop late
+    _take_hand_post(sf, si, target)
     n = si[SI_TRACK_LEN]
     if n > 0:
         k = min(si[SI_TRACK_POS], n - 1)
@@ -537,6 +597,7 @@ def sim_refresh(sf, si, q, qdot, q_new, qdot_new, kp, G, qdot_max, q_min, q_max,
                 srange, noise, cf, move_q, track, T_scratch):
     """Pose, Jacobian, hand force and a sensor sample at the current ``q`` (no motion, the
     clock kept): construction and ``teleport``."""
+    _take_hand_post(sf, si, target)
     _sim_step(q, qdot, kp, G, sf[SF_MU], qdot_max, q_min, q_max, 0.0, target,
               si[SI_HAS_TARGET] != 0, hand_k, False, True, f_c, load, T_tip, J, f_hand,
               true_ee, q_new, qdot_new, w, T_scratch, 0.0)
