@@ -592,3 +592,26 @@ def test_process_solver_refusal_as_inline_and_refuse_while_solving(tmp_path, pro
         wiz.accept()
     wiz.retry()
     assert step.state is StepState.COLLECTING and not step.solving
+
+
+def test_an_idle_wizard_does_not_read_the_robot_each_tick(tmp_path, monkeypatch):
+    """The UI ticks the wizard at 30 Hz whether or not a calibration runs: idle, a tick
+    reads nothing (the read takes the simulator's lock, which made the loop's compiled run
+    return to Python); a started step reads the clock at its start and at every tick."""
+    world = World(tmp_path)
+    wiz = world.wizard()
+    reads = []
+    measured_cp = world.robot.measured_cp
+    monkeypatch.setattr(world.robot, "measured_cp", lambda: (reads.append(1), measured_cp())[1])
+    for _ in range(10):
+        world.robot.advance(DT)
+        wiz.step()
+    assert reads == [] and wiz.current.state is StepState.IDLE
+    world.robot.advance(DT)
+    wiz.current.start()
+    assert len(reads) == 1  # the start's own time, read then (not a stale tick's)
+    start_t = wiz._now()
+    assert start_t == pytest.approx(float(measured_cp().t_s))
+    for _ in range(3):
+        world.tick(wiz)
+    assert len(reads) >= 4  # each collecting tick reads the clock (the step may read more)

@@ -94,6 +94,7 @@ class CalibrationWizard:
             _STEP_CLASSES[n](self, getattr(self.settings, n)) for n in steps)
         self._index = 0
         self._last_now = 0.0
+        self._now_fresh = False  # _last_now is the last collecting tick's clock
         self._verified = False
 
     # ------------------------------------------------------------ navigation
@@ -147,16 +148,26 @@ class CalibrationWizard:
                 and self.store.calibration_set().complete)
 
     def _now(self) -> float:
+        """The robot's clock (s): the last collecting tick's, else read now."""
+        if not self._now_fresh:
+            self._last_now = float(self.robot.measured_cp().t_s)
         return self._last_now
 
     # ------------------------------------------------------------ driving
     def step(self, now_s: float | None = None) -> None:
         """Advance the current step by one tick. ``now_s``: the time (s) on the robot's
-        clock; default the robot's latest ``measured_cp().t_s``."""
+        clock; default the robot's latest ``measured_cp().t_s``, read only while a step
+        collects: the read takes the simulator's lock, and the UI ticks the wizard at 30 Hz
+        whether or not a calibration runs (each lock made the loop's compiled run return to
+        Python, where it waited for the GIL; docs/architecture.md)."""
+        cur = self.current
         if now_s is None:
+            if cur is None or cur.state is not StepState.COLLECTING:
+                self._now_fresh = False
+                return
             now_s = float(self.robot.measured_cp().t_s)
         self._last_now = float(now_s)
-        cur = self.current
+        self._now_fresh = True
         if cur is not None:
             cur.update(self._last_now)
 
