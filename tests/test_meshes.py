@@ -32,13 +32,17 @@ def _T(M3, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 
 # Voxel axes: isotropic; mirrored (RAS permuted to LPS: det < 0); anisotropic; oblique and
-# sheared with a mirror.
+# sheared with a mirror; a 25° gantry tilt (k axis leaning towards j). Marching cubes runs in
+# index space and its vertices are mapped through the whole affine, so shear is exact.
 GRIDS = {
     "iso": _T(np.diag([0.4, 0.4, 0.4]), (-7.0, 3.0, 1.0)),
     "mirrored": _T(np.diag([-0.4, -0.4, 0.4]), (7.0, -5.0, 0.0)),
     "anisotropic": _T(np.diag([0.3, 0.45, 0.6]), (2.0, 2.0, -9.0)),
     "oblique_mirrored": _T(_rot((1, 2, 3), 25) @ np.diag([0.35, 0.4, -0.5])
                            @ np.array([[1, 0.1, 0], [0, 1, 0], [0, 0, 1]]), (1.0, 2.0, 3.0)),
+    "gantry_tilt_25": _T(np.array([[1, 0, 0], [0, 1, math.sin(math.radians(25))],
+                                   [0, 0, math.cos(math.radians(25))]])
+                         @ np.diag([0.35, 0.4, 0.5]), (-1.0, 0.5, 2.0)),
 }
 
 

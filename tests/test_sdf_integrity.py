@@ -22,6 +22,7 @@ from console.anatomy.sdf import (
     check_covers_critical,
     load_or_build,
     manifest,
+    shear_deg,
 )
 from console.anatomy.segmentation import Segment, Segmentation
 
@@ -226,16 +227,25 @@ def _sheared(seg: Segmentation, k: float) -> Segmentation:
     return Segmentation(seg.layers, seg.segments, T)
 
 
-def test_a_sheared_grid_is_refused_naming_the_angle():
+def test_a_sheared_grid_is_built_on_an_orthogonal_grid_and_stored_verified(tmp_path):
+    """A sheared segmentation is not refused: its fields are built on an orthogonal grid
+    (tests/test_sdf_sheared.py checks them against the truth), which is what is stored, so
+    the loader's checks pass; a shear within rounding keeps the segmentation's own grid."""
     seg = two_balls()
-    with pytest.raises(SDFError, match=r"5\.71° from orthogonal .*Resample"):
-        build_sdf(_sheared(seg, 0.1), margin_mm=2.0, progress=False)
-    build_sdf(_sheared(seg, 1e-4), margin_mm=2.0, progress=False)  # 0.006°: rounding, accepted
+    fields = build_sdf(_sheared(seg, 0.1), margin_mm=2.0, progress=False)
+    assert fields.info["resampled"]["source_shear_deg"] == pytest.approx(5.71, abs=0.01)
+    assert shear_deg(fields.T_image_ijk) < 1e-9
+    again = SDFSet.load(fields.save(tmp_path / "f"))
+    np.testing.assert_array_equal(np.asarray(again.data), fields.data)
+    tiny = build_sdf(_sheared(seg, 1e-4), margin_mm=2.0, progress=False)  # 0.006°: rounding
+    assert "resampled" not in tiny.info
+    np.testing.assert_array_equal(tiny.T_image_ijk, _sheared(seg, 1e-4).T_image_ijk)
 
 
 def test_stored_fields_on_a_sheared_grid_are_refused(folder):
+    """Stored fields are always on an orthogonal grid: a sheared one is damage."""
     meta = _meta(folder)
     meta["T_image_ijk"][0][1] = 0.02  # 5.7° on the 0.2 mm grid
     _write_meta(folder, meta)
-    with pytest.raises(SDFError, match="from orthogonal"):
+    with pytest.raises(SDFError, match=r"5\.71° from orthogonal.*damaged.*rebuild"):
         SDFSet.load(folder)

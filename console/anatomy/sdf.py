@@ -535,11 +535,18 @@ def plane_spacing(T_image_ijk: np.ndarray) -> np.ndarray:
     return 1.0 / np.linalg.norm(Minv, axis=1)
 
 
-#: Largest angle (degrees) by which two image axes may miss 90° for the fields to be built or
-#: loaded: the distance transform treats the grid as orthogonal (anisotropic spacing, any
-#: rotation); on a sheared grid (a gantry-tilted CT) its distances came out 2.5–4.8 mm too
-#: large, the unsafe side (docs/safety.md). 0.05° moves a point 0.1 mm over a 115 mm grid.
+#: Largest angle (degrees) by which two image axes may miss 90° for the distance transform to
+#: run on the segmentation's own grid: it treats the index axes as orthogonal (anisotropic
+#: spacing, any rotation), and on a sheared grid (a gantry-tilted CT) its distances came out
+#: 2.5–4.8 mm too large, the unsafe side. 0.05° moves a point 0.1 mm over a 115 mm grid.
+#: Beyond it the build resamples each anatomy onto an orthogonal grid (:func:`orthogonal_grid`,
+#: docs/distance-fields.md "Sheared grids"); a *stored* field's grid is always orthogonal,
+#: so a stored one sheared beyond it is refused at load.
 MAX_SHEAR_DEG = 0.05
+#: Version of the resampling of sheared segmentations: part of the cache key of fields built
+#: through it (fields once built directly on a sheared grid, with the wrong distances, had the
+#: same key as the resampled ones would have without it). Bump when the resampling changes.
+RESAMPLE_VERSION = 1
 
 
 def shear_deg(T_image_ijk) -> float:
@@ -551,14 +558,74 @@ def shear_deg(T_image_ijk) -> float:
 
 
 def check_orthogonal(T_image_ijk, where: str) -> None:
-    """SDFError naming ``where`` when the grid is sheared beyond :data:`MAX_SHEAR_DEG`."""
+    """SDFError naming ``where`` when a stored field's grid is sheared beyond
+    :data:`MAX_SHEAR_DEG`: the build only ever stores orthogonal grids (a sheared
+    segmentation is resampled), and the query's feature level measures distances with
+    per-axis spacing, which is only right on an orthogonal grid."""
     angle = shear_deg(T_image_ijk)
     if angle > MAX_SHEAR_DEG:
         raise SDFError(
-            f"{where}: the image grid's axes are {angle:.2f}° from orthogonal (a gantry-tilted "
-            "or sheared scan); the distance fields need an orthogonal grid. Resample the "
-            "image onto one (3D Slicer: Resample Scalar/Vector/DWI Volume, or harden the "
-            "transform onto an orthogonal reference volume) and segment on that")
+            f"{where}: the stored field's grid axes are {angle:.2f}° from orthogonal; fields "
+            "are always stored on an orthogonal grid (a sheared, gantry-tilted segmentation "
+            "is resampled when they are built), so this folder is damaged or was written by "
+            "another program; rebuild the fields")
+
+
+def needs_resampling(T_image_ijk) -> bool:
+    """True when a segmentation grid is sheared beyond :data:`MAX_SHEAR_DEG`: its fields are
+    built on an orthogonal grid (:func:`orthogonal_grid`)."""
+    return shear_deg(T_image_ijk) > MAX_SHEAR_DEG
+
+
+@dataclass(frozen=True)
+class OrthogonalGrid:
+    """The orthogonal grid a sheared segmentation's fields are built on (docs/distance-fields.md
+    "Sheared grids").
+
+    Attributes:
+        T_image_ijk: 4×4, this grid's voxel index → image (LPS mm); its axes are the
+            orthonormal frame ``Q`` of the segmentation's direction matrix (``A = Q·R``, QR
+            with R's diagonal positive: axis 0 along the segmentation's i axis, axis 1 in its
+            i–j plane) times the isotropic ``spacing_mm``.
+        T_src_ijk: 4×4, this grid's voxel index → the segmentation's voxel index
+            (``T_image_ijk(seg)⁻¹ · T_image_ijk``).
+        shape: (3,) voxels along each axis: the bounding box of the segmentation's voxel cells.
+        spacing_mm: the isotropic spacing (mm): the smallest distance between neighbouring
+            index planes of the segmentation's grid, so never coarser than its finest axis.
+        shear_deg: the segmentation grid's shear (:func:`shear_deg`).
+    """
+
+    T_image_ijk: np.ndarray
+    T_src_ijk: np.ndarray
+    shape: tuple[int, int, int]
+    spacing_mm: float
+    shear_deg: float
+
+
+def orthogonal_grid(T_image_src, shape_src) -> OrthogonalGrid:
+    """The orthogonal grid covering a (sheared) segmentation grid: ``T_image_src`` (4×4,
+    its voxel index → image mm) of ``shape_src`` (3,) voxels. See :class:`OrthogonalGrid`."""
+    T_image_src = np.asarray(T_image_src, np.float64)
+    A = T_image_src[:3, :3]
+    Q, R = np.linalg.qr(A)
+    Q = Q * np.where(np.diag(R) < 0, -1.0, 1.0)  # column i of Q along A's i-th axis, not against
+    # The spacing: the smallest index-plane distance (≤ every axis's spacing). With it, every
+    # line of this grid's voxel centres along an axis meets each layer of the segmentation's
+    # cells, so a one-voxel-thin structure does not fall between the centres.
+    g = float(plane_spacing(T_image_src).min())
+    # Corners of the segmentation's voxel cells (index −0.5 .. n − 0.5) in the rotated frame
+    # w = Qᵀ p (mm): this grid's cells tile their bounding box.
+    n = np.asarray(shape_src, np.float64)
+    corners = np.array([[x, y, z] for x in (-0.5, n[0] - 0.5) for y in (-0.5, n[1] - 0.5)
+                        for z in (-0.5, n[2] - 0.5)])
+    w = (corners @ A.T + T_image_src[:3, 3]) @ Q
+    w_lo, w_hi = w.min(axis=0), w.max(axis=0)
+    shape = tuple(int(v) for v in np.maximum(np.ceil((w_hi - w_lo) / g - 1e-9), 1))
+    T = np.eye(4)
+    T[:3, :3] = Q * g
+    T[:3, 3] = Q @ (w_lo + 0.5 * g)  # the centre of voxel 0: half a voxel in from the corner
+    return OrthogonalGrid(T, np.linalg.inv(T_image_src) @ T, shape, g,  # type: ignore[arg-type]
+                          shear_deg(T_image_src))
 
 
 def coarse_stride(spacing_mm) -> int:
@@ -571,10 +638,17 @@ def coarse_stride(spacing_mm) -> int:
 
 
 def build_params_hash(seg_hash: str, names: list[str], margin_mm: float,
-                      band_mm: float = DEFAULT_BAND_MM, stride: int | None = None) -> str:
-    """Cache key of a build: segmentation content, chosen anatomies, margin, band, format."""
-    key = json.dumps([seg_hash, names, round(float(margin_mm), 6), round(float(band_mm), 6),
-                      stride, FORMAT_VERSION])
+                      band_mm: float = DEFAULT_BAND_MM, stride: int | None = None,
+                      resampled: bool = False) -> str:
+    """Cache key of a build: segmentation content, chosen anatomies, margin, band, format, and
+    for a sheared segmentation (``resampled``, :func:`needs_resampling`) the resampling's
+    version. An orthogonal grid's key is what it was before resampling existed: its fields
+    are unchanged."""
+    parts = [seg_hash, names, round(float(margin_mm), 6), round(float(band_mm), 6), stride,
+             FORMAT_VERSION]
+    if resampled:
+        parts.append(["resampled", RESAMPLE_VERSION])
+    key = json.dumps(parts)
     return hashlib.blake2b(key.encode(), digest_size=16).hexdigest()
 
 
@@ -607,29 +681,48 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         seg.segment(n)  # KeyError with the list of names
     if not names:
         raise SDFError(f"{seg.source}: no critical anatomies to build fields for")
-    check_orthogonal(seg.T_image_ijk, str(seg.source))
-    spacing = seg.spacing_mm
     if stride is not None and int(stride) not in (1, 2, 4):
         raise SDFError(f"coarse stride {stride!r}: must be 1, 2 or 4")
-    stats = {s.name: s for s in seg.stats(names)}
-    gaps = plane_spacing(seg.T_image_ijk)
+    # The grid the fields are built on: the segmentation's own when it is orthogonal (any
+    # rotation and spacing), else an orthogonal grid in image space onto which each anatomy's
+    # crop is resampled (docs/distance-fields.md "Sheared grids"): the distance transform
+    # assumes orthogonal axes.
+    grid = orthogonal_grid(seg.T_image_ijk, seg.shape) if needs_resampling(seg.T_image_ijk) \
+        else None
+    if grid is None:
+        T_field, grid_shape, spacing = seg.T_image_ijk, seg.shape, seg.spacing_mm
+        stats = {s.name: s for s in seg.stats(names)}
+        bboxes = {n: stats[n].bbox_ijk for n in names}
+        t0 = time.perf_counter()
+
+        def crop_mask(name, start, stop):
+            return _crop_mask(seg, name, start, stop)
+    else:
+        T_field, grid_shape = grid.T_image_ijk, grid.shape
+        spacing = np.full(3, grid.spacing_mm)
+        t0 = time.perf_counter()  # the resampling is part of the build
+        bboxes = {n: _resampled_bbox(seg, n, grid) for n in names}
+
+        def crop_mask(name, start, stop):
+            return _resampled_mask(seg, name, grid, start, stop)
+    gaps = plane_spacing(T_field)
     pad = np.ceil(margin_mm / gaps).astype(np.int64) + 1
-    t0 = time.perf_counter()
     boxes = {}
     for name in names:
-        st = stats[name]
-        if st.voxels == 0:
+        if bboxes[name] is None:
             raise SDFError(f"{seg.source}: segment {name!r} is empty; it has no distance field")
-        lo, hi = np.array(st.bbox_ijk[0]), np.array(st.bbox_ijk[1])
+        lo, hi = np.array(bboxes[name][0]), np.array(bboxes[name][1])
         # Crop to bbox + margin, but not beyond one voxel outside the scanned grid: nothing
         # is known out there, and a structure cut by the grid edge ends at that voxel.
         start = np.maximum(lo - pad, -1)
-        stop = np.minimum(hi + pad + 1, np.asarray(seg.shape) + 1)
+        stop = np.minimum(hi + pad + 1, np.asarray(grid_shape) + 1)
         boxes[name] = (lo, hi, start, stop)
+    if grid is not None:
+        _check_resampled_fits(seg, grid, boxes)
     if stride is not None:
         k = int(stride)
     else:
-        small = int(np.prod(seg.shape)) <= ONE_LEVEL_MAX_VOXELS
+        small = int(np.prod(grid_shape)) <= ONE_LEVEL_MAX_VOXELS
         k = 1 if small else coarse_stride(spacing)
     diag = k * float(np.linalg.norm(spacing))
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
@@ -637,7 +730,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
                        f"{diag:.3f} mm (stride {k}), or interiors would not be exact")
     with _small_pages():
         data, bricks, imeta, fmeta, timings, levels = _build_all(
-            seg, names, boxes, spacing, k, band_mm, progress)
+            crop_mask, names, boxes, spacing, k, band_mm, progress)
     build_s = round(time.perf_counter() - t0, 4)
     by_name = {s.name: s for s in seg.segments}
     info = {
@@ -649,9 +742,16 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         "build_s": build_s, "per_anatomy_s": timings, "work": levels,
         "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    if grid is not None:
+        info["resampled"] = {
+            "version": RESAMPLE_VERSION, "source_shear_deg": round(grid.shear_deg, 4),
+            "source_spacing_mm": seg.spacing_mm.tolist(), "source_shape": list(seg.shape),
+            "source_T_image_ijk": seg.T_image_ijk.tolist(), "grid_shape": list(grid.shape),
+            "spacing_mm": grid.spacing_mm,
+        }
     return SDFSet(
         names=tuple(names), labels=tuple(by_name[n].label for n in names),
-        colors=tuple(by_name[n].color for n in names), T_image_ijk=seg.T_image_ijk,
+        colors=tuple(by_name[n].color for n in names), T_image_ijk=T_field,
         data=data, bricks=bricks, imeta=np.asarray(imeta, np.int64).reshape(-1, _IMETA_COLS),
         fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
         margin_mm=float(margin_mm), info=info,
@@ -714,8 +814,11 @@ def _small_pages():
                 _set_hugepage_advice(_pages_saved)
 
 
-def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
-    """Every anatomy's two levels, laid out in the flat arrays (see :class:`SDFSet`)."""
+def _build_all(crop_mask, names, boxes, spacing, k, band_mm, progress):
+    """Every anatomy's two levels, laid out in the flat arrays (see :class:`SDFSet`).
+
+    ``crop_mask(name, start, stop)``: the anatomy's boolean mask on the field grid's index box
+    [start, stop), False beyond the scanned grid."""
     scratch = Scratch()
     parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
     # The int32 array's layout is known before the build (per anatomy with two levels its
@@ -740,8 +843,8 @@ def _build_all(seg, names, boxes, spacing, k, band_mm, progress):
             feats = bricks[off_f:off_f + int(np.prod(mf))].reshape(tuple(mf))
         else:
             off_f, table, feats = off_b, None, None
-        one = _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch, table,
-                         feats)
+        one = _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm, scratch,
+                         table, feats)
         timings[name] = round(time.perf_counter() - t, 4)
         coarse, pool = one["coarse"], one["pool"]
         npool = 0 if pool is None else len(pool)
@@ -783,7 +886,7 @@ def feature_shape(n, k: int) -> np.ndarray:
     return np.maximum.reduce([(n - 2) // kf + 2, (k // kf) * (m - 1) + 1, np.full(3, 3)])
 
 
-def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch, table,
+def _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm, scratch, table,
                features) -> dict:
     """Both levels of one anatomy on the crop [start, stop) (see the module docstring); with
     two levels, its brick table and feature lattice are written into ``table`` and
@@ -794,7 +897,7 @@ def _build_one(seg, name, lo, hi, start, stop, spacing, k, band_mm, scratch, tab
     # features all lie in it, and so do the inside transform's nearest features of every
     # inside voxel (everything outside it is a feature of that transform).
     box_lo, box_hi = lo - 1 - start, hi + 2 - start
-    mask = np.ascontiguousarray(_crop_mask(seg, name, lo - 1, hi + 2))
+    mask = np.ascontiguousarray(crop_mask(name, lo - 1, hi + 2))
     m = (n - 2) // k + 2  # coarse nodes at 0, k, .., (m−1)k ≥ n−1: the last cell covers the end
     if k > 1:
         # The feature level: the nearest inside voxel of every kf-th voxel, and with it the
@@ -1088,6 +1191,88 @@ def _or_equal(layer, label, out):
                     out[i, j, k] = True
 
 
+def _resampled_mask(seg: Segmentation, name: str, grid: OrthogonalGrid, start: np.ndarray,
+                    stop: np.ndarray) -> np.ndarray:
+    """Mask of ``name`` on the index box [start, stop) of the orthogonal ``grid`` (C order):
+    a voxel centre of ``grid`` takes the label of the segmentation voxel whose cell holds it
+    (nearest neighbour on the label: the segmentation's mask, not a blurred one), False
+    where it lies outside the segmentation's grid."""
+    start = np.asarray(start, np.int64)
+    mask = np.zeros(tuple(int(v) for v in np.asarray(stop) - start), np.bool_)
+    M = np.ascontiguousarray(grid.T_src_ijk[:3, :])
+    seg_def = seg.segment(name)
+    for L in seg_def.layers:
+        _or_resampled(seg.layers[L], seg_def.label, M, start, mask)
+    return mask
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _or_resampled(layer, label, M, start, out):
+    """out[i, j, l] |= layer[n] == label, n the segmentation voxel whose cell holds the
+    centre of grid voxel start + (i, j, l): n = floor(M·(ijk, 1) + 1/2), M = T_src_ijk[:3]
+    (3×4); nothing where n is outside ``layer``."""
+    n0, n1, n2 = out.shape
+    s0, s1, s2 = layer.shape
+    for i in prange(n0):
+        x = float(start[0] + i)
+        for j in range(n1):
+            y = float(start[1] + j)
+            b0 = M[0, 0] * x + M[0, 1] * y + M[0, 3] + 0.5
+            b1 = M[1, 0] * x + M[1, 1] * y + M[1, 3] + 0.5
+            b2 = M[2, 0] * x + M[2, 1] * y + M[2, 3] + 0.5
+            for l_ in range(n2):
+                z = float(start[2] + l_)
+                u = math.floor(b0 + M[0, 2] * z)
+                v = math.floor(b1 + M[1, 2] * z)
+                w = math.floor(b2 + M[2, 2] * z)
+                if 0 <= u < s0 and 0 <= v < s1 and 0 <= w < s2 and layer[u, v, w] == label:
+                    out[i, j, l_] = True
+
+
+def _resampled_bbox(seg: Segmentation, name: str, grid: OrthogonalGrid):
+    """Inclusive index box ``((lo), (hi))`` of ``name``'s voxels on the orthogonal ``grid``
+    (:func:`_resampled_mask`), or None when none of its voxel centres falls in the segment."""
+    st = seg.stats([name])[0]
+    if st.voxels == 0:
+        return None
+    # The grid voxel centres that can fall in the segment lie in the image of its voxel box's
+    # cells: their corners mapped to this grid's index space bound them.
+    lo, hi = np.asarray(st.bbox_ijk[0]) - 0.5, np.asarray(st.bbox_ijk[1]) + 0.5
+    corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    u = (np.linalg.inv(grid.T_src_ijk) @ corners.T)[:3].T
+    a = np.maximum(np.floor(u.min(axis=0)).astype(np.int64), 0)
+    b = np.minimum(np.ceil(u.max(axis=0)).astype(np.int64) + 1, np.asarray(grid.shape))
+    mask = _resampled_mask(seg, name, grid, a, b)
+    hit = [np.flatnonzero(mask.any(axis=tuple(d for d in range(3) if d != ax)))
+           for ax in range(3)]
+    if any(h.size == 0 for h in hit):  # cells thinner than the grid's spacing everywhere
+        raise SDFError(f"{seg.source}: segment {name!r} ({st.voxels} voxels) holds no voxel "
+                       f"centre of the orthogonal {grid.spacing_mm:.3f} mm grid its sheared "
+                       "grid is resampled onto; it has no distance field")
+    return (tuple(int(a[d] + hit[d][0]) for d in range(3)),
+            tuple(int(a[d] + hit[d][-1]) for d in range(3)))
+
+
+def _check_resampled_fits(seg: Segmentation, grid: OrthogonalGrid, boxes: dict) -> None:
+    """SDFError before allocating when the resampled crops would not fit in memory, naming the
+    segmentation, the grid, the need and what is available (as the phantom's check does):
+    the build holds one crop's scratch at a time (``BYTES_PER_VOXEL`` per voxel, measured on
+    the phantom's whole build) and keeps every crop's int16 field (2 B per voxel at most)."""
+    from .phantom import BYTES_PER_VOXEL, available_memory_bytes
+
+    crops = [int(np.prod(stop - start)) for _, _, start, stop in boxes.values()]
+    need = max(crops) * BYTES_PER_VOXEL + 2 * sum(crops)
+    available = available_memory_bytes()
+    if available is not None and need > available:
+        raise SDFError(
+            f"{seg.source}: the sheared grid ({grid.shear_deg:.2f}° from orthogonal) is "
+            f"resampled onto an orthogonal {grid.spacing_mm:.3f} mm grid; its crops "
+            f"({sum(crops) / 1e6:.0f} M voxels, the largest {max(crops) / 1e6:.0f} M) need "
+            f"about {need / 1e9:.1f} GB to build, this machine has {available / 1e9:.1f} GB "
+            "available: use a smaller margin or fewer anatomies")
+
+
 def _progress(names, enabled):
     if enabled is None:
         enabled = sys.stderr.isatty()
@@ -1181,7 +1366,8 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
     """
     names = seg.critical_names() if critical is None else list(critical)
     seg_hash = seg.content_hash()
-    key = build_params_hash(seg_hash, names, margin_mm, band_mm, stride)
+    key = build_params_hash(seg_hash, names, margin_mm, band_mm, stride,
+                            resampled=needs_resampling(seg.T_image_ijk))
     folder = (cache or cache_dir()) / key
     if folder.parent.is_dir():
         _remove_leftovers(folder.parent)

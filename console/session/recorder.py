@@ -194,7 +194,8 @@ def session_meta(*, seg=None, fields=None, params=None, calibration: dict | None
         meta["sdf"] = {
             "names": names, "margin_mm": float(fields.margin_mm),
             "build_params_hash": fields.info.get("cache_key") or (
-                build_params_hash(seg_hash, names, fields.margin_mm) if seg_hash else None),
+                build_params_hash(seg_hash, names, fields.margin_mm,
+                                  resampled="resampled" in fields.info) if seg_hash else None),
             "info": fields.info,
         }
     if params is not None:

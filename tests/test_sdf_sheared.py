@@ -1,0 +1,289 @@
+"""Distance fields of a sheared (gantry-tilted) segmentation grid (docs/distance-fields.md,
+"Sheared grids"): built on an orthogonal grid in image space, and compared with the
+analytic truth; an orthogonal grid's fields unchanged.
+
+Error bounds asserted (analytic shapes voxelised at voxel centres on a grid whose axes miss
+90° by 5°, 15° or 25°, anisotropic 0.2/0.25/0.3 mm spacing; every point in the crop with
+|true SDF| ≤ 10 mm):
+
+* distance: |SDF − true| ≤ r_src + g/2 + 0.01 mm, where r_src is half the longest diagonal of
+  the source voxel (the sheared cell; the binary mask's own limit, as tests/test_sdf.py asserts
+  for oblique grids) and g the resampled grid's spacing: a resampled voxel takes the label at
+  its centre, so its face, where the new mask's surface lies, is up to g/2 beyond the point
+  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.29 mm (bound 0.37), p99 ≤ 0.26 mm
+  (r_src 0.23–0.26 mm).
+  (The median error outside a sphere is −0.12 mm, −0.06 mm on an orthogonal grid of the same
+  spacing: the distance from outside reaches the outermost corners of the voxel cells, which
+  are longer on the sheared grid and stand out again on the resampled one. The safe side.)
+* direction (outside the shapes, 1–10 mm out: these shapes are convex, so no medial-axis
+  ridge is there to exclude; inside the sphere beyond 1 mm from its centre): median ≤ 5° and
+  p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 4.7°,
+  p95 ≤ 11.5°).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from console.anatomy import phantom as phantom_module
+from console.anatomy.sdf import (
+    MAX_SHEAR_DEG,
+    RESAMPLE_VERSION,
+    SDFError,
+    SDFSet,
+    _resampled_mask,
+    build_params_hash,
+    build_sdf,
+    load_or_build,
+    orthogonal_grid,
+    shear_deg,
+)
+from console.anatomy.segmentation import Segment, Segmentation
+from console.frames import axis_angle_to_matrix
+
+SPACING = np.array([0.2, 0.25, 0.3])
+ROTATION = axis_angle_to_matrix(np.array([1.0, 2.0, 0.5]), np.radians(25.0))
+
+
+def sheared_T(shape, theta_deg, spacing=SPACING, general=False):
+    """T_image_ijk (4×4) of a grid of ``shape`` centred at the image origin whose k axis leans
+    ``theta_deg`` towards its j axis (a gantry tilt); ``general``: its j axis leans θ/2
+    towards i too, and the whole grid is rotated (every pair of axes off 90°)."""
+    t = np.radians(theta_deg)
+    D = np.eye(3)
+    D[:, 2] = [0.0, np.sin(t), np.cos(t)]
+    R = np.eye(3)
+    if general:
+        D[:, 1] = [np.sin(t / 2), np.cos(t / 2), 0.0]
+        R = ROTATION
+    A = R @ D @ np.diag(spacing)
+    T = np.eye(4)
+    T[:3, :3] = A
+    T[:3, 3] = -A @ ((np.asarray(shape) - 1) / 2.0)
+    return T
+
+
+def voxelised(shape, T, inside_fn, name="shape") -> Segmentation:
+    """Label 1 where the voxel centre is inside (the segmentation a scanner-based one
+    approximates)."""
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    p = ijk.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    lab = inside_fn(p).reshape(shape).astype(np.uint8)
+    return Segmentation([lab], [Segment(name, 1, (0,), (1.0, 0.0, 0.0))], T, source="test")
+
+
+def sphere(p, radius=4.0):
+    r = np.linalg.norm(p, axis=1)
+    return r - radius, p / np.maximum(r, 1e-12)[:, None]
+
+
+def cylinder(p, radius=1.5):
+    """Infinite cylinder along image x."""
+    r = np.linalg.norm(p[:, 1:], axis=1)
+    n = np.zeros_like(p)
+    n[:, 1:] = p[:, 1:] / np.maximum(r, 1e-12)[:, None]
+    return r - radius, n
+
+
+def box(p, half=np.array([3.0, 2.0, 2.5])):
+    """Signed distance of a box; the direction (outside only) away from its nearest point."""
+    q = np.abs(p) - half
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    g = np.maximum(q, 0.0) * np.sign(p)
+    return outside + np.minimum(q.max(axis=1), 0.0), g / np.maximum(outside, 1e-12)[:, None]
+
+
+# name: (truth, half-extent of the grid around the shape (mm))
+SHAPES = {"sphere": (sphere, 9.5), "cylinder": (cylinder, 7.0), "box": (box, 9.0)}
+
+
+def angles_deg(a, b):
+    return np.degrees(np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0)))
+
+
+def half_diagonal(T) -> float:
+    """Half the longest diagonal of the voxel cell of T_image_ijk (mm)."""
+    A = np.asarray(T)[:3, :3]
+    return max(float(np.linalg.norm(A @ s)) for s in
+               ([1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1])) / 2
+
+
+def sheared_fields(shape_name, theta, general, margin=5.0):
+    fn, ext = SHAPES[shape_name]
+    shape = tuple(int(v) for v in
+                  np.ceil(2 * ext / SPACING * (1 + np.tan(np.radians(theta)))))
+    T = sheared_T(shape, theta, general=general)
+    seg = voxelised(shape, T, lambda p: fn(p)[0] <= 0)
+    return seg, build_sdf(seg, margin_mm=margin, progress=False)
+
+
+@pytest.mark.parametrize("general", [False, True], ids=["gantry", "general"])
+@pytest.mark.parametrize("theta", [5.0, 15.0, 25.0])
+@pytest.mark.parametrize("shape_name", list(SHAPES))
+def test_sheared_fields_match_the_analytic_shape(shape_name, theta, general):
+    seg, fields = sheared_fields(shape_name, theta, general)
+    fn, ext = SHAPES[shape_name]
+    assert shear_deg(seg.T_image_ijk) > 4.0
+    # Built on an orthogonal grid, no coarser than the finest source axis, stored exactly.
+    assert shear_deg(fields.T_image_ijk) < 1e-9
+    g = fields.info["resampled"]["spacing_mm"]
+    assert g <= SPACING.min() + 1e-12
+    np.testing.assert_allclose(np.linalg.norm(fields.T_image_ijk[:3, :3], axis=0), g)
+    rng = np.random.default_rng(int(theta) + 100 * general)
+    p = rng.uniform(-ext + 1.0, ext - 1.0, (40000, 3))
+    if shape_name == "cylinder":
+        p[:, 0] = rng.uniform(-3.0, 3.0, len(p))  # away from the grid's ends along it
+    d, v, far, _ = fields.query_batch(p)
+    truth, normal = fn(p)
+    ok = ~far[:, 0] & (np.abs(truth) <= 10.0)
+    assert ok.sum() > 30000
+    err = d[ok, 0] - truth[ok]
+    r_src = half_diagonal(seg.T_image_ijk)
+    assert np.abs(err).max() <= r_src + g / 2 + 0.01
+    assert np.percentile(np.abs(err), 99) <= r_src + 0.05
+    ang = angles_deg(v[:, 0], normal)
+    out = ok & (truth > 1.0)
+    assert out.sum() > 5000
+    assert np.median(ang[out]) <= 5.0
+    assert np.percentile(ang[out], 95) <= 15.0
+    if shape_name == "sphere":  # inside, away from the centre (its one medial point)
+        inside = ok & (truth < -1.0) & (np.linalg.norm(p, axis=1) > 1.0)
+        assert np.median(ang[inside]) <= 8.0
+
+
+def test_the_orthogonal_grid_covers_the_sheared_one_and_maps_back_exactly():
+    shape = (30, 40, 20)
+    T = sheared_T(shape, 25.0, general=True)
+    grid = orthogonal_grid(T, shape)
+    # T_src_ijk maps the new grid's indices to the source's: the two image positions agree.
+    ijk = np.array([[0, 0, 0, 1], [5, 7, 3, 1], [grid.shape[0] - 1, 2, 9, 1]], float)
+    np.testing.assert_allclose(T @ grid.T_src_ijk @ ijk.T, grid.T_image_ijk @ ijk.T,
+                               atol=1e-12)
+    # Every source voxel centre lies inside the new grid's index box.
+    src = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    src = np.c_[src.reshape(-1, 3), np.ones(src.size // 3)]
+    u = (np.linalg.inv(grid.T_src_ijk) @ src.T)[:3]
+    assert u.min() >= -0.5 and np.all(u.max(axis=1) <= np.asarray(grid.shape) - 0.5)
+    # Its first axis is the source's i axis (a gantry tilt keeps the slices' in-plane axes).
+    np.testing.assert_allclose(grid.T_image_ijk[:3, 0] / grid.spacing_mm,
+                               T[:3, 0] / np.linalg.norm(T[:3, 0]), atol=1e-12)
+
+
+def test_resampling_takes_the_label_of_the_cell_holding_each_centre():
+    """Each resampled voxel has the label of the segmentation voxel nearest its centre in that
+    grid's index space (the cell holding it), computed here directly; False off the grid."""
+    shape = (12, 14, 10)
+    T = sheared_T(shape, 25.0, general=True)
+    lab = np.random.default_rng(5).integers(0, 3, shape).astype(np.uint8)
+    seg = Segmentation([lab], [Segment("x", 1, (0,), (1, 0, 0)),
+                               Segment("y", 2, (0,), (0, 1, 0))], T, source="test")
+    grid = orthogonal_grid(T, shape)
+    start, stop = np.array([-2, -1, -3]), np.asarray(grid.shape) + [1, 2, 1]
+    got = _resampled_mask(seg, "x", grid, start, stop)
+    ijk = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(start, stop)],
+                               indexing="ij"), -1).reshape(-1, 3)
+    n = np.floor(ijk @ grid.T_src_ijk[:3, :3].T + grid.T_src_ijk[:3, 3] + 0.5).astype(int)
+    on = np.all((n >= 0) & (n < shape), axis=1)
+    want = np.zeros(len(ijk), bool)
+    want[on] = lab[tuple(n[on].T)] == 1
+    np.testing.assert_array_equal(got.reshape(-1), want)
+    assert want.sum() > 1000 and not on.all()  # many on "x", some off the grid
+
+
+def test_a_thin_sheared_sheet_keeps_no_holes():
+    """A one-voxel-thick sheet of the sheared grid (a k layer, 0.3·cos 25° mm thick): every
+    point on it is inside the anatomy or within the mask's limit of it, which holds only if
+    the resampled grid's centres do not fall between its cells (its spacing is the smallest
+    index-plane distance, docs/distance-fields.md)."""
+    shape = (60, 60, 40)
+    T = sheared_T(shape, 25.0)
+    lab = np.zeros(shape, np.uint8)
+    lab[5:55, 5:55, 20] = 1
+    seg = Segmentation([lab], [Segment("sheet", 1, (0,), (1, 0, 0))], T, source="test")
+    fields = build_sdf(seg, margin_mm=2.0, progress=False)
+    ijk = np.stack(np.meshgrid(np.arange(15, 45), np.arange(15, 45), [20], indexing="ij"),
+                   -1).reshape(-1, 3)
+    p = ijk @ T[:3, :3].T + T[:3, 3]  # source voxel centres on the sheet
+    d, _, far, _ = fields.query_batch(p)
+    assert not far.any()
+    g = fields.info["resampled"]["spacing_mm"]
+    assert d[:, 0].max() <= g / 2 + 1e-6  # each centre in or on a resampled inside voxel
+
+
+def digest(fields: SDFSet) -> str:
+    h = hashlib.sha256()
+    for a in (fields.data, fields.bricks, fields.imeta):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def two_balls(R=np.eye(3), tilt=0.0) -> Segmentation:
+    shape = (48, 40, 36)
+    A = R @ np.diag(SPACING)
+    A[:, 2] += tilt * A[:, 1]
+    T = np.eye(4)
+    T[:3, :3] = A
+    T[:3, 3] = -A @ ((np.asarray(shape) - 1) / 2)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    p = ijk.reshape(-1, 3) @ A.T + T[:3, 3]
+    lab = np.zeros(len(p), np.uint8)
+    lab[np.linalg.norm(p - [-1.5, 0.0, 0.0], axis=1) <= 1.8] = 1
+    lab[np.linalg.norm(p - [2.2, 0.5, -0.3], axis=1) <= 1.1] = 2
+    return Segmentation([lab.reshape(shape)], [Segment("a", 1, (0,), (1, 0, 0)),
+                                               Segment("b", 2, (0,), (0, 1, 0))], T)
+
+
+# The digests of these builds' stored arrays (int16 field values, int32 tables, int64 field
+# table) made by the build before sheared grids were resampled (commit 1bdbd39), the same here:
+# the orthogonal path must not change. (The arithmetic is IEEE without fast-math: the same on
+# any x86-64; should a platform round one value differently, compare with that commit there.)
+ORTHOGONAL_DIGESTS = {
+    ("axis", 1): "28b542bec4b1e525", ("axis", 2): "05f7f7d1d32ca4b2",
+    ("oblique", 1): "a282111c903e7a5b", ("oblique", 2): "d825523a99ef6d11",
+    ("tiny shear", 1): "a1c1cf83ee99db9a",
+}
+
+
+@pytest.mark.parametrize("case", list(ORTHOGONAL_DIGESTS), ids=lambda c: f"{c[0]}-k{c[1]}")
+def test_orthogonal_grids_give_the_fields_they_gave_before(case):
+    geometry, k = case
+    seg = {"axis": lambda: two_balls(), "oblique": lambda: two_balls(ROTATION),
+           "tiny shear": lambda: two_balls(tilt=1e-4)}[geometry]()
+    assert shear_deg(seg.T_image_ijk) <= MAX_SHEAR_DEG  # 1e-4: 0.005°, rounding
+    fields = build_sdf(seg, margin_mm=2.0, progress=False, stride=k)
+    assert "resampled" not in fields.info
+    np.testing.assert_array_equal(fields.T_image_ijk, seg.T_image_ijk)
+    assert digest(fields) == ORTHOGONAL_DIGESTS[case]
+
+
+def test_sheared_fields_are_cached_under_their_own_key_and_load_verified(tmp_path):
+    seg = two_balls(tilt=np.tan(np.radians(15.0)))
+    fields, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert not cached
+    info = fields.info["resampled"]
+    assert info["version"] == RESAMPLE_VERSION
+    tilt = np.degrees(np.arctan(np.tan(np.radians(15.0)) * SPACING[1] / SPACING[2]))
+    assert info["source_shear_deg"] == pytest.approx(tilt, abs=1e-3)
+    # The key differs from the one the same segmentation had before it was resampled (when its
+    # fields were built on the sheared grid, 2.5–4.8 mm too large): no stale entry is reused.
+    plain = build_params_hash(seg.content_hash(), ["a", "b"], 2.0)
+    assert fields.info["cache_key"] != plain
+    assert not (tmp_path / plain).exists() and (tmp_path / fields.info["cache_key"]).is_dir()
+    again, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert cached  # its stored grid is orthogonal: the loader's checks pass
+    np.testing.assert_array_equal(np.asarray(again.data), fields.data)
+    np.testing.assert_array_equal(again.T_image_ijk, fields.T_image_ijk)
+    p = np.array([[0.5, -3.0, 1.0], [-1.5, 0.0, 0.0], [4.0, 2.0, -1.0]])
+    np.testing.assert_array_equal(again.query_batch(p)[0], fields.query_batch(p)[0])
+
+
+def test_a_resampled_build_too_large_for_memory_is_refused(monkeypatch):
+    seg = two_balls(tilt=0.2)
+    monkeypatch.setattr(phantom_module, "available_memory_bytes", lambda: 10_000)
+    with pytest.raises(SDFError, match=r"resampled onto an orthogonal 0\.\d+ mm grid.*GB "
+                                       r"available"):
+        build_sdf(seg, margin_mm=2.0, progress=False)
+    build_sdf(two_balls(), margin_mm=2.0, progress=False)  # an orthogonal grid: not resampled
