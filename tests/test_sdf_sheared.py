@@ -10,15 +10,15 @@ Error bounds asserted (analytic shapes voxelised at voxel centres on a grid whos
   the source voxel (the sheared cell; the binary mask's own limit, as tests/test_sdf.py asserts
   for oblique grids) and g the resampled grid's spacing: a resampled voxel takes the label at
   its centre, so its face, where the new mask's surface lies, is up to g/2 beyond the point
-  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.29 mm (bound 0.37), p99 ≤ 0.26 mm
-  (r_src 0.23–0.26 mm).
+  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.32 mm (its bound 0.36), p99 ≤ 0.26
+  mm (r_src 0.23–0.26 mm; an orthogonal grid of the same spacing: max 0.22, p99 0.20 mm).
   (The median error outside a sphere is −0.12 mm, −0.06 mm on an orthogonal grid of the same
   spacing: the distance from outside reaches the outermost corners of the voxel cells, which
   are longer on the sheared grid and stand out again on the resampled one. The safe side.)
 * direction (outside the shapes, 1–10 mm out: these shapes are convex, so no medial-axis
   ridge is there to exclude; inside the sphere beyond 1 mm from its centre): median ≤ 5° and
   p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 4.7°,
-  p95 ≤ 11.5°).
+  p95 ≤ 11.6°).
 """
 
 from __future__ import annotations
@@ -287,3 +287,28 @@ def test_a_resampled_build_too_large_for_memory_is_refused(monkeypatch):
                                        r"available"):
         build_sdf(seg, margin_mm=2.0, progress=False)
     build_sdf(two_balls(), margin_mm=2.0, progress=False)  # an orthogonal grid: not resampled
+
+
+def test_two_levels_on_a_sheared_grid_are_the_exact_field_of_the_resampled_mask():
+    """A sheared scan fine enough for two levels (stride 2, as a real CT gets): the stored
+    field is the exact signed EDT of the resampled mask (the bounds of
+    tests/test_sdf_exact_zone.py), and within the bound above of the analytic truth."""
+    from console.anatomy.accuracy import compare_with_exact
+
+    spacing = np.array([0.18, 0.2, 0.16])
+    shape = (90, 100, 100)
+    T = sheared_T(shape, 20.0, spacing=spacing, general=True)
+    seg = voxelised(shape, T, lambda p: sphere(p, 2.5)[0] <= 0)
+    fields = build_sdf(seg, margin_mm=4.0, progress=False, stride=2)
+    levels = fields.levels("shape")
+    assert levels["coarse_stride"] == 2 and levels["fine_bricks"] > 0
+    c = compare_with_exact(fields, seg, "shape", zone_mm=4.0)
+    assert c.points > 300_000
+    assert -0.02 <= c.error_min_mm and c.error_max_mm <= 0.02
+    assert c.angle_p99_deg <= 1.0 and c.angle_max_deg <= 5.0
+    p = np.random.default_rng(9).uniform(-6.0, 6.0, (30000, 3))
+    d, _, far, _ = fields.query_batch(p)
+    truth = sphere(p, 2.5)[0]
+    ok = ~far[:, 0] & (truth <= 4.0)
+    g = fields.info["resampled"]["spacing_mm"]
+    assert np.abs(d[ok, 0] - truth[ok]).max() <= half_diagonal(T) + g / 2 + 0.01

@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from .edt import signed_distance
-from .sdf import SDFSet, _anatomy_at, _crop_mask
+from .sdf import SDFSet, _anatomy_at, field_mask
 from .segmentation import Segmentation
 from .sparse_edt import coarse_squared_edt, feature_bits
 
@@ -264,11 +264,12 @@ def compare_with_exact(fields: SDFSet, seg: Segmentation, name: str,
                        within_mm: float = RIDGE_WITHIN_MM) -> Comparison:
     """The stored field of ``name`` against the exact field of the same crop at every voxel
     centre with exact SDF ≤ ``zone_mm`` (default: the fields' margin): see the module
-    docstring. ``seg`` is the segmentation the fields were built from (orthogonal grid)."""
+    docstring. ``seg`` is the segmentation the fields were built from (a sheared one: the
+    exact field is that of its resampled mask, :func:`~console.anatomy.sdf.field_mask`)."""
     a = fields.index(name)
     lv = fields.levels(name)
     start = np.asarray(lv["crop_start"])
-    mask = np.ascontiguousarray(_crop_mask(seg, name, start, start + np.asarray(
+    mask = np.ascontiguousarray(field_mask(fields, seg, name, start, start + np.asarray(
         lv["crop_shape"])))
     spacing = np.linalg.norm(fields.T_image_ijk[:3, :3], axis=0)
     ref = signed_distance(mask, spacing)

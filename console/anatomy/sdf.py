@@ -65,6 +65,15 @@ whose values span more than that (``steps_mm`` reports the coarser of an anatomy
 All anatomies' levels sit in one flat int16 array and one flat int32 array (brick tables and
 feature lattices), so one compiled function queries every anatomy.
 
+Sheared grids (docs/distance-fields.md "Sheared grids"): the distance transform assumes
+orthogonal index axes. A segmentation grid sheared beyond ``MAX_SHEAR_DEG`` (a gantry-tilted
+CT) is not refused: each anatomy's crop is resampled, nearest neighbour on the label, onto an
+orthogonal grid in image space (:func:`orthogonal_grid`: the QR frame of its axes, isotropic
+at its smallest index-plane distance) and built there; that grid's exact ``T_image_ijk`` is
+what is stored, so the query is unchanged. The error bound becomes half the sheared voxel's
+diagonal plus half the new spacing (tests/test_sdf_sheared.py). Stored fields are always on an
+orthogonal grid; a sheared stored one is refused at load.
+
 Query (``query_point`` / ``SDFSet.query``): at a point in the image frame (LPS mm) — not index
 space, so oblique grids work — per anatomy the distance from the burr surface
 ``d = SDF(p) − r_burr``, the unit direction *away* from the anatomy (the gradient of the field
@@ -183,7 +192,9 @@ class SDFSet:
 
     Attributes:
         names, labels, colors: per anatomy (A entries).
-        T_image_ijk: 4×4 voxel index → image (LPS mm) of the source grid.
+        T_image_ijk: 4×4 voxel index → image (LPS mm) of the grid the fields are on: the
+            segmentation's, or for a sheared one the orthogonal grid its crops were resampled
+            onto (``info["resampled"]``); always orthogonal.
         data: flat int16 array: per anatomy its coarse level (m0, m1, m2) C order, then its
             pool of fine bricks (count, 8, 8, 8).
         bricks: flat int32 array: per anatomy with two levels its brick table (nb0, nb1, nb2),
@@ -722,7 +733,10 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     if stride is not None:
         k = int(stride)
     else:
-        small = int(np.prod(grid_shape)) <= ONE_LEVEL_MAX_VOXELS
+        # The segmentation's own voxel count, resampled or not: a tilted scan gets the levels
+        # (and the first start the kernels) its untilted twin would (the resampled grid's
+        # bounding box adds unscanned corners, and its crops a few % more voxels).
+        small = int(np.prod(seg.shape)) <= ONE_LEVEL_MAX_VOXELS
         k = 1 if small else coarse_stride(spacing)
     diag = k * float(np.linalg.norm(spacing))
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
@@ -1252,6 +1266,26 @@ def _resampled_bbox(seg: Segmentation, name: str, grid: OrthogonalGrid):
                        "grid is resampled onto; it has no distance field")
     return (tuple(int(a[d] + hit[d][0]) for d in range(3)),
             tuple(int(a[d] + hit[d][-1]) for d in range(3)))
+
+
+def field_mask(fields: SDFSet, seg: Segmentation, name: str, start, stop) -> np.ndarray:
+    """The mask ``name``'s field was built from, on the index box [start, stop) of the grid
+    the fields are stored on (``fields.T_image_ijk``): the segmentation's own crop, or for a
+    sheared segmentation its resampled one (C order; False beyond the scanned grid). For
+    accuracy checks against the exact transform of the same mask (tests, bench). SDFError
+    when ``fields`` were not built on the grid ``seg`` gives."""
+    start, stop = np.asarray(start, np.int64), np.asarray(stop, np.int64)
+    if not needs_resampling(seg.T_image_ijk):
+        T = seg.T_image_ijk
+        mask = _crop_mask(seg, name, start, stop)
+    else:
+        grid = orthogonal_grid(seg.T_image_ijk, seg.shape)
+        T = grid.T_image_ijk
+        mask = _resampled_mask(seg, name, grid, start, stop)
+    if not np.allclose(T, fields.T_image_ijk, rtol=0.0, atol=1e-9):
+        raise SDFError(f"{seg.source}: these fields were not built on its grid (their "
+                       "T_image_ijk differs)")
+    return mask
 
 
 def _check_resampled_fits(seg: Segmentation, grid: OrthogonalGrid, boxes: dict) -> None:
@@ -1814,4 +1848,5 @@ def _burr(r) -> float:
 
 
 __all__ = ["SDFSet", "SDFQuery", "SDFError", "build_sdf", "load_or_build", "query_point",
-           "coarse_stride", "reconstruct_levels", "DEFAULT_MARGIN_MM", "DEFAULT_BAND_MM"]
+           "coarse_stride", "reconstruct_levels", "field_mask", "orthogonal_grid",
+           "DEFAULT_MARGIN_MM", "DEFAULT_BAND_MM"]
