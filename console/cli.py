@@ -134,6 +134,10 @@ def _fields_json(fields, from_cache: bool, out: str | None) -> dict:
         "out": out, "from_cache": from_cache, "margin_mm": fields.margin_mm,
         "band_mm": fields.info.get("band_mm"), "blend_mm": fields.info.get("blend_mm"),
         "stored_bytes": fields.stored_bytes, "build_s": fields.info.get("build_s"),
+        # A sheared (gantry-tilted) scan's fields are on an orthogonal grid it was resampled
+        # onto (docs/distance-fields.md "Sheared grids"): say so, with the angle and spacing.
+        "resampled": ({k: res[k] for k in ("source_shear_deg", "spacing_mm", "grid_shape")}
+                      if (res := fields.info.get("resampled")) else None),
         "anatomies": anatomies,
     }
 
@@ -153,6 +157,10 @@ def cmd_sdf_build(args) -> int:
     where = f"written to {args.out}" if args.out else ("loaded from cache" if cached else "cached")
     print(f"{len(fields.names)} distance fields, margin {fields.margin_mm} mm, "
           f"{fields.stored_bytes / 1e6:.1f} MB stored, {elapsed:.2f} s ({where})")
+    if doc["resampled"] is not None:
+        r = doc["resampled"]
+        print(f"  the scan's grid is sheared {r['source_shear_deg']:.2f}° (gantry tilt): built "
+              f"on an orthogonal {r['spacing_mm']:.3f} mm grid it was resampled onto")
     if doc["band_mm"] is not None:
         print(f"  exact within {doc['band_mm']} mm of each surface and inside (fine bricks), "
               f"blended over {doc['blend_mm']} mm to the coarse feature level beyond")

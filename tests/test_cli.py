@@ -98,6 +98,42 @@ def test_sdf_build_query_export(capsys, tmp_path):
         "Bony_Labyrinth.nrrd", "Facial_Nerve.nrrd", "Sigmoid_Sinus.nrrd"]
 
 
+def test_sdf_build_of_a_gantry_tilted_label_map_says_it_was_resampled(capsys, tmp_path):
+    """A label map whose slice axis is tilted 20° (a gantry tilt) is built, not refused, on
+    the orthogonal grid it is resampled onto (docs/distance-fields.md "Sheared grids"); its
+    query and export are in image mm as for any grid."""
+    t = np.radians(20.0)
+    A = np.array([[0.25, 0.0, 0.0], [0.0, 0.25, 0.3 * np.sin(t)], [0.0, 0.0, 0.3 * np.cos(t)]])
+    shape = (50, 60, 40)
+    origin = -A @ ((np.asarray(shape) - 1) / 2)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    p = ijk.reshape(-1, 3) @ A.T + origin
+    lab = (np.linalg.norm(p, axis=1) <= 3.0).reshape(shape).astype(np.uint8)
+    path = tmp_path / "tilted.nrrd"
+    nrrd.write(str(path), lab, {"space": "left-posterior-superior",
+                                "space directions": A.T, "space origin": origin})
+    out_dir = tmp_path / "fields"
+    code, out, _ = run_cli(capsys, "sdf", "build", str(path), "--out", str(out_dir),
+                           "--margin", "3", "--json")
+    assert code == 0
+    res = json.loads(out)["resampled"]
+    assert res["source_shear_deg"] == pytest.approx(20.0, abs=1e-3)
+    assert res["spacing_mm"] == pytest.approx(0.25)  # the in-plane spacing: the finest
+    code, out, _ = run_cli(capsys, "sdf", "query", str(out_dir), "4.5", "0", "0", "--json")
+    lab1 = json.loads(out)["anatomies"][0]
+    assert code == 0 and not lab1["far"]
+    assert lab1["distance_mm"] == pytest.approx(1.5, abs=0.35)  # the bound of test_sdf_sheared
+    assert lab1["direction"][0] > 0.95
+    code, out, _ = run_cli(capsys, "sdf", "build", str(path), "--out", str(tmp_path / "f2"),
+                           "--margin", "3")
+    assert code == 0 and "sheared 20.00° (gantry tilt)" in out
+    code, _, _ = run_cli(capsys, "sdf", "export", str(out_dir), "label_1", "--out",
+                         str(tmp_path / "ball.nrrd"))
+    _, header = nrrd.read(str(tmp_path / "ball.nrrd"))
+    D = np.asarray(header["space directions"], float)
+    assert code == 0 and np.allclose(D @ D.T, np.eye(3) * 0.25 ** 2)  # an orthogonal grid
+
+
 def test_sdf_build_uses_cache_second_time(capsys):
     first = json.loads(run_cli(capsys, "sdf", "build", "phantom", "--json", "--margin", "5")[1])
     second = json.loads(run_cli(capsys, "sdf", "build", "phantom", "--json", "--margin", "5")[1])

@@ -10,15 +10,15 @@ Error bounds asserted (analytic shapes voxelised at voxel centres on a grid whos
   the source voxel (the sheared cell; the binary mask's own limit, as tests/test_sdf.py asserts
   for oblique grids) and g the resampled grid's spacing: a resampled voxel takes the label at
   its centre, so its face, where the new mask's surface lies, is up to g/2 beyond the point
-  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.32 mm (its bound 0.36), p99 ≤ 0.26
+  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.31 mm (its bound 0.37), p99 ≤ 0.26
   mm (r_src 0.23–0.26 mm; an orthogonal grid of the same spacing: max 0.22, p99 0.20 mm).
   (The median error outside a sphere is −0.12 mm, −0.06 mm on an orthogonal grid of the same
   spacing: the distance from outside reaches the outermost corners of the voxel cells, which
   are longer on the sheared grid and stand out again on the resampled one. The safe side.)
 * direction (outside the shapes, 1–10 mm out: these shapes are convex, so no medial-axis
   ridge is there to exclude; inside the sphere beyond 1 mm from its centre): median ≤ 5° and
-  p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 4.7°,
-  p95 ≤ 11.6°).
+  p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 4.9°,
+  p95 ≤ 12.2°).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from console.anatomy.sdf import (
     _resampled_mask,
     build_params_hash,
     build_sdf,
+    field_mask,
     load_or_build,
     orthogonal_grid,
     shear_deg,
@@ -190,27 +191,40 @@ def test_resampling_takes_the_label_of_the_cell_holding_each_centre():
     want = np.zeros(len(ijk), bool)
     want[on] = lab[tuple(n[on].T)] == 1
     np.testing.assert_array_equal(got.reshape(-1), want)
-    assert want.sum() > 1000 and not on.all()  # many on "x", some off the grid
+    assert want.sum() > 500 and not on.all()  # many on "x", some off the grid
 
 
 def test_a_thin_sheared_sheet_keeps_no_holes():
-    """A one-voxel-thick sheet of the sheared grid (a k layer, 0.3·cos 25° mm thick): every
-    point on it is inside the anatomy or within the mask's limit of it, which holds only if
-    the resampled grid's centres do not fall between its cells (its spacing is the smallest
-    index-plane distance, docs/distance-fields.md)."""
+    """One-voxel-thick sheets of a sheared grid (a k layer, 0.3·cos 25° mm thick; a j layer,
+    0.25·cos 25° mm thick) stay whole on the resampled grid: seen along the new axis most
+    nearly normal to each, their resampled masks have no holes, which holds only if the new
+    centres do not fall between the layer's cells (the spacing, docs/distance-fields.md
+    "Sheared grids"); and every scan voxel centre on them is in or on a resampled inside
+    voxel."""
+    from scipy import ndimage
+
     shape = (60, 60, 40)
     T = sheared_T(shape, 25.0)
     lab = np.zeros(shape, np.uint8)
     lab[5:55, 5:55, 20] = 1
-    seg = Segmentation([lab], [Segment("sheet", 1, (0,), (1, 0, 0))], T, source="test")
+    lab[5:55, 30, 5:35] = 2
+    seg = Segmentation([lab], [Segment("k sheet", 1, (0,), (1, 0, 0)),
+                               Segment("j sheet", 2, (0,), (0, 1, 0))], T, source="test")
     fields = build_sdf(seg, margin_mm=2.0, progress=False)
-    ijk = np.stack(np.meshgrid(np.arange(15, 45), np.arange(15, 45), [20], indexing="ij"),
-                   -1).reshape(-1, 3)
-    p = ijk @ T[:3, :3].T + T[:3, 3]  # source voxel centres on the sheet
-    d, _, far, _ = fields.query_batch(p)
-    assert not far.any()
     g = fields.info["resampled"]["spacing_mm"]
-    assert d[:, 0].max() <= g / 2 + 1e-6  # each centre in or on a resampled inside voxel
+    grid = [np.mgrid[15:45, 15:45, 20:21], np.mgrid[15:45, 30:31, 10:30]]
+    for a, (name, normal_axis) in enumerate([("k sheet", 2), ("j sheet", 1)]):
+        lv = fields.levels(name)
+        start = np.asarray(lv["crop_start"])
+        mask = field_mask(fields, seg, name, start, start + np.asarray(lv["crop_shape"]))
+        seen = mask.any(axis=normal_axis)
+        assert seen.sum() > 1000
+        np.testing.assert_array_equal(ndimage.binary_fill_holes(seen), seen, err_msg=name)
+        ijk = grid[a].reshape(3, -1).T
+        ijk = ijk[lab[tuple(ijk.T)] == a + 1]  # off the other sheet
+        d, _, far, _ = fields.query_batch(ijk @ T[:3, :3].T + T[:3, 3])
+        assert not far[:, a].any()
+        assert d[:, a].max() <= g / 2 + 1e-6, name
 
 
 def digest(fields: SDFSet) -> str:

@@ -69,7 +69,8 @@ Sheared grids (docs/distance-fields.md "Sheared grids"): the distance transform 
 orthogonal index axes. A segmentation grid sheared beyond ``MAX_SHEAR_DEG`` (a gantry-tilted
 CT) is not refused: each anatomy's crop is resampled, nearest neighbour on the label, onto an
 orthogonal grid in image space (:func:`orthogonal_grid`: the QR frame of its axes, isotropic
-at its smallest index-plane distance) and built there; that grid's exact ``T_image_ijk`` is
+at its finest spacing, finer where a one-voxel-thin layer of its cells would fall between the
+new centres) and built there; that grid's exact ``T_image_ijk`` is
 what is stored, so the query is unchanged. The error bound becomes half the sheared voxel's
 diagonal plus half the new spacing (tests/test_sdf_sheared.py). Stored fields are always on an
 orthogonal grid; a sheared stored one is refused at load.
@@ -601,8 +602,9 @@ class OrthogonalGrid:
         T_src_ijk: 4×4, this grid's voxel index → the segmentation's voxel index
             (``T_image_ijk(seg)⁻¹ · T_image_ijk``).
         shape: (3,) voxels along each axis: the bounding box of the segmentation's voxel cells.
-        spacing_mm: the isotropic spacing (mm): the smallest distance between neighbouring
-            index planes of the segmentation's grid, so never coarser than its finest axis.
+        spacing_mm: the isotropic spacing (mm): the segmentation's finest axis spacing, or
+            less where a one-voxel-thin layer of its cells would fall between this grid's
+            centres (see :func:`orthogonal_grid`).
         shear_deg: the segmentation grid's shear (:func:`shear_deg`).
     """
 
@@ -620,10 +622,17 @@ def orthogonal_grid(T_image_src, shape_src) -> OrthogonalGrid:
     A = T_image_src[:3, :3]
     Q, R = np.linalg.qr(A)
     Q = Q * np.where(np.diag(R) < 0, -1.0, 1.0)  # column i of Q along A's i-th axis, not against
-    # The spacing: the smallest index-plane distance (≤ every axis's spacing). With it, every
-    # line of this grid's voxel centres along an axis meets each layer of the segmentation's
-    # cells, so a one-voxel-thin structure does not fall between the centres.
-    g = float(plane_spacing(T_image_src).min())
+    # The spacing: no coarser than the finest axis (the binary mask's limit stays the scan's),
+    # and no coarser than the length over which a line of this grid's centres, along the axis
+    # most nearly normal to a layer of the scan's cells one voxel thick (its planes p_l apart,
+    # normal n_l), crosses that layer: p_l / max_m |q_m · n_l|. Then every such line has a
+    # centre in every layer, so a one-voxel-thin structure does not fall between the centres
+    # (for a gantry tilt this is the in-plane spacing: the slices' axes are q_0 and q_1).
+    rows = np.linalg.inv(A)  # row l: the normal of the l-planes over their spacing p_l
+    p = 1.0 / np.linalg.norm(rows, axis=1)
+    normals = rows * p[:, None]
+    crossing = p / np.abs(normals @ Q).max(axis=1)
+    g = float(min(np.linalg.norm(A, axis=0).min(), crossing.min()))
     # Corners of the segmentation's voxel cells (index −0.5 .. n − 0.5) in the rotated frame
     # w = Qᵀ p (mm): this grid's cells tile their bounding box.
     n = np.asarray(shape_src, np.float64)
@@ -712,7 +721,8 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         T_field, grid_shape = grid.T_image_ijk, grid.shape
         spacing = np.full(3, grid.spacing_mm)
         t0 = time.perf_counter()  # the resampling is part of the build
-        bboxes = {n: _resampled_bbox(seg, n, grid) for n in names}
+        stats = {s.name: s for s in seg.stats(names)}  # one pass over the labels for all
+        bboxes = {n: _resampled_bbox(seg, stats[n], grid) for n in names}
 
         def crop_mask(name, start, stop):
             return _resampled_mask(seg, name, grid, start, stop)
@@ -1243,10 +1253,11 @@ def _or_resampled(layer, label, M, start, out):
                     out[i, j, l_] = True
 
 
-def _resampled_bbox(seg: Segmentation, name: str, grid: OrthogonalGrid):
-    """Inclusive index box ``((lo), (hi))`` of ``name``'s voxels on the orthogonal ``grid``
-    (:func:`_resampled_mask`), or None when none of its voxel centres falls in the segment."""
-    st = seg.stats([name])[0]
+def _resampled_bbox(seg: Segmentation, st, grid: OrthogonalGrid):
+    """Inclusive index box ``((lo), (hi))`` of a segment's voxels on the orthogonal ``grid``
+    (:func:`_resampled_mask`); ``st`` its ``SegmentStats``. None when it is empty; SDFError
+    when it has voxels but none of the grid's centres falls in them."""
+    name = st.name
     if st.voxels == 0:
         return None
     # The grid voxel centres that can fall in the segment lie in the image of its voxel box's
