@@ -627,7 +627,8 @@ def orthogonal_grid(T_image_src, shape_src) -> OrthogonalGrid:
     # most nearly normal to a layer of the scan's cells one voxel thick (its planes p_l apart,
     # normal n_l), crosses that layer: p_l / max_m |q_m · n_l|. Then every such line has a
     # centre in every layer, so a one-voxel-thin structure does not fall between the centres
-    # (for a gantry tilt this is the in-plane spacing: the slices' axes are q_0 and q_1).
+    # (for a gantry tilt whose slices lie at least the in-plane spacing apart, the in-plane
+    # spacing: the slices' axes are q_0 and q_1, their normal q_2).
     rows = np.linalg.inv(A)  # row l: the normal of the l-planes over their spacing p_l
     p = 1.0 / np.linalg.norm(rows, axis=1)
     normals = rows * p[:, None]
