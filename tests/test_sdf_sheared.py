@@ -89,7 +89,10 @@ def cylinder(p, radius=1.5):
     return r - radius, n
 
 
-def box(p, half=np.array([3.0, 2.0, 2.5])):
+BOX_HALF = np.array([3.0, 2.0, 2.5])
+
+
+def box(p, half=BOX_HALF):
     """Signed distance of a box; the direction (outside only) away from its nearest point."""
     q = np.abs(p) - half
     outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
@@ -184,7 +187,7 @@ def test_resampling_takes_the_label_of_the_cell_holding_each_centre():
     grid = orthogonal_grid(T, shape)
     start, stop = np.array([-2, -1, -3]), np.asarray(grid.shape) + [1, 2, 1]
     got = _resampled_mask(seg, "x", grid, start, stop)
-    ijk = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(start, stop)],
+    ijk = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(start, stop, strict=True)],
                                indexing="ij"), -1).reshape(-1, 3)
     n = np.floor(ijk @ grid.T_src_ijk[:3, :3].T + grid.T_src_ijk[:3, 3] + 0.5).astype(int)
     on = np.all((n >= 0) & (n < shape), axis=1)
@@ -234,9 +237,9 @@ def digest(fields: SDFSet) -> str:
     return h.hexdigest()[:16]
 
 
-def two_balls(R=np.eye(3), tilt=0.0) -> Segmentation:
+def two_balls(R=None, tilt=0.0) -> Segmentation:
     shape = (48, 40, 36)
-    A = R @ np.diag(SPACING)
+    A = (np.eye(3) if R is None else R) @ np.diag(SPACING)
     A[:, 2] += tilt * A[:, 1]
     T = np.eye(4)
     T[:3, :3] = A

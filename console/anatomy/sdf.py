@@ -105,7 +105,7 @@ from numba import njit, prange
 
 from .. import __version__
 from .edt import squared_edt
-from .segmentation import Segmentation
+from .segmentation import Segmentation, SegmentStats
 from .sparse_edt import (
     BRICK,
     Scratch,
@@ -1254,7 +1254,7 @@ def _or_resampled(layer, label, M, start, out):
                     out[i, j, l_] = True
 
 
-def _resampled_bbox(seg: Segmentation, st, grid: OrthogonalGrid):
+def _resampled_bbox(seg: Segmentation, st: SegmentStats, grid: OrthogonalGrid):
     """Inclusive index box ``((lo), (hi))`` of a segment's voxels on the orthogonal ``grid``
     (:func:`_resampled_mask`); ``st`` its ``SegmentStats``. None when it is empty; SDFError
     when it has voxels but none of the grid's centres falls in them."""
@@ -1287,17 +1287,15 @@ def field_mask(fields: SDFSet, seg: Segmentation, name: str, start, stop) -> np.
     accuracy checks against the exact transform of the same mask (tests, bench). SDFError
     when ``fields`` were not built on the grid ``seg`` gives."""
     start, stop = np.asarray(start, np.int64), np.asarray(stop, np.int64)
-    if not needs_resampling(seg.T_image_ijk):
-        T = seg.T_image_ijk
-        mask = _crop_mask(seg, name, start, stop)
-    else:
-        grid = orthogonal_grid(seg.T_image_ijk, seg.shape)
-        T = grid.T_image_ijk
-        mask = _resampled_mask(seg, name, grid, start, stop)
+    grid = orthogonal_grid(seg.T_image_ijk, seg.shape) if needs_resampling(seg.T_image_ijk) \
+        else None
+    T = seg.T_image_ijk if grid is None else grid.T_image_ijk
     if not np.allclose(T, fields.T_image_ijk, rtol=0.0, atol=1e-9):
         raise SDFError(f"{seg.source}: these fields were not built on its grid (their "
                        "T_image_ijk differs)")
-    return mask
+    if grid is None:
+        return _crop_mask(seg, name, start, stop)
+    return _resampled_mask(seg, name, grid, start, stop)
 
 
 def _check_resampled_fits(seg: Segmentation, grid: OrthogonalGrid, boxes: dict) -> None:
