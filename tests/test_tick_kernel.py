@@ -530,8 +530,8 @@ def test_the_loop_thread_takes_requests_and_lets_other_threads_at_the_simulator(
 
 def test_a_posted_hand_target_reaches_the_simulator_without_stopping_the_compiled_run(
         phantom, monkeypatch):
-    """A hand dragged on the page posts tens of targets a second: each is taken up by the
-    next step or two, and none makes the loop's compiled call return for the lock (which
+    """A hand dragged on the page posts tens of targets a second: each is taken up within
+    three steps, and none makes the loop's compiled call return for the lock (which
     a locked call of the simulator does)."""
     _, fields = phantom
     sim, loop = _loop(fields)
@@ -546,14 +546,16 @@ def test_a_posted_hand_target_reaches_the_simulator_without_stopping_the_compile
         deadline = time.monotonic() + 30.0
         while loop.tick_index < 200 and time.monotonic() < deadline:
             time.sleep(0.01)
-        lags = []
+        missed = []
         for i in range(20):
             p = p0 + [0.1 * i, 0.0, -1.0]
-            k0 = loop.tick_index
             sim.set_hand_target(p)
-            while not np.array_equal(sim._target, p) and time.monotonic() < deadline:
-                time.sleep(0.0002)
-            lags.append(loop.tick_index - k0)
+            k0 = loop.tick_index  # after the post (the first call loads its kernel)
+            # Looked at once 3 ticks have passed (however late this thread gets there).
+            while loop.tick_index < k0 + 3 and time.monotonic() < deadline:
+                time.sleep(0.0005)
+            if not np.array_equal(sim._target, p):
+                missed.append((i, loop.tick_index - k0))
             time.sleep(0.02)
         posted_let_in = list(let_in)
         sim.reset_hand()  # a locked call: the compiled run returns for it
@@ -563,7 +565,7 @@ def test_a_posted_hand_target_reaches_the_simulator_without_stopping_the_compile
         thread.stop()
     assert thread.error is None
     assert posted_let_in == [], posted_let_in
-    assert max(lags) <= 5, lags
+    assert missed == [], missed  # every post taken up within 3 ticks
     assert let_in, "the locked call never made the compiled run return (the check is void)"
 
 
