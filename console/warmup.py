@@ -47,7 +47,8 @@ def _die_with_parent() -> None:
 
 def compile_kernels() -> None:
     """Run every compiled stage of the console once on a coarse phantom (0.5 mm), the
-    stages the parent reaches last first (it builds the distance fields meanwhile)."""
+    stages the parent reaches last first (it builds the distance fields meanwhile), then
+    the two-level field build (real CTs)."""
     import tempfile
 
     import numpy as np
@@ -79,6 +80,10 @@ def compile_kernels() -> None:
     console.params.request("warmup", drill_on=True)
     for _ in range(20):
         console.loop.tick()
+    # Last (a phantom start never needs them): the two-level build's own kernels, which a
+    # real CT's fields use (more than ONE_LEVEL_MAX_VOXELS voxels): ≈18 s of compiling that
+    # its first start would otherwise pay. 0.2 mm, so that stride 2's cell fits the band.
+    build_sdf(make_phantom(0.2), progress=False, stride=2)
 
 
 def mark_warm() -> None:

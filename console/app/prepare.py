@@ -1,7 +1,8 @@
 """``vfconsole prepare``: the first start's slow work done once, right after install.
 
 A fresh installation's first ``vfconsole run`` would compile every numba kernel (about a
-minute on 2 cores: the compiled control tick alone is ≈35 s) and build the embedded
+minute and a half on 2 cores: the compiled control tick alone is ≈35 s, the two-level
+field build that a real CT's fields need ≈18 s) and build the embedded
 phantom's distance fields and meshes. Run once after ``pip install`` (README's Quickstart
 does), this does all of it and caches it, so that the first ``vfconsole run`` on the
 phantom loads everything and starts in a few seconds, and one on a new anatomy only builds
