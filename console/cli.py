@@ -659,7 +659,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     prep = sub.add_parser(
         "prepare", help="once after install: compile the kernels, cache the phantom's fields",
-        description="Compile the console's numba kernels (about a minute on 2 cores) and "
+        description="Compile the console's numba kernels (about a minute and a half on 2 cores) and "
                     "build and cache the distance fields and meshes of SOURCE, so that the "
                     "first `vfconsole run` starts in seconds instead of compiling first.")
     _source_args(prep, "phantom")
