@@ -659,9 +659,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     prep = sub.add_parser(
         "prepare", help="once after install: compile the kernels, cache the phantom's fields",
-        description="Compile the console's numba kernels (about a minute and a half on 2 cores) and "
-                    "build and cache the distance fields and meshes of SOURCE, so that the "
-                    "first `vfconsole run` starts in seconds instead of compiling first.")
+        description="Compile the console's numba kernels (about a minute and a half on 2 "
+                    "cores) and build and cache the distance fields and meshes of SOURCE, so "
+                    "that the first `vfconsole run` starts in seconds instead of compiling "
+                    "first.")
     _source_args(prep, "phantom")
     prep.add_argument("--margin", type=float, default=DEFAULT_MARGIN_MM, metavar="MM",
                       help=f"distance-field crop margin (default {DEFAULT_MARGIN_MM}, as "
