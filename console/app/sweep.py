@@ -559,8 +559,9 @@ class SweepOutcome:
 
 
 def run_sweep(spec: SweepSpec, progress: bool = True, log=None) -> SweepOutcome:
-    """Run ``spec`` on Ray (see the module docstring). Ctrl-C (KeyboardInterrupt) cancels
-    the trials still running, writes every finished row and returns ``interrupted``."""
+    """Run ``spec`` on Ray (see the module docstring). Ctrl-C (KeyboardInterrupt) stops
+    waiting for the trials still running (they end with the driver), writes every finished
+    row and returns ``interrupted``."""
     ray = import_ray()
     from tqdm import tqdm
 
@@ -615,9 +616,12 @@ def run_sweep(spec: SweepSpec, progress: bool = True, log=None) -> SweepOutcome:
                 bar.update(1)
             results.flush()
     except KeyboardInterrupt:
+        # The trials still running are left to end with this driver (Ray stops a job's
+        # tasks when its driver exits, and ray.shutdown() does for an embedded Ray), not
+        # cancelled: ray.cancel() racing a task's completion aborts the driver inside Ray
+        # ("Check failed: it != submissible_tasks_.end() Tried to complete task that was not
+        # pending", Ray 2.61), which exited 1 instead of 130 with the rows unflushed.
         outcome.interrupted = True
-        for ref in pending:
-            ray.cancel(ref, force=False)
     finally:
         bar.close()
         results.flush(force=True)
