@@ -241,6 +241,20 @@ def apply_vector(T, v) -> np.ndarray:
     return v @ T[:3, :3].T
 
 
+def perpendiculars(u) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (3,) perpendicular to the non-zero vector ``u`` (3,) and to each
+    other, right-handed with it (``u`` × e1 = e2 for unit ``u``); the same ``u`` always
+    gives the same pair."""
+    u = _as_array(u, "u", (3,))
+    n = float(np.linalg.norm(u))
+    if not (np.isfinite(n) and n > 0):
+        raise ValueError(f"perpendiculars: {u.tolist()} must be a non-zero finite vector")
+    u = u / n
+    e1 = np.cross(u, [0.0, 1.0, 0.0] if abs(u[1]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(u, e1)
+
+
 def ras_to_lps_points(p_ras) -> np.ndarray:
     """Points (3,) or (N, 3) in RAS → the same points in LPS (negate x and y), mm."""
     p = _as_points(p_ras, "p_ras")

@@ -47,8 +47,7 @@ def _die_with_parent() -> None:
 
 def compile_kernels() -> None:
     """Run every compiled stage of the console once on a coarse phantom (0.5 mm), the
-    stages the parent reaches last first (it builds the distance fields meanwhile), then
-    the two-level field build (real CTs)."""
+    stages the parent reaches last first (it builds the distance fields meanwhile)."""
     import tempfile
 
     import numpy as np
@@ -80,9 +79,17 @@ def compile_kernels() -> None:
     console.params.request("warmup", drill_on=True)
     for _ in range(20):
         console.loop.tick()
-    # Last (a phantom start never needs them): the two-level build's own kernels, which a
-    # real CT's fields use (more than ONE_LEVEL_MAX_VOXELS voxels): ≈18 s of compiling that
-    # its first start would otherwise pay. 0.2 mm, so that stride 2's cell fits the band.
+
+
+def compile_two_level_kernels() -> None:
+    """The two-level field build's own kernels, which a real CT's fields use (more than
+    ``sdf.ONE_LEVEL_MAX_VOXELS`` voxels): ≈18 s of compiling its first start would otherwise
+    pay. ``vfconsole prepare`` runs it; the warm-up child does not (a start compiles what it
+    builds itself, and the child would only compete with it for the cores). The phantom at
+    0.2 mm, so that stride 2's coarse cell fits inside the band."""
+    from .anatomy.phantom import make_phantom
+    from .anatomy.sdf import build_sdf
+
     build_sdf(make_phantom(0.2), progress=False, stride=2)
 
 

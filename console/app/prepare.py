@@ -33,11 +33,12 @@ def prepare(load=None, source: str = DEFAULT_SOURCE, margin_mm: float = DEFAULT_
     from ..anatomy.sdf import load_or_build
     from ..anatomy.sources import load_source
     from ..ui.scene import SCENE_DETAILS
-    from ..warmup import compile_kernels, mark_warm
+    from ..warmup import compile_kernels, compile_two_level_kernels, mark_warm
 
     steps = Steps(3, out=out)
     with steps.step("compiling the console's numba kernels (once per installation)"):
         compile_kernels()
+        compile_two_level_kernels()
         mark_warm()
     with steps.step(f"distance fields of {source}"):
         seg = load() if load is not None else load_source(source)
@@ -45,11 +46,11 @@ def prepare(load=None, source: str = DEFAULT_SOURCE, margin_mm: float = DEFAULT_
         steps.say(f"      {', '.join(fields.names)}: "
                   f"{'already cached' if cached else 'built and cached'}")
     with steps.step(f"anatomy meshes of {source} ({', '.join(SCENE_DETAILS)} scene)"):
-        seg_hash = seg.content_hash()
+        # The fields' own record of the voxels' hash (load_or_build hashed them already).
+        seg_hash = fields.info.get("segmentation_hash") or seg.content_hash()
         for detail in SCENE_DETAILS.values():
-            budget = {} if detail.anatomy_faces is None else {
-                "max_faces_total": detail.anatomy_faces}
-            load_or_build_meshes(seg, list(fields.names), seg_hash=seg_hash, **budget)
+            load_or_build_meshes(seg, list(fields.names), seg_hash=seg_hash,
+                                 **detail.mesh_budget())
     steps.say(f"prepared in {steps.elapsed_s:.1f} s: `vfconsole run` now starts without "
               "compiling" + (" and loads the phantom from the cache"
                              if source == DEFAULT_SOURCE else ""))

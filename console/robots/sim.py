@@ -25,7 +25,8 @@ Everything the robot is lives in preallocated arrays (:attr:`SimulatedREMS.kerne
 and one compiled ``nogil`` function advances it (:func:`sim_advance`: the move or the
 admittance motion, the hand, the sensor sample with its noise and faults, the clock). The
 methods of the :class:`~console.robots.base.Backend` protocol read and write those arrays
-under the simulator's lock; the loop's compiled tick calls :func:`sim_advance` and
+under the simulator's lock (but for a virtual-hand target, posted without it:
+:meth:`SimulatedREMS.set_hand_target`); the loop's compiled tick calls :func:`sim_advance` and
 :func:`sim_state_command` itself, inside its own call (``console/loop/tick_kernel.py``),
 holding the same lock. A thread that wants the lock while the loop's kernel holds it first
 counts itself in ``si[SI_WAITERS]``: the kernel returns at the end of its current tick and

@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from ..anatomy.segmentation import Segmentation
+from ..frames import perpendiculars
 from .scenarios import _unit, clear_approach, structure_entry
 
 REACTIONS = ("back_off", "push_through", "trusting")
@@ -276,14 +277,6 @@ def tilted(u0, tilt_rad: float, azimuth_rad: float) -> np.ndarray:
     e1, e2 = perpendiculars(u0)
     side = math.cos(azimuth_rad) * e1 + math.sin(azimuth_rad) * e2
     return _unit(math.cos(tilt_rad) * u0 + math.sin(tilt_rad) * side)
-
-
-def perpendiculars(u) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (3,) perpendicular to ``u`` and to each other (right-handed)."""
-    u = _unit(u)
-    e1 = np.cross(u, [0.0, 1.0, 0.0] if abs(u[1]) < 0.9 else [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(u, e1)
 
 
 # ------------------------------------------------------------------ the controller

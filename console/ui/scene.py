@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 import viser
 
-from ..frames import matrix_to_quat
+from ..frames import matrix_to_quat, perpendiculars
 
 #: Force arrows: mm of arrow per N of force (a 1 N push reads as a 4 mm arrow beside a 1 mm
 #: burr; the whole phantom is ≈60 mm).
@@ -114,6 +114,10 @@ class SceneDetail:
     anatomy_faces: int | None
     page_pixel_ratio: float | None
 
+    def mesh_budget(self) -> dict:
+        """Keyword arguments of ``meshes.anatomy_meshes`` for this detail's face budget."""
+        return {} if self.anatomy_faces is None else {"max_faces_total": self.anatomy_faces}
+
 
 #: The scene as built for a page with a GPU.
 FULL_DETAIL = SceneDetail("full", environment_map=True, bone_step=1, anatomy_faces=None,
@@ -183,15 +187,6 @@ def _same_mesh(handle, mesh) -> bool:
     v, f = handle.vertices, handle.faces
     return (v.shape == mesh.vertices.shape and f.shape == mesh.faces.shape
             and np.array_equal(v, mesh.vertices) and np.array_equal(f, mesh.faces))
-
-
-def _perpendicular(u: np.ndarray) -> np.ndarray:
-    """A unit vector perpendicular to the unit vector ``u`` (3,): ``u`` × the image axis
-    least parallel to it, so the same ``u`` always gives the same side."""
-    axis = np.zeros(3)
-    axis[int(np.argmin(np.abs(u)))] = 1.0
-    w = np.cross(u, axis)
-    return w / np.linalg.norm(w)
 
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,9 +265,8 @@ class Scene:
         from ..anatomy import meshes
 
         names = list(self.console.fields.names)
-        budget = {} if self.detail.anatomy_faces is None else {
-            "max_faces_total": self.detail.anatomy_faces}
-        for m in meshes.anatomy_meshes(self.console.seg, names=names, **budget):
+        for m in meshes.anatomy_meshes(self.console.seg, names=names,
+                                       **self.detail.mesh_budget()):
             self.anatomy[m.name] = self.server.scene.add_mesh_simple(
                 f"/anatomy/{m.name}", vertices=m.vertices, faces=m.faces,
                 color=_rgb255(m.color), side="double")
@@ -538,7 +532,7 @@ class Scene:
             pts[0, 0] = tip + (self._burr_r / length) * v
             side = ARROW_SIDE_MM.get(key, 0.0)
             if side:
-                pts[0, 0] += side * _perpendicular(v / length)
+                pts[0, 0] += side * perpendiculars(v)[0]
             pts[0, 1] = pts[0, 0] + v
             handle.points = pts
             handle.visible = True
