@@ -86,11 +86,20 @@ def compile_two_level_kernels() -> None:
     ``sdf.ONE_LEVEL_MAX_VOXELS`` voxels): ≈18 s of compiling its first start would otherwise
     pay. ``vfconsole prepare`` runs it; the warm-up child does not (a start compiles what it
     builds itself, and the child would only compete with it for the cores). The phantom at
-    0.2 mm, so that stride 2's coarse cell fits inside the band."""
+    0.2 mm, so that stride 2's coarse cell fits inside the band; and the coarse phantom on a
+    gantry-tilted grid (a tilted CT's fields, docs/distance-fields.md "Sheared grids": the
+    lattice transform, ≈3 s of compiling)."""
+    import numpy as np
+
     from .anatomy.phantom import make_phantom
     from .anatomy.sdf import build_sdf
+    from .anatomy.segmentation import Segmentation
 
     build_sdf(make_phantom(0.2), progress=False, stride=2)
+    seg = make_phantom(0.5)
+    T = seg.T_image_ijk.copy()
+    T[:3, 2] = np.linalg.norm(T[:3, 2]) * np.array([0.0, np.sin(0.3), np.cos(0.3)])
+    build_sdf(Segmentation(seg.layers, seg.segments, T, source="tilted"), progress=False)
 
 
 def mark_warm() -> None:

@@ -4,21 +4,23 @@ analytic truth; an orthogonal grid's fields unchanged.
 
 Error bounds asserted (analytic shapes voxelised at voxel centres on a grid whose axes miss
 90° by 5°, 15° or 25°, anisotropic 0.2/0.25/0.3 mm spacing; every point in the crop with
-|true SDF| ≤ 10 mm):
+|true SDF| ≤ 10 mm), for one level (these grids' fields: the lattice transform, exact in
+physical space):
 
-* distance: |SDF − true| ≤ r_src + g/2 + 0.01 mm, where r_src is half the longest diagonal of
-  the source voxel (the sheared cell; the binary mask's own limit, as tests/test_sdf.py asserts
-  for oblique grids) and g the resampled grid's spacing: a resampled voxel takes the label at
-  its centre, so its face, where the new mask's surface lies, is up to g/2 beyond the point
-  that was sampled. p99 ≤ r_src + 0.05 mm. Measured max 0.31 mm (its bound 0.37), p99 ≤ 0.26
-  mm (r_src 0.23–0.26 mm; an orthogonal grid of the same spacing: max 0.22, p99 0.20 mm).
-  (The median error outside a sphere is −0.12 mm, −0.06 mm on an orthogonal grid of the same
-  spacing: the distance from outside reaches the outermost corners of the voxel cells, which
-  are longer on the sheared grid and stand out again on the resampled one. The safe side.)
+* distance: the binary mask's own limit, as tests/test_sdf.py asserts it for oblique grids:
+  |SDF − true| ≤ r_src + 0.01 mm for the smooth shapes (sphere, cylinder), r_src half the
+  longest diagonal of the source voxel (the sheared cell); for the box, whose edges and
+  corners put the mask's surface up to a whole cell diagonal off, ≤ 2·r_src − s/2 + 0.01 (s
+  the smallest plane spacing, the half-voxel correction taken off) and p99 ≤ r_src + 0.02.
+  Measured max 0.225 mm on the smooth shapes (r_src 0.227–0.263), 0.254 on the box, p99 ≤
+  0.236 (the labels resampled onto the new grid, as before: max 0.31, p99 0.26 mm).
 * direction (outside the shapes, 1–10 mm out: these shapes are convex, so no medial-axis
   ridge is there to exclude; inside the sphere beyond 1 mm from its centre): median ≤ 5° and
-  p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 4.9°,
-  p95 ≤ 12.2°).
+  p95 ≤ 15°, the bounds tests/test_sdf.py asserts on orthogonal grids (measured median ≤ 3.6°,
+  p95 ≤ 10.3°).
+
+Two levels (a sheared scan fine enough for them) are built from the labels resampled onto the
+new grid: within r_src + g/2 (g the new spacing), the bound of the last test.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ from console.anatomy.sdf import (
     field_mask,
     load_or_build,
     orthogonal_grid,
+    plane_spacing,
+    query_voxels,
     shear_deg,
 )
 from console.anatomy.segmentation import Segment, Segmentation
@@ -145,9 +149,14 @@ def test_sheared_fields_match_the_analytic_shape(shape_name, theta, general):
     ok = ~far[:, 0] & (np.abs(truth) <= 10.0)
     assert ok.sum() > 30000
     err = d[ok, 0] - truth[ok]
+    assert fields.info["resampled"]["method"] == "lattice"
     r_src = half_diagonal(seg.T_image_ijk)
-    assert np.abs(err).max() <= r_src + g / 2 + 0.01
-    assert np.percentile(np.abs(err), 99) <= r_src + 0.05
+    if shape_name == "box":
+        s = plane_spacing(seg.T_image_ijk).min()
+        assert np.abs(err).max() <= 2 * r_src - s / 2 + 0.01
+        assert np.percentile(np.abs(err), 99) <= r_src + 0.02
+    else:
+        assert np.abs(err).max() <= r_src + 0.01
     ang = angles_deg(v[:, 0], normal)
     out = ok & (truth > 1.0)
     assert out.sum() > 5000
@@ -197,13 +206,15 @@ def test_resampling_takes_the_label_of_the_cell_holding_each_centre():
     assert want.sum() > 500 and not on.all()  # many on "x", some off the grid
 
 
-def test_a_thin_sheared_sheet_keeps_no_holes():
+@pytest.mark.parametrize("stride", [1, 2], ids=["lattice", "labels"])
+def test_a_thin_sheared_sheet_keeps_no_holes(stride):
     """One-voxel-thick sheets of a sheared grid (a k layer, 0.3·cos 25° mm thick; a j layer,
-    0.25·cos 25° mm thick) stay whole on the resampled grid: seen along the new axis most
-    nearly normal to each, their resampled masks have no holes, which holds only if the new
-    centres do not fall between the layer's cells (the spacing, docs/distance-fields.md
-    "Sheared grids"); and every scan voxel centre on them is in or on a resampled inside
-    voxel."""
+    0.25·cos 25° mm thick) stay whole: every scan voxel centre on them is inside or on the
+    field's surface (the lattice transform: inside, SDF ≤ 0). Built from resampled labels (two
+    levels), seen along the new axis most nearly normal to each, the resampled masks have no
+    holes, which holds only if the new centres do not fall between the layer's cells (the
+    spacing, docs/distance-fields.md "Sheared grids"), and the centres are in or on a
+    resampled inside voxel (SDF ≤ g/2)."""
     from scipy import ndimage
 
     shape = (60, 60, 40)
@@ -213,21 +224,22 @@ def test_a_thin_sheared_sheet_keeps_no_holes():
     lab[5:55, 30, 5:35] = 2
     seg = Segmentation([lab], [Segment("k sheet", 1, (0,), (1, 0, 0)),
                                Segment("j sheet", 2, (0,), (0, 1, 0))], T, source="test")
-    fields = build_sdf(seg, margin_mm=2.0, progress=False)
+    fields = build_sdf(seg, margin_mm=2.0, progress=False, stride=stride)
     g = fields.info["resampled"]["spacing_mm"]
     grid = [np.mgrid[15:45, 15:45, 20:21], np.mgrid[15:45, 30:31, 10:30]]
     for a, (name, normal_axis) in enumerate([("k sheet", 2), ("j sheet", 1)]):
-        lv = fields.levels(name)
-        start = np.asarray(lv["crop_start"])
-        mask = field_mask(fields, seg, name, start, start + np.asarray(lv["crop_shape"]))
-        seen = mask.any(axis=normal_axis)
-        assert seen.sum() > 1000
-        np.testing.assert_array_equal(ndimage.binary_fill_holes(seen), seen, err_msg=name)
+        if stride > 1:
+            lv = fields.levels(name)
+            start = np.asarray(lv["crop_start"])
+            mask = field_mask(fields, seg, name, start, start + np.asarray(lv["crop_shape"]))
+            seen = mask.any(axis=normal_axis)
+            assert seen.sum() > 1000
+            np.testing.assert_array_equal(ndimage.binary_fill_holes(seen), seen, err_msg=name)
         ijk = grid[a].reshape(3, -1).T
         ijk = ijk[lab[tuple(ijk.T)] == a + 1]  # off the other sheet
         d, _, far, _ = fields.query_batch(ijk @ T[:3, :3].T + T[:3, 3])
         assert not far[:, a].any()
-        assert d[:, a].max() <= g / 2 + 1e-6, name
+        assert d[:, a].max() <= (0.0 if stride == 1 else g / 2) + 1e-6, name
 
 
 def digest(fields: SDFSet) -> str:
@@ -300,7 +312,7 @@ def test_sheared_fields_are_cached_under_their_own_key_and_load_verified(tmp_pat
 def test_a_resampled_build_too_large_for_memory_is_refused(monkeypatch):
     seg = two_balls(tilt=0.2)
     monkeypatch.setattr(phantom_module, "available_memory_bytes", lambda: 10_000)
-    with pytest.raises(SDFError, match=r"resampled onto an orthogonal 0\.\d+ mm grid.*GB "
+    with pytest.raises(SDFError, match=r"built on an orthogonal 0\.\d+ mm grid.*GB "
                                        r"available"):
         build_sdf(seg, margin_mm=2.0, progress=False)
     build_sdf(two_balls(), margin_mm=2.0, progress=False)  # an orthogonal grid: not resampled
@@ -329,3 +341,50 @@ def test_two_levels_on_a_sheared_grid_are_the_exact_field_of_the_resampled_mask(
     ok = ~far[:, 0] & (truth <= 4.0)
     g = fields.info["resampled"]["spacing_mm"]
     assert np.abs(d[ok, 0] - truth[ok]).max() <= half_diagonal(T) + g / 2 + 0.01
+
+
+def test_the_lattice_transform_is_the_exact_distance_to_the_sheared_voxel_centres():
+    """At every node of the new grid, the one-level field is D_in − s/2 (nearer an outside
+    centre) or s/2 − D_out (nearer an inside one), D the distance in image space to the nearest
+    inside / outside voxel centre of the sheared scan, here by brute force over all of them."""
+    shape = (22, 20, 16)
+    T = sheared_T(shape, 25.0, general=True)
+    p = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    p = p.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    inside = (np.linalg.norm(p - [0.3, -0.2, 0.1], axis=1) <= 0.9) | (
+        np.abs(p - [-0.8, 0.6, 0.0]).max(axis=1) <= 0.5)
+    seg = Segmentation([inside.reshape(shape).astype(np.uint8)],
+                       [Segment("x", 1, (0,), (1, 0, 0))], T, source="test")
+    fields = build_sdf(seg, margin_mm=0.6, progress=False)
+    assert fields.info["resampled"]["method"] == "lattice"
+    lv = fields.levels("x")
+    start = np.asarray(lv["crop_start"])
+    ijk = np.stack(np.meshgrid(*[np.arange(a, a + n) for a, n in
+                                 zip(start, lv["crop_shape"], strict=True)], indexing="ij"), -1)
+    q = ijk.reshape(-1, 3) @ fields.T_image_ijk[:3, :3].T + fields.T_image_ijk[:3, 3]
+    d_in = np.sqrt(((q[:, None] - p[inside][None]) ** 2).sum(-1)).min(1)
+    d_out = np.sqrt(((q[:, None] - p[~inside][None]) ** 2).sum(-1)).min(1)
+    s = plane_spacing(T).min()
+    want = np.where(d_in < d_out, s / 2 - d_out, d_in - s / 2)
+    got, _ = query_voxels(fields, "x", ijk.reshape(-1, 3) - start)
+    np.testing.assert_allclose(got, want, atol=1e-3)  # the int16 step is 1 µm
+    assert (want < 0).sum() > 100 and (want > 0).sum() > 1000
+    with pytest.raises(SDFError, match="lattice transform"):
+        field_mask(fields, seg, "x", start, start + 2)
+
+
+def test_a_sheared_scan_large_enough_for_two_levels_gets_the_exact_lattice_level(monkeypatch):
+    """A grid that would get two levels untilted (here: its voxel count above a lowered
+    ONE_LEVEL_MAX_VOXELS, 0.2 mm) gets one level, the lattice transform, when sheared:
+    two levels would come from resampled labels, half a new voxel less exact."""
+    import console.anatomy.sdf as sdf_module
+
+    monkeypatch.setattr(sdf_module, "ONE_LEVEL_MAX_VOXELS", 1000)
+    spacing = np.array([0.18, 0.2, 0.16])
+    shape = (60, 60, 60)
+    for theta, stride, method in [(0.0, 2, None), (20.0, 1, "lattice")]:
+        T = sheared_T(shape, theta, spacing=spacing)
+        seg = voxelised(shape, T, lambda p: sphere(p, 2.0)[0] <= 0)
+        fields = build_sdf(seg, margin_mm=2.0, progress=False)
+        assert fields.levels("shape")["coarse_stride"] == stride
+        assert fields.info.get("resampled", {}).get("method") == method

@@ -9,6 +9,10 @@ nearest-feature distance; the passes along j and k take the lower envelope of pa
 Lines are processed in parallel (``prange``) and the GIL is released.
 
 Units: ``spacing`` in mm per index step along (i, j, k); output in mm².
+
+:func:`lattice_squared_edt` is the same transform from the nodes of a *sheared* lattice (a
+gantry-tilted scan) to those of an orthogonal grid, exact in physical space: separable in the
+QR frame of the lattice's axes (see the section below).
 """
 
 from __future__ import annotations
@@ -252,4 +256,132 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
     half = 0.5 * float(min(spacing))
     out = np.empty(d2_out.shape, np.float32)
     _signed_combine(d2_out, d2_in, off, half, out)
+    return out
+
+
+# ====================================================================== sheared lattices
+# The squared distance from the nodes of an orthogonal grid to the nearest feature centre of
+# a sheared (non-orthogonal) lattice, exact in physical space. In an orthonormal frame whose
+# first axis is the lattice's i axis and whose second lies in its i–j plane (the QR frame of
+# its direction matrix A = Q·R, R upper triangular), lattice node n sits at R·n + c:
+#   x0 = r00·i + r01·j + r02·l + c0,   x1 = r11·j + r12·l + c1,   x2 = r22·l + c2,
+# so |y − (R·n + c)|² separates as in the orthogonal case, one axis at a time, with each
+# stage's parabolas at the lattice's own positions along its line and sampled at the output
+# grid's: along i for each lattice line (j, l) at y0; along j for each (y0, l) at y1; along l
+# for each (y0, y1) at y2. Triangular R is what makes this exact: the i-stage's positions
+# depend on (j, l), which are still fixed when it runs, and so on.
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _lattice_pass0(feature, origin, R, c, g, start0, U, out):
+    """out[u, j, l] = min over feature nodes i of line (j, l) of (g·(start0 + u) − x0)², the
+    lattice node's x0 = R[0]·(origin + (i, j, l)) + c0 (mm²)."""
+    B0, B1, B2 = feature.shape
+    h = R[0, 0]
+    inv = np.empty(B0 + 1)
+    inv[0] = 1.0
+    for d in range(1, B0 + 1):
+        inv[d] = 1.0 / (2.0 * h * h * d)
+    for j in prange(B1):
+        f = np.empty(B0)
+        v = np.empty(B0, np.int64)
+        z = np.empty(B0 + 1)
+        gg = np.empty(B0)
+        line = np.empty(U)
+        for l_ in range(B2):
+            for i in range(B0):
+                f[i] = 0.0 if feature[i, j, l_] else _INF
+            shift = (R[0, 0] * origin[0] + R[0, 1] * (origin[1] + j)
+                     + R[0, 2] * (origin[2] + l_) + c[0])
+            envelope_at(f, B0, h, v, z, gg, inv, line, (g * start0 - shift) / h, g / h, U)
+            for u in range(U):
+                out[u, j, l_] = line[u]
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _lattice_pass1(G, origin, R, c, g, start1, V, out):
+    """out[u, v, l] = min over j of (g·(start1 + v) − x1)² + G[u, j, l], the lattice node's
+    x1 = r11·(origin1 + j) + r12·(origin2 + l) + c1 (mm²)."""
+    U, B1, B2 = G.shape
+    h = R[1, 1]
+    inv = np.empty(B1 + 1)
+    inv[0] = 1.0
+    for d in range(1, B1 + 1):
+        inv[d] = 1.0 / (2.0 * h * h * d)
+    for u in prange(U):
+        f = np.empty(B1)
+        v = np.empty(B1, np.int64)
+        z = np.empty(B1 + 1)
+        gg = np.empty(B1)
+        line = np.empty(V)
+        for l_ in range(B2):
+            for j in range(B1):
+                f[j] = G[u, j, l_]
+            shift = R[1, 1] * origin[1] + R[1, 2] * (origin[2] + l_) + c[1]
+            envelope_at(f, B1, h, v, z, gg, inv, line, (g * start1 - shift) / h, g / h, V)
+            for t in range(V):
+                out[u, t, l_] = line[t]
+
+
+@njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def _lattice_pass2(G, origin, R, c, g, start2, W, out):
+    """out[u, v, w] = min over l of (g·(start2 + w) − x2)² + G[u, v, l], the lattice node's
+    x2 = r22·(origin2 + l) + c2 (mm²)."""
+    U, V, B2 = G.shape
+    h = R[2, 2]
+    inv = np.empty(B2 + 1)
+    inv[0] = 1.0
+    for d in range(1, B2 + 1):
+        inv[d] = 1.0 / (2.0 * h * h * d)
+    shift = R[2, 2] * origin[2] + c[2]
+    for u in prange(U):
+        v = np.empty(B2, np.int64)
+        z = np.empty(B2 + 1)
+        gg = np.empty(B2)
+        for t in range(V):
+            envelope_at(G[u, t], B2, h, v, z, gg, inv, out[u, t], (g * start2 - shift) / h,
+                        g / h, W)
+
+
+def lattice_squared_edt(feature: np.ndarray, origin, R, c, g: float, start, stop
+                        ) -> np.ndarray:
+    """Squared distance (mm²) from each node of an orthogonal grid to the nearest ``True``
+    node of a (sheared) lattice, exact in physical space.
+
+    Frames: an orthonormal frame (mm) in which lattice index n (3,) sits at ``R @ n + c`` and
+    output node (u, v, w) at ``g·(u, v, w)``; for a segmentation's grid ``T_image_src`` and an
+    orthogonal grid ``T_image_new = [Q·g | o]`` whose Q is the QR frame of the source's
+    direction matrix, ``R = Qᵀ·A`` and ``c = Qᵀ·(o_src − o)``.
+
+    Args:
+        feature: boolean (B0, B1, B2): the lattice block whose node (0, 0, 0) is lattice index
+            ``origin`` (3,); nodes beyond it are not features.
+        R: 3×3 upper triangular, positive diagonal (mm per lattice index step).
+        c: (3,) mm.
+        g: the output grid's spacing (mm).
+        start, stop: the output nodes [start, stop) (3,) each, output grid indices.
+    Returns:
+        float64 (stop − start) array, mm²; +inf everywhere if there is no feature node.
+    """
+    feature = np.ascontiguousarray(feature, dtype=np.bool_)
+    R = np.ascontiguousarray(R, np.float64)
+    if feature.ndim != 3 or R.shape != (3, 3):
+        raise ValueError(f"feature must be 3-D and R 3×3, got {feature.shape}, {R.shape}")
+    scale = float(np.abs(R).max())
+    if (abs(R[1, 0]) + abs(R[2, 0]) + abs(R[2, 1]) > 1e-9 * scale
+            or not np.all(np.diag(R) > 0)):
+        raise ValueError(f"R must be upper triangular with a positive diagonal, got {R}")
+    origin = np.asarray(origin, np.float64)
+    c = np.asarray(c, np.float64)
+    start = np.asarray(start, np.int64)
+    n = np.asarray(stop, np.int64) - start
+    U, V, W = (int(x) for x in n)
+    B0, B1, B2 = feature.shape
+    g = float(g)
+    G0 = np.empty((U, B1, B2))
+    _lattice_pass0(feature, origin, R, c, g, int(start[0]), U, G0)
+    G1 = np.empty((U, V, B2))
+    _lattice_pass1(G0, origin, R, c, g, int(start[1]), V, G1)
+    del G0
+    out = np.empty((U, V, W))
+    _lattice_pass2(G1, origin, R, c, g, int(start[2]), W, out)
     return out

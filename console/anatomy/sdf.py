@@ -65,15 +65,18 @@ whose values span more than that (``steps_mm`` reports the coarser of an anatomy
 All anatomies' levels sit in one flat int16 array and one flat int32 array (brick tables and
 feature lattices), so one compiled function queries every anatomy.
 
-Sheared grids (docs/distance-fields.md "Sheared grids"): the distance transform assumes
-orthogonal index axes. A segmentation grid sheared beyond ``MAX_SHEAR_DEG`` (a gantry-tilted
-CT) is not refused: each anatomy's crop is resampled, nearest neighbour on the label, onto an
-orthogonal grid in image space (:func:`orthogonal_grid`: the QR frame of its axes, isotropic
-at its finest spacing, finer where a one-voxel-thin layer of its cells would fall between the
-new centres) and built there; that grid's exact ``T_image_ijk`` is
-what is stored, so the query is unchanged. The error bound becomes half the sheared voxel's
-diagonal plus half the new spacing (tests/test_sdf_sheared.py). Stored fields are always on an
-orthogonal grid; a sheared stored one is refused at load.
+Sheared grids (docs/distance-fields.md "Sheared grids"): the separable transform above
+assumes orthogonal index axes. A segmentation grid sheared beyond ``MAX_SHEAR_DEG`` (a
+gantry-tilted CT) is not refused: its fields are built on an orthogonal grid in image space
+(:func:`orthogonal_grid`: the QR frame of its axes, isotropic at its finest spacing, finer
+where a one-voxel-thin layer of its cells would fall between the new centres), whose exact
+``T_image_ijk`` is what is stored, so the query is unchanged. One level: the lattice
+transform (:func:`_lattice_signed`), the distances from the new grid's nodes to the scan's
+own voxel centres, exact in physical space (within the mask's limit, half the sheared voxel's
+diagonal), whatever the scan's size. Two levels only where a caller asks for a stride: each
+crop's labels resampled onto the new grid, nearest neighbour, and built there (that limit plus
+half the new spacing). Stored fields are always on an orthogonal
+grid; a sheared stored one is refused at load.
 
 Query (``query_point`` / ``SDFSet.query``): at a point in the image frame (LPS mm) — not index
 space, so oblique grids work — per anatomy the distance from the burr surface
@@ -558,7 +561,7 @@ MAX_SHEAR_DEG = 0.05
 #: Version of the resampling of sheared segmentations: part of the cache key of fields built
 #: through it (fields once built directly on a sheared grid, with the wrong distances, had the
 #: same key as the resampled ones would have without it). Bump when the resampling changes.
-RESAMPLE_VERSION = 1
+RESAMPLE_VERSION = 2
 
 
 def shear_deg(T_image_ijk) -> float:
@@ -692,8 +695,8 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
             this, blended to the coarse level over the next ``BLEND_MM``; must exceed the coarse
             cell diagonal (which keeps every anatomy's interior exact).
         stride: coarse stride k (1, 2 or 4; default: 1 when the segmentation's grid holds at
-            most :data:`ONE_LEVEL_MAX_VOXELS` voxels, else :func:`coarse_stride`); 1 stores the
-            exact field at every voxel (one level).
+            most :data:`ONE_LEVEL_MAX_VOXELS` voxels or is sheared, else
+            :func:`coarse_stride`); 1 stores the exact field at every voxel (one level).
     """
     if not (math.isfinite(margin_mm) and margin_mm > 0):
         raise SDFError(f"margin {margin_mm!r} mm: must be a positive number")
@@ -718,6 +721,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
 
         def crop_mask(name, start, stop):
             return _crop_mask(seg, name, start, stop)
+        exact_values = None
     else:
         T_field, grid_shape = grid.T_image_ijk, grid.shape
         spacing = np.full(3, grid.spacing_mm)
@@ -727,6 +731,9 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
 
         def crop_mask(name, start, stop):
             return _resampled_mask(seg, name, grid, start, stop)
+
+        def exact_values(name, start, stop):
+            return _lattice_signed(seg, stats[name], grid, start, stop)
     gaps = plane_spacing(T_field)
     pad = np.ceil(margin_mm / gaps).astype(np.int64) + 1
     boxes = {}
@@ -739,23 +746,25 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         start = np.maximum(lo - pad, -1)
         stop = np.minimum(hi + pad + 1, np.asarray(grid_shape) + 1)
         boxes[name] = (lo, hi, start, stop)
-    if grid is not None:
-        _check_resampled_fits(seg, grid, boxes)
     if stride is not None:
         k = int(stride)
+    elif grid is not None:
+        # A sheared scan: one level, the lattice transform, exact in physical space (two
+        # levels would be built from resampled labels, half a new voxel less exact).
+        k = 1
     else:
-        # The segmentation's own voxel count, resampled or not: a tilted scan gets the levels
-        # (and the first start the kernels) its untilted twin would (the resampled grid's
-        # bounding box adds unscanned corners, and its crops a few % more voxels).
         small = int(np.prod(seg.shape)) <= ONE_LEVEL_MAX_VOXELS
         k = 1 if small else coarse_stride(spacing)
+    if grid is not None:
+        _check_resampled_fits(seg, grid, boxes, k)
     diag = k * float(np.linalg.norm(spacing))
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
         raise SDFError(f"band {band_mm!r} mm: must exceed the coarse cell diagonal "
                        f"{diag:.3f} mm (stride {k}), or interiors would not be exact")
     with _small_pages():
         data, bricks, imeta, fmeta, timings, levels = _build_all(
-            crop_mask, names, boxes, spacing, k, band_mm, progress)
+            crop_mask, names, boxes, spacing, k, band_mm, progress,
+            exact_values if k == 1 else None)
     build_s = round(time.perf_counter() - t0, 4)
     by_name = {s.name: s for s in seg.segments}
     info = {
@@ -773,6 +782,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
             "source_spacing_mm": seg.spacing_mm.tolist(), "source_shape": list(seg.shape),
             "source_T_image_ijk": seg.T_image_ijk.tolist(), "grid_shape": list(grid.shape),
             "spacing_mm": grid.spacing_mm,
+            "method": "lattice" if k == 1 else "labels",
         }
     return SDFSet(
         names=tuple(names), labels=tuple(by_name[n].label for n in names),
@@ -839,11 +849,13 @@ def _small_pages():
                 _set_hugepage_advice(_pages_saved)
 
 
-def _build_all(crop_mask, names, boxes, spacing, k, band_mm, progress):
+def _build_all(crop_mask, names, boxes, spacing, k, band_mm, progress, exact_values=None):
     """Every anatomy's two levels, laid out in the flat arrays (see :class:`SDFSet`).
 
     ``crop_mask(name, start, stop)``: the anatomy's boolean mask on the field grid's index box
-    [start, stop), False beyond the scanned grid."""
+    [start, stop), False beyond the scanned grid. ``exact_values(name, start, stop)`` (one
+    level only; None: from ``crop_mask``): the signed field (mm, float32) on that box, for a
+    sheared segmentation the lattice transform (:func:`_lattice_signed`)."""
     scratch = Scratch()
     parts, imeta, fmeta, timings, levels = [], [], [], {}, {}
     # The int32 array's layout is known before the build (per anatomy with two levels its
@@ -868,8 +880,11 @@ def _build_all(crop_mask, names, boxes, spacing, k, band_mm, progress):
             feats = bricks[off_f:off_f + int(np.prod(mf))].reshape(tuple(mf))
         else:
             off_f, table, feats = off_b, None, None
-        one = _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm, scratch,
-                         table, feats)
+        if exact_values is not None:
+            one = _one_level_of(exact_values(name, start, stop))
+        else:
+            one = _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm,
+                             scratch, table, feats)
         timings[name] = round(time.perf_counter() - t, 4)
         coarse, pool = one["coarse"], one["pool"]
         npool = 0 if pool is None else len(pool)
@@ -960,13 +975,10 @@ def _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm, scratc
     _coarse_signed(d2o, inside_src, src_off.astype(np.int64), squared, half, values, d_out,
                    d_in)
     del d2o, inside_src
-    step_c = max(STEP_MM, float(np.abs(values).max()) / 32000.0)
-    coarse = np.empty(values.shape, np.int16)
-    _quantise(values, 1.0 / step_c, coarse)
+    out = _one_level_of(values)
+    coarse, step_c = out["coarse"], out["step_c"]
     nb = (n + BRICK - 1) // BRICK
-    out = {"coarse": coarse, "step_c": step_c, "step_f": STEP_MM, "blend_edge": _NO_FINE,
-           "pool": None, "box": box_lo, "box_shape": mask.shape,
-           "work": {"coarse_nodes": int(coarse.size)}}
+    out.update(box=box_lo, box_shape=mask.shape)
     if k == 1:
         return out
     out["work"]["feature_nodes"] = int(features.size)
@@ -1001,6 +1013,17 @@ def _build_one(crop_mask, name, lo, hi, start, stop, spacing, k, band_mm, scratc
         raise SDFError(f"{name!r}: {missing} inside coarse nodes without a fine brick")
     out.update(pool=pool, step_f=step_f, blend_edge=blend_edge, work=work)
     return out
+
+
+def _one_level_of(values: np.ndarray) -> dict:
+    """The coarse level of signed values (mm, float32, the crop's shape) at 1 µm steps (coarser
+    only for a field spanning more than ±32.767 mm), as :func:`_build_one` returns it; with
+    stride 1 it is the whole field."""
+    step_c = max(STEP_MM, float(np.abs(values).max()) / 32000.0)
+    coarse = np.empty(values.shape, np.int16)
+    _quantise(values, 1.0 / step_c, coarse)
+    return {"coarse": coarse, "step_c": step_c, "step_f": STEP_MM, "blend_edge": _NO_FINE,
+            "pool": None, "work": {"coarse_nodes": int(coarse.size)}}
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -1254,6 +1277,67 @@ def _or_resampled(layer, label, M, start, out):
                     out[i, j, l_] = True
 
 
+def _lattice_signed(seg: Segmentation, st: SegmentStats, grid: OrthogonalGrid, start,
+                    stop) -> np.ndarray:
+    """The signed field (mm, float32) of a sheared segmentation's anatomy ``st`` on the index
+    box [start, stop) of its orthogonal ``grid``, exact in physical space
+    (docs/distance-fields.md "Sheared grids"): at each grid node p, with D_in and D_out the
+    distances to the nearest inside and outside voxel centre of the segmentation's own
+    lattice (:func:`~console.anatomy.edt.lattice_squared_edt`), ``D_in − s/2`` where p is
+    nearer an outside centre (or as near), ``s/2 − D_out`` where it is nearer an inside one; s
+    the lattice's smallest plane spacing. On an orthogonal grid's own voxel centres this is
+    the one-level field (``EDT(outside) − EDT(inside)``, half the smallest spacing off).
+    """
+    from .edt import lattice_squared_edt
+
+    A = seg.T_image_ijk[:3, :3]
+    g = grid.spacing_mm
+    Q = grid.T_image_ijk[:3, :3] / g
+    R = Q.T @ A  # upper triangular: Q is A's QR frame (orthogonal_grid)
+    R[np.tril_indices(3, -1)] = 0.0
+    c = Q.T @ (seg.T_image_ijk[:3, 3] - grid.T_image_ijk[:3, 3])
+    start, stop = np.asarray(start, np.int64), np.asarray(stop, np.int64)
+    lo, hi = np.asarray(st.bbox_ijk[0], np.int64), np.asarray(st.bbox_ijk[1], np.int64)
+    planes = plane_spacing(seg.T_image_ijk)
+    half = 0.5 * float(planes.min())
+    d2_in = lattice_squared_edt(_crop_mask(seg, st.name, lo, hi + 1), lo, R, c, g, start, stop)
+    values = (np.sqrt(d2_in) - half).astype(np.float32)
+    # Only where a node's nearest lattice centre can be an inside one (within the covering
+    # radius, at most half the cell's longest diagonal, of the node) is D_out needed: the box
+    # of the anatomy's voxels grown by G layers. Its nearest outside centres lie within G
+    # more, all of them in the outside mask's block (beyond the scan counts as outside).
+    G = int(math.ceil(_half_diagonal(A) / planes.min())) + 1
+    a, b = _grid_box(grid, lo - G, hi + G, start, stop)
+    if np.any(b <= a):
+        return values
+    blo = lo - 2 * G - 2
+    outside = ~_crop_mask(seg, st.name, blo, hi + 2 * G + 3)
+    d_out = np.sqrt(lattice_squared_edt(outside, blo, R, c, g, a, b))
+    box = tuple(slice(int(x), int(y)) for x, y in zip(a - start, b - start, strict=True))
+    sub, d_in = values[box], np.sqrt(d2_in[box])
+    inner = d_in < d_out
+    sub[inner] = (half - d_out[inner]).astype(np.float32)
+    return values
+
+
+def _half_diagonal(A) -> float:
+    """Half the longest diagonal (mm) of the voxel cell spanned by the columns of ``A`` (3×3)."""
+    return max(float(np.linalg.norm(A @ np.array(s, float))) for s in
+               ((1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1))) / 2.0
+
+
+def _grid_box(grid: OrthogonalGrid, lo, hi, start, stop) -> tuple[np.ndarray, np.ndarray]:
+    """The index box [a, b) of ``grid``'s nodes in the cells of the segmentation voxels
+    lo..hi (inclusive), clipped to [start, stop)."""
+    lo, hi = np.asarray(lo) - 0.5, np.asarray(hi) + 0.5
+    corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    u = (np.linalg.inv(grid.T_src_ijk) @ corners.T)[:3].T
+    a = np.maximum(np.floor(u.min(axis=0)).astype(np.int64), start)
+    b = np.minimum(np.ceil(u.max(axis=0)).astype(np.int64) + 1, stop)
+    return a, b
+
+
 def _resampled_bbox(seg: Segmentation, st: SegmentStats, grid: OrthogonalGrid):
     """Inclusive index box ``((lo), (hi))`` of a segment's voxels on the orthogonal ``grid``
     (:func:`_resampled_mask`); ``st`` its ``SegmentStats``. None when it is empty; SDFError
@@ -1263,12 +1347,8 @@ def _resampled_bbox(seg: Segmentation, st: SegmentStats, grid: OrthogonalGrid):
         return None
     # The grid voxel centres that can fall in the segment lie in the image of its voxel box's
     # cells: their corners mapped to this grid's index space bound them.
-    lo, hi = np.asarray(st.bbox_ijk[0]) - 0.5, np.asarray(st.bbox_ijk[1]) + 0.5
-    corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])])
-    u = (np.linalg.inv(grid.T_src_ijk) @ corners.T)[:3].T
-    a = np.maximum(np.floor(u.min(axis=0)).astype(np.int64), 0)
-    b = np.minimum(np.ceil(u.max(axis=0)).astype(np.int64) + 1, np.asarray(grid.shape))
+    a, b = _grid_box(grid, st.bbox_ijk[0], st.bbox_ijk[1], np.zeros(3, np.int64),
+                     np.asarray(grid.shape))
     mask = _resampled_mask(seg, name, grid, a, b)
     hit = [np.flatnonzero(mask.any(axis=tuple(d for d in range(3) if d != ax)))
            for ax in range(3)]
@@ -1285,7 +1365,12 @@ def field_mask(fields: SDFSet, seg: Segmentation, name: str, start, stop) -> np.
     the fields are stored on (``fields.T_image_ijk``): the segmentation's own crop, or for a
     sheared segmentation its resampled one (C order; False beyond the scanned grid). For
     accuracy checks against the exact transform of the same mask (tests, bench). SDFError
-    when ``fields`` were not built on the grid ``seg`` gives."""
+    when ``fields`` were not built on the grid ``seg`` gives, or not from a mask on it (a
+    sheared segmentation's one-level fields are its lattice transform: no mask of the new
+    grid is behind them)."""
+    if fields.info.get("resampled", {}).get("method") == "lattice":
+        raise SDFError(f"{seg.source}: these fields are the lattice transform of its sheared "
+                       "grid, built from no mask of the grid they are stored on")
     start, stop = np.asarray(start, np.int64), np.asarray(stop, np.int64)
     grid = orthogonal_grid(seg.T_image_ijk, seg.shape) if needs_resampling(seg.T_image_ijk) \
         else None
@@ -1298,20 +1383,29 @@ def field_mask(fields: SDFSet, seg: Segmentation, name: str, start, stop) -> np.
     return _resampled_mask(seg, name, grid, start, stop)
 
 
-def _check_resampled_fits(seg: Segmentation, grid: OrthogonalGrid, boxes: dict) -> None:
-    """SDFError before allocating when the resampled crops would not fit in memory, naming the
-    segmentation, the grid, the need and what is available (as the phantom's check does):
-    the build holds one crop's scratch at a time (``BYTES_PER_VOXEL`` per voxel, measured on
-    the phantom's whole build) and keeps every crop's int16 field (2 B per voxel at most)."""
+#: Scratch bytes per crop voxel of the lattice transform (float64 passes and their results;
+#: measured: the phantom tilted 25°, 170 MB peak for 12.9 M crop voxels, the largest 5.0 M).
+LATTICE_BYTES_PER_VOXEL = 40
+
+
+def _check_resampled_fits(seg: Segmentation, grid: OrthogonalGrid, boxes: dict,
+                          k: int) -> None:
+    """SDFError before allocating when a sheared segmentation's crops would not fit in
+    memory, naming the segmentation, the grid, the need and what is available (as the
+    phantom's check does): the build holds one crop's scratch at a time (the lattice
+    transform's ``LATTICE_BYTES_PER_VOXEL`` per voxel, with stride ``k`` > 1 the resampled
+    build's ``BYTES_PER_VOXEL``, measured on the phantom's whole build) and keeps every
+    crop's int16 field (2 B per voxel at most)."""
     from .phantom import BYTES_PER_VOXEL, available_memory_bytes
 
     crops = [int(np.prod(stop - start)) for _, _, start, stop in boxes.values()]
-    need = max(crops) * BYTES_PER_VOXEL + 2 * sum(crops)
+    scratch = LATTICE_BYTES_PER_VOXEL if k == 1 else BYTES_PER_VOXEL
+    need = max(crops) * scratch + 2 * sum(crops)
     available = available_memory_bytes()
     if available is not None and need > available:
         raise SDFError(
-            f"{seg.source}: the sheared grid ({grid.shear_deg:.2f}° from orthogonal) is "
-            f"resampled onto an orthogonal {grid.spacing_mm:.3f} mm grid; its crops "
+            f"{seg.source}: the sheared grid ({grid.shear_deg:.2f}° from orthogonal) has "
+            f"its fields built on an orthogonal {grid.spacing_mm:.3f} mm grid; its crops "
             f"({sum(crops) / 1e6:.0f} M voxels, the largest {max(crops) / 1e6:.0f} M) need "
             f"about {need / 1e9:.1f} GB to build, this machine has {available / 1e9:.1f} GB "
             "available: use a smaller margin or fewer anatomies")
