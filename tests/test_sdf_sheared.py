@@ -29,6 +29,8 @@ import hashlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from console.anatomy import phantom as phantom_module
 from console.anatomy.sdf import (
@@ -388,3 +390,31 @@ def test_a_sheared_scan_large_enough_for_two_levels_gets_the_exact_lattice_level
         fields = build_sdf(seg, margin_mm=2.0, progress=False)
         assert fields.levels("shape")["coarse_stride"] == stride
         assert fields.info.get("resampled", {}).get("method") == method
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), density=st.floats(0.0, 0.3),
+       shear=st.tuples(*[st.floats(-0.15, 0.15)] * 3), g=st.floats(0.08, 0.4))
+def test_lattice_transform_is_the_brute_force_nearest_centre(seed, density, shear, g):
+    """lattice_squared_edt against the brute-force squared distance from every output node to
+    every feature node of a random sheared lattice block (and +inf when it has none)."""
+    from console.anatomy.edt import lattice_squared_edt
+
+    rng = np.random.default_rng(seed)
+    B = tuple(int(v) for v in rng.integers(1, 8, 3))
+    feature = rng.random(B) < density
+    R = np.diag(rng.uniform(0.1, 0.4, 3))
+    R[0, 1], R[0, 2], R[1, 2] = shear
+    origin = rng.integers(-5, 5, 3)
+    c = rng.uniform(-1.0, 1.0, 3)
+    start = rng.integers(-6, 6, 3)
+    stop = start + rng.integers(1, 9, 3)
+    got = lattice_squared_edt(feature, origin, R, c, g, start, stop)
+    nodes = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(start, stop, strict=True)],
+                                 indexing="ij"), -1).reshape(-1, 3) * g
+    if not feature.any():
+        assert np.all(np.isinf(got))
+        return
+    centres = (np.argwhere(feature) + origin) @ R.T + c
+    want = ((nodes[:, None] - centres[None]) ** 2).sum(-1).min(1).reshape(got.shape)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
