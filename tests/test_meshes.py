@@ -103,6 +103,62 @@ def test_bone_kernel_sphere_matches_skimage(grid):
     assert np.abs(_radii(ours) - R_MM).max() < float(seg.spacing_mm.max())
 
 
+@pytest.mark.parametrize("step", [2, 4])
+@pytest.mark.parametrize("grid", ["anisotropic", "oblique_mirrored", "gantry_tilt_25"])
+def test_a_segment_with_many_faces_is_meshed_on_blocks_that_keep_it_whole(grid, step,
+                                                                          monkeypatch):
+    """Above RAW_FACES_LIMIT (estimated before meshing) a segment is meshed on blocks of
+    step³ voxels, any voxel set → block set: a closed, outward surface enclosing the sphere,
+    at most step − 1 voxels (plus the level set's half voxel) outside it; a one-voxel sheet
+    beside it stays (as a block layer). Its own faces fall about step²-fold."""
+    seg = sphere_seg(GRIDS[grid])
+    mask, _ = M._padded_mask(seg, "Ball", seg.stats()[0].bbox_ijk)
+    full = M.segment_mesh(seg, "Ball", max_faces=None, smooth=0)
+    estimate = M.FACES_PER_BOUNDARY_VOXEL * M._boundary_voxels(mask)
+    assert 0.4 < estimate / full.n_faces < 2.5
+    monkeypatch.setattr(M, "RAW_FACES_LIMIT", int(estimate / step**2) + 1)
+    assert M.segment_step(mask) == step
+    blocks = M.segment_mesh(seg, "Ball", max_faces=None, smooth=0)
+    tm = blocks.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent
+    assert blocks.signed_volume_mm3() > full.signed_volume_mm3()
+    assert blocks.n_faces < full.n_faces / (0.5 * step**2)
+    A = seg.T_image_ijk[:3, :3]
+    cell = max(float(np.linalg.norm(A @ np.array(v, float))) for v in
+               ((1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)))  # the voxel's longest diagonal
+    r = _radii(blocks)
+    assert r.min() > R_MM - cell and r.max() < R_MM + step * cell
+    # Every inside voxel centre is enclosed (the surface is only ever outwards).
+    centres = np.argwhere(seg.mask("Ball")) @ A.T + seg.T_image_ijk[:3, 3]
+    np.testing.assert_allclose(_winding_numbers(blocks, centres[::23]), 1.0, atol=1e-6)
+
+
+def _winding_numbers(mesh: M.Mesh, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of a closed, outward mesh at each point (1 inside, 0 out):
+    the triangles' solid angles (Van Oosterom & Strackee) over 4π."""
+    tri = mesh.vertices.astype(np.float64)[mesh.faces]
+    a, b, c = (tri[None, :, k] - points[:, None] for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
+           + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
+    return 2.0 * np.arctan2(det, den).sum(axis=1) / (4.0 * np.pi)
+
+
+def test_a_thin_sheet_survives_block_meshing(monkeypatch):
+    """A one-voxel sheet meshed on 4³ blocks is still there (a block layer), where averaging
+    the voxels would have dropped it."""
+    lab = np.zeros((40, 40, 40), np.uint8)
+    lab[5:35, 5:35, 17] = 1
+    seg = Segmentation([lab], [Segment("Sheet", 1, (0,), (1, 1, 1))],
+                       _T(np.diag([0.1, 0.1, 0.1])), source="test")
+    monkeypatch.setattr(M, "RAW_FACES_LIMIT", 10)
+    mesh = M.segment_mesh(seg, "Sheet", max_faces=None, smooth=0)
+    z = mesh.vertices[:, 2]
+    assert mesh.n_faces > 0 and mesh.to_trimesh().is_watertight
+    assert 1.7 - 0.4 <= z.min() and z.max() <= 1.7 + 0.4  # one block layer round k = 17
+
+
 def test_decimation_respects_budget_and_keeps_volume():
     seg = sphere_seg(GRIDS["oblique_mirrored"], r_mm=4.0)
     full = M.segment_mesh(seg, "Ball", max_faces=None)

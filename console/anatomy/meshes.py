@@ -10,7 +10,13 @@ What it makes
   (``fast_simplification``, the library behind ``trimesh``'s ``simplify_quadric_decimation``).
   Decimation rather than marching cubes' ``step_size``: subsampling the mask drops
   structures thinner than the step (chorda, facial nerve), decimation keeps them and spends
-  the faces where the curvature is. :func:`anatomy_meshes` caches the result on disk.
+  the faces where the curvature is. A segment whose surface would have more than
+  ``RAW_FACES_LIMIT`` faces (a real CT's skull-sized segments: ~10 M faces at 0.1 mm, ~50 s
+  to mesh, smooth and decimate) is meshed on blocks of 2³ or 4³ voxels instead, a block set
+  when any of its voxels is (as the bone's ``step``): thin parts stay, the surface moves up
+  to ``step − 1`` voxels outwards, and the decimation that follows has ~step² fewer faces
+  to remove (jhu_011's 16 segments: 57.8 → 7.0 s). :func:`anatomy_meshes` caches the result
+  on disk.
 * :class:`BoneMesher`: the surface of the *remaining drillable material* of a
   :class:`~console.drilling.volume.DrillVolume`, in display chunks that are re-meshed as
   the drill removes material, and the surface of the *damaged* critical voxels (shown in
@@ -56,7 +62,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from console.anatomy.sdf import cache_dir
 from console.anatomy.segmentation import Segmentation
@@ -67,7 +73,15 @@ DEFAULT_SMOOTH_ITERATIONS = 10  # Taubin iterations for the anatomy meshes (0: n
 DEFAULT_CHUNK_VOXELS = 64  # display chunk edge: 512³ → 8³ = 512 chunks at most
 DAMAGE_COLOR = (0.9, 0.1, 0.1)
 BONE_COLOR = (0.945098, 0.929412, 0.862745)  # Slicer's bone colour, when none is given
-MESH_CACHE_VERSION = 1
+MESH_CACHE_VERSION = 2
+#: Marching cubes' faces (estimated before meshing) above which a segment is meshed on blocks
+#: of 2³ or 4³ voxels (any voxel set → block set): a real CT's largest segments give ~10 M
+#: faces at 0.1 mm, which took ~50 s to mesh, smooth and decimate to the browser's budget.
+RAW_FACES_LIMIT = 600_000
+MAX_SEGMENT_STEP = 4
+#: Marching cubes' faces per boundary voxel (a set voxel with an unset face neighbour):
+#: measured 1.7–2.1 on jhu_011's 16 segments (0.1 mm), 3.6 on its largest.
+FACES_PER_BOUNDARY_VOXEL = 3.6
 
 ChunkKey = tuple[int, int, int]
 
@@ -164,15 +178,27 @@ def segment_mesh(seg: Segmentation, name: str, max_faces: int | None = DEFAULT_M
 
 
 def _raw_segment_mesh(seg: Segmentation, name: str, bbox_ijk, smooth: int) -> Mesh:
-    """Marching cubes on the padded bounding box of ``name``, smoothed, not decimated."""
+    """Marching cubes on the padded bounding box of ``name``, smoothed, not decimated.
+
+    A segment whose surface would have more than :data:`RAW_FACES_LIMIT` faces is meshed on
+    blocks of ``step``³ voxels (:func:`segment_step`), as the bone is (``BoneMesher``'s
+    ``step``): a block is set when any of its voxels is, so thin walls and nerves stay, and
+    the surface lies up to ``step − 1`` voxels outwards (the safe side for the eye); the
+    face budget it is decimated to is far below the faces it had anyway.
+    """
     from skimage.measure import marching_cubes
 
     if bbox_ijk is None:
         raise ValueError(f"segment {name!r} of {seg.source or 'segmentation'} is empty: "
                          "no surface to mesh")
     mask, origin = _padded_mask(seg, name, bbox_ijk)
+    step = segment_step(mask)
+    if step > 1:
+        mask = _block_max(mask, step)
     verts, faces, _, _ = marching_cubes(mask.astype(np.float32), level=0.5)
     faces = _outward(faces.astype(np.int32), seg.T_image_ijk, _skimage_flips())
+    if step > 1:  # block b (after its one-block zero pad) is centred on voxel s·(b−1) + (s−1)/2
+        verts = (verts.astype(np.float64) - 1.0) * step + 0.5 * (step - 1)
     verts_image = _ijk_to_image(verts.astype(np.float64) + origin, seg.T_image_ijk)
     if smooth > 0:
         verts_image = _taubin(verts_image, faces, smooth)
@@ -194,6 +220,48 @@ def _padded_mask(seg: Segmentation, name: str, bbox_ijk) -> tuple[np.ndarray, np
     if any(p != (0, 0) for p in pad):
         mask = np.pad(mask, pad)
     return mask, lo.astype(np.float64)
+
+
+def segment_step(mask: np.ndarray) -> int:
+    """The block edge (1, 2 or 4 voxels) a padded segment mask is meshed on: the smallest whose
+    estimated faces (:data:`FACES_PER_BOUNDARY_VOXEL`, over ``step``²) are within
+    :data:`RAW_FACES_LIMIT`, at most :data:`MAX_SEGMENT_STEP`."""
+    faces = FACES_PER_BOUNDARY_VOXEL * _boundary_voxels(np.ascontiguousarray(mask,
+                                                                              dtype=np.bool_))
+    step = 1
+    while step < MAX_SEGMENT_STEP and faces / step**2 > RAW_FACES_LIMIT:
+        step *= 2
+    return step
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _boundary_voxels(mask):
+    """The set voxels with an unset 6-neighbour (voxels beyond the array count as unset)."""
+    ni, nj, nk = mask.shape
+    per_plane = np.zeros(ni, np.int64)
+    for i in prange(ni):
+        n = 0
+        for j in range(nj):
+            for k in range(nk):
+                if not mask[i, j, k]:
+                    continue
+                if (i == 0 or i == ni - 1 or j == 0 or j == nj - 1 or k == 0 or k == nk - 1
+                        or not mask[i - 1, j, k] or not mask[i + 1, j, k]
+                        or not mask[i, j - 1, k] or not mask[i, j + 1, k]
+                        or not mask[i, j, k - 1] or not mask[i, j, k + 1]):
+                    n += 1
+        per_plane[i] = n
+    return per_plane.sum()
+
+
+def _block_max(mask: np.ndarray, step: int) -> np.ndarray:
+    """(I, J, K) bool → blocks of ``step``³ voxels, set when any voxel is, with one unset block
+    around (marching cubes closes the surface on it)."""
+    pad = [(0, -n % step) for n in mask.shape]
+    m = np.pad(mask, pad)
+    a, b, c = (n // step for n in m.shape)
+    blocks = m.reshape(a, step, b, step, c, step).any(axis=(1, 3, 5))
+    return np.pad(blocks, 1)
 
 
 def _ijk_to_image(ijk: np.ndarray, T: np.ndarray) -> np.ndarray:
