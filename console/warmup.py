@@ -61,6 +61,7 @@ def compile_kernels() -> None:
     from .surface import Console
 
     seg = make_phantom(0.5)
+    _compile_label_checks()
     sim = SimulatedREMS()
     sim.state_command("enable")
     for _ in range(5):
@@ -79,6 +80,21 @@ def compile_kernels() -> None:
     console.params.request("warmup", drill_on=True)
     for _ in range(20):
         console.loop.tick()
+
+
+def _compile_label_checks() -> None:
+    """The label map loader's checks, for the data types a file gives (float label maps are
+    common: jhu_011's) and the layers it keeps (≈4 s of compiling at a first load)."""
+    import numpy as np
+
+    from .anatomy import nrrd_io
+
+    for dtype in (np.float32, np.float64):
+        a = np.zeros(3, dtype)
+        nrrd_io._all_finite(a)
+        nrrd_io._all_integral(a)
+    for dtype in (np.uint8, np.uint16):
+        nrrd_io.present_labels(np.ones(3, dtype))
 
 
 def compile_two_level_kernels() -> None:

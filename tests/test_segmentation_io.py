@@ -438,3 +438,27 @@ def test_unsupported_source(tmp_path):
         load_source(tmp_path / "x.txt")
     with pytest.raises(SegmentationError, match="no such file"):
         load_source(tmp_path / "nope.nrrd")
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.integers(0, 700), min_size=1, max_size=300),
+       dtype=st.sampled_from(["uint8", "uint16"]))
+def test_present_labels_are_the_nonzero_values(values, dtype):
+    from console.anatomy.nrrd_io import present_labels
+
+    a = np.asarray(values) % (256 if dtype == "uint8" else 65536)
+    layer = np.asfortranarray(np.resize(a.astype(dtype), (len(a), 1, 1)))
+    assert present_labels(layer) == sorted(set(a.tolist()) - {0})
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.one_of(st.floats(-1e6, 1e6), st.integers(-300, 300),
+                                 st.sampled_from([np.nan, np.inf, -np.inf])),
+                       min_size=1, max_size=200), dtype=st.sampled_from(["float32", "float64"]))
+def test_float_label_checks_match_numpy(values, dtype):
+    from console.anatomy.nrrd_io import _all_finite, _all_integral
+
+    a = np.asarray(values, dtype)
+    assert _all_finite(a) == bool(np.isfinite(a).all())
+    if np.isfinite(a).all():
+        assert _all_integral(a) == bool(np.array_equal(a, np.round(a)))

@@ -23,8 +23,11 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import math
+
 import nrrd
 import numpy as np
+from numba import njit, prange
 
 from ..frames import T_LPS_RAS
 from .labels import LabelTable
@@ -184,9 +187,10 @@ def _split_axes(path: Path, data: np.ndarray, header: dict) -> tuple[np.ndarray,
 def _as_labels(path: Path, layers: np.ndarray) -> np.ndarray:
     """Integer label layers (uint8/uint16), refusing non-integer or negative values."""
     if np.issubdtype(layers.dtype, np.floating):
-        if not np.all(np.isfinite(layers)):
+        flat = _flat(layers)
+        if not _all_finite(flat):
             raise SegmentationError(f"{path}: label map contains NaN or infinite values")
-        if not np.array_equal(layers, np.round(layers)):
+        if not _all_integral(flat):
             raise SegmentationError(
                 f"{path}: float label map has non-integer values: it is an image, not labels"
             )
@@ -198,6 +202,58 @@ def _as_labels(path: Path, layers: np.ndarray) -> np.ndarray:
     if top > 65535:
         raise SegmentationError(f"{path}: label value {top} is above 65535")
     return layers.astype(np.uint8 if top < 256 else np.uint16, copy=False)
+
+
+def _flat(a: np.ndarray) -> np.ndarray:
+    """A 1-D view of ``a`` in its memory order (a copy only when it is not contiguous)."""
+    return a.ravel(order="K")
+
+
+# One pass each over a real CT's 133 M voxels, in parallel: numpy's round / array_equal and
+# bincount (which widens every voxel to int64 first) took 1.1 s and 2.0 s of its load.
+_CHUNKS = 64
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _all_finite(flat):
+    n = flat.size
+    bad = np.zeros(_CHUNKS, np.bool_)
+    for c in prange(_CHUNKS):
+        for i in range(c * n // _CHUNKS, (c + 1) * n // _CHUNKS):
+            if not math.isfinite(flat[i]):
+                bad[c] = True
+                break
+    return not bad.any()
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _all_integral(flat):
+    """Every (finite) value a whole number."""
+    n = flat.size
+    bad = np.zeros(_CHUNKS, np.bool_)
+    for c in prange(_CHUNKS):
+        for i in range(c * n // _CHUNKS, (c + 1) * n // _CHUNKS):
+            if flat[i] != math.floor(flat[i]):
+                bad[c] = True
+                break
+    return not bad.any()
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _value_counts(flat, top):
+    """Voxels of each value 0..top (1-D unsigned integer array, every value ≤ top)."""
+    n = flat.size
+    counts = np.zeros((_CHUNKS, top + 1), np.int64)
+    for c in prange(_CHUNKS):
+        for i in range(c * n // _CHUNKS, (c + 1) * n // _CHUNKS):
+            counts[c, flat[i]] += 1
+    return counts.sum(axis=0)
+
+
+def present_labels(layer: np.ndarray) -> list[int]:
+    """The non-zero values of an unsigned integer label layer, ascending."""
+    top = int(layer.max()) if layer.size else 0
+    return [int(v) for v in np.flatnonzero(_value_counts(_flat(layer), top)) if v != 0]
 
 
 def _to_image(path: Path, header: dict, T_file_ijk: np.ndarray) -> tuple[np.ndarray, str]:
@@ -284,7 +340,7 @@ def _label_map(path: Path, data: np.ndarray, header: dict,
         )
     layer = _as_labels(path, data)
     T_image_ijk, described = _to_image(path, header, _geometry(path, header, [0, 1, 2]))
-    present = [int(v) for v in np.flatnonzero(np.bincount(layer.ravel(order="K"))) if v != 0]
+    present = present_labels(layer)
     if labels is None:
         segments = [Segment(f"label_{v}", v, (0,), default_color(i)) for i, v in
                     enumerate(present)]
