@@ -86,7 +86,10 @@ def _child(task: str, data: str, label: str, margin: float, out):
         t = time.perf_counter()
         rows = {"ear3_512": _accuracy(ear, margin)}
         del ear
-        jhu = load_source(Path(data) / "anatomy/labelmaps/jhu_011.seg.nrrd")
+        # Its values follow labels.csv (the shared data's README): Bone is drillable, the rest
+        # its 15 critical anatomies.
+        jhu = load_source(Path(data) / "anatomy/labelmaps/jhu_011.seg.nrrd",
+                          Path(data) / "anatomy/labels.csv")
         rows["jhu_011"] = _accuracy(jhu, margin)
         out.put({"wall_s": time.perf_counter() - t, **rows})
         return

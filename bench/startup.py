@@ -17,7 +17,10 @@ The baseline in the same run: the time to import the command (``python -c "impor
 console.cli"``), the floor any start pays. Targets: first ≤ 15 s and cached ≤ 5 s on a
 quiet machine.
 
-    python bench/startup.py [--runs 3] [--source phantom]
+    python bench/startup.py [--runs 3] [--source phantom] [--labels CSV] [--quiet-only]
+
+A real CT: ``--source ../shared/data/anatomy/labelmaps/jhu_011.seg.nrrd --labels
+../shared/data/anatomy/labels.csv`` (its issue target: first ≤ 15 s as well).
 """
 
 from __future__ import annotations
@@ -74,11 +77,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3, help="starts per phase (medians reported)")
     ap.add_argument("--source", default="phantom", help="--anatomy SOURCE of the starts")
+    ap.add_argument("--labels", default=None, help="--labels CSV of the source")
+    ap.add_argument("--quiet-only", action="store_true",
+                    help="skip the starts beside a CPU-bound process")
     args = ap.parse_args()
-    extra = ["--anatomy", args.source]
+    extra = ["--anatomy", args.source] + ([] if args.labels is None else
+                                          ["--labels", args.labels])
     floor = statistics.median(import_floor() for _ in range(3))
     rows = []
-    for busy in (False, True):
+    for busy in (False,) if args.quiet_only else (False, True):
         got = {"prepare": [], "first": [], "cached": [], "cold": []}
         for _ in range(args.runs):
             with tempfile.TemporaryDirectory() as d, tempfile.TemporaryDirectory() as cold:

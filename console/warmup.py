@@ -90,9 +90,7 @@ def _compile_label_checks() -> None:
     from .anatomy import nrrd_io
 
     for dtype in (np.float32, np.float64):
-        a = np.zeros(3, dtype)
-        nrrd_io._all_finite(a)
-        nrrd_io._all_integral(a)
+        nrrd_io._float_flags(np.zeros(3, dtype))
     for dtype in (np.uint8, np.uint16):
         nrrd_io.present_labels(np.ones(3, dtype))
 

@@ -126,3 +126,23 @@ def test_real_anatomy_matches_the_stride_one_build(jhu):
     ang = np.degrees(np.arccos(np.clip((direction * ref_dir).sum(1), -1.0, 1.0)))[off]
     assert off.mean() > 0.9
     assert np.percentile(ang, 99) <= ANGLE_P99_DEG and ang.max() <= ANGLE_MAX_DEG
+
+
+def test_a_one_voxel_structure_has_no_direction_to_compare_on_its_axis():
+    """A rod one voxel thick: on its axis the exact field's central difference vanishes by
+    symmetry (no direction there); those points are counted with the ridges, not compared as
+    a 180° error, and everywhere else the figures hold."""
+    spacing = np.array([0.1, 0.1, 0.1])
+    shape = (60, 60, 60)
+    lab = np.zeros(shape, np.uint8)
+    lab[30, 30, 10:50] = 1  # along k: on its axis the i and j differences cancel, k's too
+    T = np.diag([*spacing, 1.0])
+    seg = Segmentation([lab], [Segment("rod", 1, (0,), (1.0, 0.0, 0.0))], T)
+    fields = build_sdf(seg, margin_mm=2.0, progress=False, stride=2)
+    # With no turn large enough to make a ridge (180°), only the vanishing gradients are left
+    # out: the rod's 38 inner voxels.
+    c = compare_with_exact(fields, seg, "rod", zone_mm=2.0, ridge_deg=180.0)
+    assert c.angle_max_all_deg == 180.0  # the vanishing gradients are there ...
+    assert c.ridge_points == 38  # ... on the rod's inner voxels
+    assert c.angle_max_deg <= ANGLE_MAX_DEG  # ... and left out of the comparison
+    assert -DIST_TOL_MM <= c.error_min_mm and c.error_max_mm <= DIST_TOL_MM

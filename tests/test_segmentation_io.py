@@ -456,9 +456,10 @@ def test_present_labels_are_the_nonzero_values(values, dtype):
                                  st.sampled_from([np.nan, np.inf, -np.inf])),
                        min_size=1, max_size=200), dtype=st.sampled_from(["float32", "float64"]))
 def test_float_label_checks_match_numpy(values, dtype):
-    from console.anatomy.nrrd_io import _all_finite, _all_integral
+    from console.anatomy.nrrd_io import _float_flags
 
     a = np.asarray(values, dtype)
-    assert _all_finite(a) == bool(np.isfinite(a).all())
-    if np.isfinite(a).all():
-        assert _all_integral(a) == bool(np.array_equal(a, np.round(a)))
+    finite, whole = _float_flags(a)
+    assert finite == bool(np.isfinite(a).all())
+    fin = a[np.isfinite(a)]
+    assert whole == bool(np.array_equal(fin, np.round(fin)))

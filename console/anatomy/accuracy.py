@@ -16,8 +16,10 @@ field has a ridge and its gradient is discontinuous: a central difference across
 blend of the two sides, and neither side is "the" direction. A voxel centre is *within 0.1 mm
 of a ridge* when the direction to its nearest feature and that of a voxel centre at most
 ``within_mm`` (0.1 mm) from it (a face neighbour on a 0.096 mm grid) differ by more than
-``ridge_deg`` (30°). Directions are compared away from those points; the number of points
-left out is reported.
+``ridge_deg`` (30°); so is a voxel centre where the exact gradient vanishes (the medial
+point of a structure one voxel thick: its central difference is zero by symmetry, and there
+is no direction to compare). Directions are compared away from those points; the number of
+points left out is reported.
 """
 
 from __future__ import annotations
@@ -231,7 +233,9 @@ def _compare_kernel(geom, data, bricks, imeta, fmeta, a, ref, ridge, zone, slabs
                     b = min(int(ang / ang_bin), na - 1)
                     a_all[s, b] += 1
                     amax_all = max(amax_all, ang)
-                    if ridge[i, j, k]:
+                    # Where the exact gradient vanishes (the medial point of a structure one
+                    # voxel thick, by symmetry) there is no direction to compare: a ridge.
+                    if ridge[i, j, k] or (x0 == 0.0 and x1 == 0.0 and x2 == 0.0):
                         rid += 1
                     else:
                         a_hist[s, b] += 1

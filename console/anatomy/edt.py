@@ -272,15 +272,11 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
 # depend on (j, l), which are still fixed when it runs, and so on.
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _lattice_pass0(feature, origin, R, c, g, start0, U, out):
+def _lattice_pass0(feature, origin, R, c, g, start0, U, inv, out):
     """out[u, j, l] = min over feature nodes i of line (j, l) of (g·(start0 + u) − x0)², the
     lattice node's x0 = R[0]·(origin + (i, j, l)) + c0 (mm²)."""
     B0, B1, B2 = feature.shape
     h = R[0, 0]
-    inv = np.empty(B0 + 1)
-    inv[0] = 1.0
-    for d in range(1, B0 + 1):
-        inv[d] = 1.0 / (2.0 * h * h * d)
     for j in prange(B1):
         f = np.empty(B0)
         v = np.empty(B0, np.int64)
@@ -298,15 +294,11 @@ def _lattice_pass0(feature, origin, R, c, g, start0, U, out):
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _lattice_pass1(G, origin, R, c, g, start1, V, out):
+def _lattice_pass1(G, origin, R, c, g, start1, V, inv, out):
     """out[u, v, l] = min over j of (g·(start1 + v) − x1)² + G[u, j, l], the lattice node's
     x1 = r11·(origin1 + j) + r12·(origin2 + l) + c1 (mm²)."""
     U, B1, B2 = G.shape
     h = R[1, 1]
-    inv = np.empty(B1 + 1)
-    inv[0] = 1.0
-    for d in range(1, B1 + 1):
-        inv[d] = 1.0 / (2.0 * h * h * d)
     for u in prange(U):
         f = np.empty(B1)
         v = np.empty(B1, np.int64)
@@ -323,15 +315,11 @@ def _lattice_pass1(G, origin, R, c, g, start1, V, out):
 
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def _lattice_pass2(G, origin, R, c, g, start2, W, out):
+def _lattice_pass2(G, origin, R, c, g, start2, W, inv, out):
     """out[u, v, w] = min over l of (g·(start2 + w) − x2)² + G[u, v, l], the lattice node's
     x2 = r22·(origin2 + l) + c2 (mm²)."""
     U, V, B2 = G.shape
     h = R[2, 2]
-    inv = np.empty(B2 + 1)
-    inv[0] = 1.0
-    for d in range(1, B2 + 1):
-        inv[d] = 1.0 / (2.0 * h * h * d)
     shift = R[2, 2] * origin[2] + c[2]
     for u in prange(U):
         v = np.empty(B2, np.int64)
@@ -378,10 +366,10 @@ def lattice_squared_edt(feature: np.ndarray, origin, R, c, g: float, start, stop
     B0, B1, B2 = feature.shape
     g = float(g)
     G0 = np.empty((U, B1, B2))
-    _lattice_pass0(feature, origin, R, c, g, int(start[0]), U, G0)
+    _lattice_pass0(feature, origin, R, c, g, int(start[0]), U, reciprocals(R[0, 0], B0), G0)
     G1 = np.empty((U, V, B2))
-    _lattice_pass1(G0, origin, R, c, g, int(start[1]), V, G1)
+    _lattice_pass1(G0, origin, R, c, g, int(start[1]), V, reciprocals(R[1, 1], B1), G1)
     del G0
     out = np.empty((U, V, W))
-    _lattice_pass2(G1, origin, R, c, g, int(start[2]), W, out)
+    _lattice_pass2(G1, origin, R, c, g, int(start[2]), W, reciprocals(R[2, 2], B2), out)
     return out

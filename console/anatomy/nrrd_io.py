@@ -187,10 +187,10 @@ def _split_axes(path: Path, data: np.ndarray, header: dict) -> tuple[np.ndarray,
 def _as_labels(path: Path, layers: np.ndarray) -> np.ndarray:
     """Integer label layers (uint8/uint16), refusing non-integer or negative values."""
     if np.issubdtype(layers.dtype, np.floating):
-        flat = _flat(layers)
-        if not _all_finite(flat):
+        finite, whole = _float_flags(_flat(layers))
+        if not finite:
             raise SegmentationError(f"{path}: label map contains NaN or infinite values")
-        if not _all_integral(flat):
+        if not whole:
             raise SegmentationError(
                 f"{path}: float label map has non-integer values: it is an image, not labels"
             )
@@ -215,28 +215,18 @@ _CHUNKS = 64
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _all_finite(flat):
+def _float_flags(flat):
+    """(every value finite, every finite value a whole number) of a 1-D float array."""
     n = flat.size
-    bad = np.zeros(_CHUNKS, np.bool_)
+    bad = np.zeros((_CHUNKS, 2), np.bool_)
     for c in prange(_CHUNKS):
         for i in range(c * n // _CHUNKS, (c + 1) * n // _CHUNKS):
-            if not math.isfinite(flat[i]):
-                bad[c] = True
-                break
-    return not bad.any()
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _all_integral(flat):
-    """Every (finite) value a whole number."""
-    n = flat.size
-    bad = np.zeros(_CHUNKS, np.bool_)
-    for c in prange(_CHUNKS):
-        for i in range(c * n // _CHUNKS, (c + 1) * n // _CHUNKS):
-            if flat[i] != math.floor(flat[i]):
-                bad[c] = True
-                break
-    return not bad.any()
+            x = flat[i]
+            if not math.isfinite(x):
+                bad[c, 0] = True
+            elif x != math.floor(x):
+                bad[c, 1] = True
+    return not bad[:, 0].any(), not bad[:, 1].any()
 
 
 @njit(cache=True, nogil=True, parallel=True)
