@@ -463,3 +463,23 @@ def test_float_label_checks_match_numpy(values, dtype):
     assert finite == bool(np.isfinite(a).all())
     fin = a[np.isfinite(a)]
     assert whole == bool(np.array_equal(fin, np.round(fin)))
+
+
+def test_a_plain_label_map_without_its_table_says_so(tmp_path):
+    """Read without a label table, every value of a plain label map is a critical anatomy
+    (its bone too): the load warns and names the fix; with the table it does not."""
+    lab = np.zeros((6, 6, 6), np.float32)  # float labels, as jhu_011's
+    lab[1:3, 1:3, 1:3] = 1
+    lab[3:5, 3:5, 3:5] = 3
+    nrrd.write(str(tmp_path / "lab.nrrd"), lab, {"space": "left-posterior-superior",
+                                                 "space directions": np.eye(3) * 0.2,
+                                                 "space origin": np.zeros(3)})
+    seg = read_nrrd_segmentation(tmp_path / "lab.nrrd")
+    assert [s.name for s in seg.segments] == ["label_1", "label_3"]
+    assert [w for w in seg.warnings if "without a label table" in w and "--labels" in w
+            and "2 values" in w]
+    table = LabelTable((LabelEntry(1, "Bone", (1.0, 1.0, 1.0)),
+                        LabelEntry(3, "Facial Nerve", (1.0, 1.0, 0.0))), source="t")
+    named = read_nrrd_segmentation(tmp_path / "lab.nrrd", table)
+    assert not [w for w in named.warnings if "label table" in w]
+    assert named.critical_names() == ["Facial Nerve"]

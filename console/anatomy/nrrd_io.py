@@ -64,6 +64,13 @@ def read_nrrd_segmentation(path: str | Path, labels: LabelTable | None = None) -
         seg = _slicer_segmentation(path, data, header, segment_keys)
     else:
         seg = _label_map(path, data, header, labels)
+        if labels is None and seg.segments:
+            # Every value becomes a critical anatomy: a bone label too (jhu_011's 1, "Bone",
+            # would be guarded and not drillable), under a name that says nothing.
+            warnings.append(
+                f"{path}: a plain label map read without a label table: its "
+                f"{len(seg.segments)} values are named label_<value> and all are critical "
+                "anatomies, none drillable bone; give its table (--labels CSV)")
     if "assumed" in seg.source_space:
         warnings.append(f"{path}: {seg.source_space}")
     seg.warnings[:0] = warnings
