@@ -483,3 +483,21 @@ def test_a_plain_label_map_without_its_table_says_so(tmp_path):
     named = read_nrrd_segmentation(tmp_path / "lab.nrrd", table)
     assert not [w for w in named.warnings if "label table" in w]
     assert named.critical_names() == ["Facial Nerve"]
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_content_hash_names_the_voxels_in_either_memory_order(order):
+    """The hash reads a layer in its own memory order (NRRD layers are Fortran-ordered; no
+    copy): the same voxels give the same digest, one changed voxel another, and a layer
+    holding the same values in the other order is told apart too (it names the array)."""
+    rng = np.random.default_rng(3)
+    lab = np.asarray(rng.integers(0, 3, (7, 5, 6)), np.uint8, order=order)
+    T = np.diag([0.2, 0.2, 0.3, 1.0])
+    segs = [Segment("a", 1, (0,), (1, 0, 0)), Segment("b", 2, (0,), (0, 1, 0))]
+    seg = Segmentation([lab], segs, T)
+    assert Segmentation([lab.copy(order=order)], segs, T).content_hash() == seg.content_hash()
+    changed = lab.copy(order=order)
+    changed[6, 4, 5] = (changed[6, 4, 5] + 1) % 3
+    assert Segmentation([changed], segs, T).content_hash() != seg.content_hash()
+    other = np.asarray(lab, order="F" if order == "C" else "C")
+    assert Segmentation([other], segs, T).content_hash() != seg.content_hash()

@@ -222,8 +222,13 @@ class Segmentation:
         h.update(repr(self.shape).encode())
         h.update(np.ascontiguousarray(self.T_image_ijk).tobytes())
         for layer in self.layers:
-            h.update(str(layer.dtype).encode())
-            h.update(memoryview(np.ascontiguousarray(layer)).cast("B"))
+            # In the layer's own memory order (NRRD layers are Fortran-ordered): a C-ordered
+            # copy of a real CT's 133 M voxels took 1.9 of the hash's 2.3 s. The order is
+            # hashed too, so the digest still names one voxel array.
+            fortran = layer.flags.f_contiguous and not layer.flags.c_contiguous
+            h.update(f"{layer.dtype}{' F' if fortran else ''}".encode())
+            flat = layer.T if fortran else np.ascontiguousarray(layer)
+            h.update(memoryview(flat).cast("B"))
         for s in self.segments:
             h.update(repr((s.name, s.label, s.layers, s.drillable)).encode())
         return h.hexdigest()
