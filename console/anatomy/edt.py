@@ -271,6 +271,13 @@ def signed_distance(mask: np.ndarray, spacing, inner: tuple[slice, ...] | None =
 # for each (y0, y1) at y2. Triangular R is what makes this exact: the i-stage's positions
 # depend on (j, l), which are still fixed when it runs, and so on.
 
+@njit(cache=True, nogil=True)
+def _line_scratch(n, m):
+    """One thread's scratch for envelopes of lines of ``n`` parabolas sampled ``m`` times:
+    heights, vertices, breakpoints, ``g`` (see :func:`envelope_at`) and the samples."""
+    return np.empty(n), np.empty(n, np.int64), np.empty(n + 1), np.empty(n), np.empty(m)
+
+
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy")
 def _lattice_pass0(feature, origin, R, c, g, start0, U, inv, out):
     """out[u, j, l] = min over feature nodes i of line (j, l) of (g·(start0 + u) − x0)², the
@@ -278,11 +285,7 @@ def _lattice_pass0(feature, origin, R, c, g, start0, U, inv, out):
     B0, B1, B2 = feature.shape
     h = R[0, 0]
     for j in prange(B1):
-        f = np.empty(B0)
-        v = np.empty(B0, np.int64)
-        z = np.empty(B0 + 1)
-        gg = np.empty(B0)
-        line = np.empty(U)
+        f, v, z, gg, line = _line_scratch(B0, U)
         for l_ in range(B2):
             for i in range(B0):
                 f[i] = 0.0 if feature[i, j, l_] else _INF
@@ -300,11 +303,7 @@ def _lattice_pass1(G, origin, R, c, g, start1, V, inv, out):
     U, B1, B2 = G.shape
     h = R[1, 1]
     for u in prange(U):
-        f = np.empty(B1)
-        v = np.empty(B1, np.int64)
-        z = np.empty(B1 + 1)
-        gg = np.empty(B1)
-        line = np.empty(V)
+        f, v, z, gg, line = _line_scratch(B1, V)
         for l_ in range(B2):
             for j in range(B1):
                 f[j] = G[u, j, l_]
@@ -322,9 +321,7 @@ def _lattice_pass2(G, origin, R, c, g, start2, W, inv, out):
     h = R[2, 2]
     shift = R[2, 2] * origin[2] + c[2]
     for u in prange(U):
-        v = np.empty(B2, np.int64)
-        z = np.empty(B2 + 1)
-        gg = np.empty(B2)
+        _, v, z, gg, _ = _line_scratch(B2, 0)
         for t in range(V):
             envelope_at(G[u, t], B2, h, v, z, gg, inv, out[u, t], (g * start2 - shift) / h,
                         g / h, W)

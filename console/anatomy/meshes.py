@@ -226,6 +226,8 @@ def segment_step(mask: np.ndarray) -> int:
     """The block edge (1, 2 or 4 voxels) a padded segment mask is meshed on: the smallest whose
     estimated faces (:data:`FACES_PER_BOUNDARY_VOXEL`, over ``step``²) are within
     :data:`RAW_FACES_LIMIT`, at most :data:`MAX_SEGMENT_STEP`."""
+    if FACES_PER_BOUNDARY_VOXEL * mask.size <= RAW_FACES_LIMIT:
+        return 1  # a box this small cannot hold that many boundary voxels: no pass over it
     faces = FACES_PER_BOUNDARY_VOXEL * _boundary_voxels(np.ascontiguousarray(mask,
                                                                               dtype=np.bool_))
     step = 1

@@ -20,10 +20,9 @@ assumed diagonal) and expressed in LPS; a RAS file is converted with ``T_LPS_RAS
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
-
-import math
 
 import nrrd
 import numpy as np

@@ -107,7 +107,7 @@ import numpy as np
 from numba import njit, prange
 
 from .. import __version__
-from .edt import squared_edt
+from .edt import lattice_squared_edt, squared_edt
 from .segmentation import Segmentation, SegmentStats
 from .sparse_edt import (
     BRICK,
@@ -1288,8 +1288,6 @@ def _lattice_signed(seg: Segmentation, st: SegmentStats, grid: OrthogonalGrid, s
     the lattice's smallest plane spacing. On an orthogonal grid's own voxel centres this is
     the one-level field (``EDT(outside) − EDT(inside)``, half the smallest spacing off).
     """
-    from .edt import lattice_squared_edt
-
     A = seg.T_image_ijk[:3, :3]
     g = grid.spacing_mm
     Q = grid.T_image_ijk[:3, :3] / g
