@@ -18,6 +18,7 @@ console.cli"``), the floor any start pays. Targets: first ≤ 15 s and cached �
 quiet machine.
 
     python bench/startup.py [--runs 3] [--source phantom] [--labels CSV] [--quiet-only]
+                            [--firsts K] [--no-cold]
 
 A real CT: ``--source ../shared/data/anatomy/labelmaps/jhu_011.seg.nrrd --labels
 ../shared/data/anatomy/labels.csv`` (its issue target: first ≤ 15 s as well).
@@ -50,11 +51,31 @@ def import_floor() -> float:
     return time.perf_counter() - t0
 
 
-def start_once(env: dict, args: list[str]) -> tuple[float, str]:
+def start_once(env: dict, args: list[str], kind: str = "") -> tuple[float, str]:
+    """One start until it serves: (seconds, its output). Prints its steps' own durations."""
     proc = ConsoleProcess(args=args, env=env, ready_timeout_s=600)
     with proc:
         ready = proc.ready_s
+    print(f"  {kind or 'start'} {ready:.1f} s, steps: {step_times(proc.output)}", flush=True)
     return ready, proc.output
+
+
+def step_times(output: str) -> str:
+    """"load 1.3, fields 5.8, ..." from a start's numbered steps and their "done in" lines."""
+    import re
+
+    names, out = [], []
+    for line in output.splitlines():
+        m = re.match(r"\[\d+/\d+\] (\S+)", line.strip())
+        if m:
+            names.append(m.group(1))
+        m = re.match(r"done in ([\d.]+) s", line.strip())
+        if m and names:
+            out.append(f"{names[-1]} {m.group(1)}")
+        m = re.match(r"vfconsole ready in ([\d.]+) s", line.strip())
+        if m:
+            out.append(f"(says ready in {m.group(1)})")
+    return ", ".join(out)
 
 
 def prepare_once(env: dict, args: list[str]) -> float:
@@ -80,6 +101,9 @@ def main() -> int:
     ap.add_argument("--labels", default=None, help="--labels CSV of the source")
     ap.add_argument("--quiet-only", action="store_true",
                     help="skip the starts beside a CPU-bound process")
+    ap.add_argument("--firsts", type=int, default=1,
+                    help="first starts after each prepare (the caches emptied before each)")
+    ap.add_argument("--no-cold", action="store_true", help="skip the starts without prepare")
     args = ap.parse_args()
     extra = ["--anatomy", args.source] + ([] if args.labels is None else
                                           ["--labels", args.labels])
@@ -94,19 +118,23 @@ def main() -> int:
                 burn = burner() if busy else None
                 try:
                     got["prepare"].append(prepare_once(env, extra))
-                    for kind in ("sdf", "meshes"):  # a new anatomy: only the kernels kept
-                        shutil.rmtree(f"{d}/cache/{kind}")
-                    got["first"].append(start_once(env, extra)[0])
-                    got["cached"].append(start_once(env, extra)[0])
-                    got["cold"].append(start_once(
-                        {"VFCONSOLE_CACHE": f"{cold}/cache", "NUMBA_CACHE_DIR": f"{cold}/numba",
-                         "VFCONSOLE_SESSIONS": f"{cold}/sessions"}, extra)[0])
+                    for _ in range(args.firsts):
+                        for kind in ("sdf", "meshes"):  # a new anatomy: only the kernels kept
+                            shutil.rmtree(f"{d}/cache/{kind}", ignore_errors=True)
+                        got["first"].append(start_once(env, extra, "first")[0])
+                    got["cached"].append(start_once(env, extra, "cached")[0])
+                    if not args.no_cold:
+                        got["cold"].append(start_once(
+                            {"VFCONSOLE_CACHE": f"{cold}/cache",
+                             "NUMBA_CACHE_DIR": f"{cold}/numba",
+                             "VFCONSOLE_SESSIONS": f"{cold}/sessions"}, extra, "cold")[0])
                 finally:
                     if burn is not None:
                         burn.kill()
                         burn.wait()
         rows.append(("busy" if busy else "quiet",
-                     {k: statistics.median(v) for k, v in got.items()}, got))
+                     {k: statistics.median(v) if v else float("nan") for k, v in got.items()},
+                     got))
     print(f"import floor (python -c 'import console.cli'): {floor:.2f} s")
     kinds = ("prepare", "first", "cached", "cold")
     print(f"{'machine':<8}" + "".join(f"{k + ' s':>11}{'x floor':>9}" for k in kinds))

@@ -211,12 +211,11 @@ def cmd_run(args) -> int:
     (the composition root, ``console/app/server.py``, builds and runs it)."""
     if args.summary:
         return _pipeline_summary(args)
+    t_start = _T_MAIN  # "ready in" counts the imports too (numba, scipy: ≈1 s)
     from .app.network import is_loopback
     from .app.server import ServeOptions, run_console, run_replay
-    from .surface import ConsoleOptions
-
-    t_start = time.perf_counter()
     from .control.virtual_fixture import resolve_preset
+    from .surface import ConsoleOptions
 
     args.preset = resolve_preset(args.preset)  # a preset file: loaded, listed by its name
     token = args.token
@@ -757,7 +756,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: When :func:`main` began (perf_counter s): start-up's clock (``vfconsole run``'s steps).
+_T_MAIN = time.perf_counter()
+
+
 def main(argv: list[str] | None = None) -> int:
+    global _T_MAIN
+    _T_MAIN = time.perf_counter()
     parser = build_parser()
     args = parser.parse_args(argv)
     from .anatomy.sdf import SDFError

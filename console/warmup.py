@@ -52,9 +52,10 @@ def compile_kernels() -> None:
 
     import numpy as np
 
-    from .anatomy.meshes import BoneMesher, anatomy_meshes
+    from .anatomy.meshes import BoneMesher, _block_max, anatomy_meshes
     from .anatomy.phantom import make_phantom
     from .anatomy.sdf import build_sdf
+    from .anatomy.segmentation import Segmentation
     from .drilling.metrics import TrialMetrics
     from .drilling.volume import DrillVolume
     from .robots.sim import SimulatedREMS
@@ -68,6 +69,12 @@ def compile_kernels() -> None:
         sim.advance(1e-3)
     names = seg.critical_names()
     drill = DrillVolume.from_segmentation(seg, critical=names)
+    # NRRD layers are Fortran-ordered (the phantom's are C): the label statistics compile
+    # once for each memory order (the drill volume reads a Fortran layer transposed).
+    seg_f = Segmentation([np.asfortranarray(layer) for layer in seg.layers], seg.segments,
+                         seg.T_image_ijk, source="warmup")
+    seg_f.stats()
+    _block_max(np.zeros((3, 3, 3), np.bool_), 2)  # meshes on blocks (a real CT's large ones)
     counts = drill.remove_sphere_counts(np.zeros(3), 1.0)
     TrialMetrics(names, 1.0, 4.0, seg.voxel_volume_mm3).update(1e-3, np.ones(len(names)),
                                                                counts)
@@ -91,6 +98,9 @@ def _compile_label_checks() -> None:
 
     for dtype in (np.float32, np.float64):
         nrrd_io._float_flags(np.zeros(3, dtype))
+        for out in (np.uint8, np.uint16):  # float label data decoded as they inflate
+            nrrd_io._float_labels_chunk(np.zeros(3, dtype), np.zeros(3, out), 0,
+                                        np.zeros(4, np.int64))
     for dtype in (np.uint8, np.uint16):
         nrrd_io.present_labels(np.ones(3, dtype))
 

@@ -28,7 +28,7 @@ from ..surface.console import (
     initial_params,
 )
 from .network import PortBusyError, bind_socket, host_names, is_loopback, port_free, url_host
-from .startup import StopSignals
+from .startup import EXIT_INTERRUPTED, StopSignals
 
 
 def compose_console(seg, fields, options: ConsoleOptions, *, source: str = "",
@@ -285,17 +285,18 @@ def serve_until_interrupted(server, ready, starting=contextlib.nullcontext,
                             signals: StopSignals | None = None) -> int:
     """Start ``server`` (inside ``starting()``, e.g. a start-up step), call ``ready()``,
     block until Ctrl-C or SIGTERM, then stop cleanly (robot held, servers closed) — also when
-    the signal comes while it starts. ``signals``: the caller's installed
-    :class:`~console.app.startup.StopSignals` (None: installed here for the call)."""
+    the signal comes while it starts (the start is finished first: :class:`StopSignals`).
+    ``signals``: the caller's installed :class:`~console.app.startup.StopSignals` (None:
+    installed here for the call)."""
     own = signals is None
     signals = StopSignals().install() if own else signals
     code = 0
     try:
         with starting():
             server.start()
+        signals.check()
         ready()
-        while True:
-            time.sleep(0.2)
+        while not signals.wait(0.2):
             loop_thread = server.console.thread
             if loop_thread is not None and not loop_thread.is_alive():
                 print(f"vfconsole: the control loop stopped: {loop_thread.error!r}",
@@ -306,6 +307,8 @@ def serve_until_interrupted(server, ready, starting=contextlib.nullcontext,
                 print(f"vfconsole: the UI thread failed: {server.ui_error!r}", file=sys.stderr)
                 code = 1
                 break
+        else:
+            print("\nstopping: robot held ...", flush=True)
     except BaseException as exc:
         if not signals.caused(exc):
             raise
@@ -334,10 +337,6 @@ def scheduling_line(console) -> str:
             "cap_sys_nice+ep <python>) or an rtprio limit (limits.conf: <user> - rtprio 20)")
 
 
-#: Exit status of a start-up interrupted by Ctrl-C or SIGTERM (128 + SIGINT, as shells do).
-EXIT_INTERRUPTED = 130
-
-
 def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: str,
                 critical=None, margin: float, sessions_dir=None, open_browser: bool = False,
                 t_start: float | None = None) -> int:
@@ -352,33 +351,42 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
     kernels meanwhile (``console/warmup.py``); it is reaped when it ends and stopped with
     the console, whatever stops it.
     """
-    from ..anatomy.sdf import check_covers_critical, load_or_build
+    from ..anatomy.sdf import check_covers_critical, load_or_build, store_in_cache
     from ..warmup import start_if_cold
-    from .startup import Steps, WarmupChild
+    from .startup import BackgroundTask, Steps, WarmupChild
 
     signals = StopSignals().install()
-    steps = Steps(4, t_start=t_start)
+    signals.quit_on_second = True  # until the loop (or a REMS backend) starts
+    steps = Steps(4, t_start=t_start, stop_requested=signals.stop_note)
     warmup = WarmupChild(start_if_cold())
     console = None
+    caching = None  # the fields' cache write, when they were built here
     try:
         if warmup.running:
             steps.say("first start of this installation: compiling the numba kernels in a "
                       "second process (cached for later starts)")
-        with steps.step(f"loading anatomy {source}"), signals.deferred():
+        with steps.step(f"loading anatomy {source}"):
             seg = load()
-        with steps.step("distance fields"), signals.deferred():
-            fields, cached = load_or_build(seg, critical, margin)
+        signals.check()  # a stop acts between steps (StopSignals says why)
+        with steps.step("distance fields"):
+            fields, cached = load_or_build(seg, critical, margin, store=False)
             check_covers_critical(fields, seg, critical)  # no critical anatomy unguarded
             where = (f"loaded from the cache ({fields.info.get('cache_key', '?')[:12]})"
-                     if cached else "built and cached")
+                     if cached else "built (cached once the console serves)")
             steps.say(f"      {', '.join(fields.names)}: {where}")
+        signals.check()
+        if options.backend == "rems":  # it registers ROS topics: a stop unregisters them
+            signals.quit_on_second = False
         with steps.step(f"loop against the {options.backend} backend"):
             try:
                 console = compose_console(seg, fields, options, source=source,
                                           sessions_dir=sessions_dir)
             except (ImportError, RuntimeError) as exc:  # ROS missing, no master/robot
                 print(f"vfconsole: error: {options.backend} backend: {exc}", file=sys.stderr)
+                warmup.stop()
+                signals.restore()
                 return 2
+        signals.check()
         if options.sim_ground_truth:
             print(f"WARNING: {SIM_GROUND_TRUTH_WARNING}: the geometry (T_image_robot, "
                   "p_ee_tip) and the load compensation are the simulator's own model, right "
@@ -396,7 +404,14 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
             console.stop()
         return EXIT_INTERRUPTED
 
+    def starting():
+        signals.quit_on_second = False  # the loop starts in this step: a stop holds it
+        return steps.step("scene and servers")
+
     def ready() -> None:
+        nonlocal caching
+        if not cached:  # written while the console serves: not part of the start's wait
+            caching = BackgroundTask("vfconsole-sdf-cache", lambda: store_in_cache(fields))
         if not warmup.running:
             warmup.stop()  # (reaps it)
         print(scheduling_line(console), flush=True)
@@ -410,11 +425,24 @@ def run_console(options: ConsoleOptions, serve: ServeOptions, *, load, source: s
             webbrowser.open(server.login_url)
 
     try:
-        return serve_until_interrupted(server, ready, signals=signals,
-                                       starting=lambda: steps.step("scene and servers"))
+        return serve_until_interrupted(server, ready, signals=signals, starting=starting)
     finally:
         warmup.stop()
+        _finish_caching(caching)
         signals.restore()
+
+
+def _finish_caching(task) -> None:
+    """Wait for the fields' cache write (saying so if it still runs), and warn if it failed:
+    the console ran on the fields in memory; only the next start's cache entry is missing."""
+    if task is None:
+        return
+    if task.running:
+        print("writing the distance-field cache entry before exiting ...", flush=True)
+    error = task.finish()
+    if error is not None:
+        print(f"vfconsole: warning: the distance fields were not cached ({error}); the next "
+              "start builds them again", file=sys.stderr, flush=True)
 
 
 def run_replay(session_id: str, sessions_dir, serve: ServeOptions, *, load,
