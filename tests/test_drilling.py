@@ -572,3 +572,37 @@ def test_property_metrics_match_a_direct_sum(ticks):
     assert s["time_within_tauf_s"]["a"] == pytest.approx(dts[ds < 4.0].sum())
     assert s["time_within_tau0_s"]["a"] <= s["time_within_tauf_s"]["a"] <= s["duration_s"] \
         + 1e-12
+
+
+@settings(max_examples=40, deadline=None)
+@given(shape=st.tuples(st.integers(1, 75), st.integers(1, 9), st.integers(1, 40)),
+       seed=st.integers(0, 2**31 - 1), order=st.sampled_from(["C", "F"]))
+def test_property_start_grids_match_a_direct_construction(shape, seed, order):
+    """The compiled construction (32³ blocks: a grid of up to 75 planes spans three along
+    i) against numpy: two label layers of bone, two critical anatomies on layer 0 and one on
+    layer 1 overlapping them; state bits, the anatomy of every voxel (the first listed), the
+    start counts and the overlap count of the warning; either memory order of the layers
+    (a Fortran layer is read through its transpose)."""
+    rng = np.random.default_rng(seed)
+    lab0 = rng.integers(0, 4, size=shape).astype(np.uint8)  # 1 bone, 2 Alpha, 3 Beta
+    lab1 = np.where(rng.random(shape) < 0.3, 6, 0).astype(np.uint8)  # 6 Gamma
+    seg = Segmentation(
+        layers=[np.asarray(lab0, order=order), np.asarray(lab1, order=order)],
+        segments=[Segment("Bone", 1, (0,), (1.0, 1.0, 0.9), drillable=True),
+                  Segment("Alpha", 2, (0,), (0.2, 0.6, 0.2)),
+                  Segment("Beta", 3, (0,), (0.9, 0.8, 0.1)),
+                  Segment("Gamma", 6, (1,), (0.1, 0.2, 0.9))],
+        T_image_ijk=iso_T(), source="test")
+    vol = DrillVolume.from_segmentation(seg, critical=["Gamma", "Alpha", "Beta"])
+    crit = np.where(lab1 == 6, 1, np.where(lab0 == 2, 2, np.where(lab0 == 3, 3, 0)))
+    state = np.where(lab0 == 1, REMAINING, 0) | np.where(crit > 0, INTACT, 0)
+    np.testing.assert_array_equal(vol.state, state)
+    overlap = int(((lab1 == 6) & ((lab0 == 2) | (lab0 == 3))).sum())
+    assert (overlap > 0) == any("more than one critical anatomy" in w for w in vol.warnings)
+    if overlap:
+        assert vol.warnings[0].startswith(f"{overlap} voxels")
+    voxel = 0.2 ** 3
+    assert vol.remaining_volume_mm3 == pytest.approx(int((lab0 == 1).sum()) * voxel)
+    volumes = vol.critical_volume_mm3()
+    for a, name in enumerate(("Gamma", "Alpha", "Beta"), start=1):
+        assert volumes[name] == pytest.approx(int((crit == a).sum()) * voxel)

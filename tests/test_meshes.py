@@ -380,3 +380,81 @@ def test_real_label_map_meshes_are_outward(jhu):
     stats = {s.name: s for s in jhu.stats()}
     for m in meshes:
         assert m.signed_volume_mm3() == pytest.approx(stats[m.name].volume_mm3, rel=0.1)
+
+
+def _in_order(seg: Segmentation, order: str) -> Segmentation:
+    """The same segmentation with its layers in ``order`` ("C" or "F") memory order."""
+    return Segmentation([np.asarray(layer, order=order) for layer in seg.layers],
+                        list(seg.segments), seg.T_image_ijk, source=seg.source)
+
+
+@pytest.mark.parametrize("step", [1, 2, 4])
+@pytest.mark.parametrize("grid", ["mirrored", "oblique_mirrored"])
+def test_a_fortran_ordered_layer_gives_the_surface_of_a_c_ordered_one(grid, step,
+                                                                     monkeypatch):
+    """NRRD layers are Fortran-ordered and are meshed through their C-ordered transpose
+    (no copy): the surface is the C-ordered layer's, vertex for vertex (as a set), wound
+    outward, with the same enclosed volume, at every block step."""
+    seg = sphere_seg(GRIDS[grid])
+    if step > 1:
+        monkeypatch.setattr(M, "RAW_FACES_LIMIT", 10)
+        monkeypatch.setattr(M, "MAX_SEGMENT_STEP", step)
+    c, f = (M.segment_mesh(_in_order(seg, o), "Ball", max_faces=None, smooth=0)
+            for o in ("C", "F"))
+    assert f.n_faces == c.n_faces and f.n_vertices == c.n_vertices
+    key = lambda v: np.unique(np.round(v.astype(np.float64), 4), axis=0)  # noqa: E731
+    np.testing.assert_array_equal(key(f.vertices), key(c.vertices))
+    assert f.signed_volume_mm3() > 0
+    assert f.signed_volume_mm3() == pytest.approx(c.signed_volume_mm3(), rel=1e-5)
+    tm = f.to_trimesh()
+    assert tm.is_watertight and tm.is_winding_consistent
+
+
+@settings(max_examples=60, deadline=None)
+@given(shape=st.tuples(*[st.integers(1, 13)] * 3), step=st.sampled_from([2, 3, 4]),
+       seed=st.integers(0, 2**31 - 1), density=st.floats(0.0, 0.3))
+def test_block_max_is_any_over_each_block_with_a_zero_border(shape, step, seed, density):
+    """_block_max (one compiled pass) against numpy's pad-reshape-any on random masks,
+    partial blocks at the upper ends included."""
+    mask = np.random.default_rng(seed).random(shape) < density
+    pad = [(0, -n % step) for n in shape]
+    m = np.pad(mask, pad)
+    a, b, c = (n // step for n in m.shape)
+    ref = np.pad(m.reshape(a, step, b, step, c, step).any(axis=(1, 3, 5)), 1)
+    got = M._block_max(mask, step)
+    assert got.dtype == np.uint8
+    np.testing.assert_array_equal(got.astype(bool), ref)
+
+
+def test_the_raw_face_limit_follows_the_face_budget():
+    """Light scene budgets (2 000 faces a mesh) let a segment keep 100× that before it is
+    meshed on blocks; no budget, or a large one, keeps RAW_FACES_LIMIT; the limit never
+    falls below one face."""
+    assert M.raw_faces_limit(30_000, 15) == 100 * 2_000
+    assert M.raw_faces_limit(None, 15) == M.RAW_FACES_LIMIT
+    assert M.raw_faces_limit(300_000, 15) == M.RAW_FACES_LIMIT
+    assert M.raw_faces_limit(30_000, 0) == M.RAW_FACES_LIMIT
+    assert M.raw_faces_limit(1, 10**6) == 1
+
+
+def test_a_light_budget_meshes_a_large_segment_on_blocks(monkeypatch):
+    """A segment whose raw surface is far above 100× its share of the budget is meshed on
+    blocks (fewer raw faces) and still decimated to its budget, outward and closed."""
+    seg = sphere_seg(GRIDS["iso"], r_mm=6.0)
+    raw = M.segment_mesh(seg, "Ball", max_faces=None, smooth=0).n_faces
+    budget = raw // 400  # its limit: a quarter of the raw faces -> 2^3 blocks
+    calls = []
+    real = M._raw_segment_mesh
+
+    def spy(*args, **kw):
+        mesh = real(*args, **kw)
+        calls.append(mesh.n_faces)
+        return mesh
+
+    monkeypatch.setattr(M, "_raw_segment_mesh", spy)
+    meshes, cached = M.load_or_build_meshes(seg, ["Ball"], max_faces_total=budget,
+                                            use_cache=False)
+    assert not cached and calls and calls[0] < raw / 2
+    assert 0 < meshes[0].n_faces <= budget
+    tm = meshes[0].to_trimesh()
+    assert tm.is_watertight and meshes[0].signed_volume_mm3() > 0

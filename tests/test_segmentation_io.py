@@ -501,3 +501,144 @@ def test_content_hash_names_the_voxels_in_either_memory_order(order):
     assert Segmentation([changed], segs, T).content_hash() != seg.content_hash()
     other = np.asarray(lab, order="F" if order == "C" else "C")
     assert Segmentation([other], segs, T).content_hash() != seg.content_hash()
+
+
+# --------------------------------------------------------------------------- the gzip reader
+def _every_shared_nrrd(shared_data):
+    return sorted(p for p in shared_data.rglob("*.nrrd") if p.is_file())
+
+
+def test_the_gzip_reader_reads_every_shared_file_as_pynrrd_does(shared_data):
+    """ISA-L's inflate straight into the array (nrrd_io._read_gzip_data) gives the very
+    array pynrrd gives, dtype, shape and memory order included, for every NRRD of the
+    shared data (Slicer's segmentations of several versions, the float label map)."""
+    from console.anatomy import nrrd_io
+
+    paths = _every_shared_nrrd(shared_data)
+    assert paths, f"no .nrrd files under {shared_data}"
+    fast = 0
+    for path in paths:
+        with open(path, "rb") as fh:
+            header = nrrd.read_header(fh)
+            ours = nrrd_io._read_gzip_data(path, header, fh)
+        if ours is None:
+            continue
+        fast += 1
+        ref, _ = nrrd.read(str(path))
+        if ref.dtype.kind == "f":  # float label data come out as labels
+            ref = nrrd_io._as_labels(path, ref)
+        assert ours.dtype == ref.dtype and ours.shape == ref.shape, path
+        assert ours.flags.f_contiguous == ref.flags.f_contiguous and ours.flags.writeable
+        np.testing.assert_array_equal(ours, ref, err_msg=str(path))
+    assert fast >= len(paths) // 2, "the gzip path read fewer than half the shared files"
+
+
+@pytest.mark.parametrize("dtype", ["u1", "<i2", ">i2", "<u2", ">f4", "<f8", "<i8", ">u4"])
+@pytest.mark.parametrize("ndim", [3, 4])
+def test_the_gzip_reader_agrees_with_pynrrd_on_every_type_and_endianness(tmp_path, dtype,
+                                                                       ndim):
+    """Written by pynrrd (gzip, either endianness, 3-D and 4-D): read back equal to pynrrd's
+    own reading, the whole path (_read) included (float data as the labels they hold)."""
+    from console.anatomy import nrrd_io
+
+    rng = np.random.default_rng(7)
+    shape = (3, 5, 4, 6)[:ndim] if ndim == 4 else (5, 4, 6)
+    data = (rng.integers(0, 100, size=shape)).astype(np.dtype(dtype).newbyteorder("="))
+    path = tmp_path / "v.nrrd"
+    nrrd.write(str(path), data, {"encoding": "gzip",
+                                 "endian": "big" if dtype.startswith(">") else "little"})
+    with open(path, "rb") as fh:
+        header = nrrd.read_header(fh)
+        ours = nrrd_io._read_gzip_data(path, header, fh)
+    ref, _ = nrrd.read(str(path))
+    if ref.dtype.kind == "f":
+        ref = nrrd_io._as_labels(path, ref)
+    assert ours is not None and ours.dtype == ref.dtype and ours.shape == ref.shape
+    np.testing.assert_array_equal(ours, ref)
+    np.testing.assert_array_equal(ours, data)
+    np.testing.assert_array_equal(nrrd_io._read(path)[0], data)
+
+
+def test_the_gzip_reader_leaves_other_layouts_to_pynrrd(tmp_path):
+    """Raw encoding, a byte skip, a detached data file: not the fast path (None), and read
+    right by pynrrd through _read."""
+    from console.anatomy import nrrd_io
+
+    data = np.arange(60, dtype=np.uint16).reshape(3, 4, 5)
+    cases = {"raw": ({"encoding": "raw"}, False), "detached": ({"encoding": "gzip"}, True)}
+    for name, (header, detached) in cases.items():
+        path = tmp_path / (f"{name}.nhdr" if detached else f"{name}.nrrd")
+        nrrd.write(str(path), data, header, detached_header=detached)
+        with open(path, "rb") as fh:
+            assert nrrd_io._read_gzip_data(path, nrrd.read_header(fh), fh) is None, name
+        np.testing.assert_array_equal(nrrd_io._read(path)[0], data)
+
+
+def test_gzip_data_longer_than_its_sizes_is_refused(tmp_path):
+    """A header whose sizes say fewer voxels than the stream holds: refused naming the
+    file, never cut to fit."""
+    path = tmp_path / "long.nrrd"
+    nrrd.write(str(path), np.ones((6, 6, 6), np.uint8), {"encoding": "gzip"})
+    _rewrite_header(path, b"sizes: 6 6 6", b"sizes: 6 6 5")
+    with pytest.raises(SegmentationError, match=r"long\.nrrd.*more than the 180 bytes"):
+        read_nrrd_segmentation(path)
+
+
+def test_gzip_data_cut_short_is_refused_as_truncated(tmp_path):
+    """A stream that ends before the sizes' voxels (a file cut at the end of a gzip
+    member, or one whose sizes say more): refused as truncated, naming the file."""
+    path = tmp_path / "short.nrrd"
+    nrrd.write(str(path), np.ones((6, 6, 6), np.uint8), {"encoding": "gzip"})
+    _rewrite_header(path, b"sizes: 6 6 6", b"sizes: 6 6 7")
+    with pytest.raises(SegmentationError, match=r"short\.nrrd.*ends after 216 of the 252 "
+                                                r"bytes.*truncated"):
+        read_nrrd_segmentation(path)
+
+
+def _reference_labels(path):
+    """pynrrd's reading, then the label checks (the path before the streaming decode):
+    (labels, None) or (None, the error's message)."""
+    from console.anatomy import nrrd_io
+
+    data, _ = nrrd.read(str(path))
+    try:
+        return nrrd_io._as_labels(path, data), None
+    except SegmentationError as exc:
+        return None, str(exc)
+
+
+@pytest.mark.parametrize("case", ["labels", "above_255", "nan", "inf", "half", "negative",
+                                  "above_65535", "empty_labels"])
+@pytest.mark.parametrize("dtype", ["<f4", ">f4", "<f8"])
+@pytest.mark.parametrize("chunk", [1001, 1 << 24])
+def test_float_labels_decoded_while_inflating_match_the_checks_on_the_whole_array(
+        tmp_path, monkeypatch, case, dtype, chunk):
+    """Float label data are turned into labels chunk by chunk as they are inflated (no
+    float array): the labels (uint8, uint16 above 255), or the error, are those of pynrrd's
+    whole array through the label checks, for values that fit, a label above 255, NaN,
+    infinity, a half, a negative value, one above 65535; chunks of 1001 bytes split values
+    across chunks."""
+    from console.anatomy import nrrd_io
+
+    monkeypatch.setattr(nrrd_io, "_INFLATE_CHUNK", chunk)
+    rng = np.random.default_rng(3)
+    data = rng.integers(0, 17, size=(23, 19, 11)).astype(np.float64)
+    special = {"above_255": 300.0, "nan": np.nan, "inf": np.inf, "half": 2.5,
+               "negative": -1.0, "above_65535": 70000.0, "labels": 16.0,
+               "empty_labels": 0.0}[case]
+    data[11, 7, 5] = special
+    if case == "empty_labels":
+        data[:] = 0.0
+    path = tmp_path / "f.nrrd"
+    nrrd.write(str(path), data.astype(np.dtype(dtype).newbyteorder("=")),
+               {"encoding": "gzip", "endian": "big" if dtype.startswith(">") else "little"})
+    want, error = _reference_labels(path)
+    if error is not None:
+        with pytest.raises(SegmentationError) as got:
+            nrrd_io._read(path)
+        assert str(got.value) == error and str(path) in error
+        return
+    got, _ = nrrd_io._read(path)
+    assert got.dtype == want.dtype == (np.uint16 if case == "above_255" else np.uint8)
+    assert got.flags.f_contiguous
+    np.testing.assert_array_equal(got, want)

@@ -655,3 +655,24 @@ def test_name_labels_give_way_near_the_burr_and_follow_the_switch(ui, console):
     assert not any(h.visible for h in labels.values())  # the switch still says off
     ui.scene.show_name_labels(True)
     assert all(h.visible for h in labels.values())
+
+
+@pytest.mark.parametrize("p1", [(3.0, -2.0, 40.0), (0.0, 0.0, -7.5), (12.0, 0.0, 0.0)])
+def test_the_drill_shaft_is_a_closed_outward_cylinder(p1):
+    """scene.cylinder_mesh: watertight, wound outward (positive volume: the inscribed
+    16-gon prism's), every rim vertex at the radius from the axis, the caps at the ends."""
+    import trimesh
+
+    r, n = 1.5, 16
+    v, f = scene_mod.cylinder_mesh(r, np.zeros(3), p1, sections=n)
+    assert v.dtype == np.float32 and f.dtype == np.int32 and f.shape == (4 * n, 3)
+    tm = trimesh.Trimesh(v, f, process=True)
+    assert tm.is_watertight and tm.is_winding_consistent
+    length = float(np.linalg.norm(p1))
+    prism = 0.5 * n * r * r * np.sin(2 * np.pi / n) * length
+    assert tm.volume == pytest.approx(prism, rel=1e-5)
+    axis = np.asarray(p1) / length
+    rim = v[:2 * n].astype(np.float64)
+    radial = rim - np.outer(rim @ axis, axis)
+    np.testing.assert_allclose(np.linalg.norm(radial, axis=1), r, rtol=1e-5)
+    np.testing.assert_allclose(v[2 * n:], [np.zeros(3), p1], atol=1e-5)

@@ -15,8 +15,11 @@ What it makes
   to mesh, smooth and decimate) is meshed on blocks of 2³ or 4³ voxels instead, a block set
   when any of its voxels is (as the bone's ``step``): thin parts stay, the surface moves up
   to ``step − 1`` voxels outwards, and the decimation that follows has ~step² fewer faces
-  to remove (jhu_011's 16 segments: 57.8 → 7.0 s). :func:`anatomy_meshes` caches the result
-  on disk.
+  to remove (jhu_011's 16 segments: 57.8 → 7.0 s). With a total face budget the limit is
+  100 raw faces per face kept (:func:`raw_faces_limit`; the light scene's 2 000 faces a mesh:
+  200 k), and the mask is read through its C-ordered transpose when the layer is Fortran-
+  ordered, as NRRD layers are (jhu_011's 15 meshes for the light scene 6.1 → 2.2–2.5 s).
+  :func:`anatomy_meshes` caches the result on disk.
 * :class:`BoneMesher`: the surface of the *remaining drillable material* of a
   :class:`~console.drilling.volume.DrillVolume`, in display chunks that are re-meshed as
   the drill removes material, and the surface of the *damaged* critical voxels (shown in
@@ -73,12 +76,15 @@ DEFAULT_SMOOTH_ITERATIONS = 10  # Taubin iterations for the anatomy meshes (0: n
 DEFAULT_CHUNK_VOXELS = 64  # display chunk edge: 512³ → 8³ = 512 chunks at most
 DAMAGE_COLOR = (0.9, 0.1, 0.1)
 BONE_COLOR = (0.945098, 0.929412, 0.862745)  # Slicer's bone colour, when none is given
-MESH_CACHE_VERSION = 2
+MESH_CACHE_VERSION = 3
 #: Marching cubes' faces (estimated before meshing) above which a segment is meshed on blocks
 #: of 2³ or 4³ voxels (any voxel set → block set): a real CT's largest segments give ~10 M
 #: faces at 0.1 mm, which took ~50 s to mesh, smooth and decimate to the browser's budget.
 RAW_FACES_LIMIT = 600_000
 MAX_SEGMENT_STEP = 4
+#: Raw faces per face kept after decimation, at most (:func:`raw_faces_limit`): quadric
+#: decimation from 100× as many faces keeps the shape; the rest of the raw faces only cost.
+RAW_PER_KEPT_FACE = 100
 #: Marching cubes' faces per boundary voxel (a set voxel with an unset face neighbour):
 #: measured 1.7–2.1 on jhu_011's 16 segments (0.1 mm), 3.6 on its largest.
 FACES_PER_BOUNDARY_VOXEL = 3.6
@@ -177,14 +183,20 @@ def segment_mesh(seg: Segmentation, name: str, max_faces: int | None = DEFAULT_M
     return decimate(mesh, max_faces) if max_faces is not None else mesh
 
 
-def _raw_segment_mesh(seg: Segmentation, name: str, bbox_ijk, smooth: int) -> Mesh:
+def _raw_segment_mesh(seg: Segmentation, name: str, bbox_ijk, smooth: int,
+                      raw_limit: int | None = None) -> Mesh:
     """Marching cubes on the padded bounding box of ``name``, smoothed, not decimated.
 
-    A segment whose surface would have more than :data:`RAW_FACES_LIMIT` faces is meshed on
-    blocks of ``step``³ voxels (:func:`segment_step`), as the bone is (``BoneMesher``'s
-    ``step``): a block is set when any of its voxels is, so thin walls and nerves stay, and
-    the surface lies up to ``step − 1`` voxels outwards (the safe side for the eye); the
-    face budget it is decimated to is far below the faces it had anyway.
+    A segment whose surface would have more than ``raw_limit`` faces (default
+    :data:`RAW_FACES_LIMIT`) is meshed on blocks of ``step``³ voxels (:func:`segment_step`),
+    as the bone is (``BoneMesher``'s ``step``): a block is set when any of its voxels is, so
+    thin walls and nerves stay, and the surface lies up to ``step − 1`` voxels outwards (the
+    safe side for the eye); the face budget it is decimated to is far below the faces it had
+    anyway.
+
+    The mask comes in the layer's memory order (Fortran for NRRD files); every pass here
+    runs on its C-ordered transpose instead of a copy (a real CT's whole-grid segment: two
+    124 MB copies and 1.5 s), and the transposition is undone on the vertices.
     """
     from skimage.measure import marching_cubes
 
@@ -192,11 +204,15 @@ def _raw_segment_mesh(seg: Segmentation, name: str, bbox_ijk, smooth: int) -> Me
         raise ValueError(f"segment {name!r} of {seg.source or 'segmentation'} is empty: "
                          "no surface to mesh")
     mask, origin = _padded_mask(seg, name, bbox_ijk)
-    step = segment_step(mask)
+    swapped = not mask.flags.c_contiguous and mask.flags.f_contiguous
+    work = mask.T if swapped else np.ascontiguousarray(mask)  # C-ordered either way
+    step = segment_step(work, raw_limit)
     if step > 1:
-        mask = _block_max(mask, step)
-    verts, faces, _, _ = marching_cubes(mask.astype(np.float32), level=0.5)
-    faces = _outward(faces.astype(np.int32), seg.T_image_ijk, _skimage_flips())
+        work = _block_max(work, step)
+    verts, faces, _, _ = marching_cubes(work.astype(np.float32), level=0.5)
+    if swapped:  # back to (i, j, k); swapping two axes reverses every winding
+        verts = verts[:, ::-1]
+    faces = _outward(faces.astype(np.int32), seg.T_image_ijk, _skimage_flips() != swapped)
     if step > 1:  # block b (after its one-block zero pad) is centred on voxel s·(b−1) + (s−1)/2
         verts = (verts.astype(np.float64) - 1.0) * step + 0.5 * (step - 1)
     verts_image = _ijk_to_image(verts.astype(np.float64) + origin, seg.T_image_ijk)
@@ -222,18 +238,32 @@ def _padded_mask(seg: Segmentation, name: str, bbox_ijk) -> tuple[np.ndarray, np
     return mask, lo.astype(np.float64)
 
 
-def segment_step(mask: np.ndarray) -> int:
+def segment_step(mask: np.ndarray, raw_limit: int | None = None) -> int:
     """The block edge (1, 2 or 4 voxels) a padded segment mask is meshed on: the smallest whose
     estimated faces (:data:`FACES_PER_BOUNDARY_VOXEL`, over ``step``²) are within
-    :data:`RAW_FACES_LIMIT`, at most :data:`MAX_SEGMENT_STEP`."""
-    if FACES_PER_BOUNDARY_VOXEL * mask.size <= RAW_FACES_LIMIT:
+    ``raw_limit`` (default :data:`RAW_FACES_LIMIT`), at most :data:`MAX_SEGMENT_STEP`.
+    The count is the same for the mask's transpose (pass whichever is C-ordered)."""
+    limit = RAW_FACES_LIMIT if raw_limit is None else raw_limit
+    if FACES_PER_BOUNDARY_VOXEL * mask.size <= limit:
         return 1  # a box this small cannot hold that many boundary voxels: no pass over it
     faces = FACES_PER_BOUNDARY_VOXEL * _boundary_voxels(np.ascontiguousarray(mask,
                                                                               dtype=np.bool_))
     step = 1
-    while step < MAX_SEGMENT_STEP and faces / step**2 > RAW_FACES_LIMIT:
+    while step < MAX_SEGMENT_STEP and faces / step**2 > limit:
         step *= 2
     return step
+
+
+def raw_faces_limit(max_faces_total: int | None, n_meshes: int) -> int:
+    """The raw faces a segment may have before it is meshed on blocks, for a build of
+    ``n_meshes`` decimated to ``max_faces_total`` together: :data:`RAW_PER_KEPT_FACE` times
+    an equal share, at most :data:`RAW_FACES_LIMIT`. The light scene's 30 000 faces over 15
+    meshes (2 000 each) need no 600 000-face surfaces: their decimation was most of a real
+    CT's mesh time (jhu_011's Mandible: 531 k faces, 1.35 s to decimate)."""
+    if max_faces_total is None or n_meshes <= 0:
+        return RAW_FACES_LIMIT
+    share = max_faces_total / n_meshes
+    return int(min(RAW_FACES_LIMIT, max(RAW_PER_KEPT_FACE * share, 1)))
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -256,14 +286,22 @@ def _boundary_voxels(mask):
     return per_plane.sum()
 
 
-def _block_max(mask: np.ndarray, step: int) -> np.ndarray:
-    """(I, J, K) bool → blocks of ``step``³ voxels, set when any voxel is, with one unset block
-    around (marching cubes closes the surface on it)."""
-    pad = [(0, -n % step) for n in mask.shape]
-    m = np.pad(mask, pad)
-    a, b, c = (n // step for n in m.shape)
-    blocks = m.reshape(a, step, b, step, c, step).any(axis=(1, 3, 5))
-    return np.pad(blocks, 1)
+@njit(cache=True, nogil=True, parallel=True)
+def _block_max(mask, step):
+    """(I, J, K) bool → (I', J', K') uint8 blocks of ``step``³ voxels, set when any voxel is,
+    with one unset block around (marching cubes closes the surface on it); a partial block
+    at the upper ends counts the voxels it has. One pass, the block planes on the cores."""
+    ni, nj, nk = mask.shape
+    a, b, c = -(-ni // step), -(-nj // step), -(-nk // step)
+    out = np.zeros((a + 2, b + 2, c + 2), np.uint8)
+    for p in prange(a):
+        for i in range(p * step, min((p + 1) * step, ni)):
+            for j in range(nj):
+                q = j // step + 1
+                for k in range(nk):
+                    if mask[i, j, k]:
+                        out[p + 1, q, k // step + 1] = 1
+    return out
 
 
 def _ijk_to_image(ijk: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -405,7 +443,8 @@ def load_or_build_meshes(seg: Segmentation, names: list[str] | None = None,
         loaded = _load_cached(path, names, colors)
         if loaded is not None:
             return loaded, True
-    raw = [_raw_segment_mesh(seg, n, stats[n].bbox_ijk, smooth) for n in names]
+    limit = raw_faces_limit(max_faces_total, len(names))
+    raw = [_raw_segment_mesh(seg, n, stats[n].bbox_ijk, smooth, limit) for n in names]
     budgets = _budgets([m.n_faces for m in raw], max_faces_total)
     meshes = [decimate(m, b) for m, b in zip(raw, budgets, strict=True)]
     if path is not None:

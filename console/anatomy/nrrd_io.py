@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..frames import T_LPS_RAS
+from ..pages import small_pages
 from .labels import LabelTable
 from .segmentation import (
     Segment,
@@ -82,13 +83,166 @@ def _read(path: Path) -> tuple[np.ndarray, dict]:
         raise SegmentationError(f"{path}: no such file")
     _check_data_file(path)
     try:
-        data, header = nrrd.read(str(path))
+        with open(path, "rb") as fh, small_pages():  # buffers written once: 4 KB pages
+            header = nrrd.read_header(fh)
+            data = _read_gzip_data(path, header, fh)
+            if data is None:
+                data = nrrd.read_data(header, fh, str(path))
+    except SegmentationError:
+        raise
     except Exception as exc:  # pynrrd raises many types for corrupt input
         raise SegmentationError(
             f"{path}: cannot read NRRD ({type(exc).__name__}: {exc}); the file is truncated, "
             "corrupt or not NRRD"
         ) from exc
     return data, header
+
+
+#: NRRD type names (the format's spelling variants) → numpy kinds; "block" is not one.
+_NRRD_TYPES = {
+    **dict.fromkeys(("signed char", "int8", "int8_t"), "i1"),
+    **dict.fromkeys(("uchar", "unsigned char", "uint8", "uint8_t"), "u1"),
+    **dict.fromkeys(("short", "short int", "signed short", "signed short int", "int16",
+                     "int16_t"), "i2"),
+    **dict.fromkeys(("ushort", "unsigned short", "unsigned short int", "uint16", "uint16_t"),
+                    "u2"),
+    **dict.fromkeys(("int", "signed int", "int32", "int32_t"), "i4"),
+    **dict.fromkeys(("uint", "unsigned int", "uint32", "uint32_t"), "u4"),
+    **dict.fromkeys(("longlong", "long long", "long long int", "signed long long",
+                     "signed long long int", "int64", "int64_t"), "i8"),
+    **dict.fromkeys(("ulonglong", "unsigned long long", "unsigned long long int", "uint64",
+                     "uint64_t"), "u8"),
+    "float": "f4", "double": "f8",
+}
+#: Decompressed bytes per step of :func:`_read_gzip_data` (each copied into the array).
+_INFLATE_CHUNK = 1 << 24
+
+
+def _read_gzip_data(path: Path, header: dict, fh) -> np.ndarray | None:
+    """The data of an attached, gzip-encoded NRRD (Slicer's default), Fortran index order as
+    pynrrd returns it, or None for any other layout (pynrrd reads those).
+
+    Inflated with ISA-L (``isal``), 3–4× faster than zlib: a real CT's 133 M float voxels
+    took 1.9 s to inflate with zlib, 0.56 s with ISA-L; and straight into the array, without
+    the copy of the whole buffer pynrrd makes. **Float data are label maps here** (every
+    reader of this module takes labels; ``_as_labels`` refuses anything else): they are
+    checked and turned into uint8 labels (uint16 above 255) chunk by chunk as they are
+    inflated, so the float array (4 bytes a voxel: jhu_011's 532 MB, whose first touch alone
+    took ≈1.5 s on the 2-core VM) never exists. A stream that ends early, holds more than
+    the sizes say or is corrupt raises SegmentationError naming the file; so do values that
+    are not labels (the messages of ``_as_labels``).
+    """
+    if (str(header.get("encoding", "")).lower() not in ("gzip", "gz")
+            or header.get("data file", header.get("datafile")) is not None
+            or int(header.get("line skip", header.get("lineskip", 0))) != 0
+            or int(header.get("byte skip", header.get("byteskip", 0))) != 0):
+        return None
+    kind = _NRRD_TYPES.get(str(header.get("type", "")).lower())
+    sizes = np.asarray(header.get("sizes", []), dtype=np.int64)
+    if kind is None or sizes.ndim != 1 or len(sizes) != int(header.get("dimension", -1)):
+        return None
+    endian = str(header.get("endian", "little")).lower()
+    if kind[1] != "1" and endian not in ("little", "big"):
+        return None
+    dtype = np.dtype(("<" if endian == "little" else ">") + kind)
+    compressed = fh.read()
+    n = int(sizes.prod())
+    if dtype.kind == "f":
+        flat = _inflate_float_labels(path, header, sizes, compressed, dtype, np.uint8)
+        if flat is None:  # a label above 255: once more, into uint16
+            flat = _inflate_float_labels(path, header, sizes, compressed, dtype, np.uint16)
+    else:
+        flat = np.empty(n, dtype)
+        dst = memoryview(flat).cast("B")
+
+        def sink(chunk: bytes, pos: int) -> None:
+            dst[pos:pos + len(chunk)] = chunk
+
+        _inflate(path, header, sizes, compressed, n * dtype.itemsize, sink)
+    return flat.reshape(tuple(sizes[::-1].tolist())).T
+
+
+def _inflate(path: Path, header: dict, sizes, compressed: bytes, nbytes: int, sink) -> None:
+    """Inflate the gzip stream ``compressed`` in steps of :data:`_INFLATE_CHUNK` bytes,
+    ``sink(chunk, offset)`` each; exactly ``nbytes`` must come out (SegmentationError
+    naming the file otherwise, or when the stream is corrupt)."""
+    from isal import isal_zlib
+
+    inflate = isal_zlib.decompressobj(16 + isal_zlib.MAX_WBITS)
+    pos, pending = 0, compressed
+    what = f"its sizes {sizes.tolist()} and type {header.get('type')!r} say"
+    try:
+        while pending and not inflate.eof:
+            chunk = inflate.decompress(pending, _INFLATE_CHUNK)
+            pending = inflate.unconsumed_tail
+            if pos + len(chunk) > nbytes:
+                raise SegmentationError(f"{path}: its gzip data holds more than the "
+                                        f"{nbytes} bytes {what}")
+            sink(chunk, pos)
+            pos += len(chunk)
+    except isal_zlib.error as exc:
+        raise SegmentationError(f"{path}: its gzip data is corrupt ({exc})") from exc
+    if not inflate.eof or pos != nbytes:
+        raise SegmentationError(f"{path}: its gzip data ends after {pos} of the {nbytes} "
+                                f"bytes {what}: the file is truncated")
+
+
+def _inflate_float_labels(path: Path, header: dict, sizes, compressed: bytes, dtype,
+                          out_dtype) -> np.ndarray | None:
+    """Float label data inflated and turned into ``out_dtype`` labels as they come (one
+    compiled pass a chunk); None when a label exceeds ``out_dtype`` (uint8: call again
+    with uint16). Refuses non-finite, non-integer, negative values and labels above
+    65535 as ``_as_labels`` does."""
+    n = int(sizes.prod())
+    out = np.empty(n, out_dtype)
+    flags = np.zeros(4, np.int64)  # [non-finite, not whole, negative, largest label]
+    carry = b""  # a value split across two chunks
+
+    def sink(chunk: bytes, pos: int) -> None:
+        nonlocal carry
+        data = carry + chunk if carry else chunk
+        whole = len(data) - len(data) % dtype.itemsize
+        carry = data[whole:]
+        values = np.frombuffer(data, dtype, count=whole // dtype.itemsize)
+        if not values.dtype.isnative:
+            values = values.astype(values.dtype.newbyteorder("="))
+        first = (pos - (len(data) - len(chunk))) // dtype.itemsize
+        _float_labels_chunk(values, out, first, flags)
+
+    _inflate(path, header, sizes, compressed, n * dtype.itemsize, sink)
+    _refuse_bad_labels(path, bool(flags[0]), bool(flags[1]), bool(flags[2]), int(flags[3]))
+    return out if flags[3] <= np.iinfo(out_dtype).max else None
+
+
+@njit(cache=True, nogil=True)
+def _float_labels_chunk(values, out, first, flags):
+    """``out[first + n] = values[n]`` as an integer label; flags (4,) int64 gather
+    [any non-finite, any not whole, any negative, the largest value] (a value that does
+    not fit ``out``: the caller sees it in the largest value). The common chunk, every
+    value a label that fits, takes one branch-free pass; the checks that say what is wrong
+    run only over a chunk that has something wrong."""
+    top = np.iinfo(out.dtype).max
+    fits = True
+    largest = 0.0
+    for n in range(values.size):
+        x = values[n]
+        fits &= (x >= 0.0) & (x <= top) & (x == math.floor(x))  # NaN fails every test
+        largest = max(largest, x)
+        out[first + n] = int(x) if x <= top else 0
+    if fits:
+        flags[3] = max(flags[3], int(largest))
+        return
+    for n in range(values.size):
+        x = values[n]
+        if not math.isfinite(x):
+            flags[0] = 1
+            continue
+        if x != math.floor(x):
+            flags[1] = 1
+        if x < 0:
+            flags[2] = 1
+        elif x > flags[3]:
+            flags[3] = int(x) if x < 1e12 else 1 << 40  # (beyond any label: refused)
 
 
 def _check_data_file(path: Path) -> None:
@@ -192,22 +346,33 @@ def _split_axes(path: Path, data: np.ndarray, header: dict) -> tuple[np.ndarray,
 
 def _as_labels(path: Path, layers: np.ndarray) -> np.ndarray:
     """Integer label layers (uint8/uint16), refusing non-integer or negative values."""
+    finite = whole = True
     if np.issubdtype(layers.dtype, np.floating):
         finite, whole = _float_flags(_flat(layers))
-        if not finite:
-            raise SegmentationError(f"{path}: label map contains NaN or infinite values")
-        if not whole:
-            raise SegmentationError(
-                f"{path}: float label map has non-integer values: it is an image, not labels"
-            )
+        _refuse_bad_labels(path, not finite, not whole, False, 0)
     elif not np.issubdtype(layers.dtype, np.integer):
         raise SegmentationError(f"{path}: data type {layers.dtype} is not a label type")
-    if layers.size and layers.min() < 0:
-        raise SegmentationError(f"{path}: negative label values")
+    if layers.dtype == np.uint8:  # labels as they are (the gzip reader's float labels too)
+        return layers
+    negative = bool(layers.size and not np.issubdtype(layers.dtype, np.unsignedinteger)
+                    and layers.min() < 0)
     top = int(layers.max()) if layers.size else 0
+    _refuse_bad_labels(path, False, False, negative, top)
+    return layers.astype(np.uint8 if top < 256 else np.uint16, copy=False)
+
+
+def _refuse_bad_labels(path: Path, nonfinite: bool, not_whole: bool, negative: bool,
+                       top: int) -> None:
+    """SegmentationError naming the file for values that are no labels (in this order)."""
+    if nonfinite:
+        raise SegmentationError(f"{path}: label map contains NaN or infinite values")
+    if not_whole:
+        raise SegmentationError(
+            f"{path}: float label map has non-integer values: it is an image, not labels")
+    if negative:
+        raise SegmentationError(f"{path}: negative label values")
     if top > 65535:
         raise SegmentationError(f"{path}: label value {top} is above 65535")
-    return layers.astype(np.uint8 if top < 256 else np.uint16, copy=False)
 
 
 def _flat(a: np.ndarray) -> np.ndarray:

@@ -78,6 +78,7 @@ from numba import njit
 
 from console.anatomy.segmentation import Segmentation
 from console.control.compiled import store_release
+from console.pages import small_pages
 
 RADIUS_MAX_MM = 5.0  # largest burr radius accepted (mm)
 DEFAULT_CHUNK_SHIFT = 4  # chunks of 2**4 = 16 voxels per side
@@ -164,12 +165,8 @@ class DrillVolume:
                  warnings: list[str] | None = None) -> None:
         drillable = np.asarray(drillable)
         critical_index = np.asarray(critical_index)
-        self.names: tuple[str, ...] = tuple(str(n) for n in names)
+        self._configure(T_image_ijk, names, drillable.shape, chunk_shift, warnings)
         A = len(self.names)
-        if len(set(self.names)) != A:
-            raise DrillError(f"critical anatomy names repeat: {list(self.names)}")
-        if A > 65535:
-            raise DrillError(f"{A} critical anatomies: at most 65535 are supported")
         if drillable.ndim != 3 or critical_index.shape != drillable.shape:
             raise DrillError(f"drillable {drillable.shape} and critical_index "
                              f"{critical_index.shape} must be 3-D grids of one shape")
@@ -177,6 +174,27 @@ class DrillVolume:
             raise DrillError(f"drillable must be a bool grid, got {drillable.dtype}")
         if not np.issubdtype(critical_index.dtype, np.integer):
             raise DrillError(f"critical_index must be integer, got {critical_index.dtype}")
+
+        # One pass builds the C-ordered state and index grids (whatever the inputs' memory
+        # order) and the start counts; the kernel also checks the index range.
+        drillable = np.ascontiguousarray(drillable)
+        critical_index = np.ascontiguousarray(critical_index)
+        state = np.empty(self.shape, np.uint8)
+        crit = np.empty(self.shape, np.uint8 if A <= 255 else np.uint16)
+        start = np.zeros(A + 1, np.int64)
+        if _init_grids(drillable, critical_index, A, state, crit, start):
+            raise DrillError(f"critical_index values must lie in 0..{A} (one per name)")
+        self._adopt(state, crit, start)
+
+    def _configure(self, T_image_ijk, names, shape, chunk_shift, warnings) -> None:
+        """Check and set what does not depend on the grids' contents: the names, the
+        geometry, the grid ``shape`` and the chunk size (DrillError naming what is wrong)."""
+        self.names: tuple[str, ...] = tuple(str(n) for n in names)
+        A = len(self.names)
+        if len(set(self.names)) != A:
+            raise DrillError(f"critical anatomy names repeat: {list(self.names)}")
+        if A > 65535:
+            raise DrillError(f"{A} critical anatomies: at most 65535 are supported")
         T = np.asarray(T_image_ijk, np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DrillError("T_image_ijk must be a finite 4x4 matrix")
@@ -185,26 +203,21 @@ class DrillVolume:
             raise DrillError("T_image_ijk: voxel axes are singular")
         if not (isinstance(chunk_shift, int | np.integer) and 0 <= chunk_shift <= 8):
             raise DrillError(f"chunk_shift must be an integer in 0..8, got {chunk_shift!r}")
-
         self.T_image_ijk = T
         self.T_ijk_image = np.linalg.inv(T)
         self.voxel_volume_mm3 = abs(det)
-        self.shape: tuple[int, int, int] = tuple(int(n) for n in drillable.shape)  # type: ignore
+        self.shape: tuple[int, int, int] = tuple(int(n) for n in shape)  # type: ignore
         self.chunk_shift = int(chunk_shift)
         self.warnings: list[str] = list(warnings or [])
         #: Remember the previous sphere to visit only newly covered voxels (exact; see the
         #: module docstring). False scans the whole sphere every call.
         self.incremental = True
 
-        # One pass builds the C-ordered state and index grids (whatever the inputs' memory
-        # order) and the start counts; the kernel also checks the index range.
-        drillable = np.ascontiguousarray(drillable)
-        critical_index = np.ascontiguousarray(critical_index)
-        self._state = np.empty(self.shape, np.uint8)
-        self._crit = np.empty(self.shape, np.uint8 if A <= 255 else np.uint16)
-        start = np.zeros(A + 1, np.int64)
-        if _init_grids(drillable, critical_index, A, self._state, self._crit, start):
-            raise DrillError(f"critical_index values must lie in 0..{A} (one per name)")
+    def _adopt(self, state: np.ndarray, crit: np.ndarray, start: np.ndarray) -> None:
+        """Take the start grids (C-ordered state bits and anatomy index) and their counts
+        (A+1,) [drillable, anatomy 1..A]; set up the drilling state around them."""
+        self._state = state
+        self._crit = crit
         self._initial_drillable = int(start[0])
         self._initial_critical = start[1:]
         chunks = tuple(-(-n // (1 << self.chunk_shift)) for n in self.shape)
@@ -212,12 +225,12 @@ class DrillVolume:
         # stamp, the stamp the last take saw].
         self._dirty = np.zeros(chunks, np.int64)
         self._marks = np.zeros(2, np.int64)
-        self._geom = _pack_geometry(T)
+        self._geom = _pack_geometry(self.T_image_ijk)
         # Preallocated kernel outputs: per-call counts [bone, damage 1..A], running totals
         # in the same layout, the changed box (i0, j0, k0, i1, j1, k1) and the last sphere
         # (x, y, z, r, valid).
-        self._counts = np.zeros(A + 1, np.int64)
-        self._totals = np.zeros(A + 1, np.int64)
+        self._counts = np.zeros(len(self.names) + 1, np.int64)
+        self._totals = np.zeros(len(self.names) + 1, np.int64)
         self._bbox = np.zeros(6, np.int64)
         self._last = np.zeros(5, np.float64)
         self._scratch = np.zeros((4, self.shape[1]), np.float64)
@@ -233,15 +246,16 @@ class DrillVolume:
         several of them belongs to the first listed (counted in ``warnings``).
         """
         names = seg.critical_names() if critical is None else list(critical)
-        if len(set(names)) != len(names):
-            raise DrillError(f"critical anatomy names repeat: {names}")
         for n in names:
             seg.segment(n)  # KeyError naming the segments if absent
+        volume = cls.__new__(cls)
+        volume._configure(seg.T_image_ijk, names, seg.shape, chunk_shift, [])
         # Per layer, label value → drillable? and → first critical anatomy (1..A, 0 none);
         # then one compiled pass per layer, in blocks (NRRD layers are Fortran-ordered, the
         # grids here C-ordered: blocks keep both sides in cache).
-        drillable = np.zeros(seg.shape, np.bool_)
-        crit = np.zeros(seg.shape, np.uint8 if len(names) <= 255 else np.uint16)
+        with small_pages():  # written once here: no huge-page compaction stalls
+            state = np.zeros(seg.shape, np.uint8)
+            crit = np.zeros(seg.shape, np.uint8 if len(names) <= 255 else np.uint16)
         order = {n: a for a, n in enumerate(names, start=1)}
         overlap = 0
         for L, layer in enumerate(seg.layers):
@@ -257,12 +271,18 @@ class DrillVolume:
                 a = order.get(sg.name, 0)
                 if a and (crit_lut[sg.label] == 0 or a < crit_lut[sg.label]):
                     crit_lut[sg.label] = a
-            overlap += _rasterise_layer(layer, drill_lut, crit_lut, drillable, crit)
-        warnings = []
+            # A Fortran-ordered layer goes in as its C-ordered transpose: one compiled
+            # version of the kernel serves both orders (each version is a compile).
+            transposed = layer.flags.f_contiguous and not layer.flags.c_contiguous
+            overlap += _rasterise_layer(layer.T if transposed else np.ascontiguousarray(layer),
+                                        transposed, drill_lut, crit_lut, state, crit)
         if overlap:
-            warnings.append(f"{overlap} voxels lie in more than one critical anatomy; each "
-                            "counts for the first in order only")
-        return cls(drillable, crit, seg.T_image_ijk, names, chunk_shift, warnings)
+            volume.warnings.append(f"{overlap} voxels lie in more than one critical anatomy; "
+                                   "each counts for the first in order only")
+        start = np.zeros(len(names) + 1, np.int64)
+        _start_counts(state, crit, start)
+        volume._adopt(state, crit, start)
+        return volume
 
     # ------------------------------------------------------------------ drilling
     def remove_sphere(self, p_image, radius_mm: float) -> RemovalResult:
@@ -481,15 +501,19 @@ _BLOCK = 32  # block edge (voxels) of the construction passes
 
 
 @njit(cache=True, nogil=True)
-def _rasterise_layer(layer, drill_lut, crit_lut, drillable, crit):
-    """One label layer into the drillable (bool) and critical-index grids, in place.
+def _rasterise_layer(layer, transposed, drill_lut, crit_lut, state, crit):
+    """One label layer into the state bits (REMAINING for drillable material, INTACT for a
+    critical anatomy) and the anatomy index grid, in place.
 
-    ``drill_lut[v]``: label v is drillable; ``crit_lut[v]``: its anatomy (1..A, 0 none).
-    A voxel keeps the lowest anatomy index it meets. Walks blocks so that a Fortran layer
-    and the C grids both stay in cache. Returns the number of extra anatomy memberships
-    (voxels in two anatomies).
+    ``layer``: C-ordered, (I, J, K) or, when ``transposed``, (K, J, I) (a Fortran layer's
+    transpose: one compiled version for both orders). ``drill_lut[v]``: label v is
+    drillable; ``crit_lut[v]``: its anatomy (1..A, 0 none). A voxel keeps the lowest
+    anatomy index it meets. Walks 32³ blocks so that the layer and the C grids both stay in
+    cache. Returns the number of extra anatomy memberships (voxels in two anatomies).
+    Serial: numba's parallel version ran 2× faster on 2 cores but took 6.8 s to compile
+    (1.0 s this one), which every start without ``vfconsole prepare`` paid.
     """
-    ni, nj, nk = layer.shape
+    ni, nj, nk = state.shape
     top = drill_lut.shape[0]
     overlap = 0
     for bi in range(0, ni, _BLOCK):
@@ -498,21 +522,36 @@ def _rasterise_layer(layer, drill_lut, crit_lut, drillable, crit):
                 for i in range(bi, min(bi + _BLOCK, ni)):
                     for j in range(bj, min(bj + _BLOCK, nj)):
                         for k in range(bk, min(bk + _BLOCK, nk)):
-                            v = layer[i, j, k]
+                            v = layer[k, j, i] if transposed else layer[i, j, k]
                             if v <= 0 or v >= top:
                                 continue
                             if drill_lut[v]:
-                                drillable[i, j, k] = True
+                                state[i, j, k] |= REMAINING
                             a = crit_lut[v]
                             if a:
                                 cur = crit[i, j, k]
                                 if cur == 0:
                                     crit[i, j, k] = a
+                                    state[i, j, k] |= INTACT
                                 elif cur != a:
                                     overlap += 1
                                     if a < cur:
                                         crit[i, j, k] = a
     return overlap
+
+
+@njit(cache=True, nogil=True)
+def _start_counts(state, crit, start):
+    """``start`` (A+1,) += [drillable voxels, voxels of anatomy 1..A] of the start grids."""
+    ni, nj, nk = state.shape
+    for i in range(ni):
+        for j in range(nj):
+            for k in range(nk):
+                if state[i, j, k] & REMAINING:
+                    start[0] += 1
+                c = crit[i, j, k]
+                if c:
+                    start[c] += 1
 
 
 @njit(cache=True, nogil=True)

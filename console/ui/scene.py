@@ -29,7 +29,6 @@ import math
 import time
 
 import numpy as np
-import trimesh
 import viser
 
 from ..frames import matrix_to_quat, perpendiculars
@@ -182,6 +181,25 @@ def camera_pose(center_mm: np.ndarray, extent_mm: float,
     return c + framing_distance(extent_mm) * d, c.copy()
 
 
+def cylinder_mesh(radius_mm: float, p0, p1, sections: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """A closed cylinder of ``radius_mm`` round the segment ``p0`` → ``p1`` ((3,) each, mm,
+    any frame): vertices (2·sections + 2, 3) float32 in that frame, faces (4·sections, 3)
+    int32 wound outward. (trimesh's own cost the console 0.7 s of imports at start-up.)"""
+    p0, p1 = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
+    e1, e2 = perpendiculars(p1 - p0)
+    a = 2.0 * np.pi * np.arange(sections) / sections
+    ring = radius_mm * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    vertices = np.vstack([p0 + ring, p1 + ring, p0, p1]).astype(np.float32)
+    n, i = sections, np.arange(sections)
+    j = (i + 1) % n
+    # perpendiculars() is right-handed with p1 − p0: the rings run counter-clockwise seen
+    # from p1, so (i, j, n + j) faces outward, the p1 cap (2n + 1) is (n + i, n + j, cap).
+    side = np.concatenate([np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1)])
+    caps = np.concatenate([np.stack([np.full(n, 2 * n), j, i], 1),
+                           np.stack([np.full(n, 2 * n + 1), n + i, n + j], 1)])
+    return vertices, np.concatenate([side, caps]).astype(np.int32)
+
+
 def _same_mesh(handle, mesh) -> bool:
     """Whether a mesh node already shows exactly ``mesh``."""
     v, f = handle.vertices, handle.faces
@@ -318,11 +336,9 @@ class Scene:
         self.drill = scene.add_frame("/robot/ee/drill", show_axes=False)
         tip = self._p_ee_tip
         if np.linalg.norm(tip) > 1e-6:
-            shaft = trimesh.creation.cylinder(radius=SHAFT_RADIUS_MM, segment=[tip, [0, 0, 0]],
-                                              sections=16)
+            vertices, faces = cylinder_mesh(SHAFT_RADIUS_MM, tip, np.zeros(3), sections=16)
             self.shaft = scene.add_mesh_simple(
-                "/robot/ee/drill/shaft", vertices=np.asarray(shaft.vertices, np.float32),
-                faces=np.asarray(shaft.faces, np.int32), color=SHAFT_COLOR,
+                "/robot/ee/drill/shaft", vertices=vertices, faces=faces, color=SHAFT_COLOR,
                 opacity=SHAFT_OPACITY, cast_shadow=False)
         self.burr = scene.add_icosphere("/robot/ee/drill/burr", radius=self._burr_r,
                                         color=BURR_COLOR, subdivisions=3, position=tip)
