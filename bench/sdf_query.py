@@ -8,7 +8,12 @@ at full resolution: ``scipy.ndimage.map_coordinates`` (order 1) of each anatomy'
 point and at the six central-difference points (the same work on one level).
 Both are timed per call at points scattered near the anatomies (cold caches: each call lands
 somewhere else), median and p99 in µs and the ratio; ours also along a drill path (1 kHz
-ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs. Beside it, the
+ticks at 10 mm/s), which is what a control tick sees. Target: p99 ≤ 5 µs. A call from Python
+also pays numba's dispatch (≈1–2 µs here), which the tick does not: the tick kernel calls
+``query_point`` from compiled code. So the path is also timed that way, each call between two
+reads of the monotonic clock inside one compiled loop (``in the kernel``), beside the same
+timing of the exact reference, both with the cutoff at τf max (8 mm) and at the presets' τf
+(4 mm): the tick passes the largest τf in force. Beside it, the
 exact reference: the same query on the one-level fields (``stride=1``, the exact field at
 every voxel), its timing and the largest differences from it along the path.
 Direction continuity along the drill paths: the angle between the directions 0.02 mm apart
@@ -32,7 +37,40 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from console.anatomy.sdf import DELTA, build_sdf, query_point  # noqa: E402
-from console.control.virtual_fixture import TAU_F_MAX_MM  # noqa: E402
+from console.control.compiled import monotonic_s  # noqa: E402
+from console.control.virtual_fixture import PRESETS, TAU_F_MAX_MM  # noqa: E402
+
+
+def _kernel_timer():
+    """A compiled loop that times each ``query_point`` call as the tick kernel makes it
+    (from compiled code, no dispatch): µs per call into ``out``."""
+    from numba import njit
+
+    @njit(cache=False)
+    def timed_in_kernel(pts, r, geom, data, bricks, imeta, fmeta, dist, dirs, far, cutoff,
+                        out):
+        nearest = 0
+        for n in range(pts.shape[0]):
+            t = monotonic_s()
+            nearest += query_point(pts[n], r, geom, data, bricks, imeta, fmeta, dist, dirs,
+                                   far, cutoff)
+            out[n] = (monotonic_s() - t) * 1e6
+        return nearest
+
+    return timed_in_kernel
+
+
+def in_kernel_us(timer, path, r, kernel, A, cutoff, repeats: int = 3) -> np.ndarray:
+    """Per-call µs of ``query_point`` along ``path`` timed inside compiled code, the median
+    of ``repeats`` passes per point (the machine's interruptions are not the query's)."""
+    dist, dirs, far = np.empty(A), np.empty((A, 3)), np.empty(A, np.bool_)
+    out = np.empty(len(path))
+    timer(path[:10], r, *kernel, dist, dirs, far, cutoff, out[:10])  # compile, warm
+    runs = []
+    for _ in range(repeats):
+        timer(path, r, *kernel, dist, dirs, far, cutoff, out)
+        runs.append(out.copy())
+    return np.median(runs, axis=0)
 
 
 def load_fields(args):
@@ -145,6 +183,13 @@ def main() -> int:
 
     t_exact = timed(reference, points)
     t_exact_path = timed(reference, path)
+    timer = _kernel_timer()
+    k_ours = in_kernel_us(timer, path, r, kernel, A, cutoff)
+    k_exact = in_kernel_us(timer, path, r, kernel_x, A, cutoff)
+    # The tick passes the largest τf in force (exact_below_mm), the presets' 4 mm by default.
+    tauf_preset = max(p.tauf_mm for p in PRESETS.values())
+    k_preset = in_kernel_us(timer, path, r, kernel, A, tauf_preset)
+    k_exact_preset = in_kernel_us(timer, path, r, kernel_x, A, tauf_preset)
     # Along the path: continuity, and the differences from the exact reference.
     d_p, v_p, f_p, _ = fields.query_batch(path, r)
     d_x, v_x, f_x, _ = exact.query_batch(path, r)
@@ -162,7 +207,18 @@ def main() -> int:
     print(f"  ours  query_point (smooth below tau_f max {cutoff} mm) median {med_o:7.2f} us"
           f"   p99 {p99_o:7.2f} us   (target p99 <= 5 us)")
     print(f"  ours along a drill path (1 kHz, 10 mm/s): median {np.median(t_path):7.2f} us"
-          f"   p99 {np.percentile(t_path, 99):7.2f} us   (the per-tick figure)")
+          f"   p99 {np.percentile(t_path, 99):7.2f} us   (from Python: with numba dispatch)")
+    print(f"  ours along the path, in the kernel (as the tick calls it): median "
+          f"{np.median(k_ours):7.2f} us   p99 {np.percentile(k_ours, 99):7.2f} us   (target p99 "
+          f"<= 5 us); exact reference the same way: median {np.median(k_exact):7.2f} us   p99 "
+          f"{np.percentile(k_exact, 99):7.2f} us; ours/exact p99 "
+          f"{np.percentile(k_ours, 99) / np.percentile(k_exact, 99):.2f}x")
+    print(f"  the same at the presets' tau_f {tauf_preset} mm (the tick's cutoff follows the "
+          f"tau_f in force): median {np.median(k_preset):7.2f} us   p99 "
+          f"{np.percentile(k_preset, 99):7.2f} us; exact reference median "
+          f"{np.median(k_exact_preset):7.2f} us   p99 {np.percentile(k_exact_preset, 99):7.2f}"
+          f" us; ours/exact p99 "
+          f"{np.percentile(k_preset, 99) / np.percentile(k_exact_preset, 99):.2f}x")
     print(f"  ours, smooth directions at every distance median {np.median(t_smooth):7.2f} us"
           f"   p99 {np.percentile(t_smooth, 99):7.2f} us")
     print(f"  exact reference (stride 1) query_point median {np.median(t_exact):7.2f} us"

@@ -486,18 +486,21 @@ def test_two_level_known_answers(shape_name, geometry, spacing):
     p = rng.uniform(-4.5, 4.5, (30000, 3))
     if shape_name == "tube":
         p[:, 0] = rng.uniform(-2.5, 2.5, len(p))  # away from the grid's ends along the tube
-    d, _, far, _ = fields.query_batch(p)
-    d1, _, far1, _ = exact.query_batch(p)
+    d, v, far, _ = fields.query_batch(p)
+    d1, v1, far1, _ = exact.query_batch(p)
     np.testing.assert_array_equal(far, far1)
     ok = ~far[:, 0]
     truth = true_fn(p[ok])
-    d, d1 = d[ok, 0], d1[ok, 0]
+    d, d1, v, v1 = d[ok, 0], d1[ok, 0], v[ok, 0], v1[ok, 0]
     # Every region is sampled: inside, exact zone, blend zone, coarse zone.
     band, edge = DEFAULT_BAND_MM, DEFAULT_BAND_MM + BLEND_MM
     for lo, hi in [(-9, 0), (0, band - 0.2), (band, edge), (edge + 0.3, 9)]:
         assert ((truth > lo) & (truth < hi)).sum() > 200
     near = truth < band - 0.25  # the fine level alone there (inside and near the surface)
     np.testing.assert_allclose(d[near], d1[near], atol=1e-3)
+    # Its direction too: the query reads the fine level alone at all seven samples there.
+    cos = np.clip(np.einsum("ni,ni->n", v[near], v1[near]), -1.0, 1.0)
+    assert np.degrees(np.arccos(cos)).max() <= 0.5
     diff = d - d1
     assert diff.max() <= COARSE_OVER_MM and -diff.min() <= COARSE_UNDER_MM
     # The binary mask's own limit (half a voxel diagonal; up to a voxel diagonal at box
@@ -555,9 +558,11 @@ def test_small_volumes_default_to_one_exact_level_large_ones_to_two():
 
 
 def test_build_restores_numpy_huge_page_advice():
-    """The build allocates without numpy's huge-page advice (see sdf._small_pages) and puts the
+    """The build allocates without numpy's huge-page advice (see console.pages) and puts the
     process's setting back afterwards, whichever it was, also when the build fails and when
     builds overlap; without the (private) numpy switch it builds as usual."""
+    from console import pages
+
     mod = pytest.importorskip("numpy._core.multiarray")
     original = mod._set_madvise_hugepage(True)
     mod._set_madvise_hugepage(original)
@@ -581,8 +586,8 @@ def test_build_restores_numpy_huge_page_advice():
                 build_sdf(seg, margin_mm=1.0, progress=False)
             assert mod._set_madvise_hugepage(setting) is setting
             sdf_module._build_all = real_build_all
-            with sdf_module._small_pages():  # overlapping builds: the last one out restores
-                with sdf_module._small_pages():
+            with pages.small_pages():  # overlapping builds: the last one out restores
+                with pages.small_pages():
                     pass
                 assert mod._set_madvise_hugepage(False) is False
             assert mod._set_madvise_hugepage(setting) is setting
@@ -590,14 +595,14 @@ def test_build_restores_numpy_huge_page_advice():
         sdf_module._build_all = real_build_all
         mod._set_madvise_hugepage(original)
     assert seen == [False, False]
-    real_setter = sdf_module._numpy_hugepage_setter
+    real_setter = pages._numpy_hugepage_setter
     try:
         for missing in (lambda: None, lambda: (lambda flag: 1 / 0)):
-            sdf_module._numpy_hugepage_setter = missing
+            pages._numpy_hugepage_setter = missing
             fields = build_sdf(seg, margin_mm=1.0, progress=False)
             assert fields.query(np.zeros(3)).distance_mm[0] < 0
     finally:
-        sdf_module._numpy_hugepage_setter = real_setter
+        pages._numpy_hugepage_setter = real_setter
     assert mod._set_madvise_hugepage(original) is original
 
 
@@ -692,6 +697,49 @@ _SEGS: dict = {}
 def fields_seg(fields):
     """The segmentation a ``fine_sphere`` was built from."""
     return _SEGS[id(fields)]
+
+
+def test_the_seven_fine_samples_read_together_equal_seven_reads():
+    """The fine-only case reads its seven samples' 32 voxels together (sdf._fine_seven): the
+    values must be, to the bit, those of seven separate reads (sdf._fine_at), wherever the
+    point is: inside a brick, on a brick's last voxel (its samples cross into the next
+    brick along each axis), at the crop's faces (the fallback)."""
+    from console.anatomy.sdf import DELTA, _fine_at, _fine_seven
+
+    _, fields = _two_level((70, 64, 60), FINE_ANISO, SHAPES_2L["box"][0])
+    geom, data, bricks, imeta, fmeta = fields.kernel_args
+    a = 0
+    n = imeta[a, sdf_module._I_N:sdf_module._I_N + 3]
+    edge, invw = fmeta[a, sdf_module._F_BLEND], fmeta[a, sdf_module._F_INVW]
+    rng = np.random.default_rng(11)
+    # Points near the surface (the band), with every position within a brick represented.
+    pts = rng.uniform(0.0, 1.0, (20000, 3)) * (n - 1)
+    # Half of the coordinates put on a brick's first, seventh or last voxel (+ a fraction):
+    # there a sample's cell crosses into the brick before or after.
+    edge_voxel = np.floor(pts / 8) * 8 + rng.choice([0, 6, 7], pts.shape)
+    pts = np.where(rng.uniform(size=pts.shape) < 0.5,
+                   edge_voxel + rng.uniform(0, 1, pts.shape), pts)
+    pts = np.clip(pts, 0.0, n - 1.0)
+    fast = checked = 0
+    for x, y, z in pts:
+        c = sdf_module._coarse_at(data, imeta, fmeta, a, x, y, z)[0]
+        if (edge - c) * invw < 1.0 + 1.0:  # only where every sample is deep in the fine zone
+            continue
+        got = _fine_seven(data, bricks, imeta, fmeta, a, x, y, z)
+        want = (_fine_at(data, bricks, imeta, fmeta, a, x, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x + DELTA, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x - DELTA, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y + DELTA, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y - DELTA, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y, z + DELTA),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y, z - DELTA))
+        assert got == want, (x, y, z, got, want)
+        checked += 1
+        i, j, l = int(x), int(y), int(z)
+        fast += (1 <= x <= n[0] - 3 and 1 <= y <= n[1] - 3 and 1 <= z <= n[2] - 3
+                 and max(i & 7, j & 7, l & 7) < 7
+                 and bool({0, 6} & {i & 7, j & 7, l & 7}))
+    assert checked > 2000 and fast > 100  # the shared-read path, across bricks, was taken
 
 
 def test_two_level_direction_and_distance_are_continuous(fine_sphere):

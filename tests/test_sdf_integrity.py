@@ -23,6 +23,7 @@ from console.anatomy.sdf import (
     load_or_build,
     manifest,
     shear_deg,
+    store_in_cache,
 )
 from console.anatomy.segmentation import Segment, Segmentation
 
@@ -100,6 +101,20 @@ def test_a_non_finite_or_singular_transform_is_refused(folder, bad):
         SDFSet.load(folder)
 
 
+@pytest.mark.parametrize("name", ["data.npy", "bricks.npy"])
+@pytest.mark.parametrize("old, new", [(b")", b"("), (b"'shape'", b"'shape")])
+def test_a_damaged_array_header_is_refused_as_unreadable(folder, name, old, new):
+    """A flipped byte in an array file's header dict (numpy's parser then raises
+    tokenize's TokenError or SyntaxError, neither a ValueError; the fuzz test found it):
+    refused naming the file, never an uncaught error."""
+    raw = (folder / name).read_bytes()
+    head = raw.index(b"}")
+    assert old in raw[:head]
+    (folder / name).write_bytes(raw[:head].replace(old, new, 1) + raw[head:])
+    with pytest.raises(SDFError, match=rf"{name}: unreadable"):
+        SDFSet.load(folder)
+
+
 def test_values_beyond_the_crop_are_refused_even_with_a_matching_manifest(folder):
     data = np.load(folder / "data.npy")
     data[: data.size // 2] = 29000  # "29 mm away" written over the field
@@ -142,6 +157,24 @@ def test_leftovers_of_an_interrupted_write_are_removed(tmp_path):
     load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
     assert not gone.exists() and alive.exists()
     assert not [p for p in tmp_path.iterdir() if f".tmp{os.getpid()}" in p.name]
+
+
+def test_fields_built_without_storing_are_cached_by_store_in_cache_alone(tmp_path):
+    """load_or_build(store=False) (the console's start-up, which writes the entry beside
+    its start) leaves the cache as it was; store_in_cache then writes the complete entry,
+    which the next load_or_build loads, equal to the fields built; a second store of the
+    same key keeps one entry and leaves no temporary folder."""
+    seg = two_balls()
+    fields, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path,
+                                   store=False)
+    assert not cached and list(tmp_path.iterdir()) == []
+    entry = store_in_cache(fields, tmp_path)
+    assert entry == tmp_path / fields.info["cache_key"] and (entry / "sdf.json").is_file()
+    again, cached = load_or_build(seg, margin_mm=2.0, progress=False, cache=tmp_path)
+    assert cached and again.names == fields.names
+    np.testing.assert_array_equal(np.asarray(again.data), np.asarray(fields.data))
+    store_in_cache(fields, tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == [entry.name]
 
 
 def test_a_critical_anatomy_without_a_field_refuses_the_start():

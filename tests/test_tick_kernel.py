@@ -311,6 +311,52 @@ def test_a_disabled_anatomy_with_a_non_finite_distance_is_not_a_fault(phantom):
     assert not loop.tick().hold and loop.decision.fault is None
 
 
+def test_the_tick_reads_the_exact_field_wherever_a_force_can_act(phantom):
+    """The tick's query is exact below the largest τf in force (tick_kernel.exact_below_mm):
+    where an anatomy's distance is below it, the tick's distance and direction are the exact
+    query's (cutoff τf max); beyond it (+ burr + coarse bound) the coarse level's, cheaper.
+    Raising τf live moves that boundary with it."""
+    from console.anatomy.sdf import build_sdf
+    from console.control.virtual_fixture import TAU_F_MAX_MM
+
+    seg = phantom[0]
+    fields = build_sdf(seg, progress=False, stride=2)  # two levels, as a real CT's
+    r = LiveParams.from_preset(fields.names).burr_radius_mm
+    # Registered so that the tip starts 3 mm from an anatomy: the track then moves it
+    # through the fixture's zone and beyond.
+    centre = (seg.T_image_ijk @ np.r_[np.array(seg.layers[0].shape) / 2.0, 1.0])[:3]
+    pts = centre + np.random.default_rng(3).uniform(-15.0, 15.0, (4000, 3))
+    d, _, far, _ = fields.query_batch(pts, r)
+    target = pts[np.argmin(np.abs(np.where(far, np.inf, d).min(axis=1) - 3.0))]
+    sim = SimulatedREMS()
+    T_image_robot = np.eye(4)
+    T_image_robot[:3, 3] = target - sim.tip_robot()
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
+                       LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3], T_image_robot=T_image_robot,
+                                  gravity=sim.load_compensation()))  # dental_stone: τf 4 mm
+    sim.state_command("enable")
+    sim.reset_hand()
+    sim.set_hand_track(_hand_track(sim, 4000))
+    _press_enable(loop)
+    for tauf in (4.0, 6.5):
+        loop.params.request("test", fixture={n: {"tauf_mm": tauf} for n in fields.names})
+        coarse_answers = 0
+        for _ in range(80):
+            loop.run_ticks(25)
+            snap = loop.tick()
+            got = fields.query(snap.p_image_tip, r, smooth_below_mm=tauf)
+            exact = fields.query(snap.p_image_tip, r, smooth_below_mm=TAU_F_MAX_MM)
+            assert np.allclose(snap.distances_mm, got.distance_mm, rtol=0, atol=1e-12)
+            assert np.allclose(snap.directions_image, got.direction, rtol=0, atol=1e-12)
+            near = snap.distances_mm < tauf
+            assert np.allclose(snap.directions_image[near], exact.direction[near], rtol=0,
+                               atol=1e-12)
+            coarse_answers += int((np.abs(got.direction - exact.direction) > 1e-6).any())
+        assert coarse_answers > 0  # the path reaches beyond τf: the two queries do differ there
+    assert tk.exact_below_mm(np.array([1.0, 6.5, 2.0])) == 6.5
+    assert tk.exact_below_mm(np.array([4.0, math.nan])) == math.inf  # never less exact
+
+
 # --------------------------------------------------------------------------- overspeed
 
 

@@ -91,14 +91,12 @@ is at least the distance to its bounding box away (≥ M): that lower bound is r
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
 import os
 import shutil
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,6 +105,7 @@ import numpy as np
 from numba import njit, prange
 
 from .. import __version__
+from ..pages import small_pages
 from .edt import lattice_squared_edt, squared_edt
 from .segmentation import Segmentation, SegmentStats
 from .sparse_edt import (
@@ -415,7 +414,9 @@ class SDFSet:
         for name in _MANIFEST_FILES:
             try:
                 arrays[name] = np.load(folder / name, mmap_mode="r")
-            except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
+            except Exception as exc:  # noqa: BLE001 - numpy's header parser raises
+                # ValueError, EOFError (an empty file), SyntaxError and tokenize's TokenError
+                # (a flipped bit in the header's dict): any of them means unreadable
                 raise SDFError(f"{folder / name}: unreadable ({exc or type(exc).__name__}); "
                                "rebuild the fields") from exc
         data, bricks = arrays["data.npy"], arrays["bricks.npy"]
@@ -761,7 +762,7 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
     if k > 1 and not (math.isfinite(band_mm) and band_mm > diag):
         raise SDFError(f"band {band_mm!r} mm: must exceed the coarse cell diagonal "
                        f"{diag:.3f} mm (stride {k}), or interiors would not be exact")
-    with _small_pages():
+    with small_pages():
         data, bricks, imeta, fmeta, timings, levels = _build_all(
             crop_mask, names, boxes, spacing, k, band_mm, progress,
             exact_values if k == 1 else None)
@@ -791,62 +792,6 @@ def build_sdf(seg: Segmentation, critical: list[str] | None = None,
         fmeta=np.asarray(fmeta, np.float64).reshape(-1, _FMETA_COLS),
         margin_mm=float(margin_mm), info=info,
     )
-
-
-_PAGES_LOCK = threading.Lock()
-_pages_users = 0  # builds inside _small_pages now
-_pages_saved: bool | None = None  # numpy's setting before the first of them
-
-
-def _numpy_hugepage_setter():
-    """numpy's (private) switch of its huge-page advice, or None where this numpy has none."""
-    try:
-        from numpy._core.multiarray import _set_madvise_hugepage
-    except ImportError:  # numpy < 2
-        try:
-            from numpy.core.multiarray import _set_madvise_hugepage
-        except ImportError:
-            return None
-    return _set_madvise_hugepage
-
-
-def _set_hugepage_advice(enabled: bool) -> bool | None:
-    """Set numpy's huge-page advice; the previous setting, or None if it cannot be set."""
-    setter = _numpy_hugepage_setter()
-    if setter is None:
-        return None
-    try:
-        return bool(setter(bool(enabled)))
-    except Exception:  # a private API that changed: allocate as numpy pleases
-        return None
-
-
-@contextlib.contextmanager
-def _small_pages():
-    """Allocate without numpy's transparent-huge-page advice while any build is inside.
-
-    Why: numpy advises ``MADV_HUGEPAGE`` on every array of ≥ 4 MB, and with the common kernel
-    setting ``transparent_hugepage/defrag = madvise`` each first write to such an array may stall
-    in synchronous memory compaction. A build writes ≈ 1 GB of short-lived buffers once each; on
-    the 2-core VM the stalls took a fresh process's ear3_512 build from 2.6 s to 3.2–3.5 s, while
-    4 KB pages cost ≈ 0.3 ms per MB to fault. The stored arrays get 4 KB pages too, as they do
-    when a cached field is memory-mapped (the usual case), so queries see no difference. It only
-    changes how numpy's own allocations are backed (numba's kernels allocate their scratch
-    apart), and it is process-wide: concurrent builds share one switch (the last one out
-    restores the setting the first one in found).
-    """
-    global _pages_users, _pages_saved
-    with _PAGES_LOCK:
-        if _pages_users == 0:
-            _pages_saved = _set_hugepage_advice(False)
-        _pages_users += 1
-    try:
-        yield
-    finally:
-        with _PAGES_LOCK:
-            _pages_users -= 1
-            if _pages_users == 0 and _pages_saved is not None:
-                _set_hugepage_advice(_pages_saved)
 
 
 def _build_all(crop_mask, names, boxes, spacing, k, band_mm, progress, exact_values=None):
@@ -1494,11 +1439,14 @@ def cache_dir() -> Path:
 def load_or_build(seg: Segmentation, critical: list[str] | None = None,
                   margin_mm: float = DEFAULT_MARGIN_MM, progress: bool | None = None,
                   cache: Path | None = None, band_mm: float = DEFAULT_BAND_MM,
-                  stride: int | None = None) -> tuple[SDFSet, bool]:
+                  stride: int | None = None, store: bool = True) -> tuple[SDFSet, bool]:
     """Fields for ``seg`` from the cache, or built and cached. Returns (fields, from_cache).
 
     The key hashes the segmentation's voxels, segment table and geometry together with the
-    build parameters, so a changed input never reuses a stale field.
+    build parameters, so a changed input never reuses a stale field. ``store=False``: a
+    field built here is not written; the caller stores it (:func:`store_in_cache`; the
+    console does once it serves: writing and checksumming a real CT's 0.45 GB took 0.9 s
+    of its start-up).
     """
     names = seg.critical_names() if critical is None else list(critical)
     seg_hash = seg.content_hash()
@@ -1511,22 +1459,30 @@ def load_or_build(seg: Segmentation, critical: list[str] | None = None,
         try:
             return SDFSet.load(folder), True
         except SDFError as exc:  # a damaged cache entry is removed and rebuilt
-            import shutil
-
             print(f"vfconsole: distance-field cache entry {key} is damaged ({exc}); "
                   "rebuilding it", file=sys.stderr, flush=True)
             shutil.rmtree(folder, ignore_errors=True)
     fields = build_sdf(seg, names, margin_mm, progress, seg_hash, band_mm, stride)
     fields.info["cache_key"] = key
+    if store:
+        store_in_cache(fields, cache)
+    return fields, False
+
+
+def store_in_cache(fields: SDFSet, cache: Path | None = None) -> Path:
+    """Write ``fields`` (built by :func:`load_or_build`, which set ``info["cache_key"]``) as
+    their cache entry ``<cache or cache_dir()>/<key>``: into a temporary folder, renamed
+    when complete, so a reader never sees half an entry (an interrupted write leaves a
+    ``.tmp<pid>`` folder that a later :func:`load_or_build` removes). Returns the entry.
+    SDFError as :meth:`SDFSet.save` raises it."""
+    folder = (cache or cache_dir()) / fields.info["cache_key"]
     tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
     fields.save(tmp)
     try:
         tmp.replace(folder)
     except OSError:  # another process cached it first; ours is equally valid
-        import shutil
-
         shutil.rmtree(tmp, ignore_errors=True)
-    return fields, False
+    return folder
 
 
 # ====================================================================== query kernel
@@ -1554,8 +1510,15 @@ def _pack_geometry(T_image_ijk: np.ndarray) -> np.ndarray:
 @njit(cache=True, nogil=True)
 def _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l):
     """Stored fine value of voxel (i, j, l) of the crop (its brick must exist)."""
+    return data[_fine_index(bricks, poff, toff, nb1, nb2, i, j, l)]
+
+
+@njit(cache=True, nogil=True)
+def _fine_index(bricks, poff, toff, nb1, nb2, i, j, l):
+    """Index into ``data`` of the fine value of voxel (i, j, l) of the crop (its brick must
+    exist): one brick lookup; the voxels of that brick follow at C-order offsets."""
     b = bricks[toff + ((i >> 3) * nb1 + (j >> 3)) * nb2 + (l >> 3)]
-    return data[poff + b * 512 + ((i & 7) << 6) + ((j & 7) << 3) + (l & 7)]
+    return poff + b * 512 + ((i & 7) << 6) + ((j & 7) << 3) + (l & 7)
 
 
 @njit(cache=True, nogil=True)
@@ -1611,21 +1574,89 @@ def _fine_at(data, bricks, imeta, fmeta, a, x, y, z):
     poff, toff = imeta[a, _I_POFF], imeta[a, _I_TOFF]
     nb1, nb2 = imeta[a, _I_NB + 1], imeta[a, _I_NB + 2]
     fx, fy, fz = x - i, y - j, z - l
-    f000 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l)
-    f001 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l + 1)
-    f010 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l)
-    f011 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l + 1)
-    f100 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l)
-    f101 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l + 1)
-    f110 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l)
-    f111 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l + 1)
+    if (i & 7) < 7 and (j & 7) < 7 and (l & 7) < 7:  # the cell within one brick (343/512)
+        base = _fine_index(bricks, poff, toff, nb1, nb2, i, j, l)
+        f000, f001, f010, f011 = data[base], data[base + 1], data[base + 8], data[base + 9]
+        f100, f101 = data[base + 64], data[base + 65]
+        f110, f111 = data[base + 72], data[base + 73]
+    else:
+        f000 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l)
+        f001 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j, l + 1)
+        f010 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l)
+        f011 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i, j + 1, l + 1)
+        f100 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l)
+        f101 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j, l + 1)
+        f110 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l)
+        f111 = _fine_corner(data, bricks, poff, toff, nb1, nb2, i + 1, j + 1, l + 1)
+    return _trilinear(f000, f001, f010, f011, f100, f101, f110, f111, fx, fy,
+                      fz) * fmeta[a, _F_STEPF]
+
+
+@njit(cache=True, nogil=True)
+def _trilinear(f000, f001, f010, f011, f100, f101, f110, f111, fx, fy, fz):
+    """Trilinear interpolation of a cell's corners ``f<di><dj><dl>`` at fractions (fx, fy, fz),
+    in the one order of operations every fine read uses (so that they agree to the bit)."""
     f00 = f000 + (f001 - f000) * fz
     f01 = f010 + (f011 - f010) * fz
     f10 = f100 + (f101 - f100) * fz
     f11 = f110 + (f111 - f110) * fz
     f0 = f00 + (f01 - f00) * fy
     f1 = f10 + (f11 - f10) * fy
-    return (f0 + (f1 - f0) * fx) * fmeta[a, _F_STEPF]
+    return f0 + (f1 - f0) * fx
+
+
+@njit(cache=True, nogil=True)
+def _fine_seven(data, bricks, imeta, fmeta, a, x, y, z):
+    """The fine level at (x, y, z) and at its six central-difference samples (±DELTA voxels:
+    x+, x−, y+, y−, z+, z−), each exactly what :func:`_fine_at` gives there (the same corners,
+    fractions and arithmetic), reading the 32 voxels they share once. For a point whose cell
+    lies within one brick, away from the crop's faces (else seven :func:`_fine_at` calls):
+    one brick lookup, and one more for each sample cell that crosses into the next brick."""
+    n0, n1, n2 = imeta[a, _I_N], imeta[a, _I_N + 1], imeta[a, _I_N + 2]
+    xp, xm, yp, ym, zp, zm = x + DELTA, x - DELTA, y + DELTA, y - DELTA, z + DELTA, z - DELTA
+    i, j, l = int(x), int(y), int(z)
+    if not (1.0 <= x <= n0 - 3.0 and 1.0 <= y <= n1 - 3.0 and 1.0 <= z <= n2 - 3.0
+            and (i & 7) < 7 and (j & 7) < 7 and (l & 7) < 7
+            and int(xp) == i + 1 and int(xm) == i - 1 and int(yp) == j + 1
+            and int(ym) == j - 1 and int(zp) == l + 1 and int(zm) == l - 1):
+        return (_fine_at(data, bricks, imeta, fmeta, a, x, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, xp, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, xm, y, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, yp, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, ym, z),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y, zp),
+                _fine_at(data, bricks, imeta, fmeta, a, x, y, zm))
+    poff, toff = imeta[a, _I_POFF], imeta[a, _I_TOFF]
+    nb1, nb2 = imeta[a, _I_NB + 1], imeta[a, _I_NB + 2]
+    o = _fine_index(bricks, poff, toff, nb1, nb2, i, j, l)
+    f000, f001, f010, f011 = data[o], data[o + 1], data[o + 8], data[o + 9]
+    f100, f101, f110, f111 = data[o + 64], data[o + 65], data[o + 72], data[o + 73]
+    # The 4 voxels each sample cell adds (the point's brick's offsets, or its neighbour's):
+    # planes i + 2 and i − 1 at (j..j+1, l..l+1) ...
+    p = (o + 128 if (i & 7) <= 5
+         else _fine_index(bricks, poff, toff, nb1, nb2, i + 2, j, l))
+    g0, g1, g2, g3 = data[p], data[p + 1], data[p + 8], data[p + 9]
+    p = o - 64 if (i & 7) >= 1 else _fine_index(bricks, poff, toff, nb1, nb2, i - 1, j, l)
+    h0, h1, h2, h3 = data[p], data[p + 1], data[p + 8], data[p + 9]
+    # ... rows j + 2 and j − 1 at (i..i+1, l..l+1) ...
+    p = o + 16 if (j & 7) <= 5 else _fine_index(bricks, poff, toff, nb1, nb2, i, j + 2, l)
+    r0, r1, r2, r3 = data[p], data[p + 1], data[p + 64], data[p + 65]
+    p = o - 8 if (j & 7) >= 1 else _fine_index(bricks, poff, toff, nb1, nb2, i, j - 1, l)
+    s0, s1, s2, s3 = data[p], data[p + 1], data[p + 64], data[p + 65]
+    # ... columns l + 2 and l − 1 at (i..i+1, j..j+1).
+    p = o + 2 if (l & 7) <= 5 else _fine_index(bricks, poff, toff, nb1, nb2, i, j, l + 2)
+    t0, t1, t2, t3 = data[p], data[p + 8], data[p + 64], data[p + 72]
+    p = o - 1 if (l & 7) >= 1 else _fine_index(bricks, poff, toff, nb1, nb2, i, j, l - 1)
+    u0, u1, u2, u3 = data[p], data[p + 8], data[p + 64], data[p + 72]
+    fx, fy, fz = x - i, y - j, z - l
+    sf = fmeta[a, _F_STEPF]
+    return (_trilinear(f000, f001, f010, f011, f100, f101, f110, f111, fx, fy, fz) * sf,
+            _trilinear(f100, f101, f110, f111, g0, g1, g2, g3, xp - (i + 1), fy, fz) * sf,
+            _trilinear(h0, h1, h2, h3, f000, f001, f010, f011, xm - (i - 1), fy, fz) * sf,
+            _trilinear(f010, f011, r0, r1, f110, f111, r2, r3, fx, yp - (j + 1), fz) * sf,
+            _trilinear(s0, s1, f000, f001, s2, s3, f100, f101, fx, ym - (j - 1), fz) * sf,
+            _trilinear(f001, t0, f011, t1, f101, t2, f111, t3, fx, fy, zp - (l + 1)) * sf,
+            _trilinear(u0, f000, u1, f010, u2, f100, u3, f110, fx, fy, zm - (l - 1)) * sf)
 
 
 @njit(cache=True, nogil=True)
@@ -1681,7 +1712,10 @@ def _far_squares(geom, bricks, imeta, a, x, y, z, all7):
             row = foff + (u * mf1 + v) * mf2
             for w in range(t2 - 1, t2 + 2):
                 code = bricks[row + w]
-                if code == last:  # neighbouring nodes often share their nearest feature
+                # Neighbouring nodes often share their nearest feature: one already taken
+                # along w, v or u is skipped (the minimum is the same without it).
+                if (code == last or (v > t1 - 1 and code == bricks[row - mf2 + w])
+                        or (u > t0 - 1 and code == bricks[row - mf1 * mf2 + w])):
                     continue
                 last = code
                 e0 = (px - (code >> bjl)) * h0
@@ -1748,13 +1782,13 @@ def _anatomy_at(geom, data, bricks, imeta, fmeta, a, x, y, z, cutoff_mm):
     # are 1-Lipschitz samples): all seven samples are fine-only below band − slack, and
     # feature-only beyond the blend edge + slack.
     slack = max(geom[10, 0], geom[10, 1], geom[10, 2]) + 1e-5
-    if c < edge - 1.0 / fmeta[a, _F_INVW] - slack:
-        q0 = q1 = q2 = q3 = q4 = q5 = q6 = 0.0  # unused: every sample has w = 1
-    else:
-        q0, q1, q2, q3, q4, q5, q6 = _far_squares(geom, bricks, imeta, a, x, y, z, True)
-        if c > edge + slack:
-            return (math.sqrt(q0) - half, math.sqrt(q1) - math.sqrt(q2),
-                    math.sqrt(q3) - math.sqrt(q4), math.sqrt(q5) - math.sqrt(q6))
+    if c < edge - 1.0 / fmeta[a, _F_INVW] - slack:  # every sample has w ≥ 1: fine only
+        f0, fxp, fxm, fyp, fym, fzp, fzm = _fine_seven(data, bricks, imeta, fmeta, a, x, y, z)
+        return f0, fxp - fxm, fyp - fym, fzp - fzm
+    q0, q1, q2, q3, q4, q5, q6 = _far_squares(geom, bricks, imeta, a, x, y, z, True)
+    if c > edge + slack:
+        return (math.sqrt(q0) - half, math.sqrt(q1) - math.sqrt(q2),
+                math.sqrt(q3) - math.sqrt(q4), math.sqrt(q5) - math.sqrt(q6))
     d = _blend_at(data, bricks, imeta, fmeta, a, x, y, z, q0, half)
     g0 = (_blend_at(data, bricks, imeta, fmeta, a, x + DELTA, y, z, q1, half)
           - _blend_at(data, bricks, imeta, fmeta, a, x - DELTA, y, z, q2, half))
@@ -1790,7 +1824,8 @@ def query_point(p, burr_r, geom, data, bricks, imeta, fmeta, out_dist, out_dir, 
             puts it beyond ``smooth_below_mm + COARSE_UNDER_MM`` (a margin well above the
             coarse level's largest overestimate, ``COARSE_OVER_MM``), the coarse value and its
             cell gradient, ≈4× cheaper: the exact distance there is ≥ ``smooth_below_mm`` too.
-            The loop passes the largest τf: no force acts beyond it, whatever the value.
+            The tick passes the largest τf in force (``tick_kernel.exact_below_mm``): no
+            force acts beyond it, whatever the value.
         out_dist: (A,) distance from the burr surface, mm (a lower bound where far).
         out_dir: (A, 3) unit direction away from each anatomy, image frame.
         out_far: (A,) True outside an anatomy's crop.

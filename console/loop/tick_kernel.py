@@ -56,7 +56,7 @@ from ..control.compiled import (
     track_dependencies,
 )
 from ..control.timing import TK_LAST, timer_wait
-from ..control.virtual_fixture import TAU_F_MAX_MM, vf_force_into
+from ..control.virtual_fixture import vf_force_into
 from ..drilling import metrics as _metrics
 from ..drilling import volume as _volume
 from ..drilling.metrics import accumulate
@@ -182,6 +182,22 @@ def _finite_pose(T):
             if not math.isfinite(T[i, j]):
                 return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def exact_below_mm(tauf):
+    """The distance (mm, from the burr surface) below which this tick's query must give the
+    exact field: the largest τf in force, since no anatomy's force acts at or beyond its own τf
+    (docs/distance-fields.md, "Query"). Beyond it (+ the burr radius + the coarse level's
+    bound) the query answers from the coarse level alone, as cheap as it gets. A τf that is
+    not a number gives +inf: the exact field everywhere, never less."""
+    s = 0.0
+    for a in range(tauf.shape[0]):
+        t = tauf[a]
+        if not (t == t):
+            return math.inf
+        s = max(s, t)
+    return s
 
 
 @njit(cache=True, nogil=True)
@@ -428,7 +444,8 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
             w[i] = pr + T[i, 3]  # p_robot_tip (w: scratch)
         for i in range(3):
             p_image[i] = gemv3(Ti[i, 0], Ti[i, 1], Ti[i, 2], w[0], w[1], w[2]) + Ti[i, 3]
-        nearest = query_point(p_image, lf[LF_BURR], *sdf, dist, dirs_image, far, TAU_F_MAX_MM)
+        nearest = query_point(p_image, lf[LF_BURR], *sdf, dist, dirs_image, far,
+                              exact_below_mm(tauf))
         A = dist.shape[0]
         inject = li[LI_INJECT]
         for a in range(A):
