@@ -1,7 +1,9 @@
 """The operator's view never lies, through a real browser (console/ui/banner.py,
 console/ui/viser_patches.py): the banner follows every state change within 1 s for minutes on
 end; a page whose stream stalls says NOT LIVE within a second, and its E-STOP still reaches
-the server; the distance lines are on screen near an anatomy (the arrows: see that test)."""
+the server; the distance lines are on screen near an anatomy (the arrows: see that test).
+A host that stalls the VM makes the loop latch an overrun fault (docs/architecture.md): the
+banner test checks that the banner shows it, acknowledges it and goes on."""
 
 from __future__ import annotations
 
@@ -57,20 +59,51 @@ def test_the_banner_follows_every_state_change_for_three_minutes(console_process
         (("POST", "/api/faults/ack"), "HOLD"),
     ]
     lags: list[tuple[str, float | None]] = []
+    loop_faults: list[str] = []  # faults the loop latched by itself (a stalled machine)
     with chromium_page(api.viewer_url) as page:
         assert _wait_banner(page, "HOLD", 60) is not None, _banner_state(page)
         t_end = time.monotonic() + SOAK_S
         while time.monotonic() < t_end:
             for (method, route), state in cycle:
                 code, _ = api.send(method, route)
+                if code != 200 and _loop_fault_shown(api, page, loop_faults):
+                    break  # (an enable refused: the loop had latched a fault just before)
                 assert code == 200, route
-                lag = _wait_banner(page, state, 30)
+                lag = _wait_banner(page, state, 5)
+                if lag is None and _loop_fault_shown(api, page, loop_faults):
+                    break  # acknowledged and back at HOLD: the cycle starts again
+                if lag is None:  # (late for sure: the assertion below names it)
+                    lag = _wait_banner(page, state, 25)
+                    lag = None if lag is None else 5 + lag
                 lags.append((state, lag))
                 assert lag is not None, (f"the banner never showed {state}; it says "
                                          f"{_banner_state(page)!r}")
         screenshot(page, "banner_after_soak.png")
     late = [(s, round(lag, 3)) for s, lag in lags if lag > FOLLOW_S]
-    assert len(lags) >= 60 and not late, f"{len(late)} of {len(lags)} changes late: {late}"
+    # (A machine that stalls the loop makes it latch an overrun fault: its safety layer's
+    # job, docs/safety.md. The banner followed those too; they are named if this fails.)
+    assert len(lags) >= 60 and not late, \
+        f"{len(late)} of {len(lags)} changes late: {late}; the loop's own faults: {loop_faults}"
+
+
+#: The faults a loop latches when the machine stalls it (docs/safety.md): not the test's.
+STALL_FAULTS = ("overrun_sustained", "overrun_stall")
+
+
+def _loop_fault_shown(api, page, seen: list[str]) -> bool:
+    """Whether the loop latched a fault of its own (``STALL_FAULTS``) that the banner shows;
+    if so it is recorded in ``seen``, acknowledged, and the banner follows back to HOLD."""
+    fault = api.get("/api/status")["fault"]
+    if fault is None or fault["code"] not in STALL_FAULTS:
+        return False
+    assert _wait_banner(page, "FAULT", 30) is not None, \
+        f"the loop latched {fault}; the banner says {_banner_state(page)!r}"
+    seen.append(fault["message"])
+    api.send("POST", "/api/disable")
+    api.send("POST", "/api/estop/release")
+    assert api.send("POST", "/api/faults/ack")[0] == 200
+    assert _wait_banner(page, "HOLD", 30) is not None, _banner_state(page)
+    return True
 
 
 def _stream_stall(page, on: bool) -> None:
