@@ -317,8 +317,16 @@ def test_killed_node_holds_latches_and_is_not_reenabled(rosmaster, phantom):
         assert loop.safety.state == "fault"
         assert backend.operating_state().state.value == "FAULT"
         assert "lost" in backend.notice
+        # The fault came from measured_cp going stale; measured_cf's last message may have
+        # been delivered later (rospy's reader threads drain what was in flight), so it goes
+        # stale up to stale_s after that: wait for it, nothing more can arrive.
+        deadline = time.monotonic() + 2.0
         st = backend.topic_status()
-        assert st["measured_cf"]["stale"] and not st["connected"]
+        while not (st["measured_cf"]["stale"] and not st["connected"]) and \
+                time.monotonic() < deadline:
+            time.sleep(0.01)
+            st = backend.topic_status()
+        assert st["measured_cf"]["stale"] and not st["connected"], st
         # The robot comes back (enabled in its GUI again): reconnected, never re-enabled by
         # the console: the fault stays latched until the operator acknowledges and enables.
         node2 = Node(rosmaster, "/REMS/Kill")
