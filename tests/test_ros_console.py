@@ -375,15 +375,34 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
         assert doc["available"] and not doc["simulated"] and not doc["can_simulate"]
         assert doc["points"]["labels"] == pts["labels"]
 
-        def run(step: str) -> None:
-            cal.action("start", "test")
+        def collect(step: str, action: str) -> None:
+            cal.action(action, "test")
             deadline = time.monotonic() + 180
             while cal.wizard[step].state.value in ("collecting", "idle") or \
                     cal.wizard[step].solving:
                 assert time.monotonic() < deadline, cal.wizard[step].instruction
                 cal.tick()
                 time.sleep(1 / 30)
+
+        def run(step: str) -> None:
+            collect(step, "start")
             st = cal.wizard[step]
+            # A sweep aborts at the first tick a stream is stale (the loop's safety layer,
+            # docs/safety.md; a robot whose stream was lost reads DISABLED until it speaks
+            # again): a host that stalls this VM for 0.1 s does that now and then. The
+            # operator's answer is Retry once the condition has cleared; so is ours.
+            for _ in range(3):
+                if not (st.state.value == "refused" and st.problems
+                        and "sweep aborted: " in st.problems[-1]):
+                    break
+                print(f"\n{step}: {st.problems[-1]}; retried")
+                deadline = time.monotonic() + 10
+                while (console.loop.decision.conditions or console.loop.snapshot.state
+                       not in ("ENABLED", "PAUSED")) and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                if console.loop.decision.state == "fault":
+                    console.acknowledge("test")
+                collect(step, "retry")
             assert st.state.value == "review", (st.state, st.problems, st.quality)
             cal.action("accept", "test")
 

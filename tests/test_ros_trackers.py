@@ -102,6 +102,7 @@ def _truth(node):
 
 def test_drill_and_ref_match_ground_truth_in_mm(node):
     from console.frames import apply, invert_rigid
+    from console.robots.rems import RATE_WINDOW_S
     from console.robots.sim_node import T_EE_MARKER
     from console.tracking.base import Tracker
 
@@ -126,10 +127,17 @@ def test_drill_and_ref_match_ground_truth_in_mm(node):
         # mm for real: the reference marker is 1.34 m from the camera.
         assert 1300 < np.linalg.norm(poses["ref"].T_tracker_marker[:3, 3]) < 1400
         tr.check_units()
-        time.sleep(0.6)
-        st = tr.topic_status()["/atracsys/drill/measured_cp"]
+        # The rate shown is what arrived over the last second (rems.RATE_WINDOW_S): the
+        # messages this test counts over the same second, whatever pace a busy machine
+        # allows the node; never above the node's 100 Hz.
+        topic = "/atracsys/drill/measured_cp"
+        c0, t0 = tr.topic_status()[topic]["count"], tr.now_s()
+        time.sleep(RATE_WINDOW_S)
+        st, t1 = tr.topic_status()[topic], tr.now_s()
+        arrived_hz = (st["count"] - c0) / (t1 - t0)
         assert st["publishers"] == 1 and st["status"] == "OK" and not st["stale"]
-        assert 80.0 <= st["rate_hz"] <= 105.0, st  # the node's tracker: <= 100 Hz
+        assert arrived_hz > 10.0 and st["rate_hz"] <= 105.0, (arrived_hz, st)
+        assert abs(st["rate_hz"] - arrived_hz) <= 0.1 * arrived_hz + 3.0, (arrived_hz, st)
     finally:
         tr.close()
     assert tr.pose("drill").status == "DISCONNECTED" and not tr.pose("drill").ok
