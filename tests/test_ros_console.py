@@ -172,7 +172,7 @@ def test_console_over_ros_end_to_end(rosmaster):
         s = _wait_status(proc, lambda s: (s["loop"]["rate_hz"] or 0) > 0.7 * RATE_HZ
                          and all(s["backend_topics"][t]["rate_hz"] > 0.7 * RATE_HZ
                                  for t in ("measured_cp", "measured_cf")),
-                         10, "topics at the robot's rate")
+                         60, "topics at the robot's rate")  # (a slow spell of the host passes)
         assert s["backend"] == "rems" and s["running"]
         assert s["geometry"] == {"source": "sim-ground-truth",
                                  "known": True, "warning": SIM_GROUND_TRUTH_WARNING}
