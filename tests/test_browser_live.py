@@ -98,11 +98,17 @@ def test_the_banner_follows_every_state_change_for_three_minutes(console_process
 STALL_FAULTS = ("overrun_sustained", "overrun_stall")
 
 
+def _stall_fault(status: dict) -> dict | None:
+    """The fault in ``status`` if the loop latched it by itself (``STALL_FAULTS``)."""
+    fault = status["fault"]
+    return fault if fault is not None and fault["code"] in STALL_FAULTS else None
+
+
 def _stall_acknowledged(api, status: dict, seen: list[str]) -> bool:
     """Whether ``status`` shows a fault the loop latched by itself (``STALL_FAULTS``); if so
     it is recorded in ``seen`` and acknowledged (the loop is then idle: enable again)."""
-    fault = status["fault"]
-    if fault is None or fault["code"] not in STALL_FAULTS:
+    fault = _stall_fault(status)
+    if fault is None:
         return False
     seen.append(fault["message"])
     api.send("POST", "/api/disable")
@@ -120,8 +126,8 @@ def _loop_fault_shown(api, page, seen: list[str]) -> bool:
     """Whether the loop latched a fault of its own (``STALL_FAULTS``) that the banner shows;
     if so it is recorded in ``seen``, acknowledged, and the banner follows back to HOLD."""
     status = api.get("/api/status")
-    fault = status["fault"]
-    if fault is None or fault["code"] not in STALL_FAULTS:
+    fault = _stall_fault(status)
+    if fault is None:
         return False
     assert _wait_banner(page, "FAULT", 30) is not None, \
         f"the loop latched {fault}; the banner says {_banner_state(page)!r}"
