@@ -35,6 +35,43 @@ def _banner_state(page) -> str:
                          ".dataset.state || ''")
 
 
+#: Installed in the page once it is up: records (wall-clock ms, state) at the first frame
+#: painted after each change of the banner's state, so a lag is the page's own (when the
+#: operator could see it), not that plus Playwright's round trips to a busy page (those
+#: alone took 0.1-0.3 s here with the page drawing its scene at 10 frames/s in software).
+_RECORD_SHOWN = """() => {
+    window.__vfShown = [];
+    let last = null;
+    new MutationObserver(() => {
+        const b = document.querySelector('.vf-banner');
+        const s = b === null ? '' : b.dataset.state;
+        if (s === last) return;
+        last = s;
+        requestAnimationFrame(() =>
+            window.__vfShown.push([performance.timeOrigin + performance.now(), s]));
+    }).observe(document.body, {subtree: true, childList: true, attributes: true});
+}"""
+
+
+def _shown_count(page) -> int:
+    """How many banner changes the page has recorded so far (``_RECORD_SHOWN``)."""
+    return page.evaluate("() => window.__vfShown.length")
+
+
+def _wait_shown(page, prefix: str, after: int, timeout_s: float) -> float | None:
+    """Wall-clock time (s) of the first frame painted with the banner starting with
+    ``prefix``, among the changes recorded after the first ``after`` (``_RECORD_SHOWN``);
+    None: not within ``timeout_s``."""
+    try:
+        handle = page.wait_for_function(
+            "([p, n]) => { const r = window.__vfShown.slice(n).find(e => e[1].startsWith(p));"
+            " return r ? r[0] : null; }", arg=[prefix, after], timeout=timeout_s * 1000,
+            polling=20)
+    except Exception:  # playwright's TimeoutError
+        return None
+    return handle.json_value() / 1000
+
+
 def _wait_banner(page, prefix: str, timeout_s: float) -> float | None:
     """Seconds until the page's banner starts with ``prefix`` (None: not within timeout)."""
     t0 = time.monotonic()
@@ -58,10 +95,11 @@ def test_the_banner_follows_every_state_change_for_three_minutes(console_process
         (("POST", "/api/estop/release"), "FAULT"),
         (("POST", "/api/faults/ack"), "HOLD"),
     ]
-    lags: list[tuple[str, float | None]] = []
+    lags: list[tuple[str, float]] = []  # (state, s from the API's answer to its frame)
     loop_faults: list[str] = []  # faults the loop latched by itself (a stalled machine)
     with chromium_page(api.viewer_url) as page:
         assert _wait_banner(page, "HOLD", 60) is not None, _banner_state(page)
+        page.evaluate(_RECORD_SHOWN)
         # One cycle first, its lags not judged: the page is still loading the scene (with a
         # CPU-bound process beside it, its first HOLD once took 1.35 s; none after it).
         for (method, route), state in cycle:
@@ -73,19 +111,20 @@ def test_the_banner_follows_every_state_change_for_three_minutes(console_process
         t_end = time.monotonic() + SOAK_S
         while time.monotonic() < t_end:
             for (method, route), state in cycle:
+                before = _shown_count(page)
                 code, _ = api.send(method, route)
+                sent = time.time()  # (the API answered: the console's state has changed)
                 if code != 200 and _loop_fault_shown(api, page, loop_faults):
                     break  # (an enable refused: the loop had latched a fault just before)
                 assert code == 200, route
-                lag = _wait_banner(page, state, 5)
-                if lag is None and _loop_fault_shown(api, page, loop_faults):
+                shown = _wait_shown(page, state, before, 5)
+                if shown is None and _loop_fault_shown(api, page, loop_faults):
                     break  # acknowledged and back at HOLD: the cycle starts again
-                if lag is None:  # (late for sure: the assertion below names it)
-                    lag = _wait_banner(page, state, 25)
-                    lag = None if lag is None else 5 + lag
-                lags.append((state, lag))
-                assert lag is not None, (f"the banner never showed {state}; it says "
-                                         f"{_banner_state(page)!r}")
+                if shown is None:  # (late for sure: the assertion below names it)
+                    shown = _wait_shown(page, state, before, 25)
+                assert shown is not None, (f"the banner never showed {state}; it says "
+                                           f"{_banner_state(page)!r}")
+                lags.append((state, max(0.0, shown - sent)))
         screenshot(page, "banner_after_soak.png")
     late = [(s, round(lag, 3)) for s, lag in lags if lag > FOLLOW_S]
     # (A machine that stalls the loop makes it latch an overrun fault: its safety layer's

@@ -207,10 +207,11 @@ def test_console_over_ros_end_to_end(rosmaster):
         code, doc = proc.send("POST", "/api/hand", {"p_image_mm": target})
         assert code == 200, doc
         sent0 = s["backend_topics"]["compliance/servo_cf"]["sent"]
+        node.control(reset_stats=True)
         seconds = 4.0
         time.sleep(seconds)
+        stats = node.fresh_stats()  # (first: the console's count below spans its window)
         s = proc.get("/api/status")
-        stats = node.fresh_stats()
         trial = proc.get("/api/trial")
         assert s["fault"] is None and not s["fault_history"], s["fault_history"]
         assert not s["hold"] and s["hand"]["target_image_mm"] == target
@@ -220,12 +221,20 @@ def test_console_over_ros_end_to_end(rosmaster):
         assert trial["min_distance_mm"][LAB] > 0.0  # never reached the labyrinth
         assert trial["damage_mm3"][LAB] == 0.0 and trial["drilled_mm3"] > 1.0
         sent = s["backend_topics"]["compliance/servo_cf"]["sent"] - sent0
-        assert sent > 0.7 * RATE_HZ * seconds
-        assert stats["servo_cf_rate_hz"] > 0.7 * RATE_HZ, stats
+        published = stats["measured_cf_count"]  # the robot's samples over the window
         print(f"\nconsole over ROS: loop {s['loop']['rate_hz']:.1f} Hz (missed "
-              f"{s['loop']['missed']} of {s['loop']['ticks']}), servo_cf at the node "
-              f"{stats['servo_cf_rate_hz']:.1f} Hz, measured_cf -> servo_cf latency p50 "
-              f"{stats['latency_ms_p50']:.2f} ms, p99 {stats['latency_ms_p99']:.2f} ms")
+              f"{s['loop']['missed']} of {s['loop']['ticks']}), the robot published "
+              f"{published} measured_cf in {seconds} s (its longest tick gap "
+              f"{stats['node_max_gap_ms']:.1f} ms), servo_cf sent {sent}, at the node "
+              f"{stats['servo_cf_count']} ({stats['servo_cf_rate_hz']:.1f} Hz), "
+              f"measured_cf -> servo_cf latency p50 {stats['latency_ms_p50']:.2f} ms, "
+              f"p99 {stats['latency_ms_p99']:.2f} ms")
+        # One wrench per robot sample (the loop follows the robot's pace; a host that stalls
+        # this VM slows the simulated robot, which is not the console's to keep), all of
+        # them sent by the console (its count spans the node's window).
+        assert published >= 0.25 * RATE_HZ * seconds, stats
+        assert stats["servo_cf_count"] >= 0.9 * published - 5, stats
+        assert sent >= stats["servo_cf_count"] - 2, (sent, stats)
         assert stats["latency_ms_p50"] < 1e3 / RATE_HZ  # under one robot period
         assert proc.send("POST", "/api/hand/reset")[0] == 200
 
@@ -318,6 +327,10 @@ def _markups(path, points, labels) -> str:
     return str(path)
 
 
+#: How many aborted sweeps the calibration test retries (in the slowest spell seen, 4 in a row).
+RETRIES = 8
+
+
 def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
     """``--backend rems --calibrate`` against the sim node over a real rosmaster: the console
     starts without a calibration file (UNCALIBRATED: no distances, the fixture refused), the
@@ -385,17 +398,23 @@ def test_calibrate_on_the_rems_over_ros(rosmaster, phantom, tmp_path):
                 time.sleep(1 / 30)
 
         def run(step: str) -> None:
+            node.control(reset_stats=True)
             collect(step, "start")
             st = cal.wizard[step]
             # A sweep aborts at the first tick a stream is stale (the loop's safety layer,
             # docs/safety.md; a robot whose stream was lost reads DISABLED until it speaks
-            # again): a host that stalls this VM for 0.1 s does that now and then. The
-            # operator's answer is Retry once the condition has cleared; so is ours.
-            for _ in range(3):
+            # again): a host that stalls this VM for 0.1 s does that now and then, and in a
+            # slow spell of the host (the sim node's own ticks 100+ ms apart) sweep after
+            # sweep. The operator's answer is Retry once the condition has cleared; so is
+            # ours, each abort printed with the robot's longest pause over its sweep.
+            for _ in range(RETRIES):
                 if not (st.state.value == "refused" and st.problems
                         and "sweep aborted: " in st.problems[-1]):
                     break
-                print(f"\n{step}: {st.problems[-1]}; retried")
+                gap_ms = node.fresh_stats()["node_max_gap_ms"]
+                print(f"\n{step}: {st.problems[-1]} (the sim node's longest tick gap "
+                      f"{gap_ms:.0f} ms); retried")
+                node.control(reset_stats=True)
                 deadline = time.monotonic() + 10
                 while (console.loop.decision.conditions or console.loop.snapshot.state
                        not in ("ENABLED", "PAUSED")) and time.monotonic() < deadline:

@@ -26,7 +26,11 @@ A watchdog drops F_C to zero when no ``servo_cf`` arrives for 50 ms (a console t
 must not leave its last wrench applied). ``<ns>/sim/stats`` (String, JSON, 5 Hz): servo_cf
 count, rate and latency since the last reset (latency = arrival − the answered
 ``measured_cf``'s stamp, both on this machine's wall clock), commands received while not
-ENABLED, the state, the true tip position (mm) and hand force (N).
+ENABLED, the state, the true tip position (mm) and hand force (N); and the node's own pace
+since the last reset — ``measured_cf`` samples published and the longest gap between two of
+its ticks (ms) — so that a client can tell its own pace from what the machine let the robot
+do (a host that stalls this VM stalls the simulated robot too; the real REMS runs on its
+own controller).
 
 The simulator's configuration comes from :func:`make_sim` (``--seed``), so a client can build
 the same model in-process for load compensation (the exact load and bias, until calibration).
@@ -110,6 +114,8 @@ class SimNode:
         self._lat: list[float] = []
         self._cmd_times: list[float] = []
         self._not_enabled_cmds = 0
+        self._cf_published = 0  # valid measured_cf samples since the last reset_stats
+        self._max_gap_s = 0.0  # longest interval between two ticks since then
         rospy, gm, sm, std, crtk = r.rospy, r.geometry_msgs, r.sensor_msgs, r.std_msgs, \
             r.crtk_msgs
         t = lambda name: ros1.join_ns(ns, name)  # noqa: E731
@@ -214,6 +220,8 @@ class SimNode:
                 self._lat.clear()
                 self._cmd_times.clear()
                 self._not_enabled_cmds = 0
+                self._cf_published = 0
+                self._max_gap_s = 0.0
 
     # ------------------------------------------------------------------ outputs
     def _publish(self, last_state) -> tuple:
@@ -235,6 +243,7 @@ class SimNode:
                 cf_msg.header.frame_id = "ee"
                 wrench_to_msg(cf_msg, cf.wrench, self.scale)
                 self.pub_cf.publish(cf_msg)
+                self._cf_published += 1
         else:  # dropout: an invalid sample (stamp 0), as a CRTK driver reports it
             cf_msg.header.stamp = rospy.Time(0)
             wrench_to_msg(cf_msg, np.zeros(6), self.scale)
@@ -273,6 +282,7 @@ class SimNode:
             lat = np.array(self._lat) * 1e3
             times = list(self._cmd_times)
             bad = self._not_enabled_cmds
+            cf_published, max_gap_s = self._cf_published, self._max_gap_s
         rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) >= 2 and \
             times[-1] > times[0] else 0.0
         st = self.sim.operating_state()
@@ -286,6 +296,7 @@ class SimNode:
             "f_hand_n": self.sim.ground_truth_hand_force().tolist(),
             "node_late_max_ms": ls.late_max_ms if ls else None,
             "node_missed": ls.missed if ls else None,
+            "measured_cf_count": cf_published, "node_max_gap_ms": max_gap_s * 1e3,
         }
 
     # ------------------------------------------------------------------ the loop
@@ -302,9 +313,14 @@ class SimNode:
         n = 0
         state_every = max(1, int(self.rate_hz / 10))
         stats_every = max(1, int(self.rate_hz / 5))
+        t_prev = None
         while not self._stop.is_set() and not rospy.is_shutdown():
             timer.wait()
+            t_tick = time.monotonic()
             with self._lock:
+                if t_prev is not None:
+                    self._max_gap_s = max(self._max_gap_s, t_tick - t_prev)
+                t_prev = t_tick
                 if time.monotonic() - self._last_cf_cmd > WATCHDOG_S:
                     self.sim.servo_cf(np.zeros(6))  # watchdog: no stale F_C
                 for _ in range(sub):
