@@ -28,6 +28,9 @@ from console.robots import ros1
 ROOT = Path(__file__).resolve().parents[1]
 RATE_HZ = 200.0
 ROS_ENV = ("ROS_MASTER_URI", "ROS_HOSTNAME", "ROS_HOME", "ROS_LOG_DIR")
+#: A gap this long (ms) between two of the sim node's own ticks is a stall of the machine: it
+#: stopped the simulated robot too (docs/architecture.md); with delivery, past stale_s (100 ms).
+STALL_MS = 80.0
 
 _master: dict = {}
 
@@ -39,6 +42,14 @@ def require_ros() -> None:
         if os.environ.get("CI"):
             pytest.fail(f"ROS 1 is required in CI: {why}", pytrace=False)
         pytest.skip(f"ROS 1 not importable: {why}")
+
+
+def robot_stalled(fault_messages: list[str], node_stats: dict) -> bool:
+    """Whether the console latched only stale-stream or overrun faults (``fault_messages``)
+    over a window in which the sim node's own ticks stalled (``node_stats``, since its last
+    ``reset_stats``; :data:`STALL_MS`): the machine's doing, not the console's."""
+    return (bool(fault_messages) and node_stats["node_max_gap_ms"] >= STALL_MS
+            and all("stale" in m or m.startswith("overrun") for m in fault_messages))
 
 
 def _free_port() -> int:

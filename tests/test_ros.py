@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ros_fixtures import Node, master_env
+from ros_fixtures import Node, master_env, robot_stalled
 
 from console.robots import ros1
 
@@ -144,6 +144,19 @@ def rems(rosmaster):
     node.close()
 
 
+def test_topic_age_is_never_negative_and_stale_past_stale_s():
+    """A sample that a receiving thread records after the status read its clock is fresh
+    (age 0), not from the future; past stale_s it is stale; none yet: NaN and stale."""
+    from console.robots.rems import TopicStats
+
+    st = TopicStats()
+    assert np.isnan(st.status(1.0, 0.1)["age_ms"]) and st.status(1.0, 0.1)["stale"]
+    st.hit(2.0)
+    assert st.status(1.9996, 0.1)["age_ms"] == 0.0 and not st.status(1.9996, 0.1)["stale"]
+    assert st.status(2.05, 0.1)["age_ms"] == pytest.approx(50.0)
+    assert st.status(2.1001, 0.1)["stale"] and not st.status(2.0999, 0.1)["stale"]
+
+
 def test_not_enabled_no_command_and_gui_enable(rems, phantom):
     node, backend = rems
     r = ros1.ros()
@@ -200,23 +213,34 @@ def test_rate_hand_force_and_fixture_match_in_process(rems, phantom):
     ref_d, ref_fc = snap.distances_mm[k], snap.f_c.copy()
     assert not snap.hold and 0.0 < ref_d < 2.0
 
-    # Over ROS.
-    loop, T2 = ros_rig(seg, fields, backend, start)
-    np.testing.assert_allclose(T2, T)
-    node.control(gui="enable", reset_hand=True)
-    node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
-    th = start_thread(loop, backend)
-    try:
-        press_enable(loop)
-        tip0 = np.array(node.fresh_stats()["tip_robot_mm"])
-        node.control(reset_stats=True, hand_target=hand_robot.tolist())
-        time.sleep(seconds)
-        s = node.fresh_stats()
-        snap = loop.snapshot
-    finally:
-        th.stop()
-        node.control(hand_target=None, gui="disable")
-    assert th.error is None and not loop.faults, loop.faults
+    # Over ROS. A window in which the machine stalled the robot past stale_s ends in a latched
+    # fault, as it must (docs/safety.md): the operator acknowledges and goes on, and so does
+    # this test, from where the robot stopped (the same equilibrium: the hand, the fixture).
+    tip0, stalls = None, []
+    for _ in range(3):
+        loop, T2 = ros_rig(seg, fields, backend, start)
+        np.testing.assert_allclose(T2, T)
+        node.control(gui="enable", reset_hand=True)
+        node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
+        th = start_thread(loop, backend)
+        try:
+            press_enable(loop)
+            if tip0 is None:
+                tip0 = np.array(node.fresh_stats()["tip_robot_mm"])
+            node.control(reset_stats=True, hand_target=hand_robot.tolist())
+            time.sleep(seconds)
+            s = node.fresh_stats()
+            snap = loop.snapshot
+        finally:
+            th.stop()
+            node.control(hand_target=None, gui="disable")
+        assert th.error is None
+        if not robot_stalled(loop.faults, s):
+            break
+        stalls.append(loop.faults)
+        print(f"\n{loop.faults} (the sim node's longest tick gap {s['node_max_gap_ms']:.0f} "
+              "ms); measured again")
+    assert not loop.faults, (loop.faults, stalls)
     # A compliance wrench answered (nearly) every sample the robot published over the window
     # (the loop is paced by the robot: docs/backends.md); the robot's own pace is the
     # machine's, but it must have run enough to say so.

@@ -23,7 +23,7 @@ import time
 import numpy as np
 import pytest
 from api_helpers import operator_client as _operator_client
-from ros_fixtures import RATE_HZ, ROOT, Node, master_env, require_ros
+from ros_fixtures import RATE_HZ, ROOT, Node, master_env, require_ros, robot_stalled
 from test_calib_store import TOOL, _full_store, results  # noqa: F401  (a fixture)
 
 from console.app.launch import ConsoleProcess, free_port
@@ -206,14 +206,29 @@ def test_console_over_ros_end_to_end(rosmaster):
         target = (tip0 + [0.0, 0.0, -20.0]).tolist()
         code, doc = proc.send("POST", "/api/hand", {"p_image_mm": target})
         assert code == 200, doc
-        sent0 = s["backend_topics"]["compliance/servo_cf"]["sent"]
-        node.control(reset_stats=True)
         seconds = 4.0
-        time.sleep(seconds)
-        stats = node.fresh_stats()  # (first: the console's count below spans its window)
-        s = proc.get("/api/status")
+        stalls = []  # windows a stall of the machine spoilt, by the robot's own clock
+        for _ in range(3):
+            sent0 = proc.get("/api/status")["backend_topics"]["compliance/servo_cf"]["sent"]
+            node.control(reset_stats=True)
+            time.sleep(seconds)
+            stats = node.fresh_stats()  # (first: the console's count below spans its window)
+            s = proc.get("/api/status")
+            if s["fault"] is None or not robot_stalled([s["fault"]["message"]], stats):
+                break
+            # The robot's stream stopped past stale_s because the machine stopped the robot:
+            # the console held and latched, as it must. Acknowledge, enable, measure again.
+            stalls.append(s["fault"]["message"])
+            print(f"\n{s['fault']['message']} (the sim node's longest tick gap "
+                  f"{stats['node_max_gap_ms']:.0f} ms); acknowledged, measured again")
+            proc.send("POST", "/api/disable")
+            assert proc.send("POST", "/api/faults/ack")[0] == 200
+            assert proc.send("POST", "/api/enable")[0] == 200
+            _wait_status(proc, lambda s: s["safety"] == "active" and not s["hold"], 30,
+                         "safety active again")
         trial = proc.get("/api/trial")
-        assert s["fault"] is None and not s["fault_history"], s["fault_history"]
+        assert s["fault"] is None and set(s["fault_history"]) <= set(stalls), \
+            (s["fault_history"], stalls)
         assert not s["hold"] and s["hand"]["target_image_mm"] == target
         tip = np.array(s["tip_image_mm"])
         assert tip0[2] - tip[2] > 5.0  # the hand moved it (the robot's admittance)

@@ -212,9 +212,12 @@ class TopicStats:
         recent = [t for t in list(self._times) if now - t <= RATE_WINDOW_S]
         rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) >= 2 and \
             recent[-1] > recent[0] else 0.0
-        age = (now - self.last) * 1e3 if self.count else float("nan")
+        last = self.last
+        # A sample that arrived (on a receiving thread) after the caller read ``now`` is
+        # fresh: age 0, not a negative age.
+        age = max(0.0, now - last) * 1e3 if self.count else float("nan")
         return {"count": self.count, "age_ms": age, "rate_hz": rate,
-                "stale": not self.count or now - self.last > stale_s}
+                "stale": not self.count or now - last > stale_s}
 
 
 # ----------------------------------------------------------------------------- the backend
