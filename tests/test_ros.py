@@ -295,6 +295,24 @@ def test_units_mm_robot_1mm_reads_1mm(rems):
     assert read == pytest.approx(1.0, abs=1e-6) and truth == pytest.approx(1.0, abs=1e-6)
 
 
+def test_poses_carry_the_robots_sample_times(rems):
+    """Each measured_cp carries its header stamp (the node's wall clock) as its sample time,
+    a robot period apart from the next, beside its arrival time (the speed estimate uses
+    both: docs/safety.md)."""
+    _, backend = rems
+    times = []
+    deadline = time.monotonic() + 5
+    while len(times) < 20 and time.monotonic() < deadline:
+        p = backend.measured_cp()
+        if not times or p.t_s != times[-1][0]:
+            times.append((p.t_s, p.sample_t_s))
+        time.sleep(0.001)
+    arrivals, samples = np.array(times).T
+    assert len(times) == 20 and abs(samples[-1] - time.time()) < 1.0
+    steps = np.diff(samples) / (1.0 / RATE_HZ)  # in robot periods (some poses not seen)
+    assert np.all(steps > 0.5) and 0.8 < np.median(steps) < 3.0, steps
+
+
 def test_units_si_robot_converted_and_wrong_setting_refused(rosmaster):
     from console.robots.rems import UnitsError, make_rems_backend
 

@@ -381,6 +381,97 @@ def test_a_runaway_robot_latches_overspeed_and_is_stopped(phantom, command):
     assert snaps[-1].speed_mm_s < RUNAWAY_SPEED_MM_S
 
 
+class _StalledLink(SimulatedREMS):
+    """The simulator's poses as a stalled link delivers them (through the Python path):
+    :meth:`stall` holds them back for ``ticks`` ticks (the loop reads the last one again),
+    then as many arrive one per tick :data:`BURST_S` apart, the oldest first, each with its
+    sample time (``stamps``; NaN: a backend without the robot's stamps); then the link has
+    caught up (the newest, on time)."""
+
+    BURST_S = 1e-5
+
+    def __init__(self, stamps: bool = True) -> None:
+        super().__init__()
+        self.stamps = stamps
+        self._held: list = []
+        self._hold_for = 0
+        self._burst_left = 0
+        self._burst_t = None
+        self._shown = None
+
+    def stall(self, ticks: int) -> None:
+        self._hold_for = self._burst_left = ticks
+
+    def _arrived(self, p, t_s: float):
+        from console.robots.base import Pose
+
+        self._shown = Pose(t_s, p.T, sample_t_s=p.sample_t_s if self.stamps else math.nan)
+        return self._shown
+
+    def measured_cp(self):
+        p = super().measured_cp()
+        if self._hold_for > 0:
+            self._hold_for -= 1
+            self._held.append(p)
+            self._burst_t = p.t_s
+            return self._shown
+        if self._burst_left > 0:  # the burst: the oldest held pose now, the newest waits
+            self._burst_left -= 1
+            self._held.append(p)
+            self._burst_t += self.BURST_S
+            return self._arrived(self._held.pop(0), self._burst_t)
+        self._held.clear()
+        return self._arrived(p, p.t_s)
+
+
+def _speeds_behind(fields, link: _StalledLink, stall: int, n: int = 300):
+    """Tip speeds (mm/s) of ``n`` ticks of a robot running away at 8 mm/s (under the soft
+    limit) behind ``link``, stalled for ``stall`` ticks from the first, and the loop."""
+    sim, loop = _loop(fields, link)
+    _press_enable(loop)
+    sim.inject("runaway", runaway_speed_mm_s=8.0)
+    for _ in range(300):
+        loop.tick()
+    sim.stall(stall)
+    return np.array([loop.tick().speed_mm_s for _ in range(n)]), loop
+
+
+@pytest.mark.parametrize("stamps", [True, False])
+def test_a_burst_of_poses_after_a_stalled_link_is_no_overspeed(phantom, stamps):
+    """Behind a link that stalls for 60 ms and then delivers the held poses 10 µs apart: with
+    the robot's sample times the speed reads as with no stall (the same run, unstalled), no
+    fault; by the arrivals alone each pose of the burst would read as a leap (8 µm in 10 µs)
+    and add up past the 25 mm/s hard limit (what the sample times are for:
+    ``tick_kernel._measure_speed``)."""
+    _, fields = phantom
+    ref, _ = _speeds_behind(fields, _StalledLink(stamps), 0)
+    got, loop = _speeds_behind(fields, _StalledLink(stamps), 60)
+    if stamps:
+        assert loop.decision.fault is None and not loop.hold
+        assert got.max() <= ref.max() * 1.001, (got.max(), ref.max())
+        # (The first pose after the stall reads low for a moment: its interval, the longer
+        # of the two, spans the stall. Back within 30 samples of the burst's.)
+        np.testing.assert_allclose(got[150:], ref[150:], rtol=0.02)
+    else:
+        assert loop.decision.fault is not None and loop.decision.fault.code == "overspeed"
+
+
+def test_a_runaway_behind_a_stalled_link_still_latches_overspeed(phantom):
+    """The sample times never hide a real runaway: one that starts while the link is
+    stalled latches overspeed as the burst arrives."""
+    _, fields = phantom
+    sim, loop = _loop(fields, _StalledLink())
+    _press_enable(loop)
+    for _ in range(20):
+        assert not loop.tick().hold
+    sim.stall(60)
+    sim.inject("runaway")
+    snaps = [loop.tick() for _ in range(100)]
+    first = next(i for i, s in enumerate(snaps) if s.hold)
+    assert 60 < first <= 60 + 15  # within ≈10 ms of samples once they arrive
+    assert loop.decision.fault.code == "overspeed"
+
+
 def test_a_measured_speed_above_the_soft_limit_is_scaled_down_on_the_compliance_path(phantom):
     """A gain that moves the tip at ≈25 mm/s on the robot's own compliance (the path the
     API could once push to 47 mm/s, unsupervised): the loop scales that motion down to

@@ -769,6 +769,7 @@ class ControlLoop:
         st = self.backend.operating_state()
         k.rd_T[:] = cp.T
         k.rd[tk.RD_CP_T] = cp.t_s
+        k.rd[tk.RD_CP_ST] = cp.sample_t_s
         k.rdi[tk.RDI_CP_VALID] = cp.valid
         k.rd[tk.RD_CF_T] = cf.t_s
         k.rd[tk.RD_CF_W:tk.RD_CF_W + 6] = cf.wrench

@@ -74,7 +74,8 @@ track_dependencies(__file__, [m.__file__ for m in (
 # L[0]: float64 scalars.
 LF_DT, LF_NOW, LF_LATE, LF_BURR, LF_MAXV, LF_MAXW, LF_RESUME_UNTIL = 0, 1, 2, 3, 4, 5, 6
 LF_SPEED_TAU, LF_SPD_T, LF_MEAS_V, LF_MEAS_W, LF_CMD_V, LF_CMD_W, LF_VOXEL = 7, 8, 9, 10, 11, 12, 13
-LF_FSAT, LF_MSAT, LF_GRACE, LF_SPEED_S, LF_SPEED_BETA, LF_SIZE = 14, 15, 16, 17, 18, 19
+LF_FSAT, LF_MSAT, LF_GRACE, LF_SPEED_S, LF_SPEED_BETA, LF_SPD_ST, LF_SIZE = (
+    14, 15, 16, 17, 18, 19, 20)
 # L[1]: int64 scalars.
 LI_MODE, LI_VF_ON, LI_DRILL_ON, LI_COMMAND, LI_GEOMETRY, LI_COMP = 0, 1, 2, 3, 4, 5
 LI_HAS_DRILL, LI_HAS_METRICS, LI_MISSED, LI_TICK, LI_CM, LI_SPARE = 6, 7, 8, 9, 10, 11
@@ -84,7 +85,8 @@ LI_COMP_OUT, LI_COMP_LAST_OK, LI_LEV, LI_CLOCK, LI_SPD_EPOCH, LI_SIZE = 22, 23, 
 # The shared flags (L[-1], int64), written by other threads or read by them.
 SH_ENABLE, SH_ESTOP, SH_ACK, SH_WAKE, SH_PUBLISHED, SH_LIMIT, SH_SIZE = 0, 1, 2, 3, 4, 5, 6
 # Readings (a generic backend's, written by Python before the call; the fused tick's own).
-RD_CP_T, RD_CF_T, RD_ST_T, RD_CF_W, RD_PRE_W, RD_SIZE = 0, 1, 2, 3, 9, 15
+# RD_CP_ST: the pose's own sample time (the robot's clock, s; NaN: none), for differences.
+RD_CP_T, RD_CF_T, RD_ST_T, RD_CF_W, RD_PRE_W, RD_CP_ST, RD_SIZE = 0, 1, 2, 3, 9, 15, 16
 RDI_CP_VALID, RDI_CF_VALID, RDI_CF_SAT, RDI_STATE, RDI_PRE_OK, RDI_EPOCH, RDI_SIZE = (
     0, 1, 2, 3, 4, 5, 6)
 # Actions: the number of state commands, up to three (sim.CMD_*), and the servo command.
@@ -239,12 +241,19 @@ def _compensate(kind, T, w_raw, comp, out):
 
 
 @njit(cache=True, nogil=True)
-def _measure_speed(L, T, ok, t, epoch):
-    """The tip's speed from the measured pose ``T`` (robot frame) of time ``t``: a
+def _measure_speed(L, T, ok, t, st, epoch):
+    """The tip's speed from the measured pose ``T`` (robot frame) that arrived at ``t``: a
     first-order low-pass (time constant ``LF_SPEED_TAU``) of the finite differences between
     pose samples, linear (mm/s) and angular (rad/s) into ``LF_MEAS_V/W``; NaN while the
     pose is unusable (``ok`` False). A new ``epoch`` (the backend's announced pose jump:
-    the simulator's teleport) starts the estimate anew, at rest."""
+    the simulator's teleport) starts the estimate anew, at rest.
+
+    ``st`` is the sample's own time (the robot's clock, s; NaN where the backend has none).
+    A difference spans the longer of the two intervals, arrival and sample: poses that a
+    stalled link delivers in a burst (arrivals microseconds apart, samples a robot period
+    apart) would otherwise each read as a leap and add up to a false overspeed; a robot's
+    stamps that bunch or go backwards fall back on the arrivals. Never shorter than the
+    arrivals' interval, so never a higher speed than the arrivals alone would give."""
     lf, li, p_ee_tip, spd = L[0], L[1], L[3], L[24]
     if epoch != li[LI_SPD_EPOCH]:
         li[LI_SPD_EPOCH] = epoch
@@ -260,6 +269,9 @@ def _measure_speed(L, T, ok, t, epoch):
     p2 = gemv3(T[2, 0], T[2, 1], T[2, 2], p_ee_tip[0], p_ee_tip[1], p_ee_tip[2]) + T[2, 3]
     if li[LI_SPD_HAVE] and t > lf[LF_SPD_T]:
         dt = t - lf[LF_SPD_T]
+        dts = st - lf[LF_SPD_ST]  # (NaN when either sample has no time of its own)
+        if dts > dt:
+            dt = dts
         alpha = dt / (lf[LF_SPEED_TAU] + dt)
         v0 = (p0 - spd[SP_P]) / dt
         v1 = (p1 - spd[SP_P + 1]) / dt
@@ -299,6 +311,7 @@ def _measure_speed(L, T, ok, t, epoch):
             for j in range(3):
                 spd[SP_R + 3 * i + j] = T[i, j]
         lf[LF_SPD_T] = t
+        lf[LF_SPD_ST] = st
         li[LI_SPD_HAVE] = 1
     lf[LF_MEAS_V] = math.sqrt(dot3(spd[SP_V], spd[SP_V + 1], spd[SP_V + 2],
                                    spd[SP_V], spd[SP_V + 1], spd[SP_V + 2]))
@@ -509,7 +522,7 @@ def core_tick(L, comp, sdf, drill, met, saf, ring):
     if velocity:
         lf[LF_CMD_V] = math.sqrt(dot3(cmd[0], cmd[1], cmd[2], cmd[0], cmd[1], cmd[2]))
         lf[LF_CMD_W] = math.sqrt(dot3(cmd[3], cmd[4], cmd[5], cmd[3], cmd[4], cmd[5]))
-    _measure_speed(L, T, cp_ok, rd[RD_CP_T], rdi[RDI_EPOCH])
+    _measure_speed(L, T, cp_ok, rd[RD_CP_T], rd[RD_CP_ST], rdi[RDI_EPOCH])
 
     # The safety step with this tick's inputs.
     enable = load_acquire(shared, SH_ENABLE) != 0
@@ -686,6 +699,7 @@ def _read_sim(sim, L):
         for j in range(4):
             T[i, j] = T_ee[i, j]
     rd[RD_CP_T] = sf[rsim.SF_T]
+    rd[RD_CP_ST] = sf[rsim.SF_T]  # (sampled as it is read)
     rdi[RDI_CP_VALID] = 1
     rd[RD_CF_T] = sf[rsim.SF_CF_T]
     for a in range(6):

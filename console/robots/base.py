@@ -16,6 +16,7 @@ the last value — the safety layer decides what to do with it.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -77,11 +78,17 @@ class JointState:
 
 @dataclass(frozen=True)
 class Pose:
-    """``measured_cp``/``setpoint_cp``: ``T_robot_ee`` (4×4, mm) at time ``t_s``."""
+    """``measured_cp``/``setpoint_cp``: ``T_robot_ee`` (4×4, mm) at time ``t_s``.
+
+    ``sample_t_s``: the time the robot sampled it on its own clock (s; a ROS header stamp),
+    NaN where the backend has none. Only its differences are used (the speed estimate,
+    ``loop/tick_kernel._measure_speed``): the robot's clock may be offset from ours.
+    """
 
     t_s: float
     T: np.ndarray
     valid: bool = True
+    sample_t_s: float = math.nan
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T", _frozen(self.T, (4, 4)))

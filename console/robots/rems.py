@@ -32,6 +32,9 @@ invalid (CRTK), as do NaNs. ``operating_state().t_s`` is *now*, so the loop's
 ``st.t_s - cp.t_s`` is the sample's age, and a stopped publisher goes stale — and the safety
 layer holds and latches — within ``SafetyConfig.stale_s`` (100 ms), exactly like the
 simulator's frozen sensor. Readings are never replaced by zeros or kept fresh artificially.
+A pose also carries its header stamp as its sample time (``Pose.sample_t_s``, the robot's
+clock): the speed estimate differences poses over the longer of their arrival and sample
+intervals, so a burst of poses that a stalled link delivers at once is no false overspeed.
 
 Connection: the robot counts as connected while ``measured_cp`` arrives within ``stale_s``.
 Once lost, ``operating_state`` reports FAULT; when data flows again the state stays DISABLED
@@ -287,7 +290,8 @@ class RemsBackend:
         now = self.clock()
         self._stats["measured_cp"].hit(now)
         T = pose_from_msg(msg, self._scale)
-        self._cp = Pose(now, T, valid=stamp_ok(msg.header))
+        self._cp = Pose(now, T, valid=stamp_ok(msg.header),
+                        sample_t_s=msg.header.stamp.to_sec())
         if not self._ever_connected:
             self._ever_connected = True
 

@@ -358,7 +358,8 @@ class SimulatedREMS:
 
     def measured_cp(self) -> Pose:
         with self._access():
-            return Pose(float(self.sf[SF_T]), self._T_ee)
+            t = float(self.sf[SF_T])
+            return Pose(t, self._T_ee, sample_t_s=t)  # (sampled as it is read)
 
     def setpoint_cp(self) -> Pose:
         return self.measured_cp()
