@@ -217,15 +217,20 @@ def test_console_over_ros_end_to_end(rosmaster):
             if s["fault"] is None or not robot_stalled([s["fault"]["message"]], stats):
                 break
             # The robot's stream stopped past stale_s because the machine stopped the robot:
-            # the console held and latched, as it must. Acknowledge, enable, measure again.
+            # the console held and latched, as it must, and will not re-enable a robot it
+            # lost (docs/backends.md). As the operator would: enable it in its GUI,
+            # acknowledge, enable; measure again.
             stalls.append(s["fault"]["message"])
             print(f"\n{s['fault']['message']} (the sim node's longest tick gap "
                   f"{stats['node_max_gap_ms']:.0f} ms); acknowledged, measured again")
             proc.send("POST", "/api/disable")
+            node.control(gui="enable")
+            _wait_status(proc, lambda s: s["robot_state"] in ("ENABLED", "PAUSED")
+                         and s["backend_topics"]["connected"], 30, "the GUI enable again")
             assert proc.send("POST", "/api/faults/ack")[0] == 200
             assert proc.send("POST", "/api/enable")[0] == 200
-            _wait_status(proc, lambda s: s["safety"] == "active" and not s["hold"], 30,
-                         "safety active again")
+            _wait_status(proc, lambda s: s["safety"] == "active" and not s["hold"]
+                         and s["robot_state"] == "ENABLED", 30, "safety active again")
         trial = proc.get("/api/trial")
         assert s["fault"] is None and set(s["fault_history"]) <= set(stalls), \
             (s["fault_history"], stalls)
