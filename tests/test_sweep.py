@@ -90,6 +90,26 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+#: How many ports the Ray head's workers get (``--min/max-worker-port``).
+WORKER_PORTS = 150
+
+
+def worker_port_range_start(*taken: int) -> int:
+    """The first of :data:`WORKER_PORTS` + 1 worker ports for the Ray head: below the
+    kernel's ephemeral range (``ip_local_port_range``), where ``free_ports`` and every other
+    process's outgoing sockets get theirs (a range drawn among them once met one: Ray
+    refused to start), and clear of ``taken``; varied by process so that two runs differ."""
+    try:
+        lo_eph = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        lo_eph = 32768
+    rng = random.Random(os.getpid())
+    while True:
+        low = rng.randrange(10000, max(lo_eph - WORKER_PORTS - 1, 10200), 200)
+        if not any(low <= t <= low + WORKER_PORTS for t in taken):
+            return low
+
+
 def env() -> dict:
     e = dict(os.environ)
     e["PYTHONPATH"] = str(REPO) + os.pathsep + e.get("PYTHONPATH", "")
@@ -114,7 +134,7 @@ class Cluster:
 def cluster():
     temp = tempfile.mkdtemp(prefix="vfray-", dir="/tmp")  # short: Ray's socket paths
     gcs, nm, om, agent, agent_grpc, metrics, rtenv = free_ports(7)
-    low = random.Random(os.getpid()).randrange(30000, 60000, 200)
+    low = worker_port_range_start(gcs, nm, om, agent, agent_grpc, metrics, rtenv)
     cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--block",
            "--node-ip-address", "127.0.0.1", "--port", str(gcs), "--num-cpus", "2",
            "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", temp,
@@ -122,7 +142,7 @@ def cluster():
            "--dashboard-agent-listen-port", str(agent),
            "--dashboard-agent-grpc-port", str(agent_grpc),
            "--metrics-export-port", str(metrics), "--runtime-env-agent-port", str(rtenv),
-           "--min-worker-port", str(low), "--max-worker-port", str(low + 150)]
+           "--min-worker-port", str(low), "--max-worker-port", str(low + WORKER_PORTS)]
     log = open(Path(temp) / "head.log", "w")  # noqa: SIM115 (closed below)
     proc = subprocess.Popen(cmd, env=env(), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
