@@ -172,7 +172,11 @@ def test_not_enabled_no_command_and_gui_enable(rems, phantom):
         loop.operator_enable = True  # the console's operator presses enable: robot DISABLED
         backend.state_command("enable")  # the REMS enables in its GUI: a notice, no failure
         assert "GUI" in backend.notice
-        time.sleep(0.5)
+        # The loop has had its chances to command (0.4 s of ticks at the robot's rate; a
+        # slow spell of the host may take longer to give them).
+        deadline = time.monotonic() + 10
+        while loop.tick_index <= 0.4 * RATE_HZ and time.monotonic() < deadline:
+            time.sleep(0.05)
         s = node.fresh_stats()
         assert s["state"] == "DISABLED"
         assert loop.hold and loop.tick_index > 0.4 * RATE_HZ
@@ -277,10 +281,14 @@ def _move_reads(node, backend, dx_mm: float) -> tuple[float, float]:
         s = node.fresh_stats()
         if abs(np.linalg.norm(np.array(s["tip_robot_mm"]) - tip0) - abs(dx_mm)) < 1e-6:
             break
-    time.sleep(0.05)
-    T2 = backend.measured_cp().T
-    truth = np.array(node.fresh_stats()["tip_robot_mm"]) - tip0
-    return float(T2[0, 3] - T0[0, 3]), float(truth[0])
+    # The backend's reading of the robot at rest there (a busy machine may deliver it late).
+    deadline = time.monotonic() + 2
+    while True:
+        T2 = backend.measured_cp().T
+        truth = np.array(node.fresh_stats()["tip_robot_mm"]) - tip0
+        if abs(T2[0, 3] - T0[0, 3] - truth[0]) < 1e-6 or time.monotonic() > deadline:
+            return float(T2[0, 3] - T0[0, 3]), float(truth[0])
+        time.sleep(0.02)
 
 
 def test_units_mm_robot_1mm_reads_1mm(rems):
