@@ -188,13 +188,26 @@ def test_a_thread_holding_the_gil_does_not_stop_the_ticks(phantom, monkeypatch):
 
     monkeypatch.setattr(lt, "TICKS_PER_CALL", 100_000)
     _, fields = phantom
-    sim, loop = _loop(fields)
+    sim = SimulatedREMS()
+    # No overrun_stall here: a ≈100 ms stall of this VM (docs/architecture.md) would make
+    # one tick an event, and a call that returns for an event needs the GIL (once, the
+    # ticks stopped 1.47 s that way). What this test is about: no GIL between events.
+    cfg = LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3], gravity=sim.load_compensation())
+    safety = CompiledSafety(SafetyConfig(stale_s=cfg.force_stale_s, overrun_stall_s=5.0))
+    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)), cfg,
+                       safety=safety)
+    sim.state_command("enable")
+    sim.reset_hand()
     thread = LoopThread(loop, realtime_priority=10)
     rng = np.random.default_rng(0)
     probe = rng.integers(0, 2**62, 200_000).tolist()
-    t = time.perf_counter()
-    probe.sort()
-    n = int(200_000 * min(0.4 / max(time.perf_counter() - t, 1e-4), 40.0))  # ≈0.4 s of sort
+    took = []
+    for _ in range(3):  # the quickest of three: a busy moment makes the sort longer, not shorter
+        a = list(probe)
+        t = time.perf_counter()
+        a.sort()
+        took.append(time.perf_counter() - t)
+    n = int(200_000 * min(0.6 / max(min(took), 1e-4), 60.0))  # ≥ 0.6 s of sort
     big = rng.integers(0, 2**62, n).tolist()
     span = {}
 
@@ -216,12 +229,18 @@ def test_a_thread_holding_the_gil_does_not_stop_the_ticks(phantom, monkeypatch):
         thread.stop()
     assert thread.error is None
     t0, t1 = span["t0"], span["t1"]
-    assert 0.1 < t1 - t0 < 2.5, "the sort was too quick (or slow) to tell"
+    assert 0.25 < t1 - t0 < 4.0, "the sort was too quick (or slow) to tell"
     k = loop._k
     n = loop.tick_index
     times = k.rec_f[:min(n, k.rec_f.shape[0]), tk.RF_T]
-    inside = np.count_nonzero((times > t0) & (times < t1))
-    assert inside >= 0.5 * (t1 - t0) * 1000, (inside, t1 - t0)
+    inside = np.sort(times[(times > t0) & (times < t1)])
+    # Ticks all through the sort: a loop that needed the GIL would leave one gap as long as
+    # the sort. (Not a count against the 1 kHz deadlines: with both vCPUs busy these VMs
+    # stall every thread for ≈100 ms now and then, docs/architecture.md: with a CPU-bound
+    # process beside it, once only 153 ticks in 675 ms; gaps of 0.100 s in 3 of 6 runs.)
+    gaps = np.diff(np.concatenate([[t0], inside, [t1]]))
+    assert inside.size >= 0.1 * (t1 - t0) * 1000 and gaps.max() < 0.5 * (t1 - t0), \
+        (inside.size, t1 - t0, gaps.max())
 
 
 def test_the_loop_thread_says_which_scheduling_it_got(phantom, monkeypatch):
