@@ -315,7 +315,7 @@ def test_poses_carry_the_robots_sample_times(rems):
         if not times or p.t_s != times[-1][0]:
             times.append((p.t_s, p.sample_t_s))
         time.sleep(0.001)
-    arrivals, samples = np.array(times).T
+    samples = np.array(times)[:, 1]
     assert len(times) == 20 and abs(samples[-1] - time.time()) < 1.0
     steps = np.diff(samples) / (1.0 / RATE_HZ)  # in robot periods (some poses not seen)
     assert np.all(steps > 0.5) and 0.8 < np.median(steps) < 3.0, steps

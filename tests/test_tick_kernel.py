@@ -81,12 +81,12 @@ def test_compiled_safety_step_equals_the_reference_monitor(seq):
 # ----------------------------------------------------------------- the same ticks, every way
 
 
-def _loop(fields, backend=None, command="compliance", drill=None, metrics=None):
+def _loop(fields, backend=None, command="compliance", drill=None, metrics=None, safety=None):
     sim = backend or SimulatedREMS()
     loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)),
                        LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3],
                                   gravity=sim.load_compensation(), command=command),
-                       drill=drill, metrics=metrics)
+                       drill=drill, metrics=metrics, safety=safety)
     sim.state_command("enable")
     sim.reset_hand()
     return sim, loop
@@ -188,16 +188,12 @@ def test_a_thread_holding_the_gil_does_not_stop_the_ticks(phantom, monkeypatch):
 
     monkeypatch.setattr(lt, "TICKS_PER_CALL", 100_000)
     _, fields = phantom
-    sim = SimulatedREMS()
     # No overrun_stall here: a ≈100 ms stall of this VM (docs/architecture.md) would make
     # one tick an event, and a call that returns for an event needs the GIL (once, the
     # ticks stopped 1.47 s that way). What this test is about: no GIL between events.
-    cfg = LoopConfig(p_ee_tip=sim.T_ee_tip[:3, 3], gravity=sim.load_compensation())
-    safety = CompiledSafety(SafetyConfig(stale_s=cfg.force_stale_s, overrun_stall_s=5.0))
-    loop = ControlLoop(sim, fields, ParamStore(LiveParams.from_preset(fields.names)), cfg,
-                       safety=safety)
-    sim.state_command("enable")
-    sim.reset_hand()
+    safety = CompiledSafety(SafetyConfig(stale_s=LoopConfig().force_stale_s,
+                                         overrun_stall_s=5.0))
+    sim, loop = _loop(fields, safety=safety)
     thread = LoopThread(loop, realtime_priority=10)
     rng = np.random.default_rng(0)
     probe = rng.integers(0, 2**62, 200_000).tolist()

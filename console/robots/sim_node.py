@@ -321,7 +321,7 @@ class SimNode:
                 if t_prev is not None:
                     self._max_gap_s = max(self._max_gap_s, t_tick - t_prev)
                 t_prev = t_tick
-                if time.monotonic() - self._last_cf_cmd > WATCHDOG_S:
+                if t_tick - self._last_cf_cmd > WATCHDOG_S:
                     self.sim.servo_cf(np.zeros(6))  # watchdog: no stale F_C
                 for _ in range(sub):
                     self.sim.advance(dt)
