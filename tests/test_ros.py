@@ -321,6 +321,38 @@ def test_poses_carry_the_robots_sample_times(rems):
     assert np.all(steps > 0.5) and 0.8 < np.median(steps) < 3.0, steps
 
 
+def test_a_pose_whose_quaternion_is_not_a_rotation_is_invalid(rosmaster):
+    """measured_cp / setpoint_cp samples (real ROS messages through the backend's callbacks)
+    whose quaternion's norm is off 1 by more than quat_norm_tol (a drifting orientation, a
+    w-first quaternion in x, y, z, w fields scaled, zeros, NaN) are invalid readings (the
+    loop holds), not normalised into a rotation; a unit one within the tolerance is valid."""
+    from console.robots import ros1
+    from console.robots.rems import make_rems_backend
+
+    gm = ros1.ros().geometry_msgs
+    backend = make_rems_backend("/NoRobot/Here", RATE_HZ, "mm", start=False)
+    try:
+        def sample(x, y, z, w):
+            msg = gm.PoseStamped()
+            msg.header.stamp = ros1.ros().rospy.Time.now()
+            o = msg.pose.orientation
+            o.x, o.y, o.z, o.w = x, y, z, w
+            msg.pose.position.x = 12.0
+            return msg
+
+        s = 1.0 / np.sqrt(2.0)
+        for q, valid in (((0.0, 0.0, 0.0, 1.0), True), ((0.0, 0.0, s, s), True),
+                         ((0.0, 0.0, 0.0, 1.0 + 5e-4), True), ((0.0, 0.0, 0.0, 2.0), False),
+                         ((0.5, 0.0, 0.0, 1e-4), False), ((0.0, 0.0, 0.0, 1.0 + 2e-3), False),
+                         ((0.0, 0.0, 0.0, 0.0), False), ((np.nan, 0.0, 0.0, 1.0), False)):
+            backend._on_cp(sample(*q))
+            backend._on_sp(sample(*q))
+            assert backend.measured_cp().ok is valid, q
+            assert backend.setpoint_cp().ok is valid, q
+    finally:
+        backend.close()
+
+
 def test_units_si_robot_converted_and_wrong_setting_refused(rosmaster):
     from console.robots.rems import UnitsError, make_rems_backend
 

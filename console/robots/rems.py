@@ -93,7 +93,9 @@ class RemsConfig:
     ``stale_s``). ``remote_enable``: the robot accepts ``state_command enable`` (the REMS
     enables in its own GUI: False). ``plausible_mm``: the start-up units check's range for
     the flange's distance from the base. ``connect_timeout_s``: how long start-up waits for
-    the first samples."""
+    the first samples. ``quat_norm_tol``: a pose whose wire quaternion's norm is further than
+    this from 1 is not a rotation: an invalid sample (the loop holds), never normalised into
+    one."""
 
     ns: str = "/REMS/Research"
     rate_hz: float = 200.0
@@ -102,6 +104,7 @@ class RemsConfig:
     remote_enable: bool = False
     plausible_mm: tuple[float, float] = (10.0, 3000.0)
     connect_timeout_s: float = 5.0
+    quat_norm_tol: float = 1e-3
     node_name: str = "vfconsole"
     name: str = "rems"
     joint_names: tuple[str, ...] = REMS_JOINTS
@@ -115,6 +118,8 @@ class RemsConfig:
             raise ValueError(f"RemsConfig.rate_hz {self.rate_hz}: must be within 1..2000")
         if not (math.isfinite(self.stale_s) and self.stale_s > 0):
             raise ValueError(f"RemsConfig.stale_s {self.stale_s}: must be > 0")
+        if not (math.isfinite(self.quat_norm_tol) and 0 < self.quat_norm_tol < 1):
+            raise ValueError(f"RemsConfig.quat_norm_tol {self.quat_norm_tol}: within (0, 1)")
         lo, hi = self.plausible_mm
         if not 0 <= lo < hi:
             raise ValueError(f"RemsConfig.plausible_mm {self.plausible_mm}: need 0 <= lo < hi")
@@ -148,6 +153,11 @@ def matrix_to_quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
 
     q = quat_wxyz_to_xyzw(matrix_to_quat(R))
     return float(q[0]), float(q[1]), float(q[2]), float(q[3])
+
+
+def quat_norm(o) -> float:
+    """Norm of a wire quaternion (any message with x, y, z, w): 1 for a rotation."""
+    return math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
 
 
 def pose_from_msg(msg, scale: float) -> np.ndarray:
@@ -290,7 +300,7 @@ class RemsBackend:
         now = self.clock()
         self._stats["measured_cp"].hit(now)
         T = pose_from_msg(msg, self._scale)
-        self._cp = Pose(now, T, valid=stamp_ok(msg.header),
+        self._cp = Pose(now, T, valid=self._sample_ok(msg),
                         sample_t_s=msg.header.stamp.to_sec())
         if not self._ever_connected:
             self._ever_connected = True
@@ -298,7 +308,14 @@ class RemsBackend:
     def _on_sp(self, msg) -> None:
         now = self.clock()
         self._stats["setpoint_cp"].hit(now)
-        self._sp = Pose(now, pose_from_msg(msg, self._scale), valid=stamp_ok(msg.header))
+        self._sp = Pose(now, pose_from_msg(msg, self._scale), valid=self._sample_ok(msg))
+
+    def _sample_ok(self, msg) -> bool:
+        """A pose sample is valid when it is stamped and its quaternion is a rotation (norm 1
+        within ``quat_norm_tol``): a drifting or mis-ordered orientation is refused, not
+        normalised into a rotation the robot does not have."""
+        n = quat_norm(msg.pose.orientation)
+        return stamp_ok(msg.header) and abs(n - 1.0) <= self.config.quat_norm_tol
 
     def _on_cf(self, msg) -> None:
         now = self.clock()

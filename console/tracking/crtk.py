@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..robots import ros1
-from ..robots.rems import UNITS, TopicStats, UnitsError, pose_from_msg, stamp_ok
+from ..robots.rems import (
+    UNITS,
+    TopicStats,
+    UnitsError,
+    pose_from_msg,
+    quat_norm,
+    stamp_ok,
+)
 from .base import DEFAULT_STALE_AFTER_S, MarkerPose, invalid_pose, mark_stale
 
 
@@ -118,8 +125,7 @@ class TrackerTopics:
             self._repeats[marker] += 1
             return
         self._last_stamp[marker] = stamp
-        o = msg.pose.orientation
-        n = math.sqrt(o.x * o.x + o.y * o.y + o.z * o.z + o.w * o.w)
+        n = quat_norm(msg.pose.orientation)
         T = pose_from_msg(msg, self._scale)
         if not (abs(n - 1.0) <= self.config.quat_norm_tol and np.isfinite(T).all()):
             self._latest[marker] = invalid_pose(marker, "NOT_RIGID", now, visible=True,
