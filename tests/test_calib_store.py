@@ -249,6 +249,49 @@ def test_edited_transform_or_metric_is_caught(saved):
     _refused(path, d, r"hand_eye\[0\]\.metrics\.rms_mm: .*do not belong")
 
 
+def test_edited_numbers_the_thresholds_judge_are_caught(saved):
+    """The numbers a threshold judges are recomputed from the stored samples at load: an
+    edited orientation spread, rank, rotation spread or predicted TRE (which would let a
+    result the thresholds refuse pass) is refused naming the field; so is a TRE whose target
+    position is not stored (it cannot be checked)."""
+    path, doc = saved
+
+    def edited(kind, key, fn):
+        d = json.loads(json.dumps(doc))
+        m = d["results"][kind][0]["metrics"]
+        m[key] = fn(m[key])
+        return d
+
+    _refused(path, edited("pivot", "orientation_spread_deg", lambda v: v + 20.0),
+             r"pivot\[0\]\.metrics\.orientation_spread_deg: .*do not belong")
+    _refused(path, edited("pivot", "rank", lambda v: 5),
+             r"pivot\[0\]\.metrics\.rank: 5 but the stored poses give rank 6")
+    _refused(path, edited("hand_eye", "rotation_spread_deg", lambda v: [x + 10.0 for x in v]),
+             r"hand_eye\[0\]\.metrics\.rotation_spread_deg: .*do not belong")
+    _refused(path, edited("registration", "tre_mm", lambda v: {k: x * 0.5 for k, x in v.items()}),
+             r"registration\[0\]\.metrics\.tre_mm\.target: .*do not belong")
+    _refused(path, edited("registration", "targets_mm", lambda v: {}),
+             r"registration\[0\]\.metrics\.tre_mm\.target: no position of this target")
+
+
+def test_a_load_model_beyond_its_sweep_is_refused(saved):
+    """A stored gravity model that would extrapolate beyond its fitted box (margin_rad over
+    gravity_max_margin_rad) or accept spin the sweep never had (spin_tol over its limit) is
+    refused; a NaN margin or spin tolerance (JSON accepts NaN), which would disable the check
+    in the 1 kHz hook, is refused naming the field."""
+    path, doc = saved
+    for key, value, match in (
+            ("margin_rad", 10.0, r"model\.margin_rad: 10 > 0\.05 \(gravity_max_margin_rad\)"),
+            ("spin_tol", 0.5, r"model\.spin_tol: 0\.5 > 0\.05 \(gravity_max_spin_tol\)"),
+            ("spin_tol", float("nan"), r"metrics\.model: GravityModel\.spin_tol nan: finite"),
+            ("margin_rad", -0.1, r"metrics\.model: GravityModel\.margin_rad -0\.1: finite")):
+        d = json.loads(json.dumps(doc))
+        d["results"]["gravity"][0]["metrics"]["model"][key] = value
+        _refused(path, d, match)
+    path.write_text(json.dumps(doc))
+    CalibrationStore.load(path, TOOL)  # the file as written loads
+
+
 def test_metrics_failing_thresholds(saved, results):
     path, doc = saved
     _refused(path, doc, r"pivot\[0\]\.metrics\.rms_3d_mm: .* \(pivot_max_rms_3d_mm\)",

@@ -316,6 +316,10 @@ class GravityModel:
                                    "needs roll_max > roll_min and tilt_max > tilt_min")
         self.margin_rad = float(margin_rad)
         self.spin_tol = float(spin_tol)
+        for name in ("margin_rad", "spin_tol"):  # a NaN would silently disable the check
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise CalibrationError(f"GravityModel.{name} {v!r}: finite and ≥ 0")
         for name, a in (("theta", self.theta), ("coefficients", self.coefficients),
                         ("box_rad", self.box_rad)):
             if not np.all(np.isfinite(a)):

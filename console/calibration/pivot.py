@@ -72,6 +72,7 @@ __all__ = [
     "pivot_ransac",
     "pivot_residuals",
     "pivot_sphere",
+    "rank_and_condition",
     "validate_poses",
 ]
 
@@ -222,7 +223,7 @@ def aos_system(T_tracker_marker) -> tuple[np.ndarray, np.ndarray]:
     return A.reshape(3 * n, 6), -T[:, :3, 3].reshape(3 * n)
 
 
-def _rank_and_condition(A: np.ndarray) -> tuple[int, float]:
+def rank_and_condition(A: np.ndarray) -> tuple[int, float]:
     """Numerical rank (singular values above 1e-9 × the largest) and 2-norm condition of A."""
     s = np.linalg.svd(A, compute_uv=False)
     if s.size < 6 or s[0] == 0.0:
@@ -242,7 +243,7 @@ def _check_geometry(T: np.ndarray, min_spread_deg: float, max_condition: float,
                                f"{T.shape[0]} pose, rank 3 < 6; at least 2 differently "
                                "rotated poses are needed, ≥ 20 in practice)")
     A, _ = aos_system(T)
-    rank, cond = _rank_and_condition(A)
+    rank, cond = rank_and_condition(A)
     if rank < 6:
         raise CalibrationError(f"pivot calibration refused: rank-deficient ({what}: rank "
                                f"{rank} < 6; the rotations must span more than one axis)")

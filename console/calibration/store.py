@@ -68,9 +68,15 @@ from .. import __version__
 from ..frames import apply, compose, invert_rigid
 from .errors import CalibrationError
 from .gravity import GravityFit, GravityModel
-from .handeye import HandEyeResult, hand_eye_residuals
-from .pivot import PivotResult, pivot_residuals
-from .registration import RegistrationResult, check_mirror_threshold, mirror_fre
+from .handeye import HandEyeResult, check_pose_diversity, hand_eye_residuals
+from .pivot import (
+    PivotResult,
+    aos_system,
+    orientation_spread_deg,
+    pivot_residuals,
+    rank_and_condition,
+)
+from .registration import RegistrationResult, check_mirror_threshold, mirror_fre, predict_tre
 
 __all__ = [
     "KINDS",
@@ -155,7 +161,10 @@ class StoreThresholds:
     hand-eye ≥ 20 poses and ≥ ±30° about two axes); the residual limits are this module's
     choice for drilling near nerves (simulated results are 10× inside them) — set them per
     site. ``hand_eye_refuse_flagged``: refuse a hand-eye whose closed-form methods disagree
-    with the refined solution (``methods_disagree``).
+    with the refined solution (``methods_disagree``). ``gravity_max_margin_rad`` /
+    ``gravity_max_spin_tol``: how far beyond its fitted (roll, tilt) box a stored load model
+    may extrapolate, and how much spin about the drill it may accept (the fit's own defaults:
+    0 and 0.01).
     """
 
     pivot_max_rms_3d_mm: float = 0.5
@@ -169,6 +178,8 @@ class StoreThresholds:
     registration_max_tre_mm: float = 1.0
     registration_min_mirror_fre_mm: float = 2.0
     gravity_max_heldout_rms_force_n: float = 0.1
+    gravity_max_margin_rad: float = 0.05
+    gravity_max_spin_tol: float = 0.05
     rigid_tol: float = 1e-6
 
     def __post_init__(self) -> None:
@@ -315,6 +326,19 @@ def _close(a: float, b: float) -> bool:
     return abs(a - b) <= _REPRO_TOL * (1.0 + abs(b))
 
 
+def _indices(v, n: int, w: _Where) -> np.ndarray:
+    """A list of distinct pose indices in 0..n−1 (int64), else the field's error."""
+    try:
+        idx = np.asarray(v, dtype=np.int64).reshape(-1)
+        ok = all(isinstance(i, int) and not isinstance(i, bool) for i in v)
+    except (ValueError, TypeError):
+        ok = False
+    if not ok or (idx.size and (idx.min() < 0 or idx.max() >= n)) \
+            or len(np.unique(idx)) != idx.size:
+        raise w.error(f"not a list of distinct pose indices in 0..{n - 1}")
+    return idx
+
+
 # --------------------------------------------------------------------------- per-kind checks
 
 
@@ -332,6 +356,25 @@ def _check_pivot(m: dict, s: dict, w: _Where, th: StoreThresholds, full: bool) -
         raise (wm / "n_poses").error(f"{n} but the samples hold {len(T)} poses")
     if not full:
         return
+    used = m.get("n_used", n)
+    outliers = m.get("outliers") or []
+    mask = np.ones(n, dtype=bool)
+    if m.get("method") == "ransac":
+        idx = _indices(outliers, n, wm / "outliers")
+        mask[idx] = False
+    if int(mask.sum()) != used:
+        raise (wm / "n_used").error(f"{used} but the outliers leave {int(mask.sum())} poses")
+    # The numbers the thresholds judge are recomputed from the poses the fit used: a stored
+    # number that differs from them was not produced from these samples.
+    spread_re = orientation_spread_deg(T[mask])
+    if not _close(spread_re, spread):
+        raise (wm / "orientation_spread_deg").error(
+            f"{spread:.6g}° but the stored poses give {spread_re:.6g}°: the metrics do not "
+            "belong to these samples (edited?)")
+    rank_re = rank_and_condition(aos_system(T[mask])[0])[0]
+    if rank_re != rank:
+        raise (wm / "rank").error(f"{rank:g} but the stored poses give rank {rank_re}: the "
+                                  "metrics do not belong to these samples (edited?)")
     if rank != 6:
         raise (wm / "rank").error(f"{rank:g}: the pivot system must have rank 6")
     if spread < th.pivot_min_spread_deg:
@@ -340,16 +383,6 @@ def _check_pivot(m: dict, s: dict, w: _Where, th: StoreThresholds, full: bool) -
     if rms > th.pivot_max_rms_3d_mm:
         raise (wm / "rms_3d_mm").error(
             f"{rms:.4g} mm > {th.pivot_max_rms_3d_mm:g} mm (pivot_max_rms_3d_mm)")
-    used = m.get("n_used", n)
-    outliers = m.get("outliers") or []
-    mask = np.ones(n, dtype=bool)
-    if m.get("method") == "ransac":
-        try:
-            mask[np.asarray(outliers, dtype=int)] = False
-        except (IndexError, ValueError, TypeError):
-            raise (wm / "outliers").error("not a list of pose indices") from None
-    if int(mask.sum()) != used:
-        raise (wm / "n_used").error(f"{used} but the outliers leave {int(mask.sum())} poses")
     d = np.linalg.norm(pivot_residuals(T[mask], tip, pivot), axis=1)
     rms_re = float(np.sqrt(np.mean(d * d)))
     if not _close(rms_re, rms):
@@ -376,6 +409,12 @@ def _check_hand_eye(m: dict, s: dict, w: _Where, th: StoreThresholds, full: bool
     if n < th.hand_eye_min_poses:
         raise (wm / "n_poses").error(f"{n} < {th.hand_eye_min_poses} (hand_eye_min_poses)")
     spread = _array(_get(m, "rotation_spread_deg", wm), wm / "rotation_spread_deg", (3,))
+    spread_re = np.asarray(check_pose_diversity(A).rotation_spread_deg, dtype=np.float64)
+    if not all(_close(a, b) for a, b in zip(spread_re, spread, strict=True)):
+        raise (wm / "rotation_spread_deg").error(
+            f"{np.round(spread, 6).tolist()}° but the stored robot poses give "
+            f"{np.round(spread_re, 6).tolist()}°: the metrics do not belong to these samples "
+            "(edited?)")
     if spread[1] < th.hand_eye_min_rotation_spread_deg:
         raise (wm / "rotation_spread_deg").error(
             f"±{spread[1]:.3g}° about the second axis < ±{th.hand_eye_min_rotation_spread_deg:g}"
@@ -427,7 +466,18 @@ def _check_registration(m: dict, s: dict, w: _Where, th: StoreThresholds, full: 
             f"(nearly) planar fiducials: their mirror image fits them with FRE {mfre:.3g} mm "
             f"< {th.registration_min_mirror_fre_mm:g} mm (registration_min_mirror_fre_mm), so "
             "this registration could not have detected a mirrored image")
+    fle = _number(m, "fle_mm", wm)
+    targets = m.get("targets_mm") or {}
     for k, v in tre.items():
+        if k not in targets:
+            raise (wm / "tre_mm" / k).error(
+                "no position of this target in targets_mm: its predicted TRE cannot be checked")
+        p = _array(targets[k], wm / "targets_mm" / k, (3,))
+        v_re = float(np.asarray(predict_tre(y, p, fle)).reshape(-1)[0])
+        if not _close(v_re, float(v)):
+            raise (wm / "tre_mm" / k).error(
+                f"{float(v):.6g} mm but the stored fiducials, target and FLE give "
+                f"{v_re:.6g} mm: the metrics do not belong to these samples (edited?)")
         if v > th.registration_max_tre_mm:
             raise (wm / "tre_mm" / k).error(
                 f"predicted TRE {v:.4g} mm > {th.registration_max_tre_mm:g} mm "
@@ -460,6 +510,12 @@ def _check_gravity(m: dict, s: dict, w: _Where, th: StoreThresholds, full: bool)
         raise ws.error(f"{len(T)} poses but {len(W)} wrenches")
     if not full:
         return
+    for name, v, limit in (("margin_rad", model.margin_rad, th.gravity_max_margin_rad),
+                           ("spin_tol", model.spin_tol, th.gravity_max_spin_tol)):
+        if v > limit:
+            raise (wm / "model" / name).error(
+                f"{v:.4g} > {limit:g} (gravity_max_{name}): the model would be used beyond "
+                "what the sweep measured")
     if heldout > th.gravity_max_heldout_rms_force_n:
         raise (wm / "heldout_rms_force_n").error(
             f"{heldout:.4g} N > {th.gravity_max_heldout_rms_force_n:g} N "
