@@ -112,6 +112,11 @@ def test_pivot_folder_and_stacked_matrices(tmp_path):
     stacked = tmp_path / "all.txt"
     np.savetxt(stacked, T.reshape(-1, 4))
     np.testing.assert_allclose(read_poses(stacked), T)
+    # A comment with a comma does not make a matrix file a CSV.
+    commented = tmp_path / "commented.txt"
+    np.savetxt(commented, T.reshape(-1, 4), header="T_tracker_marker, mm (4x4 per pose)")
+    assert commented.read_text().startswith("# T_tracker_marker, mm")
+    np.testing.assert_allclose(read_poses(commented), T)
 
 
 @pytest.mark.parametrize("content, match", [

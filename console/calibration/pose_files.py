@@ -61,11 +61,17 @@ def read_poses(path) -> np.ndarray:
     if path.is_dir():
         return _read_matrix_folder(path)
     text = read_text(path)
-    T = _read_pose_csv(path, text) if "," in text else _read_matrix_text(path, text)
+    T = _read_pose_csv(path, text) if _is_csv(text) else _read_matrix_text(path, text)
     try:
         return validate_poses(T, name=str(path))
     except CalibrationError as exc:
         raise PoseFileError(str(exc)) from None
+
+
+def _is_csv(text: str) -> bool:
+    """A CSV has commas outside its comments (a matrix file's ``# T_tracker_marker, mm``
+    comment line does not make it one)."""
+    return any("," in line.split("#", 1)[0] for line in text.splitlines())
 
 
 def natural_key(path: Path) -> tuple:
