@@ -273,6 +273,43 @@ def test_estop_during_a_sweep_stops_the_robot_and_aborts_it(phantom, tmp_path):
     assert client.post("/api/calibration/accept").status_code == 422
 
 
+@pytest.mark.parametrize("change", ["taken", "released"])
+def test_a_change_of_holder_stops_a_sweep(phantom, tmp_path, change):
+    """Nobody inherits a moving robot: a sweep the holder started stops at the next tick when
+    another client takes control (or the holder releases it): the robot is paused where it
+    was, calibration motion ends and the step is refused saying why."""
+    from fastapi.testclient import TestClient
+
+    c = make_console(phantom, tmp_path)
+    client = _operator_client(c)
+    post(client, "start")
+    for _ in range(100):
+        ui_tick(c)
+        if c.backend.operating_state().is_busy:
+            break
+    assert c.backend.operating_state().is_busy and c.loop.calibration_motion
+    if change == "taken":
+        other = TestClient(client.app, headers={"Content-Type": "application/json",
+                                                "X-Client-Id": "second"})
+        r = other.post("/api/control/take", json={"confirm": True})
+    else:
+        r = client.post("/api/control/release")
+    assert r.status_code == 200, r.text
+    q_before = c.backend.measured_js().position.copy()
+    c.loop.tick()
+    c.loop.tick()
+    st = c.backend.operating_state()
+    assert not c.loop.calibration_motion
+    assert not st.is_busy and st.state is OperatingState.PAUSED
+    for _ in range(50):
+        c.loop.tick()
+    assert np.abs(c.backend.measured_js().position - q_before).max() < 0.05
+    ui_tick(c)
+    step = c.calibration.wizard.current
+    assert step.name == "gravity" and step.state.value == "refused"
+    assert any("control changed" in m for m in c.calibration.messages)
+
+
 def test_enable_during_a_sweep_aborts_it(phantom, tmp_path):
     c = make_console(phantom, tmp_path)
     c.calibration.action("start")

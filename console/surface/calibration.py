@@ -378,6 +378,21 @@ class ConsoleCalibration:
             self.messages.append(f"{name}: done ({source})")
             return self.snapshot()
 
+    def control_changed(self) -> None:
+        """Another client (or nobody) holds control now: stop the robot-driven sweep the
+        previous holder started, if any (its step is refused; the loop leaves calibration
+        motion and pauses the robot at its next tick)."""
+        with self._lock:
+            if self._motion_step is None:
+                return
+            self._stop_sim_user()
+            wiz = self.wizard
+            cur = wiz.current if wiz is not None else None
+            if cur is not None and cur.state is StepState.COLLECTING and cur.name in ROBOT_STEPS:
+                wiz.refuse("sweep stopped: control changed hands")
+            self._end_motion()
+            self.messages.append("robot motion stopped: control changed hands")
+
     def _need_wizard(self) -> CalibrationWizard:
         if self.wizard is None:
             raise CalibrationError(self.unavailable or "no calibration wizard")

@@ -188,8 +188,10 @@ class Console:
 
     def _control_changed(self, previous, new) -> None:
         """A change of holder releases Enable: the robot holds (no fault) and the new
-        holder presses Enable again; nobody inherits a moving robot."""
+        holder presses Enable again; nobody inherits a moving robot: a robot-driven
+        calibration sweep is stopped and its step refused, and the robot is paused."""
         self.loop.operator_enable = False
+        self.calibration.control_changed()
 
     @property
     def has_virtual_hand(self) -> bool:
