@@ -12,6 +12,7 @@ process (its default): while a step solves, the UI ticks go on (the loop too) an
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import numpy as np
@@ -308,6 +309,37 @@ def test_a_change_of_holder_stops_a_sweep(phantom, tmp_path, change):
     step = c.calibration.wizard.current
     assert step.name == "gravity" and step.state.value == "refused"
     assert any("control changed" in m for m in c.calibration.messages)
+
+
+def test_retry_settings_are_checked_before_the_step_runs(phantom, tmp_path):
+    """POST /api/calibration/retry's settings: a wrong kind or an absurd count is refused
+    with 422 naming the setting (it used to pass, and the step then raised on the UI thread,
+    which stops the console); a valid change, nested too, is applied and the step runs."""
+    c = make_console(phantom, tmp_path)
+    client = _operator_client(c)
+    post(client, "start")
+    post(client, "refuse", {"reason": "test"})
+    for settings, match in (({"n_roll": 2.5}, "gravity settings.n_roll: 2.5"),
+                            ({"n_roll": 10 ** 12}, "gravity settings.n_roll"),
+                            ({"n_roll": True}, "gravity settings.n_roll"),
+                            ({"roll_range_rad": [0.5, -0.5]}, "roll_range_rad.*ascending"),
+                            ({"motion": {"speed_mm_s": "fast"}}, "motion.speed_mm_s"),
+                            ({"motion": 3}, "gravity settings.motion: expected an object"),
+                            ({"fit": {"degrees": [2.5]}}, "fit.degrees"),
+                            ({"wobble": 1}, "wobble: no such setting"),
+                            ([1, 2], "settings: .*expected an object")):
+        r = client.post("/api/calibration/retry", json={"settings": settings})
+        assert r.status_code == 422 and re.search(match, r.json()["detail"]), (settings, r.text)
+        ui_tick(c, 3)  # the console keeps running
+    assert c.calibration.wizard.current.settings.n_roll == 6
+    post(client, "retry", {"settings": {"n_roll": 4, "motion": {"speed_mm_s": 15.0}}})
+    step = c.calibration.wizard.current
+    assert step.settings.n_roll == 4 and step.settings.motion.speed_mm_s == 15.0
+    for _ in range(100):
+        ui_tick(c)
+        if c.backend.operating_state().is_busy:
+            break
+    assert c.loop.calibration_motion and c.backend.operating_state().is_busy
 
 
 def test_enable_during_a_sweep_aborts_it(phantom, tmp_path):

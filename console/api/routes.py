@@ -328,7 +328,10 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         cache.clear()
         doc = doc if isinstance(doc, dict) else {}
         kw = {k: doc[k] for k in ("reason", "step") if k in doc}
-        if isinstance(doc.get("settings"), dict):
+        if "settings" in doc:
+            if not isinstance(doc["settings"], dict):
+                raise HTTPException(status_code=422, detail=f"settings: {doc['settings']!r}: "
+                                    "expected an object of the step's settings")
             kw["settings"] = doc["settings"]
         try:
             return cal.action(action, client.source, **kw)

@@ -14,6 +14,77 @@ from ..store import StoreThresholds, check_thresholds
 
 STEP_NAMES = ("gravity", "hand_eye", "pivot", "registration", "verification")
 
+#: The largest count a step setting may be given (poses per axis, samples): a sweep's plan
+#: grows with their product, and an absurd count must be refused, not run out of memory.
+MAX_SETTING_COUNT = 500
+
+
+def replace_settings(current, changes, where: str):
+    """``current`` (a settings dataclass) with ``changes`` (field → value, e.g. from a JSON
+    body) applied, each checked against the field's kind: a bool stays a bool, a count an
+    int in 0..``MAX_SETTING_COUNT`` (a ``seed`` any int ≥ 0), a number a finite real ≥ 0, a
+    range a list of as many finite numbers (a pair ascending), a list of counts a list of
+    such ints, a text a str, a nested
+    settings object a mapping of its own fields. CalibrationError naming ``where.field``
+    otherwise (never a value that fails later, in the step, on the UI thread)."""
+    if not isinstance(changes, dict):
+        raise CalibrationError(f"{where}: expected an object of settings, got {changes!r}")
+    names = {f.name for f in dataclasses.fields(current)}
+    out = {}
+    for name, v in changes.items():
+        at = f"{where}.{name}"
+        if name not in names:
+            raise CalibrationError(f"{at}: no such setting (settings: {', '.join(sorted(names))})")
+        old = getattr(current, name)
+        if dataclasses.is_dataclass(old):
+            out[name] = replace_settings(old, v, at)
+        elif isinstance(old, bool):
+            if not isinstance(v, bool):
+                raise CalibrationError(f"{at}: {v!r}: expected true or false")
+            out[name] = v
+        elif isinstance(old, int):
+            top = 2 ** 32 - 1 if name == "seed" else MAX_SETTING_COUNT
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= top:
+                raise CalibrationError(f"{at}: {v!r}: expected an integer in 0..{top}")
+            out[name] = v
+        elif isinstance(old, tuple) and all(isinstance(x, int) for x in old):
+            if not (isinstance(v, list | tuple) and v and all(
+                    isinstance(x, int) and not isinstance(x, bool)
+                    and 0 <= x <= MAX_SETTING_COUNT for x in v)):
+                raise CalibrationError(f"{at}: {v!r}: expected a list of integers in "
+                                       f"0..{MAX_SETTING_COUNT}")
+            out[name] = tuple(v)
+        elif isinstance(old, tuple):  # a range (lo, hi) of floats
+            ok = (isinstance(v, list | tuple) and len(v) == len(old)
+                  and all(_is_real(x) for x in v))
+            if ok and len(v) == 2:
+                ok = float(v[0]) < float(v[1])
+            if not ok:
+                raise CalibrationError(f"{at}: {v!r}: expected {len(old)} finite numbers"
+                                       + (" in ascending order" if len(old) == 2 else ""))
+            out[name] = tuple(float(x) for x in v)
+        elif isinstance(old, str):
+            if not isinstance(v, str):
+                raise CalibrationError(f"{at}: {v!r}: expected a text")
+            out[name] = v
+        elif isinstance(old, float) or old is None:
+            if not ((v is None and old is None) or (_is_real(v) and float(v) >= 0.0)):
+                raise CalibrationError(f"{at}: {v!r}: expected a finite number ≥ 0")
+            out[name] = None if v is None else float(v)
+        else:  # a kind this function does not know: refuse rather than pass it unchecked
+            raise CalibrationError(f"{at}: cannot be changed here")
+    return dataclasses.replace(current, **out)
+
+
+def _is_real(v) -> bool:
+    """A finite real number of JSON (not a bool; an int too large for a float is not)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
 
 class StepState(enum.StrEnum):
     """Where a step is.

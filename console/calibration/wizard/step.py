@@ -4,7 +4,6 @@ quality, the operator's actions, solving in a worker) and its small helpers."""
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
@@ -13,7 +12,7 @@ import numpy as np
 
 from ...frames import relative_rotation_angle
 from ..errors import CalibrationError
-from .settings import Check, StepState
+from .settings import Check, StepState, replace_settings
 
 
 def angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
@@ -198,10 +197,8 @@ class WizardStep:
         if self.state is StepState.COLLECTING:
             self._stop()
         if settings:
-            try:
-                self.settings = dataclasses.replace(self.settings, **settings)
-            except TypeError as exc:
-                raise CalibrationError(f"{self.title}: retry: {exc}") from None
+            # Checked before anything changes (replace_settings raises, naming the field).
+            self.settings = replace_settings(self.settings, settings, f"{self.name} settings")
         self._go(self.wizard._now())
 
     def reset(self) -> None:
