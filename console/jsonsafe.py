@@ -15,6 +15,18 @@ import math
 import numpy as np
 
 
+def finite_number(v) -> float | None:
+    """``v`` as a float if it is a finite JSON number (int or float, not a bool), else None.
+    (A JSON integer can be too large for a float: that is not a finite number either.)"""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
+
+
 def finite_or_none(x):
     """JSON-ready copy: NaN/inf → None (JSON has no NaN; None says "no value", never 0)."""
     if isinstance(x, dict):

@@ -101,6 +101,8 @@ def test_put_params_applies_between_ticks_and_records_an_event(client, console):
     ({"anatomies": {LAB: {"colour": 1}}}, ["keys"]),
     ({"burr_radius_mm": 0.0}, ["burr_radius_mm"]),
     ({"burr_radius_mm": 2.5}, ["burr_radius_mm"]),
+    ({"burr_radius_mm": 10 ** 400}, ["burr_radius_mm", "finite"]),  # too large for a float
+    ({"anatomies": {LAB: {"tauf_mm": -10 ** 400}}}, ["tauf_mm"]),
     ({"vf_on": 1}, ["vf_on"]),
     ({"mode": "stiff"}, ["mode"]),
     ({"preset": "granite"}, ["granite"]),
@@ -187,6 +189,8 @@ def test_hand_target_makes_a_hand_force(client, console):
     f_image = console.T_image_robot[:3, :3] @ console.snapshot.f_hand
     assert f_image[2] < -0.5  # pulled down (inferior) toward the target
     assert client.post("/api/hand", json={"p_image_mm": [1, 2]}).status_code == 422
+    r = client.post("/api/hand", json={"p_image_mm": [10 ** 400, 0, 0]})
+    assert r.status_code == 422 and "p_image_mm[0]" in r.json()["detail"], r.text
     assert client.post("/api/hand/reset").status_code == 200
     ticks(console, 50)
     assert abs(console.snapshot.f_hand[2]) < 0.3

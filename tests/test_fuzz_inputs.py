@@ -112,6 +112,7 @@ def api(phantom, tmp_path_factory):
 
 JSONS = st.recursive(
     st.none() | st.booleans() | st.integers(-10**6, 10**6)
+    | st.sampled_from([10 ** 400, -10 ** 400])  # JSON integers too large for a float
     | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
         st.sampled_from(["vf_on", "mode", "burr_radius_mm", "drill_on", "gains", "anatomies",

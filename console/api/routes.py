@@ -62,6 +62,7 @@ from fastapi.staticfiles import StaticFiles
 
 from ..surface import CommandError, Console
 from ..surface.access import AccessPolicy, Client, NotInControl, RateLimiter
+from ..surface.values import as_number
 from .guard import RequestGuard
 
 #: Reads each client may make per second (sustained) and at once.
@@ -280,10 +281,10 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         """Virtual hand (simulator): pull the burr toward ``p_image_mm`` (image frame, mm)."""
         authorize(client, "hand")
         p = doc.get("p_image_mm") if isinstance(doc, dict) else None
-        if (not isinstance(p, list) or len(p) != 3
-                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in p)):
+        if not isinstance(p, list) or len(p) != 3:
             raise HTTPException(status_code=422, detail="p_image_mm must be [x, y, z] in mm")
         try:
+            p = [as_number(v, f"p_image_mm[{i}]") for i, v in enumerate(p)]
             console.set_hand_image(p)
         except CommandError as exc:
             raise refused(exc) from None

@@ -66,6 +66,7 @@ import numpy as np
 
 from .. import __version__
 from ..frames import apply, compose, invert_rigid
+from ..jsonsafe import finite_number
 from .errors import CalibrationError
 from .gravity import GravityFit, GravityModel
 from .handeye import HandEyeResult, check_pose_diversity, hand_eye_residuals
@@ -284,9 +285,10 @@ def _get(d, key: str, where: _Where):
 
 def _number(d, key: str, where: _Where) -> float:
     v = _get(d, key, where)
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise (where / key).error(f"expected a finite number, got {v!r}")
-    return float(v)
+    x = finite_number(v)
+    if x is None:
+        raise (where / key).error(f"expected a finite number, got {str(v)[:40]}")
+    return x
 
 
 def _array(v, where: _Where, shape: tuple) -> np.ndarray:

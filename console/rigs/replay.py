@@ -10,12 +10,11 @@ its content hash); seeking backwards starts it over. The session format: ``docs/
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..anatomy.segmentation import Segmentation
 from ..drilling.volume import DrillVolume
+from ..jsonsafe import finite_number
 from ..loop import Snapshot
 from ..session.reader import Session
 from ..session.report import thresholds_per_tick
@@ -58,16 +57,17 @@ class ReplayPlayer:
 
     def set_speed(self, speed: float) -> None:
         """Playback speed (× real time), one of :data:`SPEEDS`' range 0.1..16."""
-        if isinstance(speed, bool) or not isinstance(speed, int | float) or \
-                not (math.isfinite(speed) and 0.1 <= speed <= 16.0):
+        x = finite_number(speed)
+        if x is None or not 0.1 <= x <= 16.0:
             raise ValueError(f"replay speed {speed!r}: must be within 0.1..16")
-        self.speed = float(speed)
+        self.speed = x
 
     def seek(self, t_s: float) -> None:
         """Jump to ``t_s`` (clamped to the recording)."""
-        if isinstance(t_s, bool) or not isinstance(t_s, int | float) or not math.isfinite(t_s):
+        x = finite_number(t_s)
+        if x is None:
             raise ValueError(f"replay time {t_s!r}: must be a finite number of seconds")
-        self.t_s = min(max(float(t_s), self.start_s), self.end_s)
+        self.t_s = min(max(x, self.start_s), self.end_s)
 
     def advance(self, wall_dt_s: float) -> None:
         """Move on by ``wall_dt_s`` × speed while playing; pause at the end."""

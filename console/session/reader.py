@@ -20,7 +20,6 @@ their last complete line. It is then ``complete == False`` and ``truncated == Tr
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from ..jsonsafe import finite_number
 from . import schema as sch
 from .recorder import EVENTS_FILE, META_FILE, SAMPLES_FILE, SessionError, sessions_dir
 
@@ -183,9 +183,8 @@ def check_meta(meta, meta_path: Path) -> None:
         raise SessionError(f"{meta_path}: not a JSON object (a {type(meta).__name__})")
     for key in ("dt_s", "rate_hz"):
         v = meta.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
-                              or not math.isfinite(v) or v <= 0):
-            raise SessionError(f"{meta_path}: {key} {v!r} must be a finite number > 0")
+        if v is not None and not ((x := finite_number(v)) is not None and x > 0):
+            raise SessionError(f"{meta_path}: {key} {str(v)[:40]} must be a finite number > 0")
     names = meta.get("anatomies", [])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise SessionError(f"{meta_path}: anatomies must be a list of names")

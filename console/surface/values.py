@@ -7,12 +7,13 @@ import this module; it imports neither of them.
 
 from __future__ import annotations
 
-import math
-
 from ..control.admittance import AdmittanceGains
 from ..control.params import LiveParams
 from ..control.virtual_fixture import FixtureParams
-from ..jsonsafe import finite_or_none  # noqa: F401 (the surface's JSON-safe docs)
+from ..jsonsafe import (
+    finite_number,
+    finite_or_none,  # noqa: F401 (the surface's JSON-safe docs)
+)
 
 #: Slider bounds the panels and the API share: the validators' hard bounds themselves (one
 #: source: a value beyond them is refused by the validator, a 422 naming the bound).
@@ -32,9 +33,12 @@ def as_bool(v, name: str) -> bool:
 
 def as_number(v, name: str) -> float:
     """``v`` as a float if it is a finite JSON number, else :class:`CommandError`."""
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise CommandError(f"{name} must be a finite number, got {v!r}")
-    return float(v)
+    x = finite_number(v)
+    if x is not None:
+        return x
+    text = (f"an integer of {v.bit_length()} bits"
+            if isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 10 ** 20 else repr(v))
+    raise CommandError(f"{name} must be a finite number, got {text}")
 
 
 def hex_color(rgb) -> str:

@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
+from ...jsonsafe import finite_number
 from ..errors import CalibrationError
 from ..gravity import GravityThresholds
 from ..store import StoreThresholds, check_thresholds
@@ -77,13 +78,7 @@ def replace_settings(current, changes, where: str):
 
 
 def _is_real(v) -> bool:
-    """A finite real number of JSON (not a bool; an int too large for a float is not)."""
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        return False
-    try:
-        return math.isfinite(float(v))
-    except OverflowError:
-        return False
+    return finite_number(v) is not None
 
 
 class StepState(enum.StrEnum):
