@@ -10,6 +10,8 @@ from collections import namedtuple
 import numpy as np
 import pyarrow as pa
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from console.control.params import LiveParams, ParamEvent
 from console.control.safety import SafetyEvent
@@ -408,3 +410,21 @@ def test_sink_errors_never_reach_the_loop(phantom):
     snap = calls[-1]
     assert snap.w_raw_ee.shape == (6,) and snap.w_comp_ee.shape == (6,)
     assert snap.params is rig.params.current and snap.drill_on
+
+
+@settings(max_examples=200, deadline=None)
+@given(names=st.lists(st.text(alphabet="Nn ervé2_-1", min_size=1, max_size=8), min_size=1,
+                      max_size=8, unique=True))
+def test_anatomy_columns_never_collide(names):
+    """Distinct anatomy names always get distinct columns (``Nerve``, ``Nerve 2`` and
+    ``nerve`` gave two ``d_nerve_2_mm`` columns, one anatomy's distances lost), and names
+    without a collision keep their plain slugs."""
+    slugs = sch.anatomy_slugs(names)
+    assert len(set(slugs)) == len(slugs)
+    cols = [c for c, *_ in sch.columns(names)]
+    assert len(set(cols)) == len(cols)
+    sch.schema(names)
+    for n, s in zip(names, slugs, strict=True):
+        if [sch.slug(m) for m in names].count(sch.slug(n)) == 1:
+            assert s == sch.slug(n)
+    assert sch.anatomy_slugs(["Nerve", "Nerve 2", "nerve"]) == ["nerve", "nerve_2", "nerve_2_1"]

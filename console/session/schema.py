@@ -73,12 +73,18 @@ def slug(name: str) -> str:
 
 
 def anatomy_slugs(names) -> list[str]:
-    """A unique slug per anatomy name (an index is appended where two would collide)."""
+    """A unique slug per anatomy name (its index appended where two would collide, and a
+    counter too where that suffix is itself taken: ``Nerve``, ``Nerve 2``, ``nerve`` →
+    ``nerve``, ``nerve_2``, ``nerve_2_1``)."""
     out: list[str] = []
     for i, n in enumerate(names):
         s = slug(n)
         if s in out:
-            s = f"{s}_{i}"
+            base, k = f"{s}_{i}", 0
+            s = base
+            while s in out:
+                k += 1
+                s = f"{base}_{k}"
         out.append(s)
     return out
 
@@ -97,6 +103,9 @@ def columns(names) -> list[tuple[str, pa.DataType, str, str]]:
 
 
 def schema(names, metadata: dict[str, str] | None = None) -> pa.Schema:
+    cols = [c for c, _, _, _ in columns(names)]
+    if len(set(cols)) != len(cols):  # (anatomy_slugs makes them unique: a guard, not a path)
+        raise ValueError(f"sample columns of anatomies {list(names)} collide")
     return pa.schema([(c, t) for c, t, _, _ in columns(names)], metadata=metadata)
 
 
