@@ -428,3 +428,71 @@ def test_anatomy_columns_never_collide(names):
         if [sch.slug(m) for m in names].count(sch.slug(n)) == 1:
             assert s == sch.slug(n)
     assert sch.anatomy_slugs(["Nerve", "Nerve 2", "nerve"]) == ["nerve", "nerve_2", "nerve_2_1"]
+
+
+def _batch_bounds(data: bytes) -> list[int]:
+    """Byte offsets just past each complete batch message of an Arrow IPC stream."""
+    buf = pa.BufferReader(data)
+    reader = pa.ipc.open_stream(buf)
+    out = []
+    for _ in reader:
+        out.append(buf.tell())
+    return out
+
+
+def test_a_clean_session_that_lost_samples_is_not_called_complete(tmp_path):
+    """A recording that closed cleanly but whose stream no longer holds every sample meta
+    counts (cut at a batch boundary: no tick gap shows it; or cut inside a batch) is
+    incomplete, says how many samples are missing, and the HTML report says so."""
+    from console.session.report import render_report
+
+    folder = record_in_batches(tmp_path, seed=3)
+    s = load_session(folder)
+    assert s.complete and not s.problems and s.gaps == []
+    data = (folder / "samples.arrows").read_bytes()
+    bounds = _batch_bounds(data)
+    assert len(bounds) >= 3
+    for cut_at in (bounds[1], bounds[1] + 40):  # at a batch boundary, inside the next batch
+        (folder / "samples.arrows").write_bytes(data[:cut_at])
+        s = load_session(folder)
+        assert not s.complete and s.truncated
+        missing = 600 - len(s.samples)
+        assert missing > 0
+        assert any(f"counts 600 samples written but samples.arrows holds {len(s.samples)}"
+                   in p and f"{missing} are missing" in p for p in s.problems), s.problems
+        assert {"kind": "missing", "samples_missing": missing} in s.gaps
+        assert f"{missing} are missing" in render_report([s], with_figures=False)
+        assert f"{missing} sample(s) the recorder wrote are missing" in gaps_in_words(s.gaps)
+
+
+def test_a_recorder_that_fails_does_not_write_complete(tmp_path, monkeypatch):
+    """A write that fails (e.g. the disk full) ends the record: meta says it is not complete
+    and how many samples the failed batch held; the reader reports the error, the loop is
+    never affected."""
+    loop = FakeLoop()
+    rec = recorder(tmp_path, flush_s=0.05)
+    folder = rec.start(loop)
+    real = rec._write_batch
+    calls = []
+
+    def failing(batch):
+        calls.append(batch.num_rows)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        real(batch)
+
+    monkeypatch.setattr(rec, "_write_batch", failing)
+    for k, s in enumerate(snapshots(600, seed=4)):
+        loop.emit(s)
+        if k % 150 == 149:
+            deadline = time.monotonic() + 60
+            while len(calls) < (k + 1) // 150 and rec.stopped_reason is None \
+                    and time.monotonic() < deadline:
+                time.sleep(0.01)
+    meta = rec.stop()
+    assert meta["complete"] is False and meta["stopped_reason"].startswith("error")
+    assert meta["lost_on_error"] == calls[1] > 0
+    s = load_session(folder)
+    assert not s.complete and len(s.samples) == calls[0]
+    assert any("recorder stopped on an error (" in p and "No space left" in p
+               and f"the {calls[1]} samples it was writing" in p for p in s.problems), s.problems

@@ -122,6 +122,8 @@ def cmd_show(args) -> int:
 
 def cmd_export(args) -> int:
     s = load_session(resolve(args.id, args.sessions_dir))
+    for p in s.problems:  # the export holds what could be read: say what could not
+        print(f"warning: {p}", file=sys.stderr)
     for p in export_session(s, args.format, Path(args.out) if args.out else None):
         print(p)
     return 0

@@ -247,10 +247,30 @@ def load_session(path) -> Session:
     if events.empty:
         events = pd.DataFrame(columns=["seq", "kind", "t_s", "tick", "unix_s"])
     has_stop = bool((events["kind"] == "recording_stop").any())
-    complete = bool(meta.get("complete")) and has_stop
+    reason = str(meta.get("stopped_reason") or "")
+    failed = reason.startswith("error")
+    if failed:
+        problems.append(f"the recorder stopped on an error ({reason[len('error:'):].strip()}):"
+                        f" the {meta.get('lost_on_error') or 0} samples it was writing and "
+                        "everything after were not recorded")
+    # Samples the recorder wrote (meta's count) that the stream no longer holds: a stream
+    # cut at a batch boundary, or a last batch damaged, leaves no gap between ticks.
+    counted = (meta.get("counts") or {}).get("samples")
+    missing = 0
+    if isinstance(counted, int) and not isinstance(counted, bool) and has_stop:
+        missing = counted - len(samples) - int(sinfo["damaged_rows"])
+        if missing > 0:
+            problems.append(f"{META_FILE} counts {counted} samples written but "
+                            f"{SAMPLES_FILE} holds {len(samples)}"
+                            + (f" (+ {sinfo['damaged_rows']} damaged)" if sinfo["damaged_rows"]
+                               else "") + f": {missing} are missing")
+    cut = bool(sinfo["truncated"]) or missing > 0
+    complete = bool(meta.get("complete")) and has_stop and not failed and not cut
     truncated = not complete
     gaps = _gaps(meta, samples, events, complete, path, set(sinfo["damaged_at_row"]))
-    if truncated:
+    if missing > 0:
+        gaps.append({"kind": "missing", "samples_missing": int(missing)})
+    if truncated and not failed and not cut:
         problems.append("the recording did not end cleanly (no end marker): it was cut "
                         "short, e.g. by a crash")
     return Session(path, meta, samples, events, complete, truncated, gaps, problems)
@@ -380,6 +400,9 @@ def gaps_in_words(gaps: list[dict]) -> str:
         parts.append(f"{len(late)} late stretch(es), the longest {worst['duration_s']:.3f} s "
                      f"at {worst['t_s']:.2f} s")
     for g in gaps:
+        if g["kind"] == "missing":
+            parts.append(f"{g['samples_missing']} sample(s) the recorder wrote are missing "
+                         "from the file")
         if g["kind"] == "end":
             lost = g.get("lost_s")
             parts.append("the recording was cut short (no end marker)"

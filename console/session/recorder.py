@@ -279,6 +279,8 @@ class Recorder:
         self.batches = 0
         self.dropped = 0  # snapshots the full queue refused
         self.stopped_reason: str | None = None
+        self._in_flight = 0  # rows of the batch being written (lost if the write fails)
+        self.lost_on_error = 0
         self._q: collections.deque = collections.deque()
         self._q_ev: collections.deque = collections.deque()
         self._loop = None
@@ -525,6 +527,7 @@ class Recorder:
             log.exception("session recorder failed")
             self._detach()
             self.stopped_reason = f"error: {exc}"
+            self.lost_on_error = self._in_flight  # the batch being written when it failed
             try:
                 self._write_events([{"kind": "recorder_error", "t_s": self.now_s()[0],
                                      "tick": None, "message": str(exc)}])
@@ -594,13 +597,17 @@ class Recorder:
             rf = np.concatenate([b[0] for b in ring])
             ri = np.concatenate([b[1] for b in ring])
             batch, derived = self._batch_from_records(rf, ri)
+            self._in_flight = len(rf)
             self._write_batch(batch)  # with its CRC-32, like every batch (docs/formats.md)
+            self._in_flight = 0
             self.samples += len(rf)
             self.batches += 1
             records += derived
         if snaps:
             batch, derived = self._batch(snaps)
+            self._in_flight = n
             self._write_batch(batch)
+            self._in_flight = 0
             self.samples += n
             self.batches += 1
             records += derived
@@ -815,8 +822,12 @@ class Recorder:
         if self._records is not None and self.lossless:
             self._records.consumed = None  # the loop no longer waits for us
         end_unix = time.time()
+        failed = str(self.stopped_reason or "").startswith("error")
         self.meta.update(jsonable({
-            "complete": True,
+            # A recorder that failed ends its files cleanly but its record is not complete:
+            # the batch it was writing and everything after are missing.
+            "complete": not failed,
+            "lost_on_error": self.lost_on_error if failed else 0,
             "end_time": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(end_unix)),
             "end_unix_s": end_unix, "stopped_reason": self.stopped_reason or "stop",
             "counts": {"samples": self.samples, "batches": self.batches,

@@ -359,7 +359,10 @@ def trial_html(s: Session, m: dict, figs: dict[str, str]) -> str:
         lost = [g for g in s.gaps if g["kind"] == "end"]
         ls = lost[0].get("lost_s") if lost else None
         tail = "" if ls is None else f"; at least {ls:.2f} s lost at the end"
-        warn = f"<p class=warn>Recording cut short (no end marker){tail}.</p>"
+        warn = f"<p class=warn>Recording incomplete{tail}.</p>"
+    # What the reader found wrong with the files (damaged or missing samples, a recorder
+    # error): the metrics below are of what could be read.
+    warn += "".join(f"<p class=warn>{html.escape(p)}.</p>" for p in s.problems)
     other_gaps = [g for g in s.gaps if g["kind"] != "end"]
     if other_gaps:
         warn += f"<p class=warn>Gaps in the samples: {html.escape(gaps_in_words(other_gaps))}."\
