@@ -642,3 +642,23 @@ def test_float_labels_decoded_while_inflating_match_the_checks_on_the_whole_arra
     assert got.dtype == want.dtype == (np.uint16 if case == "above_255" else np.uint8)
     assert got.flags.f_contiguous
     np.testing.assert_array_equal(got, want)
+
+
+def test_multibyte_gzip_data_without_endian_is_refused_not_guessed(tmp_path):
+    """A gzip NRRD of 16-bit labels whose header has no ``endian`` line (written big-endian):
+    refused naming the file and the field, as pynrrd refuses the raw encoding — never read
+    as little-endian (labels 1 and 2 became 256 and 512)."""
+
+    data = np.zeros((6, 5, 4), ">u2")
+    data[1:3, 1:3, 1:3] = 1
+    data[3:5, 2:4, 1:3] = 2
+    path = tmp_path / "noendian.nrrd"
+    nrrd.write(str(path), data, {"encoding": "gzip", "endian": "big"})
+    raw = path.read_bytes()
+    cut = raw.index(b"\n\n")
+    head = b"\n".join(line for line in raw[:cut].split(b"\n")
+                      if not line.startswith(b"endian:"))
+    path.write_bytes(head + raw[cut:])
+    assert b"endian" not in path.read_bytes()[:cut]
+    with pytest.raises(SegmentationError, match=r"noendian\.nrrd.*endian"):
+        read_nrrd_segmentation(path)

@@ -141,8 +141,10 @@ def _read_gzip_data(path: Path, header: dict, fh) -> np.ndarray | None:
     sizes = np.asarray(header.get("sizes", []), dtype=np.int64)
     if kind is None or sizes.ndim != 1 or len(sizes) != int(header.get("dimension", -1)):
         return None
-    endian = str(header.get("endian", "little")).lower()
+    endian = str(header.get("endian", "")).lower()
     if kind[1] != "1" and endian not in ("little", "big"):
+        # No (or no valid) endian for multi-byte data: pynrrd refuses it, naming the field;
+        # never guess (a big-endian file read as little-endian is a silent wrong label map).
         return None
     dtype = np.dtype(("<" if endian == "little" else ">") + kind)
     compressed = fh.read()
