@@ -213,6 +213,31 @@ def test_png_pixel_mapping_and_overlap_decoding(tmp_path, labels):
     np.testing.assert_allclose(np.diag(seg.T_image_ijk)[:3], [0.1, 0.2, 0.3])
 
 
+def test_png_stack_header_in_ras_is_recorded_as_ras_and_labels_above_255_refused(
+        tmp_path, labels):
+    """A stack whose header JSON is in RAS: the geometry is converted to LPS and the source
+    space says RAS (it said LPS); a table giving a PNG colour to a label above 255 (the
+    layers hold 1..255) is refused naming the table, not an OverflowError."""
+    bone = labels.by_label()[1]
+    folder = tmp_path / "stk"
+    folder.mkdir()
+    for k in range(3):
+        rgba = np.zeros((4, 5, 4), np.uint8)
+        rgba[1, 2] = [*bone.png_rgb, 255]
+        Image.fromarray(rgba, "RGBA").save(folder / f"plane{k}.png")
+    (tmp_path / "stk.nrrd_header.json").write_text(json.dumps({
+        "space": "right-anterior-superior", "sizes": [4, 5, 3],
+        "space directions": [[0.2, 0, 0], [0, 0.2, 0], [0, 0, 0.3]],
+        "space origin": [10.0, 20.0, 30.0]}))
+    seg = read_png_stack(folder, labels)
+    assert seg.source_space.startswith("RAS") and "converted to LPS" in seg.source_space
+    np.testing.assert_allclose(seg.T_image_ijk[:3, 3], [-10.0, -20.0, 30.0])
+    big = LabelTable((*labels.entries, LabelEntry(300, "Extra", (0.5, 0.5, 0.5), (1, 2, 3))),
+                     "big.csv")
+    with pytest.raises(SegmentationError, match=r"big\.csv: label\(s\) \[300\].*1\.\.255"):
+        read_png_stack(folder, big)
+
+
 def test_png_three_way_overlap_rt147(shared_data, labels):
     seg = read_png_stack(shared_data / "anatomy/stacks/RT147_256", labels, 0.192138)
     assert len(seg.layers) == 3

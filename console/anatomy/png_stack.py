@@ -85,6 +85,10 @@ def read_png_stack(folder: str | Path, labels: LabelTable, spacing_mm=None,
     if not colour_of:
         raise SegmentationError(f"{labels.source}: no png_r/png_g/png_b colours; a PNG stack "
                                 "needs a table that gives them (labels.csv)")
+    big = sorted(lab for lab in colour_of if not 1 <= lab <= 255)
+    if big:
+        raise SegmentationError(f"{labels.source}: label(s) {big} have PNG colours but a PNG "
+                                "stack's label layers hold labels 1..255")
     files = stack_files(folder)
     layers = _decode_slices(files, labels, colour_of)
     T_image_ijk, space = _stack_geometry(folder, layers[0].shape, spacing_mm, header_json)
@@ -247,7 +251,8 @@ def _stack_geometry(folder: Path, shape, spacing_mm, header_json) -> tuple[np.nd
     T[:3, :3] = T[:3, :3] * step[np.newaxis, :]
     if space.startswith("r"):
         T = T_LPS_RAS @ T
-    described = f"LPS (from {header_json.name})"
+    described = (f"RAS (from {header_json.name}; converted to LPS)" if space.startswith("r")
+                 else f"LPS (from {header_json.name})")
     if spacing is not None:
         have = np.linalg.norm(T[:3, :3], axis=0)
         if np.any(np.abs(have - spacing) > 0.01 * have):
