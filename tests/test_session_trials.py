@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -159,3 +160,16 @@ def test_export_csv_and_hdf5(two_trials, tmp_path, capsys):
                                    s.samples["d_bony_labyrinth_mm"])
     with pd.HDFStore(path, "r") as store:
         assert json.loads(store.get_storer("samples").attrs.meta_json)["id"] == sid
+    # No nearest anatomy is "" (never the text "None"); numeric event columns stay numbers.
+    from console.session.export import export_session
+
+    s.samples.loc[s.samples.index[:5], "nearest"] = None  # ticks with no anatomy nearest
+    path = export_session(s, "hdf5", tmp_path / "h5b")[0]
+    back = pd.read_hdf(path, "samples")
+    none = s.samples["nearest"].isna()
+    assert none.sum() == 5 and (back["nearest"][none] == "").all()
+    assert (back["nearest"][~none] == s.samples["nearest"][~none]).all()
+    ev = pd.read_hdf(path, "events")
+    assert ev["t_s"].dtype.kind == "f" and len(ev) == len(s.events)
+    np.testing.assert_allclose(ev["t_s"].to_numpy(), s.events["t_s"].to_numpy(dtype=float))
+    assert not ev.map(lambda v: v in ("None", "nan")).any().any()

@@ -9,6 +9,7 @@ old/new value) are written as JSON strings in both formats.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -50,10 +51,36 @@ def export_session(s: Session, fmt: str, out: Path | None = None) -> list[Path]:
     except ImportError:
         raise SessionError("HDF5 export needs PyTables: pip install tables") from None
     path = out / f"{s.id}.h5"
-    samples = samples.astype({"nearest": "str"}) if "nearest" in samples else samples
+    if "nearest" in samples:  # "" where no anatomy is nearest (never the text "None")
+        samples = samples.assign(nearest=samples["nearest"].map(_text))
     with pd.HDFStore(path, mode="w", complevel=5, complib="blosc:lz4") as store:
         store.put("samples", samples, format="table", track_times=False)
-        store.put("events", events.astype(str) if len(events) else events, format="fixed",
-                  track_times=False)
+        store.put("events", _hdf_events(events), format="fixed", track_times=False)
         store.get_storer("samples").attrs.meta_json = json.dumps(s.meta)
     return [path]
+
+
+def _text(v) -> str:
+    """A cell of a text column for HDF5: "" for a missing value (None or NaN), else str."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return ""
+    if isinstance(v, dict | list | tuple):
+        return json.dumps(jsonable(v))
+    return str(v)
+
+
+def _hdf_events(events: pd.DataFrame) -> pd.DataFrame:
+    """The events for HDF5's fixed format: numeric columns stay numbers (NaN where an event
+    has none), every other column text ("" where missing, never "None" or "nan")."""
+    out = events.copy()
+    for c in out.columns:
+        if out[c].dtype == object:
+            nums = pd.to_numeric(out[c], errors="coerce")
+            present = out[c].map(lambda v: v is not None and not (isinstance(v, float)
+                                                                  and math.isnan(v)))
+            if (nums.notna() == present).all() and not out[c].map(
+                    lambda v: isinstance(v, bool | str)).any():
+                out[c] = nums.astype(float)
+            else:
+                out[c] = out[c].map(_text)
+    return out
