@@ -216,6 +216,27 @@ def test_an_observer_page_can_neither_enable_nor_move_a_slider_but_can_estop(
                       page=page)
 
 
+def test_estop_works_from_a_page_opened_by_another_name_of_the_console(
+        page, browser, console_process):
+    """The console on 127.0.0.1 opened as http://localhost:PORT (a name it answers to): its
+    E-STOP form posts to the API under the name the page was loaded from (a post to
+    127.0.0.1 from a localhost page is cross-site, which the API refuses), so it engages
+    the e-stop. (It posted to the address the console was bound to, and was refused.)"""
+    _reset_safety(console_process, page)
+    url = console_process.viewer_url
+    assert "127.0.0.1" in url
+    other = open_console(browser, url.replace("127.0.0.1", "localhost"))
+    try:
+        assert not console_process.get("/api/status")["estop"]
+        press(other.get_by_role("button", name="E-STOP", exact=True))
+        assert wait_until(lambda: console_process.get("/api/status")["estop"], page=other), \
+            other.evaluate("() => document.querySelector('form[target=vfconsole-estop]')"
+                           ".action")
+    finally:
+        other.close()
+    _reset_safety(console_process, page)
+
+
 def test_the_docs_work_offline(browser, console_process):
     """/docs and /redoc render with every request to another host blocked."""
     pg = new_page(browser)

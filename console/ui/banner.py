@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import html
 import time
+from urllib.parse import urlsplit
 
 #: A page whose newest state is older than this (s) says it is not live.
 STALE_S = 0.5
@@ -83,9 +84,21 @@ def banner_html(state_text: str, color: str, seq: int, state_time_s: float | Non
 
 def estop_html(api_url: str) -> str:
     """The E-STOP: a form POSTing to ``{api_url}/api/estop`` into a hidden frame, fixed at
-    the window's bottom left (independent of the websocket; see the module docstring)."""
+    the window's bottom left (independent of the websocket; see the module docstring).
+
+    On submit the browser first points the form at the API's port under the name the page
+    itself was loaded from (``location``): the console answers to several names
+    (``localhost`` and ``127.0.0.1``, a machine's name and address), and a post from a page
+    loaded under one name to another is cross-site, which the API refuses (and a page
+    opened from another machine must not post to its own ``localhost``). ``api_url`` is the
+    action where the page runs no script at all."""
+    u = urlsplit(api_url)
+    port = u.port or (443 if u.scheme == "https" else 80)
     action = _e(f"{api_url.rstrip('/')}/api/estop")
+    retarget = _e(f"this.action=location.protocol+'//'+location.hostname+':{int(port)}"
+                  "/api/estop'")
     return (f"{_INERT_CSS}<form method=post action='{action}' target=vfconsole-estop "
+            f"onsubmit=\"{retarget}\" "
             "style='position:fixed;left:12px;bottom:12px;z-index:2147483647;margin:0'>"
             f"<button type=submit aria-label='E-STOP' title='Hold the robot at once and latch "
             f"a fault (works without the 3D stream)' style='width:{ESTOP_WIDTH_PX}px;"
