@@ -12,6 +12,7 @@ API's names and folders, the offline docs.
 from __future__ import annotations
 
 import http.client
+import json
 import re
 import shutil
 import socket
@@ -463,6 +464,37 @@ def test_reads_serve_a_snapshot_and_are_rate_limited_per_client(console):
     now[0] += 0.6  # 2/s: one more read
     assert client.get("/api/status").status_code == 200
     assert client.get("/api/status").status_code == 429
+
+
+def test_a_cached_read_says_its_age_and_never_outlives_a_command(console):
+    """A status served from the read cache says how long ago it was composed (X-Cached-Ms:
+    its snapshot is that much older than its own ages say); a command's answer is never
+    followed by a read of the state from before it — not even from a read that was being
+    composed while the command ran."""
+    from console.api.routes import ReadCache
+
+    app = make_api(console, read_cache_s=60.0, reads=None)
+    client = TestClient(app, headers={"Content-Type": "application/json"})
+    assert client.post("/api/control/take", json={"confirm": True}).status_code == 200
+    first = client.get("/api/status")
+    t0 = time.monotonic()
+    assert float(first.headers["x-cached-ms"]) >= 0.0
+    while time.monotonic() - t0 < 0.05:
+        time.sleep(0.005)
+    again = client.get("/api/status")
+    assert again.content == first.content  # the same snapshot...
+    assert float(again.headers["x-cached-ms"]) >= 50.0  # ...and it says it is older now
+    assert not first.json()["estop"]
+    assert client.post("/api/estop").status_code == 200
+    assert client.get("/api/status").json()["estop"]  # fresh after the command
+    client.post("/api/estop/release")
+    # A read composed while a command runs (the command clears the cache once more when it
+    # has answered) is not served after it.
+    cache = ReadCache(60.0)
+    body, _ = cache.get("k", lambda: (cache.clear(), {"v": "before"})[1])
+    assert json.loads(body) == {"v": "before"}
+    body, _ = cache.get("k", lambda: {"v": "after"})
+    assert json.loads(body) == {"v": "after"} and cache.computed == 2
 
 
 # ---------------------------------------------------------------------------- sessions

@@ -94,32 +94,44 @@ def loopback_policy(ports=(), token: str | None = None) -> AccessPolicy:
 
 class ReadCache:
     """JSON bodies of reads, encoded at most once per ``max_age_s`` and shared: concurrent
-    requests for a stale entry wait for one computation instead of each doing it."""
+    requests for a stale entry wait for one computation instead of each doing it.
+
+    :meth:`clear` (before a command runs and again after it answered) starts a new
+    generation: a body computed in an older one (a read that raced the command) is never
+    served again, so no read after a command's answer shows the state from before it."""
 
     def __init__(self, max_age_s: float) -> None:
         self.max_age_s = float(max_age_s)
-        self._entries: dict[str, tuple[float, bytes]] = {}
+        self._entries: dict[str, tuple[float, bytes, int]] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
+        self._gen = 0
         self.computed = 0
 
-    def get(self, key: str, compute) -> bytes:
+    def _fresh(self, hit) -> bool:
+        return (hit is not None and hit[2] == self._gen
+                and time.monotonic() - hit[0] <= self.max_age_s)
+
+    def get(self, key: str, compute) -> tuple[bytes, float]:
+        """(the body, when it was computed: ``time.monotonic()``)."""
         hit = self._entries.get(key)
-        if hit is not None and time.monotonic() - hit[0] <= self.max_age_s:
-            return hit[1]
+        if self._fresh(hit):
+            return hit[1], hit[0]
         with self._guard:
             lock = self._locks.setdefault(key, threading.Lock())
         with lock:
             hit = self._entries.get(key)
-            if hit is not None and time.monotonic() - hit[0] <= self.max_age_s:
-                return hit[1]
+            if self._fresh(hit):
+                return hit[1], hit[0]
+            gen, t = self._gen, time.monotonic()
             body = json.dumps(compute(), allow_nan=False).encode()
             self.computed += 1
-            self._entries[key] = (time.monotonic(), body)
-            return body
+            self._entries[key] = (t, body, gen)
+            return body, t
 
     def clear(self) -> None:
-        """A command changed something: the next read computes afresh."""
+        """A command changes something: the next read computes afresh."""
+        self._gen += 1
         self._entries.clear()
 
 
@@ -172,7 +184,19 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
     operator = console.operator
 
     def read(key: str, compute) -> Response:
-        return Response(content=cache.get(key, compute), media_type="application/json")
+        body, at = cache.get(key, compute)
+        # How long ago this body was composed (its ages, e.g. streams.snapshot_age_ms, are
+        # as of then): the snapshot is that much older now.
+        cached_ms = max(0.0, (time.monotonic() - at) * 1e3)
+        return Response(content=body, media_type="application/json",
+                        headers={"X-Cached-Ms": f"{cached_ms:.1f}"})
+
+    @app.middleware("http")
+    async def clear_after_changes(request: Request, call_next):
+        response = await call_next(request)
+        if request.method not in ("GET", "HEAD", "OPTIONS"):
+            cache.clear()  # (also before: each command clears first) a read that raced it
+        return response
 
     def refused(exc: CommandError) -> HTTPException:
         status = 409 if isinstance(exc, NotInControl) else 422
