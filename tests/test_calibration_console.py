@@ -382,8 +382,18 @@ def test_tab_builds_and_shows_the_step(phantom, tmp_path):
         assert "SIMULATION" in tab.buttons["simulate"].label
         assert not tab.buttons["start"].disabled and tab.buttons["apply"].disabled
         assert "Fixture allowed:** no" in tab.fixture_md.content
-        for cb in list(tab.buttons["start"]._impl.update_cb):
-            cb(viser.GuiEvent(client=None, client_id=1, target=tab.buttons["start"]))
+        def click_start():
+            for cb in list(tab.buttons["start"]._impl.update_cb):
+                cb(viser.GuiEvent(client=None, client_id=1, target=tab.buttons["start"]))
+
+        # A page that does not hold control when its click is handled is refused (the click
+        # was accepted on arrival; control changed before it ran).
+        click_start()
+        assert not c.loop.calibration_motion and c.calibration.wizard.current.state.value \
+            == "idle"
+        assert "nobody holds control" in tab.messages[-1]
+        assert c.operator.take(ui.panels.control.client_of(1), True)
+        click_start()
         for _ in range(20):
             for _ in range(LOOP_TICKS_PER_UI):
                 c.loop.tick()

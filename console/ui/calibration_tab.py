@@ -19,6 +19,7 @@ import math
 
 import viser
 
+from ..surface.access import Client
 from .notify import notify_refusal
 
 #: Labels of the tab's inputs (for browser tests).
@@ -55,9 +56,11 @@ def _fmt(v) -> str:
 class CalibrationTab:
     """Build the tab's inputs inside the current GUI container (the Calibration tab)."""
 
-    def __init__(self, server: viser.ViserServer, console) -> None:
+    def __init__(self, server: viser.ViserServer, console, source_of=None) -> None:
         self.server = server
         self.console = console
+        #: event → who sent it (see :class:`~console.ui.session_tab.SessionTab`).
+        self.source_of = source_of or (lambda event: "ui")
         self.cal = getattr(console, "calibration", None)
         self.messages: list[str] = []
         self.buttons: dict = {}
@@ -73,21 +76,21 @@ class CalibrationTab:
         for key in ("start", "accept", "refuse", "retry", "finish", "undo"):
             b = gui.add_button(CALIBRATION_LABELS[key],
                                color={"accept": "green", "refuse": "red"}.get(key))
-            b.on_click(lambda e, k=key: self._guard(e, lambda: self.cal.action(k, "ui")))
+            b.on_click(lambda e, k=key: self._guard(e, lambda: self._act(e, k)))
             self.buttons[key] = b
         if self.cal.simulated:
             b = gui.add_button(CALIBRATION_LABELS["simulate"], color="violet", icon="robot",
                                hint="SIMULATION ONLY: plays the surgeon's hand for this step "
                                "(pivoting, touching pins / the landmark)")
-            b.on_click(lambda e: self._guard(e, lambda: self.cal.action("simulate", "ui")))
+            b.on_click(lambda e: self._guard(e, lambda: self._act(e, "simulate")))
             self.buttons["simulate"] = b
         names = [s.name for s in self.cal.wizard.steps] if self.cal.wizard is not None \
             else ["gravity"]
         self.restart_step = gui.add_dropdown(CALIBRATION_LABELS["restart_step"], names,
                                              initial_value=names[0])
         b = gui.add_button(CALIBRATION_LABELS["restart"])
-        b.on_click(lambda e: self._guard(e, lambda: self.cal.action(
-            "restart", "ui", step=self.restart_step.value)))
+        b.on_click(lambda e: self._guard(e, lambda: self._act(
+            e, "restart", step=self.restart_step.value)))
         self.buttons["restart"] = b
         self.quality_md = gui.add_markdown("")
         self.problems_md = gui.add_markdown("")
@@ -97,7 +100,7 @@ class CalibrationTab:
         b = gui.add_button(CALIBRATION_LABELS["apply"], color="orange",
                            hint="Swap the loop's T_image_robot, p_ee_tip and load "
                            "compensation for the wizard's (between ticks; recorded)")
-        b.on_click(lambda e: self._guard(e, lambda: self.cal.action("apply", "ui")))
+        b.on_click(lambda e: self._guard(e, lambda: self._act(e, "apply")))
         self.buttons["apply"] = b
         self.in_force_md = gui.add_markdown("")
         self.message_md = gui.add_markdown("")
@@ -203,6 +206,16 @@ class CalibrationTab:
         if cs.get("warnings"):
             rows += ["", "**Warnings:** " + "; ".join(cs["warnings"])]
         return "\n".join(rows)
+
+    def _act(self, event, name: str, **kw) -> None:
+        """Calibration action ``name`` for the page that sent ``event``: refused unless it
+        holds control when the action runs (the message was accepted on arrival, the action
+        runs later), and recorded as that page's."""
+        source = self.source_of(event)
+        if isinstance(source, Client):
+            self.console.operator.authorize(source, f"calibration_{name}")
+            source = source.source
+        self.cal.action(name, source, **kw)
 
     def _guard(self, event, action) -> None:
         """Run a button's action; a refusal is shown to the operator, never raised."""

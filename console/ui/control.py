@@ -87,6 +87,13 @@ class PageControl:
             self._clients[cid] = client
         return client
 
+    def source_of(self, event):
+        """Who sent a viser event, as the command surface takes it: the page's
+        :class:`Client` (checked against the holder when the action runs, and recorded with
+        it), or ``"ui"`` for an event no page sent (``client_id`` None: the server's own)."""
+        cid = getattr(event, "client_id", None)
+        return "ui" if cid is None else self.client_of(cid)
+
     def holder_page(self) -> int | None:
         """The viser client id of the page that holds control (None: an API client, nobody)."""
         h = self.operator.holder

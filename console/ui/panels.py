@@ -158,9 +158,12 @@ class Panels:
         with self.tabs["Plots"]:
             self._build_plots()
         with self.tabs["Calibration"]:
-            self.calibration_tab = CalibrationTab(server, console)
+            self.calibration_tab = CalibrationTab(server, console,
+                                                  source_of=self.control.source_of)
         with self.tabs["Session"]:
-            self.session_tab = SessionTab(server, console)
+            self.session_tab = SessionTab(server, console, source_of=self.control.source_of)
+        if scene is not None:  # the hand gizmo's drags are commands of the page that drags
+            scene.source_of = self.control.source_of
         for key in self.inputs:
             v = _lookup(doc, key)
             self._seen[key] = self._accepted[key] = v

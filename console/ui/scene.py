@@ -32,6 +32,7 @@ import numpy as np
 import viser
 
 from ..frames import matrix_to_quat, perpendiculars
+from ..surface.values import CommandError
 
 #: Force arrows: mm of arrow per N of force (a 1 N push reads as a 4 mm arrow beside a 1 mm
 #: burr; the whole phantom is ≈60 mm).
@@ -229,6 +230,8 @@ class Scene:
         self.server = server
         self.console = console
         self.detail = detail
+        #: event → who sent it (set by the panels to their page control; "ui" until then).
+        self.source_of = lambda event: "ui"
         self.updates_sent = 0
         self.mesh_updates = 0
         self._last_tick = -1
@@ -456,6 +459,10 @@ class Scene:
             self.dragging = False
         p = np.asarray(event.target.position, dtype=np.float64)
         if phase != "start" and np.all(np.isfinite(p)):
+            try:  # only the holder's page pulls the hand (checked when the drag is applied)
+                self.console.operator.authorize(self.source_of(event), "hand")
+            except CommandError:
+                return
             self.console.set_hand_image(p)
 
     def reset_hand(self) -> None:

@@ -21,9 +21,13 @@ class SessionTab:
     ``api_url``: where the REST API is served (reports open from it); set by the server.
     """
 
-    def __init__(self, server: viser.ViserServer, console, api_url: str = "") -> None:
+    def __init__(self, server: viser.ViserServer, console, api_url: str = "",
+                 source_of=None) -> None:
         self.server = server
         self.console = console
+        #: event → who sent it (the page's Client: the command surface checks it is the
+        #: holder when the action runs; default "ui", an in-process caller).
+        self.source_of = source_of or (lambda event: "ui")
         self.api_url = api_url
         self.messages: list[str] = []
         gui = server.gui
@@ -39,34 +43,38 @@ class SessionTab:
         self.subject = gui.add_text("Subject (default: the name)", initial_value="")
         self.notes = gui.add_text("Notes at start", initial_value="")
         self.start_button = gui.add_button("Start recording", color="red", icon="player-record")
-        self.start_button.on_click(lambda e: self._guard(e, self._start))
+        self.start_button.on_click(lambda e: self._guard(e, lambda: self._start(
+            self.source_of(e))))
         self.stop_button = gui.add_button("Stop recording", icon="player-stop")
-        self.stop_button.on_click(lambda e: self._guard(e, self._stop))
+        self.stop_button.on_click(lambda e: self._guard(e, lambda: self._stop(
+            self.source_of(e))))
         self.state_md = gui.add_markdown("")
         self.note = gui.add_text("Note", initial_value="")
         self.note_button = gui.add_button("Add note", icon="note")
-        self.note_button.on_click(lambda e: self._guard(e, self._add_note))
+        self.note_button.on_click(lambda e: self._guard(e, lambda: self._add_note(
+            self.source_of(e))))
         self.report_ids = gui.add_text("Report sessions (ids; empty: the last)",
                                        initial_value="")
         self.report_button = gui.add_button("Make report", icon="report")
-        self.report_button.on_click(lambda e: self._guard(e, self._report))
+        self.report_button.on_click(lambda e: self._guard(e, lambda: self._report(
+            self.source_of(e))))
         self.report_md = gui.add_markdown("")
         self.list_md = gui.add_markdown("")
 
-    def _start(self) -> None:
-        folder = self.console.sessions.start(self.name.value, self.notes.value, "ui",
+    def _start(self, source="ui") -> None:
+        folder = self.console.sessions.start(self.name.value, self.notes.value, source,
                                              subject=self.subject.value)
         self.messages.append(f"recording {folder.name}")
 
-    def _stop(self) -> None:
-        self.console.sessions.stop("ui")
+    def _stop(self, source="ui") -> None:
+        self.console.sessions.stop(source)
         self.messages.append("recording stopped")
 
-    def _add_note(self) -> None:
-        self.console.sessions.note(self.note.value, "ui")
+    def _add_note(self, source="ui") -> None:
+        self.console.sessions.note(self.note.value, source)
         self.note.value = ""
 
-    def _report(self) -> None:
+    def _report(self, source="ui") -> None:
         live = self.console.sessions
         ids = [i.strip() for i in self.report_ids.value.replace(",", " ").split() if i.strip()]
         if not ids:
@@ -74,7 +82,7 @@ class SessionTab:
             if last is None:
                 raise ValueError("no sessions recorded yet")
             ids = [getattr(last, "name", last)]
-        path = live.report(ids)
+        path = live.report(ids, source)
         url = f"{self.api_url}/reports/{path.name}" if self.api_url else str(path)
         self.report_md.content = f"**Report:** [{path.name}]({url})"
 
