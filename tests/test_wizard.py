@@ -319,6 +319,31 @@ def test_sweep_refuses_a_kinematic_model_that_does_not_match_the_robot(tmp_path)
     np.testing.assert_allclose(w.robot.measured_js().position, q0)  # nothing moved
 
 
+@pytest.mark.parametrize("command", ["move_cp", "move_jp"])
+def test_sweep_refuses_joints_it_cannot_plan_from(tmp_path, monkeypatch, command):
+    """A robot whose measured joints are not finite: the sweep fails saying so, whichever
+    command it moves by, and nothing is commanded (a NaN start planned NaN moves, and
+    move_jp's refusal then escaped the step on the UI thread)."""
+    from console.robots.base import JointState
+
+    w = World(tmp_path)
+    motion = dataclasses.replace(FAST, command=command)
+    wiz = w.wizard(steps=("gravity",), settings=WizardSettings(
+        gravity=GravitySweepSettings(motion=motion)))
+    good = w.robot.measured_js()
+    bad = JointState(good.t_s, np.full_like(good.position, np.nan), good.velocity,
+                     good.names)
+    monkeypatch.setattr(w.robot, "measured_js", lambda: bad)
+    sent = []
+    for name in ("move_jp", "move_cp"):
+        monkeypatch.setattr(w.robot, name, lambda *a, _n=name, **k: sent.append(_n))
+    wiz.start()
+    step = w.run(wiz)
+    assert step.state is StepState.FAILED
+    assert any("no valid measured joints" in p for p in step.problems), step.problems
+    assert sent == []
+
+
 def test_hand_eye_with_too_little_diversity_is_refused_then_retried(tmp_path):
     w = World(tmp_path, seed=4)
     small = HandEyePlanSettings(roll_deg=10.0, tilt_deg=10.0, n_roll=3, n_tilt=3,

@@ -79,6 +79,9 @@ class _SweepStep(WizardStep):
         robot = self.wizard.robot
         js = robot.measured_js()
         self._q_start = np.array(js.position, dtype=np.float64)
+        if not np.isfinite(self._q_start).all():  # (a NaN start would plan NaN moves)
+            self._judge({}, ["no valid measured joints to plan from"])
+            return False
         try:
             self._plan_q = self._make_plan(self._q_start)
         except (CalibrationError, ValueError) as exc:
@@ -86,8 +89,8 @@ class _SweepStep(WizardStep):
             return False
         if self.motion.command == "move_cp":
             cp = robot.measured_cp()
-            if not cp.ok or not np.isfinite(self._q_start).all():
-                self._judge({}, ["no valid measured pose and joints to plan from"])
+            if not cp.ok:
+                self._judge({}, ["no valid measured pose to plan from"])
                 return False
             T_model = kin.forward(self._q_start, self.wizard.geometry)
             T_meas = np.array(cp.T)
