@@ -496,3 +496,22 @@ def test_a_recorder_that_fails_does_not_write_complete(tmp_path, monkeypatch):
     assert not s.complete and len(s.samples) == calls[0]
     assert any("recorder stopped on an error (" in p and "No space left" in p
                and f"the {calls[1]} samples it was writing" in p for p in s.problems), s.problems
+
+
+@pytest.mark.parametrize("column, to", [("tick", pa.float64()), ("removed_bone_vox", pa.float64()),
+                                        ("robot_state", pa.binary()),
+                                        ("damaged_bony_labyrinth_vox", pa.int64())])
+def test_a_stream_whose_schema_is_damaged_is_refused(tmp_path, column, to):
+    """The batches' checksums cover their buffers, not the schema message: a schema that
+    gives a known column another type (a flipped bit: int64 ticks read as float64
+    denormals, strings as bytes) is refused naming the column, never read as data."""
+    folder = record_in_batches(tmp_path, seed=5)
+    table, _ = read_samples(folder / "samples.arrows")
+    i = table.schema.get_field_index(column)
+    bad = table.set_column(i, pa.field(column, to), table.column(i).cast(to))
+    with pa.OSFile(str(folder / "samples.arrows"), "wb") as f, \
+            pa.ipc.new_stream(f, bad.schema) as w:
+        w.write_table(bad)
+    with pytest.raises(SessionError, match=rf"samples\.arrows: column '{column}' is .* "
+                                           r"expected .*: the schema is damaged"):
+        load_session(folder)

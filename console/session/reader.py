@@ -58,6 +58,7 @@ def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
             try:
                 reader = pa.ipc.open_stream(f)
                 schema = reader.schema
+                _check_schema(path, schema)
                 index = 0
                 while True:
                     try:
@@ -80,6 +81,41 @@ def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
         schema = sch.schema(anatomies or [])
     table = pa.Table.from_batches(batches, schema=schema)
     return table, info
+
+
+def _expected_type(name: str):
+    """The Arrow type a sample column of this name has (docs/formats.md), None if unknown."""
+    base = _BASE_TYPES.get(name)
+    if base is not None:
+        return base
+    if name.startswith("d_") and name.endswith("_mm"):
+        return pa.float64()
+    if name.startswith("far_"):
+        return pa.bool_()
+    if name.startswith("damaged_") and name.endswith("_vox"):
+        return pa.int32()
+    return None
+
+
+_BASE_TYPES = {c: t for c, t, _, _ in sch.BASE_COLUMNS}
+
+
+def _check_schema(path: Path, schema: pa.Schema) -> None:
+    """Refuse a stream whose schema message gives a known column another type: the batches'
+    checksums cover their buffers, not the schema, so a damaged schema (a flipped bit turns
+    int64 ticks into float64 denormals, strings into bytes) would read as plausible data."""
+    names = schema.names
+    if len(set(names)) != len(names):
+        raise SessionError(f"{path}: the stream's schema repeats a column name: damaged")
+    for col in schema:
+        want = _expected_type(col.name)
+        if want is not None and not col.type.equals(want):
+            raise SessionError(f"{path}: column {col.name!r} is {col.type} in the stream's "
+                               f"schema, expected {want}: the schema is damaged")
+    for need in ("t_s", "tick"):
+        if need not in names:
+            raise SessionError(f"{path}: the stream's schema has no {need!r} column: not a "
+                               "session's samples, or damaged")
 
 
 def _batch_is_good(batch: pa.RecordBatch, metadata, info: dict) -> bool:
