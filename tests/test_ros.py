@@ -303,6 +303,38 @@ def test_units_mm_robot_1mm_reads_1mm(rems):
     assert read == pytest.approx(1.0, abs=1e-6) and truth == pytest.approx(1.0, abs=1e-6)
 
 
+def test_a_non_finite_command_goes_out_as_zero_and_is_counted(rems):
+    """A servo command that is not finite (the loop holds before it would send one) never
+    puts a NaN on the wire: servo_cf goes out as zero (plain compliance), servo_cv as zero
+    (stop), and each is counted in the backend's status, not passed over in silence."""
+    from console.robots.base import OperatingState
+
+    node, backend = rems
+    r = ros1.ros()
+    seen = []
+    sub = r.rospy.Subscriber("/REMS/Research/compliance/servo_cf", r.geometry_msgs.WrenchStamped,
+                             lambda m: seen.append(m), queue_size=100)
+    node.control(gui="enable")
+    try:
+        node.wait_for(lambda s: s["state"] == "ENABLED", 2, "GUI enable")
+        deadline = time.monotonic() + 10
+        while backend.operating_state().state is not OperatingState.ENABLED \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+        before = backend.topic_status()["nonfinite_commands"]
+        backend.servo_cf(np.full(6, np.nan))
+        backend.servo_cv(np.array([np.inf, 0, 0, 0, 0, 0]))
+        deadline = time.monotonic() + 10
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        w = seen[-1].wrench
+        assert [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z] == [0.0] * 6
+        assert backend.topic_status()["nonfinite_commands"] == before + 2
+    finally:
+        node.control(gui="disable")
+        sub.unregister()
+
+
 def test_poses_carry_the_robots_sample_times(rems):
     """Each measured_cp carries its header stamp (the node's wall clock) as its sample time,
     a robot period apart from the next, beside its arrival time (the speed estimate uses
@@ -349,6 +381,41 @@ def test_a_pose_whose_quaternion_is_not_a_rotation_is_invalid(rosmaster):
             backend._on_sp(sample(*q))
             assert backend.measured_cp().ok is valid, q
             assert backend.setpoint_cp().ok is valid, q
+    finally:
+        backend.close()
+
+
+def test_joints_are_read_by_their_names(rosmaster):
+    """measured_js (real ROS messages through the callback, an SI robot in metres): joints
+    named in another order are read by name (the prismatic ones scaled to mm, in the
+    configured order); unknown names make the reading invalid (NaN), never joints taken by
+    position; unnamed joints are taken in the configured order."""
+    from console.robots import ros1
+    from console.robots.rems import REMS_JOINTS, make_rems_backend
+
+    sm = ros1.ros().sensor_msgs
+    backend = make_rems_backend("/NoRobot/Joints", RATE_HZ, "m", start=False)
+    try:
+        def sample(names, position):
+            msg = sm.JointState()
+            msg.header.stamp = ros1.ros().rospy.Time.now()
+            msg.name, msg.position = list(names), list(position)
+            return msg
+
+        truth = np.array([0.01, 0.02, 0.03, 0.4, 0.5])  # m, m, m, rad, rad
+        want = truth * [1000, 1000, 1000, 1, 1]
+        backend._on_js(sample(REMS_JOINTS, truth))
+        np.testing.assert_allclose(backend.measured_js().position, want)
+        order = [4, 3, 0, 2, 1]  # tilt, roll, carriage1, carriage3, carriage2
+        backend._on_js(sample([REMS_JOINTS[i] for i in order], truth[order]))
+        js = backend.measured_js()
+        assert js.valid and js.names == REMS_JOINTS
+        np.testing.assert_allclose(js.position, want)
+        backend._on_js(sample(["a", "b", "c", "d", "e"], truth))
+        js = backend.measured_js()
+        assert not js.valid and np.isnan(js.position).all()
+        backend._on_js(sample([], truth))
+        np.testing.assert_allclose(backend.measured_js().position, want)
     finally:
         backend.close()
 

@@ -271,6 +271,7 @@ class RemsBackend:
         self._sent = {n: 0 for n in ("compliance/servo_cf", "servo_cv", "move_cp", "move_jp",
                                      "state_command")}
         self._suppressed = 0
+        self._nonfinite = 0  # commands not finite, sent as zeros (servo_cf, servo_cv)
         self._closed = False
         t = lambda name: ros1.join_ns(cfg.ns, name)  # noqa: E731
         kw = {"queue_size": 1, "tcp_nodelay": True}
@@ -336,13 +337,23 @@ class RemsBackend:
         now = self.clock()
         self._stats["measured_js"].hit(now)
         n = len(msg.position)
+        pos = np.array(msg.position, dtype=np.float64)
+        vel = np.array(msg.velocity, dtype=np.float64) if len(msg.velocity) == n \
+            else np.full(n, np.nan)
+        names, valid = tuple(msg.name), stamp_ok(msg.header)
+        known = self.config.joint_names
+        if names and names != known[:n]:
+            # Joints are read by name where the robot names them: the units (prismatic ×
+            # scale) and the kinematics go by the configured order.
+            if len(names) == n == len(known) and set(names) == set(known):
+                order = [names.index(j) for j in known]
+                pos, vel, names = pos[order], vel[order], known
+            else:  # joints this console does not know: never read by position
+                pos, vel, valid = np.full(n, np.nan), np.full(n, np.nan), False
         s = np.array([self._scale if (i < len(self.config.prismatic)
                                       and self.config.prismatic[i]) else 1.0
                       for i in range(n)])
-        vel = np.array(msg.velocity) if len(msg.velocity) == n else np.full(n, np.nan)
-        self._js = JointState(now, np.array(msg.position) * s, vel * s,
-                              tuple(msg.name) or self.config.joint_names[:n],
-                              valid=stamp_ok(msg.header))
+        self._js = JointState(now, pos * s, vel * s, names or known[:n], valid=valid)
 
     # ------------------------------------------------------------------ connection
     def connected(self, now: float | None = None) -> bool:
@@ -473,7 +484,8 @@ class RemsBackend:
         w = wrench_robot
         if not (math.isfinite(w[0]) and math.isfinite(w[1]) and math.isfinite(w[2])
                 and math.isfinite(w[3]) and math.isfinite(w[4]) and math.isfinite(w[5])):
-            w = (0.0,) * 6  # never put a NaN on the wire
+            w = (0.0,) * 6  # never put a NaN on the wire (zero: plain compliance), and
+            self._nonfinite += 1  # say so (the loop holds before it would send one)
         m = self._msg_cf
         stamp = self._cf_stamp
         m.header.stamp = stamp if stamp is not None else self._r.rospy.Time.now()
@@ -487,7 +499,8 @@ class RemsBackend:
             return
         v = np.asarray(twist_robot, dtype=np.float64).reshape(6)
         if not np.all(np.isfinite(v)):
-            v = np.zeros(6)
+            v = np.zeros(6)  # (zero: stop)
+            self._nonfinite += 1
         m = self._msg_cv
         m.header.stamp = self._r.rospy.Time.now()
         twist_to_msg(m, v, self._scale)
@@ -531,7 +544,8 @@ class RemsBackend:
     def topic_status(self) -> dict:
         """Per topic: ``{"count", "age_ms", "rate_hz", "stale"}`` for what arrives;
         ``{"sent"}`` for what the console publishes; plus ``connected``, ``state``,
-        ``suppressed`` (commands not sent because the robot was not ENABLED), ``notice``,
+        ``suppressed`` (commands not sent because the robot was not ENABLED),
+        ``nonfinite_commands`` (servo commands that were not finite, sent as zeros), ``notice``,
         ``units``, ``ns`` — what the console shows."""
         now = self.clock()
         # operating_state is published on change (plus a heartbeat on some robots) and the
@@ -542,7 +556,8 @@ class RemsBackend:
         for n, c in self._sent.items():
             out[n] = {"sent": c}
         out.update(connected=self.connected(now), state=self._state_now(now)[0].value,
-                   suppressed=self._suppressed, notice=self.notice, units=self.config.units,
+                   suppressed=self._suppressed, nonfinite_commands=self._nonfinite,
+                   notice=self.notice, units=self.config.units,
                    ns=self.config.ns)
         return out
 
