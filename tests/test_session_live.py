@@ -26,6 +26,11 @@ def ticks(console, n):
 def test_record_note_and_stop_through_the_api(console):
     client = controlling_client(console)
     assert client.get("/api/session").json()["recording"] is False
+    for body, field in (({"name": ["a"]}, "name"), ({"name": "x", "subject": 5}, "subject"),
+                        ({"name": "x", "notes": {"a": 1}}, "notes")):  # not texts: refused
+        r = client.post("/api/session/start", json=body)
+        assert r.status_code == 422 and r.json()["detail"].startswith(field), r.text
+    assert client.get("/api/session").json()["recording"] is False
     r = client.post("/api/session/start", json={"name": "bench-1", "notes": "phantom, VF on"})
     assert r.status_code == 200, r.text
     assert client.post("/api/session/start", json={"name": "again"}).status_code == 422

@@ -391,6 +391,33 @@ def test_reader_errors_name_the_folder(tmp_path):
         load_session(root / "20260101-000001-a")
 
 
+def test_a_session_of_another_format_or_a_wrong_nearest_index_is_refused(tmp_path):
+    """meta.json of another format, or of a newer format version than this reader knows,
+    is refused naming the field; a nearest_index beyond the session's anatomies is refused
+    naming the file (it raised IndexError)."""
+    folder = record_in_batches(tmp_path, seed=6, n=300)
+    meta_path = folder / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    for key, value, match in (("format", "other-thing", r"format 'other-thing' is not"),
+                              ("format_version", 99, r"format_version 99: this reader reads"),
+                              ("format_version", "2", r"format_version 2: this reader")):
+        meta_path.write_text(json.dumps({**meta, key: value}))
+        with pytest.raises(SessionError, match=match):
+            load_session(folder)
+    meta_path.write_text(json.dumps(meta))
+    load_session(folder)
+    table, _ = read_samples(folder / "samples.arrows")
+    i = table.schema.get_field_index("nearest_index")
+    idx = table.column(i).to_numpy().copy()
+    idx[3] = len(NAMES) + 4
+    bad = table.set_column(i, table.schema.field(i), pa.array(idx, table.schema.field(i).type))
+    with pa.OSFile(str(folder / "samples.arrows"), "wb") as f, \
+            pa.ipc.new_stream(f, bad.schema) as w:
+        w.write_table(bad)
+    with pytest.raises(SessionError, match=rf"samples\.arrows: nearest_index {len(NAMES) + 4}"):
+        load_session(folder)
+
+
 def test_sink_errors_never_reach_the_loop(phantom):
     from console.rigs import sim_rig
 

@@ -417,9 +417,13 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         report's per-subject rows; default: the name) and ``notes``). A bad name: 422 with
         the reason; a read-only sessions folder: 409; a full one: 507."""
         doc = doc if isinstance(doc, dict) else {}
-        folder = session_call(sessions().start, str(doc.get("name", "session")),
-                              str(doc.get("notes", "")), client,
-                              str(doc["subject"]) if doc.get("subject") else None)
+        for key in ("name", "notes", "subject"):
+            if key in doc and not (isinstance(doc[key], str)
+                                   or (key == "subject" and doc[key] is None)):
+                raise HTTPException(status_code=422, detail=f"{key}: expected a text, got "
+                                    f"{str(doc[key])[:40]}")
+        folder = session_call(sessions().start, doc.get("name", "session"),
+                              doc.get("notes", ""), client, doc.get("subject") or None)
         return {"folder": str(folder), **sessions().status()}
 
     @app.post("/api/session/stop")

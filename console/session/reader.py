@@ -30,7 +30,15 @@ import pyarrow as pa
 
 from ..jsonsafe import finite_number
 from . import schema as sch
-from .recorder import EVENTS_FILE, META_FILE, SAMPLES_FILE, SessionError, sessions_dir
+from .recorder import (
+    EVENTS_FILE,
+    FORMAT,
+    FORMAT_VERSION,
+    META_FILE,
+    SAMPLES_FILE,
+    SessionError,
+    sessions_dir,
+)
 
 
 def read_samples(path: Path, anatomies=None) -> tuple[pa.Table, dict]:
@@ -217,6 +225,13 @@ def check_meta(meta, meta_path: Path) -> None:
     a list of names, anatomy columns that are not a table."""
     if not isinstance(meta, dict):
         raise SessionError(f"{meta_path}: not a JSON object (a {type(meta).__name__})")
+    fmt, version = meta.get("format"), meta.get("format_version")
+    if fmt is not None and fmt != FORMAT:
+        raise SessionError(f"{meta_path}: format {str(fmt)[:40]!r} is not {FORMAT!r}")
+    if version is not None and not (isinstance(version, int) and not isinstance(version, bool)
+                                    and 1 <= version <= FORMAT_VERSION):
+        raise SessionError(f"{meta_path}: format_version {str(version)[:40]}: this reader "
+                           f"reads 1..{FORMAT_VERSION} (a newer console wrote it?)")
     for key in ("dt_s", "rate_hz"):
         v = meta.get(key)
         if v is not None and not ((x := finite_number(v)) is not None and x > 0):
@@ -272,6 +287,9 @@ def load_session(path) -> Session:
     if "nearest_index" in samples:
         names = np.array(list(anatomies) + [None], dtype=object)
         idx = samples["nearest_index"].to_numpy().astype(np.int64)
+        if len(idx) and int(idx.max()) >= len(anatomies):
+            raise SessionError(f"{path / SAMPLES_FILE}: nearest_index {int(idx.max())} but "
+                               f"the session has {len(anatomies)} anatomies")
         samples["nearest"] = pd.Series(names[np.where(idx < 0, len(anatomies), idx)],
                                        index=samples.index, dtype=object)
     ev, einfo = read_events(path / EVENTS_FILE)
