@@ -361,6 +361,18 @@ def test_layer_out_of_range_is_refused(slicer_copy):
         read_nrrd_segmentation(slicer_copy)
 
 
+def test_missing_layer_in_a_multi_layer_file_is_refused(shared_data, tmp_path):
+    """A real two-layer Slicer file whose overlapping segment lost its SegmentN_Layer: its
+    layer cannot be guessed (it was taken as layer 0, where another segment has its label
+    value: a silent wrong geometry): refused naming the segment and the field."""
+    dst = tmp_path / "o.seg.nrrd"
+    shutil.copy(seg_path(shared_data, "slicerio/SegmentationOverlapping.seg.nrrd"), dst)
+    _rewrite_header(dst, b"Segment7_Layer:=1\n", b"")
+    with pytest.raises(SegmentationError, match=r"o\.seg\.nrrd: Segment7 \('overlapping "
+                                                r"sphere'\) has no Segment7_Layer in a file of 2"):
+        read_nrrd_segmentation(dst)
+
+
 def test_wrong_dimension_is_refused(tmp_path):
     nrrd.write(str(tmp_path / "flat.nrrd"), np.zeros((4, 4), np.uint8))
     with pytest.raises(SegmentationError, match="flat.nrrd.*2-D"):

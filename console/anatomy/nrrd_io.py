@@ -451,6 +451,10 @@ def _slicer_segmentation(path: Path, data: np.ndarray, header: dict,
                     f"{len(meta)} segments: its voxels cannot be told from those of "
                     f"{', '.join(repr(n) for n in named)}")
             label = _ints(path, f"{field}_LabelValue", m.get("LabelValue", "1"), 1)[0]
+            if "Layer" not in m and n_layers > 1:  # which layer holds it cannot be guessed
+                raise SegmentationError(
+                    f"{path}: {field} ({name!r}) has no {field}_Layer in a file of "
+                    f"{n_layers} layers: its voxels cannot be found")
             layer = _ints(path, f"{field}_Layer", m.get("Layer", "0"), 1)[0]
         else:
             label, layer = 1, index  # one segment per list index, any non-zero voxel
