@@ -373,6 +373,24 @@ def test_missing_layer_in_a_multi_layer_file_is_refused(shared_data, tmp_path):
         read_nrrd_segmentation(dst)
 
 
+def test_a_label_map_without_an_origin_says_so(tmp_path):
+    """A label map with no 'space origin' is placed at (0, 0, 0), and the reader says so (a
+    file cropped from a scan would otherwise sit shifted, silently); with one it says
+    nothing about it."""
+    lab = np.zeros((4, 5, 6), np.uint8)
+    lab[1:3, 1:4, 2:5] = 1
+    for with_origin in (False, True):
+        header = {"space": "left-posterior-superior", "space directions": np.eye(3) * 0.5}
+        if with_origin:
+            header["space origin"] = np.array([1.0, 2.0, 3.0])
+        path = tmp_path / f"o{int(with_origin)}.nrrd"
+        nrrd.write(str(path), lab, header)
+        seg = read_nrrd_segmentation(path)
+        said = [w for w in seg.warnings if "no 'space origin'" in w]
+        assert bool(said) is not with_origin, seg.warnings
+        np.testing.assert_allclose(seg.T_image_ijk[:3, 3], [1, 2, 3] if with_origin else 0)
+
+
 def test_wrong_dimension_is_refused(tmp_path):
     nrrd.write(str(tmp_path / "flat.nrrd"), np.zeros((4, 4), np.uint8))
     with pytest.raises(SegmentationError, match="flat.nrrd.*2-D"):

@@ -73,6 +73,10 @@ def read_nrrd_segmentation(path: str | Path, labels: LabelTable | None = None) -
                 "anatomies, none drillable bone; give its table (--labels CSV)")
     if "assumed" in seg.source_space:
         warnings.append(f"{path}: {seg.source_space}")
+    if "space origin" not in header:  # (NRRD's default; Slicer writes one)
+        warnings.append(f"{path}: no 'space origin': voxel 0 is placed at the image origin "
+                        "(0, 0, 0); if the file was cropped from a scan, its anatomy is "
+                        "shifted by the crop's offset")
     seg.warnings[:0] = warnings
     return seg.drop_empty()
 
