@@ -69,6 +69,25 @@ def test_table_ii_leaves_out_the_faulted_trial_and_groups_by_subject(recorded):
     assert any(e["kind"] == "fault" and "saturated" in str(e.get("message")) for e in tl)
 
 
+def test_a_trial_whose_fixture_was_toggled_is_in_neither_column(recorded):
+    """The fixture is judged per tick, not by the start parameters: a trial that switched it
+    off halfway (its samples' vf_on) is neither a with- nor a without-fixture trial; the
+    comparison counts it apart and the report says how long it was on."""
+    _, codes = recorded
+    off, on, toggled = (load_session(codes[k + "_doc"]["session"]) for k in ("off", "on", "on"))
+    half = len(toggled.samples) // 2
+    toggled.samples.loc[toggled.samples.index[half:], "vf_on"] = False
+    metrics = [session_metrics(s) for s in (off, on, toggled)]
+    assert metrics[1]["vf_on"] and metrics[1]["vf_on_fraction"] == 1.0
+    assert not metrics[2]["vf_on"]
+    assert metrics[2]["vf_on_fraction"] == pytest.approx(half / len(toggled.samples))
+    row = comparison_table(metrics)[0]
+    assert (row["n_without"], row["n_with"], row["mixed"]) == (1, 1, 1)
+    assert row["drilled_with_mm3"] == pytest.approx(metrics[1]["drilled_mm3"])
+    html = render_report([toggled], with_figures=False)
+    assert f"on for {half / len(toggled.samples):.0%} of the ticks (toggled" in html
+
+
 def test_duration_comes_from_the_time_column(recorded):
     _, codes = recorded
     s = load_session(codes["on_doc"]["session"])

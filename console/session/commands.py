@@ -85,7 +85,7 @@ def cmd_list(args) -> int:
 
 
 def cmd_show(args) -> int:
-    from .report import session_metrics
+    from .report import session_metrics, vf_words
 
     s = load_session(resolve(args.id, args.sessions_dir))
     m = session_metrics(s)
@@ -100,7 +100,7 @@ def cmd_show(args) -> int:
     for p in s.problems:
         print(f"  warning: {p}")
     print(f"start {m['start_time']}, duration {m['duration_s']:.3f} s, {m['samples']} samples, "
-          f"{len(s.events)} events, fixture {'on' if m['vf_on'] else 'off'}")
+          f"{len(s.events)} events, fixture {vf_words(m)}")
     print(f"drilled {m['drilled_mm3']:.3f} mm3")
     print(f"{'anatomy':<28}{'damage mm3':>11}{'min d mm':>10}{'t<tau0 s':>10}{'t<tauf s':>10}")
     for a in s.anatomies:

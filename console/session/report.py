@@ -99,12 +99,16 @@ def session_metrics(s: Session) -> dict:
     timeline = _timeline(s)
     trial = meta.get("trial", {})
     params = meta.get("params", {})
+    # The fixture per tick (the operator may toggle it during a trial), not only at the start.
+    vf_start = bool(params.get("vf_on", trial.get("vf_on", False)))
+    vf_fraction = (float(S["vf_on"].to_numpy(dtype=bool).mean()) if n and "vf_on" in S
+                   else float(vf_start))
     return jsonable({
         "id": s.id, "name": meta.get("name"), "subject": meta.get("subject")
         or meta.get("anatomy", {}).get("source"),
         "start_time": meta.get("start_time"), "complete": s.complete,
         "truncated": s.truncated, "gaps": s.gaps,
-        "vf_on": bool(params.get("vf_on", trial.get("vf_on", False))),
+        "vf_on": vf_fraction == 1.0, "vf_on_fraction": vf_fraction,
         "scenario": trial.get("scenario"), "target": trial.get("target"),
         "burr_radius_mm": params.get("burr_radius_mm"),
         "samples": n, "duration_s": _duration_s(S, dt),
@@ -164,16 +168,28 @@ def _timeline(s: Session) -> list[dict]:
                                            else math.inf))
 
 
+def vf_words(m: dict) -> str:
+    """"on", "off", or how much of the trial it was on (then it is in neither column)."""
+    f = m.get("vf_on_fraction", float(m["vf_on"]))
+    if f in (0.0, 1.0):
+        return "on" if f == 1.0 else "off"
+    return f"on for {f:.0%} of the ticks (toggled: left out of the comparison)"
+
+
 def comparison_table(metrics: list[dict]) -> list[dict]:
     """Table II of the paper: per subject, damage and drilled volume without / with the
     fixture (mean over that subject's trials of each kind; ``n_*`` trials counted). A trial
     with a latched fault is not averaged (its fixture was holding the robot, not guiding the
-    surgeon): it is counted in ``faulted_without`` / ``faulted_with``."""
+    surgeon): it is counted in ``faulted_without`` / ``faulted_with``. A trial whose fixture
+    was on for only part of its ticks belongs to neither column: it is counted in ``mixed``."""
     rows: dict[str, dict] = {}
     for m in metrics:
         subject = m["subject"] or "?"
         r = rows.setdefault(subject, {"subject": subject, "_off": [], "_on": [],
-                                      "faulted_without": 0, "faulted_with": 0})
+                                      "faulted_without": 0, "faulted_with": 0, "mixed": 0})
+        if 0.0 < m.get("vf_on_fraction", float(m["vf_on"])) < 1.0:
+            r["mixed"] += 1
+            continue
         if m["faults"]:
             r["faulted_with" if m["vf_on"] else "faulted_without"] += 1
             continue
@@ -189,7 +205,7 @@ def comparison_table(metrics: list[dict]) -> list[dict]:
                     "drilled_with_mm3": mean(r["_on"], "drilled_mm3"),
                     "n_without": len(r["_off"]), "n_with": len(r["_on"]),
                     "faulted_without": r["faulted_without"],
-                    "faulted_with": r["faulted_with"]})
+                    "faulted_with": r["faulted_with"], "mixed": r["mixed"]})
     return out
 
 
@@ -379,7 +395,7 @@ def trial_html(s: Session, m: dict, figs: dict[str, str]) -> str:
 <table class=summary>
 <tr><th>subject</th><td class=l>{html.escape(str(m['subject']))}</td></tr>
 <tr><th>scenario / target</th><td class=l>{_f(m['scenario'])} / {_f(m['target'])}</td></tr>
-<tr><th>virtual fixture</th><td class=l>{'on' if m['vf_on'] else 'off'}</td></tr>
+<tr><th>virtual fixture</th><td class=l>{vf_words(m)}</td></tr>
 <tr><th>burr radius (mm)</th><td>{_f(m['burr_radius_mm'], 2)}</td></tr>
 <tr><th>start</th><td class=l>{_f(m['start_time'])}</td></tr>
 <tr><th>duration (s)</th><td class=duration>{_f(m['duration_s'])}</td></tr>
@@ -411,7 +427,7 @@ def render_report(sessions: list[Session], with_figures: bool = True) -> str:
         f"<tr><td>{html.escape(r['subject'])}</td><td>{_f(r['damage_without_mm3'])}</td>"
         f"<td>{_f(r['damage_with_mm3'])}</td><td>{_f(r['drilled_without_mm3'])}</td>"
         f"<td>{_f(r['drilled_with_mm3'])}</td><td>{r['n_without']} / {r['n_with']}</td>"
-        f"<td>{r['faulted_without']} / {r['faulted_with']}</td></tr>"
+        f"<td>{r['faulted_without']} / {r['faulted_with']}</td><td>{r['mixed']}</td></tr>"
         for r in table)
     body = "".join(trial_html(s, m, figures(s, m) if with_figures else {})
                    for s, m in zip(sessions, metrics, strict=True))
@@ -428,7 +444,8 @@ d &lt; τ0 (d &lt; τf).</p>
 <h2>Comparison (Table II form)</h2>
 <table class=table-ii>
 <tr><th rowspan=2>subject</th><th colspan=2>damage (mm³)</th><th colspan=2>drilled volume (mm³)
-</th><th rowspan=2>trials w/o / w/</th><th rowspan=2>left out, fault latched w/o / w/</th></tr>
+</th><th rowspan=2>trials w/o / w/</th><th rowspan=2>left out, fault latched w/o / w/</th>
+<th rowspan=2>left out, fixture toggled</th></tr>
 <tr><th>w/o fixture</th><th>w/ fixture</th><th>w/o fixture</th><th>w/ fixture</th></tr>
 {rows}
 </table>
