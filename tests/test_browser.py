@@ -221,10 +221,16 @@ def test_estop_works_from_a_page_opened_by_another_name_of_the_console(
     """The console on 127.0.0.1 opened as http://localhost:PORT (a name it answers to): its
     E-STOP form posts to the API under the name the page was loaded from (a post to
     127.0.0.1 from a localhost page is cross-site, which the API refuses), so it engages
-    the e-stop. (It posted to the address the console was bound to, and was refused.)"""
+    the e-stop; a report link of its Session tab opens the same way. (Both went to the
+    address the console was bound to, and were refused.)"""
     _reset_safety(console_process, page)
     url = console_process.viewer_url
     assert "127.0.0.1" in url
+    # A short recording to make a report of (its link must open from this page too).
+    assert console_process.send("POST", "/api/session/start", {"name": "link"})[0] == 200
+    assert wait_until(lambda: (console_process.get("/api/session").get("samples") or 0) > 0,
+                      page=page)
+    assert console_process.send("POST", "/api/session/stop", {})[0] == 200
     other = open_console(browser, url.replace("127.0.0.1", "localhost"))
     try:
         assert not console_process.get("/api/status")["estop"]
@@ -232,6 +238,20 @@ def test_estop_works_from_a_page_opened_by_another_name_of_the_console(
         assert wait_until(lambda: console_process.get("/api/status")["estop"], page=other), \
             other.evaluate("() => document.querySelector('form[target=vfconsole-estop]')"
                            ".action")
+        take_control(other)
+        press(other.get_by_role("tab", name="Session"))
+        press(other.get_by_role("button", name="Make report", exact=True))
+        link = other.locator("a[href*='/reports/']")
+        assert wait_until(lambda: link.count() > 0, page=other), other.inner_text("body")[-800:]
+        with other.context.expect_page(timeout=BROWSER_STEP_S * 1000) as opened:
+            press(link.first)
+        report = opened.value
+        try:
+            report.wait_for_load_state(timeout=BROWSER_STEP_S * 1000)
+            assert report.url.startswith("http://localhost:"), report.url
+            assert "vfconsole trial report" in report.content()
+        finally:
+            report.close()
     finally:
         other.close()
     _reset_safety(console_process, page)

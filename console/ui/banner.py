@@ -82,6 +82,16 @@ def banner_html(state_text: str, color: str, seq: int, state_time_s: float | Non
             f"{live}{stale}</div>{extra}")
 
 
+def same_host_js(api_url: str, path: str) -> str:
+    """A JavaScript expression: ``path`` on the port of ``api_url`` under the host name the
+    page was loaded from (``location``), for a form or link of the page to the API: the
+    console answers to several names, and a request from a page loaded under one name to
+    another is cross-site, which the API refuses."""
+    u = urlsplit(api_url)
+    port = u.port or (443 if u.scheme == "https" else 80)
+    return f"location.protocol+'//'+location.hostname+':{int(port)}{path}'"
+
+
 def estop_html(api_url: str) -> str:
     """The E-STOP: a form POSTing to ``{api_url}/api/estop`` into a hidden frame, fixed at
     the window's bottom left (independent of the websocket; see the module docstring).
@@ -92,11 +102,8 @@ def estop_html(api_url: str) -> str:
     loaded under one name to another is cross-site, which the API refuses (and a page
     opened from another machine must not post to its own ``localhost``). ``api_url`` is the
     action where the page runs no script at all."""
-    u = urlsplit(api_url)
-    port = u.port or (443 if u.scheme == "https" else 80)
     action = _e(f"{api_url.rstrip('/')}/api/estop")
-    retarget = _e(f"this.action=location.protocol+'//'+location.hostname+':{int(port)}"
-                  "/api/estop'")
+    retarget = _e(f"this.action={same_host_js(api_url, '/api/estop')}")
     return (f"{_INERT_CSS}<form method=post action='{action}' target=vfconsole-estop "
             f"onsubmit=\"{retarget}\" "
             "style='position:fixed;left:12px;bottom:12px;z-index:2147483647;margin:0'>"

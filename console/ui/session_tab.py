@@ -7,9 +7,12 @@ in a replay, :meth:`ReplayConsole.control` — the same objects the REST API cal
 
 from __future__ import annotations
 
+import html
+
 import viser
 
 from ..surface.values import CommandError
+from .banner import same_host_js
 from .notify import notify_refusal
 
 SPEEDS = ("0.25", "0.5", "1", "2", "4", "8", "16")
@@ -58,7 +61,7 @@ class SessionTab:
         self.report_button = gui.add_button("Make report", icon="report")
         self.report_button.on_click(lambda e: self._guard(e, lambda: self._report(
             self.source_of(e))))
-        self.report_md = gui.add_markdown("")
+        self.report_md = gui.add_html("")
         self.list_md = gui.add_markdown("")
 
     def _start(self, source="ui") -> None:
@@ -83,8 +86,16 @@ class SessionTab:
                 raise ValueError("no sessions recorded yet")
             ids = [getattr(last, "name", last)]
         path = live.report(ids, source)
-        url = f"{self.api_url}/reports/{path.name}" if self.api_url else str(path)
-        self.report_md.content = f"**Report:** [{path.name}]({url})"
+        name = html.escape(path.name, quote=True)
+        if not self.api_url:
+            self.report_md.content = f"<b>Report:</b> {html.escape(str(path))}"
+            return
+        # Opened on the API under the page's own host name (banner.same_host_js).
+        js = html.escape(f"this.href={same_host_js(self.api_url, '/reports/' + path.name)}",
+                         quote=True)
+        self.report_md.content = (
+            f"<b>Report:</b> <a href='{html.escape(self.api_url, quote=True)}/reports/{name}' "
+            f"target=_blank rel=noopener onclick=\"{js}\">{name}</a>")
 
     # ------------------------------------------------------------------ replay
     def _build_player(self, gui) -> None:
