@@ -322,14 +322,19 @@ def test_a_non_finite_command_goes_out_as_zero_and_is_counted(rems):
                 and time.monotonic() < deadline:
             time.sleep(0.01)
         before = backend.topic_status()["nonfinite_commands"]
-        backend.servo_cf(np.full(6, np.nan))
-        backend.servo_cv(np.array([np.inf, 0, 0, 0, 0, 0]))
-        deadline = time.monotonic() + 10
+        # Sent until the test's subscriber has its connection (a message published before
+        # a new subscriber is connected is not delivered to it).
+        sent = 0
+        deadline = time.monotonic() + 30
         while not seen and time.monotonic() < deadline:
-            time.sleep(0.01)
+            backend.servo_cf(np.full(6, np.nan))
+            sent += 1
+            time.sleep(0.05)
+        assert seen, f"no servo_cf received in 30 s ({sent} sent)"
         w = seen[-1].wrench
         assert [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z] == [0.0] * 6
-        assert backend.topic_status()["nonfinite_commands"] == before + 2
+        backend.servo_cv(np.array([np.inf, 0, 0, 0, 0, 0]))
+        assert backend.topic_status()["nonfinite_commands"] == before + sent + 1
     finally:
         node.control(gui="disable")
         sub.unregister()

@@ -30,7 +30,7 @@ from api_helpers import enabled_console
 from api_helpers import operator_client as _controlling
 from fastapi.testclient import TestClient
 from viser import _messages as vmsg
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import InvalidMessage, InvalidStatus
 from websockets.sync.client import connect
 
 from console.api import make_api
@@ -302,9 +302,21 @@ def test_tls_serves_https_and_wss(tmp_path):
                                           {"Accept": "text/html"}, tls=tls)
         assert status == 303 and "Secure" in headers["set-cookie"]
         jar = headers["set-cookie"].split(";", 1)[0]
-        ws = connect(f"wss://{ip}:{proc.port}", origin=f"https://{ip}:{proc.port}",
-                     subprotocols=SUBPROTOCOL, open_timeout=30, ssl=tls,
-                     additional_headers={"Cookie": jar})
+        # A console that has just started may still be loading its kernels (numba holds the
+        # GIL while it does): a websocket opening handshake that the server timed out is
+        # tried again, up to a generous deadline; what is tested is that wss works at all.
+        deadline, tries = time.monotonic() + 120.0, []
+        while True:
+            try:
+                ws = connect(f"wss://{ip}:{proc.port}", origin=f"https://{ip}:{proc.port}",
+                             subprotocols=SUBPROTOCOL, open_timeout=30, ssl=tls,
+                             additional_headers={"Cookie": jar})
+                break
+            except (InvalidMessage, TimeoutError, ConnectionError, EOFError) as exc:
+                tries.append(repr(exc))
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"no wss handshake in 120 s: {tries}") from exc
+                time.sleep(1.0)
         ws.close()
         assert http_request(ip, proc.api_port, "GET", "/api/status",
                             {"Authorization": f"Bearer {TOKEN}"}, tls=tls)[0] == 200
