@@ -352,10 +352,14 @@ def test_poses_carry_the_robots_sample_times(rems):
         if not times or p.t_s != times[-1][0]:
             times.append((p.t_s, p.sample_t_s))
         time.sleep(0.001)
-    samples = np.array(times)[:, 1]
+    arrived, samples = np.array(times)[:, 0], np.array(times)[:, 1]
     assert len(times) == 20 and abs(samples[-1] - time.time()) < 1.0
     steps = np.diff(samples) / (1.0 / RATE_HZ)  # in robot periods (some poses not seen)
-    assert np.all(steps > 0.5) and 0.8 < np.median(steps) < 3.0, steps
+    # Each a new sample, about a period after the last (a node that stalled for a moment
+    # publishes the samples it owes close together: 2.1, 0.3, 0.6 periods), and over the
+    # window the stamps advance as the arrivals do.
+    assert np.all(steps > 0.0) and 0.8 < np.median(steps) < 3.0, steps
+    assert abs((samples[-1] - samples[0]) - (arrived[-1] - arrived[0])) < 0.05, times
 
 
 def test_a_pose_whose_quaternion_is_not_a_rotation_is_invalid(rosmaster):
