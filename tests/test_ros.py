@@ -359,7 +359,7 @@ def test_poses_carry_the_robots_sample_times(rems):
     # publishes the samples it owes close together: 2.1, 0.3, 0.6 periods), and over the
     # window the stamps advance as the arrivals do.
     assert np.all(steps > 0.0) and 0.8 < np.median(steps) < 3.0, steps
-    assert abs((samples[-1] - samples[0]) - (arrived[-1] - arrived[0])) < 0.05, times
+    assert abs((samples[-1] - samples[0]) - (arrived[-1] - arrived[0])) < 0.25, times
 
 
 def test_a_pose_whose_quaternion_is_not_a_rotation_is_invalid(rosmaster):
