@@ -244,7 +244,9 @@ def test_fixture_holds_off_the_anatomy_with_the_calibrated_geometry(full):
     assert worst_err <= 0.3 and true_min > 0.0 and true_min >= tau0 - 0.5
 
 
-def test_estop_during_a_sweep_stops_the_robot_and_aborts_it(phantom, tmp_path):
+def _sweeping(phantom, tmp_path):
+    """A console whose operator (an API client in control) has started the gravity sweep,
+    the robot moving: (console, client)."""
     c = make_console(phantom, tmp_path)
     client = _operator_client(c)
     post(client, "start")
@@ -253,6 +255,11 @@ def test_estop_during_a_sweep_stops_the_robot_and_aborts_it(phantom, tmp_path):
         if c.backend.operating_state().is_busy:
             break
     assert c.backend.operating_state().is_busy and c.loop.calibration_motion
+    return c, client
+
+
+def test_estop_during_a_sweep_stops_the_robot_and_aborts_it(phantom, tmp_path):
+    c, client = _sweeping(phantom, tmp_path)
     q_before = c.backend.measured_js().position.copy()
     c.estop("api")
     c.loop.tick()  # the very next tick stops the robot
@@ -281,14 +288,7 @@ def test_a_change_of_holder_stops_a_sweep(phantom, tmp_path, change):
     was, calibration motion ends and the step is refused saying why."""
     from fastapi.testclient import TestClient
 
-    c = make_console(phantom, tmp_path)
-    client = _operator_client(c)
-    post(client, "start")
-    for _ in range(100):
-        ui_tick(c)
-        if c.backend.operating_state().is_busy:
-            break
-    assert c.backend.operating_state().is_busy and c.loop.calibration_motion
+    c, client = _sweeping(phantom, tmp_path)
     if change == "taken":
         other = TestClient(client.app, headers={"Content-Type": "application/json",
                                                 "X-Client-Id": "second"})

@@ -96,9 +96,10 @@ class ReadCache:
     """JSON bodies of reads, encoded at most once per ``max_age_s`` and shared: concurrent
     requests for a stale entry wait for one computation instead of each doing it.
 
-    :meth:`clear` (before a command runs and again after it answered) starts a new
-    generation: a body computed in an older one (a read that raced the command) is never
-    served again, so no read after a command's answer shows the state from before it."""
+    :meth:`clear` (after every command, before its answer is sent: ``make_api``'s
+    middleware) starts a new generation: a body computed in an older one (also a read that
+    raced the command) is never served again, so no read after a command's answer shows the
+    state from before it."""
 
     def __init__(self, max_age_s: float) -> None:
         self.max_age_s = float(max_age_s)
@@ -195,7 +196,7 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
     async def clear_after_changes(request: Request, call_next):
         response = await call_next(request)
         if request.method not in ("GET", "HEAD", "OPTIONS"):
-            cache.clear()  # (also before: each command clears first) a read that raced it
+            cache.clear()  # before the answer reaches the client (see ReadCache)
         return response
 
     def refused(exc: CommandError) -> HTTPException:
@@ -209,7 +210,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
             raise refused(exc) from None
 
     def command(fn, client: Client) -> dict:
-        cache.clear()
         try:
             fn(client)
         except CommandError as exc:
@@ -233,7 +233,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         """Take control (``{"confirm": true}``): the holder, a page or another client,
         becomes an observer; Enable is released (the robot holds, no fault)."""
         confirm = doc.get("confirm") if isinstance(doc, dict) else None
-        cache.clear()
         try:
             operator.take(client, confirm)
         except CommandError as exc:
@@ -243,7 +242,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
     @app.post("/api/control/release")
     def post_control_release(client: ClientDep) -> dict:
         """Give control up (nobody holds it then; the robot holds)."""
-        cache.clear()
         operator.release(client)
         return operator.doc(client)
 
@@ -263,7 +261,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         """Change parameters (partial document, same schema as GET). Validated as a whole:
         a bad value changes nothing and answers 422 naming the field. Only the fields given
         change: a concurrent change of another field is kept."""
-        cache.clear()
         try:
             return console.update_params(doc, source=client)
         except CommandError as exc:
@@ -350,7 +347,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
             raise HTTPException(status_code=404, detail=f"no calibration action {action!r}; "
                                 f"valid: {', '.join(ACTIONS)}")
         authorize(client, f"calibration_{action}")
-        cache.clear()
         doc = doc if isinstance(doc, dict) else {}
         kw = {k: doc[k] for k in ("reason", "step") if k in doc}
         if "settings" in doc:
@@ -393,7 +389,6 @@ def make_api(console: Console, *, policy: AccessPolicy | None = None,
         from ..session import SessionError
         from ..surface.recording import StorageError
 
-        cache.clear()
         try:
             return fn(*args)
         except NotInControl as exc:

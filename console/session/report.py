@@ -170,7 +170,7 @@ def _timeline(s: Session) -> list[dict]:
 
 def vf_words(m: dict) -> str:
     """"on", "off", or how much of the trial it was on (then it is in neither column)."""
-    f = m.get("vf_on_fraction", float(m["vf_on"]))
+    f = m["vf_on_fraction"]
     if f in (0.0, 1.0):
         return "on" if f == 1.0 else "off"
     return f"on for {f:.0%} of the ticks (toggled: left out of the comparison)"
@@ -187,7 +187,7 @@ def comparison_table(metrics: list[dict]) -> list[dict]:
         subject = m["subject"] or "?"
         r = rows.setdefault(subject, {"subject": subject, "_off": [], "_on": [],
                                       "faulted_without": 0, "faulted_with": 0, "mixed": 0})
-        if 0.0 < m.get("vf_on_fraction", float(m["vf_on"])) < 1.0:
+        if 0.0 < m["vf_on_fraction"] < 1.0:
             r["mixed"] += 1
             continue
         if m["faults"]:

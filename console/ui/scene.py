@@ -32,7 +32,7 @@ import numpy as np
 import viser
 
 from ..frames import matrix_to_quat, perpendiculars
-from ..surface.values import CommandError
+from ..surface.access import Client
 
 #: Force arrows: mm of arrow per N of force (a 1 N push reads as a 4 mm arrow beside a 1 mm
 #: burr; the whole phantom is ≈60 mm).
@@ -459,9 +459,10 @@ class Scene:
             self.dragging = False
         p = np.asarray(event.target.position, dtype=np.float64)
         if phase != "start" and np.all(np.isfinite(p)):
-            try:  # only the holder's page pulls the hand (checked when the drag is applied)
-                self.console.operator.authorize(self.source_of(event), "hand")
-            except CommandError:
+            # Only the holder's page pulls the hand, checked when the drag is applied (not
+            # recorded per update: a drag sends tens a second).
+            source = self.source_of(event)
+            if isinstance(source, Client) and not self.console.operator.holds(source):
                 return
             self.console.set_hand_image(p)
 

@@ -57,7 +57,7 @@ def replace_settings(current, changes, where: str):
             out[name] = tuple(v)
         elif isinstance(old, tuple):  # a range (lo, hi) of floats
             ok = (isinstance(v, list | tuple) and len(v) == len(old)
-                  and all(_is_real(x) for x in v))
+                  and all(finite_number(x) is not None for x in v))
             if ok and len(v) == 2:
                 ok = float(v[0]) < float(v[1])
             if not ok:
@@ -69,16 +69,13 @@ def replace_settings(current, changes, where: str):
                 raise CalibrationError(f"{at}: {v!r}: expected a text")
             out[name] = v
         elif isinstance(old, float) or old is None:
-            if not ((v is None and old is None) or (_is_real(v) and float(v) >= 0.0)):
+            x = finite_number(v)
+            if not ((v is None and old is None) or (x is not None and x >= 0.0)):
                 raise CalibrationError(f"{at}: {v!r}: expected a finite number ≥ 0")
-            out[name] = None if v is None else float(v)
+            out[name] = x
         else:  # a kind this function does not know: refuse rather than pass it unchecked
             raise CalibrationError(f"{at}: cannot be changed here")
     return dataclasses.replace(current, **out)
-
-
-def _is_real(v) -> bool:
-    return finite_number(v) is not None
 
 
 class StepState(enum.StrEnum):
